@@ -1,0 +1,1 @@
+"""Ground-station service: power, routing and projected waypoints (Section V)."""

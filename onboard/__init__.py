@@ -1,0 +1,1 @@
+"""Onboard agent: RSSI in, SPSA connectivity-constrained coverage (Section IV), setpoints out."""
