@@ -33,7 +33,7 @@ def dbm_to_sik_raw(dbm: ArrayLike) -> np.ndarray | int:
 
 
 def gain_db_from_sik_raw(raw: ArrayLike, tx_power_dbm: ArrayLike) -> np.ndarray | float:
-    """Channel power gain in dB (``h|_dB`` of eq. (7)) from an rssi byte and the far transmit power."""
+    """Channel gain in dB (``h|_dB`` of (7)) from an rssi byte and the far transmit power."""
     out = np.asarray(sik_raw_to_dbm(raw)) - np.asarray(tx_power_dbm, dtype=float)
     return float(out) if out.ndim == 0 else out
 
