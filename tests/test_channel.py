@@ -26,7 +26,7 @@ EULER_GAMMA = 0.5772156649015329
 def test_free_space_reference_gain():
     # 20 log10(c / (4 pi f)) at 915 MHz, 1 m.
     assert free_space_gain_db(1.0) == pytest.approx(-31.67, abs=0.01)
-    assert DEFAULT_GAIN_1M_DB == pytest.approx(free_space_gain_db(1.0))
+    assert pytest.approx(free_space_gain_db(1.0)) == DEFAULT_GAIN_1M_DB
     assert free_space_gain_db(10.0) == pytest.approx(free_space_gain_db(1.0) - 20.0)
 
 
@@ -178,7 +178,7 @@ def test_channel_gains_shape_diagonal_and_bands():
     # Shadowing is shared by the bands, fading is not.
     off = ~np.eye(5, dtype=bool)
     mean = ch.mean_gain_db(pos)
-    diff = (g[1] - g[0])[off] - (mean[1] - mean[0])[off]
+    diff = (g[1][off] - g[0][off]) - (mean[1][off] - mean[0][off])
     assert np.abs(diff).max() > 0.1
     with pytest.raises(ValueError, match="finite"):
         ch.gains_db(1.0, np.full((5, 2), np.nan))
