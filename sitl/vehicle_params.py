@@ -1,0 +1,177 @@
+"""ArduCopter tables the simulated vehicle answers with: modes, parameters, stream groups.
+
+Values are ArduCopter 4.x defaults (``ArduCopter/Parameters.cpp``, ``AC_WPNav``, ``AP_Arming``,
+``libraries/GCS_MAVLink/GCS_Common.cpp``); units as ArduPilot has them (cm, cm/s, ms).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+# ---------------------------------------------------------------------------------------------
+# Flight modes (ArduCopter ``Mode::Number``)
+STABILIZE = 0
+ACRO = 1
+ALT_HOLD = 2
+AUTO = 3
+GUIDED = 4
+LOITER = 5
+RTL = 6
+CIRCLE = 7
+LAND = 9
+DRIFT = 11
+SPORT = 13
+FLIP = 14
+AUTOTUNE = 15
+POSHOLD = 16
+BRAKE = 17
+THROW = 18
+AVOID_ADSB = 19
+GUIDED_NOGPS = 20
+SMART_RTL = 21
+FLOWHOLD = 22
+FOLLOW = 23
+ZIGZAG = 24
+SYSTEMID = 25
+AUTOROTATE = 26
+AUTO_RTL = 27
+TURTLE = 28
+
+MODE_NAMES: dict[int, str] = {
+    STABILIZE: "STABILIZE", ACRO: "ACRO", ALT_HOLD: "ALT_HOLD", AUTO: "AUTO", GUIDED: "GUIDED",
+    LOITER: "LOITER", RTL: "RTL", CIRCLE: "CIRCLE", LAND: "LAND", DRIFT: "DRIFT",
+    SPORT: "SPORT", FLIP: "FLIP", AUTOTUNE: "AUTOTUNE", POSHOLD: "POSHOLD", BRAKE: "BRAKE",
+    THROW: "THROW", AVOID_ADSB: "AVOID_ADSB", GUIDED_NOGPS: "GUIDED_NOGPS",
+    SMART_RTL: "SMART_RTL", FLOWHOLD: "FLOWHOLD", FOLLOW: "FOLLOW", ZIGZAG: "ZIGZAG",
+    SYSTEMID: "SYSTEMID", AUTOROTATE: "AUTOROTATE", AUTO_RTL: "AUTO_RTL", TURTLE: "TURTLE",
+}
+#: Modes this simulation flies; the others exist in ArduCopter but are refused here.
+SIMULATED_MODES = frozenset({STABILIZE, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, LAND, POSHOLD,
+                             BRAKE})
+#: Modes whose heartbeat carries MAV_MODE_FLAG_GUIDED_ENABLED (GCS_MAVLINK_Copter::base_mode).
+GUIDED_FLAG_MODES = frozenset({AUTO, RTL, LOITER, AVOID_ADSB, FOLLOW, GUIDED, CIRCLE, POSHOLD,
+                               BRAKE, SMART_RTL})
+#: Modes that need a position estimate (Mode::requires_GPS).
+POSITION_MODES = frozenset({AUTO, GUIDED, LOITER, RTL, CIRCLE, POSHOLD, BRAKE, SMART_RTL,
+                            FOLLOW, ZIGZAG, AUTO_RTL, AVOID_ADSB})
+#: Modes that refuse arming (Mode::allows_arming false by default).
+NOT_ARMABLE_MODES = frozenset({AUTO, RTL, LAND, BRAKE, SMART_RTL, AUTO_RTL, CIRCLE, FOLLOW,
+                               AVOID_ADSB, AUTOROTATE, FLIP})
+#: Modes with a user takeoff (Mode::has_user_takeoff); ALT_HOLD only when navigation by the
+#: pilot is acceptable (NAV_TAKEOFF param3 != 0).
+TAKEOFF_MODES = frozenset({GUIDED, LOITER, POSHOLD})
+TAKEOFF_NO_NAV_MODES = frozenset({ALT_HOLD, SPORT, FLOWHOLD})
+
+
+# ---------------------------------------------------------------------------------------------
+# Parameters
+INT8 = mavlink2.MAV_PARAM_TYPE_INT8
+INT16 = mavlink2.MAV_PARAM_TYPE_INT16
+INT32 = mavlink2.MAV_PARAM_TYPE_INT32
+REAL32 = mavlink2.MAV_PARAM_TYPE_REAL32
+
+_INT_RANGE = {INT8: (-128, 127), INT16: (-32768, 32767), INT32: (-(2 ** 31), 2 ** 31 - 1)}
+
+
+@dataclass(frozen=True)
+class ParamDef:
+    """One parameter: name, MAVLink type, default value."""
+
+    name: str
+    ptype: int
+    default: float
+
+
+VEHICLE_PARAMS: tuple[ParamDef, ...] = (
+    ParamDef("SYSID_THISMAV", INT16, 1),
+    ParamDef("SYSID_MYGCS", INT16, 255),
+    ParamDef("ARMING_CHECK", INT32, 1),
+    ParamDef("DISARM_DELAY", INT8, 10),
+    ParamDef("WPNAV_SPEED", REAL32, 1000.0),
+    ParamDef("WPNAV_RADIUS", REAL32, 200.0),
+    ParamDef("WPNAV_SPEED_UP", REAL32, 250.0),
+    ParamDef("WPNAV_SPEED_DN", REAL32, 150.0),
+    ParamDef("WPNAV_ACCEL", REAL32, 250.0),
+    ParamDef("WPNAV_ACCEL_Z", REAL32, 100.0),
+    ParamDef("PILOT_SPEED_UP", INT16, 250),
+    ParamDef("PILOT_SPEED_DN", INT16, 0),
+    ParamDef("LAND_SPEED", INT16, 50),
+    ParamDef("LAND_SPEED_HIGH", INT16, 0),
+    ParamDef("LAND_ALT_LOW", INT16, 1000),
+    ParamDef("RTL_ALT", INT32, 1500),
+    ParamDef("RTL_ALT_FINAL", INT32, 0),
+    ParamDef("RTL_SPEED", INT16, 0),
+    ParamDef("RTL_LOIT_TIME", INT32, 5000),
+    ParamDef("RTL_CONE_SLOPE", REAL32, 3.0),
+    ParamDef("GUID_TIMEOUT", REAL32, 3.0),
+    ParamDef("FENCE_ENABLE", INT8, 0),
+    ParamDef("FENCE_TYPE", INT8, 7),
+    ParamDef("FENCE_ACTION", INT8, 1),
+    ParamDef("FENCE_ALT_MAX", REAL32, 100.0),
+    ParamDef("FENCE_RADIUS", REAL32, 150.0),
+    ParamDef("FENCE_MARGIN", REAL32, 2.0),
+)
+
+# ---------------------------------------------------------------------------------------------
+# Stream groups (GCS_MAVLINK::all_stream_entries, reduced to the messages simulated here).
+# The order is ArduPilot's streamRates[] order, so the parameter names line up.
+STREAM_NAMES: tuple[str, ...] = ("RAW_SENS", "EXT_STAT", "RC_CHAN", "RAW_CTRL", "POSITION",
+                                 "EXTRA1", "EXTRA2", "EXTRA3", "PARAMS", "ADSB")
+STREAM_MESSAGES: dict[str, tuple[int, ...]] = {
+    "RAW_SENS": (),
+    # EXTENDED_SYS_STATE is not in ArduPilot's EXTENDED_STATUS list; it is added here so that a
+    # client that configures only stream rates (MAVSDK) learns the landed state.
+    "EXT_STAT": (mavlink2.MAVLINK_MSG_ID_SYS_STATUS, mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT,
+                 mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
+    "RC_CHAN": (),
+    "RAW_CTRL": (),
+    "POSITION": (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                 mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+    "EXTRA1": (mavlink2.MAVLINK_MSG_ID_ATTITUDE,),
+    "EXTRA2": (mavlink2.MAVLINK_MSG_ID_VFR_HUD,),
+    "EXTRA3": (mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME,),
+    "PARAMS": (),
+    "ADSB": (),
+}
+MESSAGE_STREAM: dict[int, str] = {m: s for s, ms in STREAM_MESSAGES.items() for m in ms}
+
+#: REQUEST_DATA_STREAM's req_stream_id -> stream name (GCS_MAVLINK::handle_request_data_stream)
+DATA_STREAM_IDS: dict[int, str] = {
+    mavlink2.MAV_DATA_STREAM_RAW_SENSORS: "RAW_SENS",
+    mavlink2.MAV_DATA_STREAM_EXTENDED_STATUS: "EXT_STAT",
+    mavlink2.MAV_DATA_STREAM_RC_CHANNELS: "RC_CHAN",
+    mavlink2.MAV_DATA_STREAM_RAW_CONTROLLER: "RAW_CTRL",
+    mavlink2.MAV_DATA_STREAM_POSITION: "POSITION",
+    mavlink2.MAV_DATA_STREAM_EXTRA1: "EXTRA1",
+    mavlink2.MAV_DATA_STREAM_EXTRA2: "EXTRA2",
+    mavlink2.MAV_DATA_STREAM_EXTRA3: "EXTRA3",
+}
+
+
+def stream_param_name(style: str, port: int, stream: str) -> str:
+    """Stream-rate parameter of ``stream`` on serial ``port``.
+
+    ``"MAV"``: ArduPilot 4.7's ``MAVn_POSITION`` (n = port + 1); ``"SR"``: older ``SRn_POSITION``
+    (n = port).
+    """
+    if style == "SR":
+        return f"SR{port}_{stream}"
+    return f"MAV{port + 1}_{stream}"
+
+
+def coerce(ptype: int, value: float) -> float:
+    """A value as a parameter of type ``ptype`` would store it."""
+    if ptype in _INT_RANGE:
+        lo, hi = _INT_RANGE[ptype]
+        return float(min(max(round(value), lo), hi))
+    return float(value)
+
+
+def stream_interval_s(rate_hz: float) -> float:
+    """Interval in s of a stream rate in Hz, as GCS_MAVLINK::get_interval_for_stream (0 = off)."""
+    rate = int(rate_hz)
+    if rate <= 0:
+        return 0.0
+    return min(1000 // rate, 60000) / 1000.0
