@@ -828,7 +828,9 @@ class SimVehicle(Telemetry):
             return
         self.stats["frames"] += 1
         handler = self._handlers.get(mid)
-        if handler is None or msg.get_srcSystem() == self.sysid:
+        # Only our own frames echoed back are dropped (MAVLink_routing::check_and_forward): a
+        # companion computer shares the vehicle's sysid with its own component id.
+        if handler is None or (msg.get_srcSystem(), msg.get_srcComponent()) == (self.sysid, 1):
             self.stats["ignored"] += 1
             return
         handler(port, msg)

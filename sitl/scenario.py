@@ -1,0 +1,403 @@
+"""Scenario files (TOML): the team, the area, the radios, the events, the algorithm.
+
+A scenario is read and checked completely before anything starts: a bad file fails with the
+file, the key and what was expected (:class:`ScenarioError`), never halfway through a run.
+
+Coordinates are metres east and north of the shared geodetic ``origin`` (DESIGN.md, "Frames and
+coordinates"); each vehicle's home is the origin offset by its start position, so simulated
+vehicles, like separate ArduPilot instances, each have their own EKF origin.
+
+Example (every table but ``vehicles`` is optional)::
+
+    name = "fig1"
+    seed = 1
+    periods = 500
+
+    [origin]            # default: 49.2574 N, 123.2432 W, 80 m
+    lat = 49.2574
+    lon = -123.2432
+    alt = 80.0
+
+    [workspace]         # convex polygon, east/north metres (default: bounding box + 50 m)
+    polygon = [[0, 0], [400, 0], [400, 400], [0, 400]]
+
+    [[vehicles]]        # id defaults to the 1-based index, sysid to the id
+    position = [20, 20]
+    altitude = 20.0
+    fixed = true        # a base station: never moves
+
+    [[vehicles]]
+    position = [60, 30]
+
+    [topology]          # "delaunay" (of the initial configuration), "all", or "explicit"
+    kind = "delaunay"
+    # links = [[1, 2], [2, 3]]   (with kind = "explicit")
+
+    [events]            # "gaussian_mixture" or "uniform" (over the workspace)
+    kind = "gaussian_mixture"
+    means = [[300, 300]]
+    stds = [40.0]       # isotropic std per component, m
+    weights = [1.0]
+
+    [channel]           # radio_sim.channel.ChannelModel.from_config
+    [radio]             # radio_sim.sik.SikParams fields, or preset = "ubc-2018"
+    [algorithm]         # read by the onboard agent (kept as given here)
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from radio_sim.channel import ChannelModel
+from radio_sim.sik import PRESETS, SikParams
+from sitl.vehicle_geo import Geodetic, ned_to_geodetic
+
+DEFAULT_ORIGIN = Geodetic(49.2574, -123.2432, 80.0)
+DEFAULT_ALTITUDE_M = 20.0
+TOPOLOGIES = ("delaunay", "all", "explicit")
+EVENT_KINDS = ("gaussian_mixture", "uniform")
+_TOP_KEYS = {"name", "seed", "periods", "origin", "workspace", "vehicles", "topology", "events",
+             "channel", "radio", "algorithm"}
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used: says which file, which key, and what was expected."""
+
+    def __init__(self, source: str, key: str, expected: str) -> None:
+        super().__init__(f"{source}: {key}: {expected}")
+        self.source, self.key, self.expected = source, key, expected
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle or fixed base station at the start of a run."""
+
+    id: int
+    sysid: int
+    east_m: float
+    north_m: float
+    altitude_m: float = DEFAULT_ALTITUDE_M
+    fixed: bool = False
+
+    @property
+    def position(self) -> tuple[float, float]:
+        """Start position (east, north) in metres from the origin."""
+        return (self.east_m, self.north_m)
+
+
+@dataclass(frozen=True)
+class EventDistribution:
+    """Where the events ``Z^k`` of Section II appear."""
+
+    kind: str = "uniform"
+    means: tuple[tuple[float, float], ...] = ()
+    stds: tuple[float, ...] = ()
+    weights: tuple[float, ...] = ()
+
+    def sample(self, rng: np.random.Generator, workspace: np.ndarray, n: int = 1) -> np.ndarray:
+        """``n`` events (east, north) inside the convex ``workspace`` polygon (rejection)."""
+        out = np.empty((0, 2))
+        lo, hi = workspace.min(axis=0), workspace.max(axis=0)
+        for _ in range(1000):
+            if self.kind == "uniform":
+                z = rng.uniform(lo, hi, (2 * n, 2))
+            else:
+                w = np.asarray(self.weights) / np.sum(self.weights)
+                k = rng.choice(len(w), size=2 * n, p=w)
+                z = np.asarray(self.means)[k] + rng.standard_normal((2 * n, 2)) * \
+                    np.asarray(self.stds)[k, None]
+            out = np.vstack([out, z[inside_convex(workspace, z)]])
+            if len(out) >= n:
+                return out[:n]
+        raise RuntimeError("event distribution has (almost) no mass inside the workspace")
+
+
+@dataclass
+class Scenario:
+    """A checked scenario; see the module docstring for the file format."""
+
+    name: str
+    origin: Geodetic
+    vehicles: list[VehicleSpec]
+    links: list[tuple[int, int]]
+    workspace: np.ndarray
+    events: EventDistribution = field(default_factory=EventDistribution)
+    channel: dict[str, Any] = field(default_factory=dict)
+    radio: dict[str, Any] = field(default_factory=dict)
+    algorithm: dict[str, Any] = field(default_factory=dict)
+    topology: str = "delaunay"
+    periods: int = 100
+    seed: int = 0
+    source: str = "<scenario>"
+
+    def index(self, vehicle_id: int) -> int:
+        """Node index (0-based, channel order) of a vehicle id."""
+        for i, v in enumerate(self.vehicles):
+            if v.id == vehicle_id:
+                return i
+        raise KeyError(f"no vehicle with id {vehicle_id}")
+
+    def positions(self) -> np.ndarray:
+        """Start positions, n x 3 (east, north, up) in the shared frame."""
+        return np.array([[v.east_m, v.north_m, v.altitude_m] for v in self.vehicles])
+
+    def home_of(self, vehicle_id: int) -> Geodetic:
+        """That vehicle's home: the origin offset by its start position, on the ground."""
+        v = self.vehicles[self.index(vehicle_id)]
+        return ned_to_geodetic(self.origin, v.north_m, v.east_m, 0.0)
+
+    def channel_model(self) -> ChannelModel:
+        """The channel truth for the team (node index = vehicle order), seeded from ``seed``."""
+        return ChannelModel.from_config(len(self.vehicles), self.channel, seed=self.seed)
+
+    def sik_params(self, side: str = "a") -> SikParams:
+        """Radio parameters of every link end (``side`` picks a preset's radio)."""
+        cfg = dict(self.radio)
+        preset = cfg.pop("preset", None)
+        if preset is not None:
+            cfg = {**PRESETS[preset][0 if side == "a" else 1], **cfg}
+        return SikParams(**cfg)
+
+
+def inside_convex(polygon: np.ndarray, pts: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Mask of points inside (or on) a convex polygon given in either orientation."""
+    p = np.atleast_2d(pts)
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    cross = (b[:, 0] - a[:, 0])[None] * (p[:, 1, None] - a[None, :, 1]) - \
+        (b[:, 1] - a[:, 1])[None] * (p[:, 0, None] - a[None, :, 0])
+    return np.all(cross >= -tol, axis=1) | np.all(cross <= tol, axis=1)
+
+
+def _convex(polygon: np.ndarray) -> bool:
+    a, b, c = polygon, np.roll(polygon, -1, axis=0), np.roll(polygon, -2, axis=0)
+    cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - b[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - b[:, 0])
+    return bool(np.all(cross >= -1e-9) or np.all(cross <= 1e-9))
+
+
+def topology_links(kind: str, positions: np.ndarray, ids: list[int],
+                   explicit: list[tuple[int, int]] | None = None) -> list[tuple[int, int]]:
+    """Undirected links (id pairs, smaller id first, sorted) of a topology.
+
+    ``delaunay`` is the Delaunay triangulation of the initial configuration (Section IV, Fig. 1).
+    For fewer than three nodes, or nodes on one line, where no triangulation exists, it is the
+    chain along the line, which is the limit of the triangulation of a nearly flat team.
+    """
+    n = len(ids)
+    pairs: set[tuple[int, int]] = set()
+    if kind == "all":
+        pairs = {(ids[i], ids[j]) for i in range(n) for j in range(i + 1, n)}
+    elif kind == "explicit":
+        pairs = {(min(a, b), max(a, b)) for a, b in explicit or []}
+    elif kind == "delaunay":
+        pts = np.asarray(positions, dtype=float)[:, :2]
+        tri = None
+        if n >= 3:
+            from scipy.spatial import Delaunay, QhullError
+
+            try:
+                tri = Delaunay(pts)
+            except QhullError:
+                tri = None
+        if tri is not None:
+            for s in tri.simplices:
+                for i, j in ((0, 1), (1, 2), (0, 2)):
+                    a, b = ids[s[i]], ids[s[j]]
+                    pairs.add((min(a, b), max(a, b)))
+        else:
+            axis = pts[-1] - pts[0] if n > 1 else np.array([1.0, 0.0])
+            order = np.argsort(pts @ axis)
+            for i, j in itertools.pairwise(order):
+                a, b = ids[i], ids[j]
+                pairs.add((min(a, b), max(a, b)))
+    else:
+        raise ValueError(f"unknown topology {kind!r}")
+    return sorted(pairs)
+
+
+def line_scenario(n: int, spacing_m: float = 30.0, seed: int = 0,
+                  altitude_m: float = DEFAULT_ALTITUDE_M) -> Scenario:
+    """``n`` vehicles on a line east of the default origin, each linked to its neighbours."""
+    if n < 1:
+        raise ValueError("need at least one vehicle")
+    vehicles = [VehicleSpec(i + 1, i + 1, i * spacing_m, 0.0, altitude_m) for i in range(n)]
+    pos = np.array([v.position for v in vehicles])
+    span = max(spacing_m * (n - 1), 1.0)
+    workspace = np.array([[-50.0, -50.0], [span + 50.0, -50.0], [span + 50.0, 50.0],
+                          [-50.0, 50.0]])
+    return Scenario(name=f"line-{n}", origin=DEFAULT_ORIGIN, vehicles=vehicles,
+                    links=topology_links("delaunay", pos, [v.id for v in vehicles]),
+                    workspace=workspace, seed=seed, source=f"line_scenario({n})")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and check a scenario file."""
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(str(p), "(file)", "no such file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(str(p), "(syntax)", f"valid TOML ({e})") from None
+    return parse_scenario(raw, str(p))
+
+
+def parse_scenario(raw: dict[str, Any], source: str = "<scenario>") -> Scenario:
+    """Check a scenario given as a dict (as TOML parses it)."""
+
+    def fail(key: str, expected: str) -> ScenarioError:
+        return ScenarioError(source, key, expected)
+
+    unknown = sorted(set(raw) - _TOP_KEYS)
+    if unknown:
+        raise fail(unknown[0], f"not a scenario key (expected one of {sorted(_TOP_KEYS)})")
+    seed = _int(raw.get("seed", 0), "seed", fail, lo=0)
+    periods = _int(raw.get("periods", 100), "periods", fail, lo=1)
+
+    o = _table(raw.get("origin", {}), "origin", fail, {"lat", "lon", "alt"})
+    origin = Geodetic(_num(o.get("lat", DEFAULT_ORIGIN.lat), "origin.lat", fail, -90, 90),
+                      _num(o.get("lon", DEFAULT_ORIGIN.lon), "origin.lon", fail, -180, 180),
+                      _num(o.get("alt", DEFAULT_ORIGIN.alt), "origin.alt", fail, -500, 9000))
+
+    vs = raw.get("vehicles")
+    if not isinstance(vs, list) or not vs:
+        raise fail("vehicles", "an array of tables [[vehicles]] with at least one vehicle")
+    vehicles: list[VehicleSpec] = []
+    for i, v in enumerate(vs):
+        key = f"vehicles[{i}]"
+        v = _table(v, key, fail, {"id", "sysid", "position", "altitude", "fixed"})
+        vid = _int(v.get("id", i + 1), f"{key}.id", fail, lo=1)
+        sysid = _int(v.get("sysid", vid), f"{key}.sysid", fail, lo=1, hi=250)
+        pos = v.get("position")
+        if not (isinstance(pos, list) and len(pos) == 2):
+            raise fail(f"{key}.position", "[east, north] in metres")
+        east = _num(pos[0], f"{key}.position", fail)
+        north = _num(pos[1], f"{key}.position", fail)
+        alt = _num(v.get("altitude", DEFAULT_ALTITUDE_M), f"{key}.altitude", fail, 0, 500)
+        fixed = v.get("fixed", False)
+        if not isinstance(fixed, bool):
+            raise fail(f"{key}.fixed", "true or false")
+        vehicles.append(VehicleSpec(vid, sysid, east, north, alt, fixed))
+    for attr in ("id", "sysid"):
+        seen = [getattr(v, attr) for v in vehicles]
+        dup = sorted({x for x in seen if seen.count(x) > 1})
+        if dup:
+            raise fail(f"vehicles.{attr}", f"unique values (duplicated: {dup})")
+    pos = np.array([v.position for v in vehicles])
+    ids = [v.id for v in vehicles]
+
+    w = _table(raw.get("workspace", {}), "workspace", fail, {"polygon"})
+    if "polygon" in w:
+        poly = w["polygon"]
+        try:
+            workspace = np.array(poly, dtype=float)
+        except (TypeError, ValueError):
+            raise fail("workspace.polygon", "a list of [east, north] vertices") from None
+        if workspace.ndim != 2 or workspace.shape[1] != 2 or len(workspace) < 3 \
+                or not np.all(np.isfinite(workspace)):
+            raise fail("workspace.polygon", "at least three finite [east, north] vertices")
+        if not _convex(workspace):
+            raise fail("workspace.polygon", "a convex polygon (the paper's W is convex)")
+    else:
+        lo, hi = pos.min(axis=0) - 50.0, pos.max(axis=0) + 50.0
+        workspace = np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]])
+    outside = [v.id for v, ok in zip(vehicles, inside_convex(workspace, pos), strict=True)
+               if not ok]
+    if outside:
+        raise fail("workspace.polygon", f"to contain every start position (outside: {outside})")
+
+    t = _table(raw.get("topology", {}), "topology", fail, {"kind", "links"})
+    kind = t.get("kind", "delaunay")
+    if kind not in TOPOLOGIES:
+        raise fail("topology.kind", f"one of {list(TOPOLOGIES)}, got {kind!r}")
+    explicit = None
+    if kind == "explicit":
+        links = t.get("links")
+        if not isinstance(links, list) or not links:
+            raise fail("topology.links", "a list of [id, id] pairs (kind = \"explicit\")")
+        explicit = []
+        for k, pair in enumerate(links):
+            if not (isinstance(pair, list) and len(pair) == 2 and all(x in ids for x in pair)
+                    and pair[0] != pair[1]):
+                raise fail(f"topology.links[{k}]", f"two different vehicle ids from {ids}")
+            explicit.append((pair[0], pair[1]))
+    elif "links" in t:
+        raise fail("topology.links", "only with kind = \"explicit\"")
+    links = topology_links(kind, pos, ids, explicit)
+
+    events = _events(raw.get("events", {}), fail)
+    channel = _table(raw.get("channel", {}), "channel", fail)
+    try:
+        ChannelModel.from_config(len(vehicles), channel, seed=seed)
+    except (TypeError, ValueError) as e:
+        raise fail("channel", str(e)) from None
+    radio = _table(raw.get("radio", {}), "radio", fail)
+    sc = Scenario(name=str(raw.get("name", Path(source).stem)), origin=origin,
+                  vehicles=vehicles, links=links, workspace=workspace, events=events,
+                  channel=channel, radio=radio, algorithm=_table(raw.get("algorithm", {}),
+                                                                 "algorithm", fail),
+                  topology=kind, periods=periods, seed=seed, source=source)
+    if "preset" in radio and radio["preset"] not in PRESETS:
+        raise fail("radio.preset", f"one of {sorted(PRESETS)}")
+    try:
+        sc.sik_params("a")
+        sc.sik_params("b")
+    except (TypeError, ValueError) as e:
+        raise fail("radio", str(e)) from None
+    return sc
+
+
+def _events(e: Any, fail: Any) -> EventDistribution:
+    e = _table(e, "events", fail, {"kind", "means", "stds", "weights"})
+    kind = e.get("kind", "uniform")
+    if kind not in EVENT_KINDS:
+        raise fail("events.kind", f"one of {list(EVENT_KINDS)}, got {kind!r}")
+    if kind == "uniform":
+        return EventDistribution("uniform")
+    means = e.get("means")
+    if not isinstance(means, list) or not means or not all(
+            isinstance(m, list) and len(m) == 2 for m in means):
+        raise fail("events.means", "a list of [east, north] component means")
+    k = len(means)
+    stds = e.get("stds", [50.0] * k)
+    weights = e.get("weights", [1.0] * k)
+    if not isinstance(stds, list) or len(stds) != k:
+        raise fail("events.stds", f"{k} positive numbers (one per mean)")
+    if not isinstance(weights, list) or len(weights) != k:
+        raise fail("events.weights", f"{k} non-negative numbers (one per mean)")
+    m = tuple((_num(a, "events.means", fail), _num(b, "events.means", fail)) for a, b in means)
+    s = tuple(_num(x, "events.stds", fail, 1e-6, math.inf) for x in stds)
+    w = tuple(_num(x, "events.weights", fail, 0.0, math.inf) for x in weights)
+    if sum(w) <= 0:
+        raise fail("events.weights", "at least one positive weight")
+    return EventDistribution("gaussian_mixture", m, s, w)
+
+
+def _table(v: Any, key: str, fail: Any, allowed: set[str] | None = None) -> dict[str, Any]:
+    if not isinstance(v, dict):
+        raise fail(key, "a table")
+    if allowed is not None:
+        bad = sorted(set(v) - allowed)
+        if bad:
+            raise fail(f"{key}.{bad[0]}", f"not a key of [{key}] (expected {sorted(allowed)})")
+    return dict(v)
+
+
+def _num(v: Any, key: str, fail: Any, lo: float = -math.inf, hi: float = math.inf) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+            or not lo <= v <= hi:
+        rng = "" if (lo, hi) == (-math.inf, math.inf) else f" in [{lo:g}, {hi:g}]"
+        raise fail(key, f"a finite number{rng}, got {v!r}")
+    return float(v)
+
+
+def _int(v: Any, key: str, fail: Any, lo: int = 0, hi: int = 2**31) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise fail(key, f"an integer in [{lo}, {hi}], got {v!r}")
+    return int(v)
