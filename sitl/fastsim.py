@@ -1,0 +1,281 @@
+"""The fast simulator: a discrete-event scheduler with a virtual clock.
+
+Vehicles (``sitl.vehicle.SimVehicle``), SiK radio pairs (``radio_sim.sik.SikLink``), the
+channel truth (``radio_sim.channel.ChannelModel``) and the endpoints on each vehicle's companion
+computer (the scripted ``sitl.companion.HoverCompanion`` here; the onboard agent plugs in the
+same way) are plain sans-IO objects.  The scheduler keeps a heap of their next deadlines and
+runs whichever is due; bytes one object emits are delivered to the object wired to it at the
+same virtual instant (the companion's autopilot link is a local serial/UDP hop; all the radio's
+delay, loss and throughput come from the SiK emulation).  Every message on every wire is a real
+MAVLink 2 frame.
+
+Determinism: the order of events is fixed by (time, object number), every random process is
+seeded from the scenario's seed, and nothing reads the wall clock, so the same scenario and seed
+produce byte-identical tlogs.
+
+Wiring for a scenario (node index = vehicle order):
+
+- each mobile vehicle: ``SimVehicle`` port 2 (SERIAL2, the usual companion-computer port)
+  <-> its companion's ``autopilot`` port;
+- each link (i, j) of the topology: one ``SikLink``, side ``a`` at i's companion (port
+  ``link<i>-<j>``), side ``b`` at j's;
+- fixed nodes (base stations) have a companion with radio ports but no vehicle;
+- every ``channel_step_s`` the true positions go through the channel and each link gets its
+  two directions' gains.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from radio_sim.sik import SikLink
+from sitl.companion import AUTOPILOT, HoverCompanion
+from sitl.scenario import Scenario
+from sitl.vehicle import SimVehicle, VehicleConfig
+from sitl.vehicle_geo import geodetic_to_ned
+
+#: Vehicle serial port the companion computer is wired to.
+COMPANION_PORT = 2
+#: Default Unix time of virtual time 0 (tlog timestamps).
+DEFAULT_EPOCH = 1_765_000_000.0
+
+
+@dataclass
+class _Entry:
+    node: int
+    gen: int
+
+
+class _Node:
+    """Something with a deadline that the scheduler runs."""
+
+    index: int = 0
+    gen: int = 0
+    #: deadline of this node's live heap entry (None: no live entry)
+    queued: float | None = None
+
+    def deadline(self) -> float:
+        raise NotImplementedError
+
+    def run(self, sim: FastSim, now: float) -> None:
+        raise NotImplementedError
+
+
+class _VehicleNode(_Node):
+    def __init__(self, vehicle: SimVehicle) -> None:
+        self.vehicle = vehicle
+        self.companion: _CompanionNode | None = None
+
+    def deadline(self) -> float:
+        return self.vehicle.next_deadline()
+
+    def run(self, sim: FastSim, now: float) -> None:
+        out = self.vehicle.poll(now)
+        data = out.get(COMPANION_PORT)
+        if data and self.companion is not None:
+            self.companion.companion.deliver(AUTOPILOT, data, now)
+            sim.touch(self.companion)
+
+
+class _LinkNode(_Node):
+    def __init__(self, link: SikLink, a: int, b: int) -> None:
+        self.link = link
+        self.ends: dict[str, tuple[_CompanionNode, str]] = {}
+        self.nodes = (a, b)
+
+    def deadline(self) -> float:
+        d = self.link.next_deadline()
+        return math.inf if d is None else d
+
+    def run(self, sim: FastSim, now: float) -> None:
+        self.link.advance(now)
+        for side, (comp, port) in self.ends.items():
+            data = self.link.receive(side)
+            if data:
+                comp.companion.deliver(port, data, now)
+                sim.touch(comp)
+
+
+class _CompanionNode(_Node):
+    def __init__(self, companion: HoverCompanion) -> None:
+        self.companion = companion
+        self.vehicle: _VehicleNode | None = None
+        self.links: dict[str, tuple[_LinkNode, str]] = {}
+
+    def deadline(self) -> float:
+        return self.companion.deadline()
+
+    def run(self, sim: FastSim, now: float) -> None:
+        for port, data in self.companion.run(now).items():
+            if port == AUTOPILOT:
+                if self.vehicle is not None:
+                    self.vehicle.vehicle.receive_bytes(COMPANION_PORT, data, now)
+                    sim.touch(self.vehicle)
+            else:
+                link, side = self.links[port]
+                link.link.send(side, data, now)
+                sim.touch(link)
+
+
+class _ChannelNode(_Node):
+    def __init__(self, step_s: float) -> None:
+        self.step_s = step_s
+        self.next = 0.0
+
+    def deadline(self) -> float:
+        return self.next
+
+    def run(self, sim: FastSim, now: float) -> None:
+        sim.update_channel(now)
+        self.next = now + self.step_s
+
+
+class FastSim:
+    """A scenario's team on the virtual clock; :meth:`run_until` advances it."""
+
+    def __init__(self, scenario: Scenario, run_dir: str | Path | None = None,
+                 channel_step_s: float = 0.1, epoch_s: float = DEFAULT_EPOCH,
+                 takeoff: bool = True, streams: dict[int, float] | None = None) -> None:
+        self.scenario = scenario
+        self.now = 0.0
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        seeds = np.random.SeedSequence(scenario.seed)
+        link_seeds = seeds.spawn(len(scenario.links))
+        vehicle_seeds = seeds.generate_state(len(scenario.vehicles))
+        self.channel = scenario.channel_model()
+        self._nodes: list[_Node] = []
+        self._heap: list[tuple[float, int, int]] = []
+
+        ports: dict[int, list[str]] = {v.id: [] for v in scenario.vehicles}
+        for a, b in scenario.links:
+            ports[a].append(f"link{a}-{b}")
+            ports[b].append(f"link{a}-{b}")
+        tlog_dir = self.run_dir
+        if tlog_dir is not None:
+            tlog_dir.mkdir(parents=True, exist_ok=True)
+        self.vehicles: dict[int, SimVehicle] = {}
+        self.companions: dict[int, HoverCompanion] = {}
+        self._fixed_pos: dict[int, np.ndarray] = {}
+        comp_nodes: dict[int, _CompanionNode] = {}
+        for k, spec in enumerate(scenario.vehicles):
+            comp = HoverCompanion(spec.sysid, ports[spec.id], altitude_m=spec.altitude_m,
+                                  streams=streams, takeoff=takeoff and not spec.fixed,
+                                  tlog_dir=tlog_dir, epoch_s=epoch_s)
+            cnode = _CompanionNode(comp)
+            self.companions[spec.id] = comp
+            comp_nodes[spec.id] = cnode
+            if spec.fixed:
+                self._fixed_pos[spec.id] = np.array([spec.east_m, spec.north_m,
+                                                     spec.altitude_m])
+            else:
+                v = SimVehicle(VehicleConfig(sysid=spec.sysid, home=scenario.home_of(spec.id),
+                                             seed=int(vehicle_seeds[k]),
+                                             epoch_unix=epoch_s, ports=3))
+                self.vehicles[spec.id] = v
+                vnode = _VehicleNode(v)
+                vnode.companion, cnode.vehicle = cnode, vnode
+                self._add(vnode)
+            self._add(cnode)
+        self._links: list[_LinkNode] = []
+        params_a, params_b = scenario.sik_params("a"), scenario.sik_params("b")
+        for (a, b), ss in zip(scenario.links, link_seeds, strict=True):
+            lnode = _LinkNode(SikLink(params_a, params_b,
+                                      seed=int(ss.generate_state(1)[0])),
+                              scenario.index(a), scenario.index(b))
+            port = f"link{a}-{b}"
+            lnode.ends = {"a": (comp_nodes[a], port), "b": (comp_nodes[b], port)}
+            comp_nodes[a].links[port] = (lnode, "a")
+            comp_nodes[b].links[port] = (lnode, "b")
+            self._links.append(lnode)
+            self._add(lnode)
+        self._add(_ChannelNode(channel_step_s))
+        self.events = 0
+
+    @property
+    def links(self) -> list[SikLink]:
+        """The radio pairs, in the scenario's link order."""
+        return [n.link for n in self._links]
+
+    def _add(self, node: _Node) -> None:
+        node.index = len(self._nodes)
+        self._nodes.append(node)
+        self.touch(node)
+
+    def touch(self, node: _Node) -> None:
+        """Re-read a node's deadline after something happened to it."""
+        d = node.deadline()
+        d = max(d, self.now)
+        if d == node.queued:
+            return  # its live entry already says so
+        node.gen += 1
+        node.queued = None
+        if d < math.inf:
+            heapq.heappush(self._heap, (d, node.index, node.gen))
+            node.queued = d
+
+    def positions(self) -> np.ndarray:
+        """True positions (east, north, up) of every node in the shared frame."""
+        out = np.empty((len(self.scenario.vehicles), 3))
+        origin = self.scenario.origin
+        for k, spec in enumerate(self.scenario.vehicles):
+            if spec.fixed:
+                out[k] = self._fixed_pos[spec.id]
+            else:
+                p = self.vehicles[spec.id].position
+                n, e, d = geodetic_to_ned(origin, p.lat, p.lon, p.alt)
+                out[k] = (e, n, -d)
+        return out
+
+    def update_channel(self, now: float) -> None:
+        """Sample the channel at the current positions and hand each link its gains."""
+        g = self.channel.gains_db(now, self.positions())[0]
+        for lnode in self._links:
+            i, j = lnode.nodes
+            lnode.link.advance(now)
+            lnode.link.set_channel(now, float(g[i, j]), float(g[j, i]))
+            self.touch(lnode)
+
+    def run_until(self, t_end: float) -> None:
+        """Run every event up to and including virtual time ``t_end``."""
+        heap, nodes = self._heap, self._nodes
+        flush_at = math.floor(self.now) + 1.0
+        while heap and heap[0][0] <= t_end:
+            t, idx, gen = heapq.heappop(heap)
+            node = nodes[idx]
+            if gen != node.gen:
+                continue
+            node.queued = None
+            self.now = t
+            node.run(self, t)
+            self.events += 1
+            self.touch(node)
+            if t >= flush_at:
+                self.flush()
+                flush_at = math.floor(t) + 1.0
+        self.now = max(self.now, t_end)
+
+    def flush(self) -> None:
+        """Flush every tlog (the run directory stays readable if the process dies)."""
+        for c in self.companions.values():
+            c.flush()
+
+    def close(self) -> None:
+        """Flush and close the outputs."""
+        for c in self.companions.values():
+            c.close()
+
+    def summary(self) -> dict[str, Any]:
+        """A few numbers about the run so far."""
+        return {
+            "t_s": self.now, "events": self.events,
+            "hovering": sum(c.hovering for c in self.companions.values()),
+            "vehicles": len(self.vehicles), "links": len(self._links),
+            "radio_reports": sum(st.reports for c in self.companions.values()
+                                 for st in c.radio.values()),
+        }
