@@ -9,9 +9,10 @@ radios as the vehicle moves.  The ground station does what a pymavlink user woul
 retried until acknowledged, since the link loses packets at range.
 
 Everything runs on a virtual clock with a fixed step, seeded: the same seed gives the same tlogs.
-The run directory gets ``ground.tlog`` (what the ground station received: vehicle telemetry and
-its radio's RADIO_STATUS), ``vehicle.tlog`` (what the autopilot received), ``metrics.json`` and
-``metrics.csv`` (one row per second), ``report.json`` and ``radio.png``.
+The run directory gets ``ground.tlog`` (the ground station's traffic both ways: vehicle
+telemetry, its radio's RADIO_STATUS, its own commands), ``vehicle.tlog`` (what the autopilot
+received), ``metrics.json`` and ``metrics.csv`` (one row per second), ``report.json`` and
+``radio.png``.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +30,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from radio_sim.channel import ChannelModel
 from radio_sim.sik import SikLink
+from sitl.mavclient import CommandQueue, MavPort
 from sitl.radiostats import radio_stats
 from sitl.tlog import TlogWriter
 from sitl.vehicle import SimVehicle, VehicleConfig
@@ -48,137 +51,86 @@ DEMO_HOME = Geodetic(49.2574, -123.2432, 80.0)
 EPOCH_UNIX = 1_765_000_000.0
 
 
-@dataclass
-class _Pending:
-    command: int
-    params: tuple[float, ...]
-    sent_at: float = -math.inf
-    tries: int = 0
-
-
-@dataclass
 class DemoGcs:
     """A scripted ground station: sans-IO, bytes and time in, bytes out."""
 
-    target_sysid: int
-    home: Geodetic
-    max_distance_m: float
-    altitude_m: float = 20.0
-    state: str = "wait_heartbeat"
-    events: list[tuple[float, str]] = field(default_factory=list)
-    position: tuple[float, float, float] | None = None  # north, east, relative alt
-    armed: bool = False
-    mode: int = -1
-
-    def __post_init__(self) -> None:
-        self.mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
-        self.mav.robust_parsing = True
-        self._out = bytearray()
+    def __init__(self, target_sysid: int, home: Geodetic, max_distance_m: float,
+                 altitude_m: float = 20.0, tlog: TlogWriter | None = None) -> None:
+        self.target_sysid = target_sysid
+        self.home = home
+        self.max_distance_m = max_distance_m
+        self.altitude_m = altitude_m
+        self.state = "wait_heartbeat"
+        self.events: list[tuple[float, str]] = []
+        self.position: tuple[float, float, float] | None = None  # north, east, relative alt
+        self.armed = False
+        self.port = MavPort(255, 190, tlog)
+        self.commands = CommandQueue(self.port, target_sysid, retry_s=RETRY_S)
         self._next_hb = 0.0
-        self._pending: _Pending | None = None
         self._next_setpoint = 0.0
         self._hold_until = 0.0
         self._target: tuple[float, float] = (0.0, 0.0)
 
-    # -- output -------------------------------------------------------------------------------
-    def _send(self, msg: Any) -> None:
-        self._out += msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256  # pack() alone does not advance it
-
-    def _command(self, now: float, command: int, *params: float) -> None:
-        self._pending = _Pending(command, tuple(params) + (0.0,) * (7 - len(params)))
-        self._retry(now)
-
-    def _retry(self, now: float) -> None:
-        p = self._pending
-        if p is not None and now - p.sent_at >= RETRY_S:
-            self._send(M.MAVLink_command_long_message(self.target_sysid, 1, p.command, p.tries,
-                                                      *p.params))
-            p.sent_at, p.tries = now, p.tries + 1
-
     def _event(self, now: float, text: str) -> None:
         self.events.append((round(now, 2), text))
+
+    def _then(self, state: str, text: str) -> Callable[[float], None]:
+        def done(now: float) -> None:
+            self._event(now, text)
+            self.state = state
+        return done
 
     def _goto(self, now: float, north: float, east: float) -> None:
         self._target = (north, east)
         g = ned_to_geodetic(self.home, north, east, 0.0)
         mask = 0b0000_1111_1111_1000  # position only
-        self._send(M.MAVLink_set_position_target_global_int_message(
+        self.port.send(M.MAVLink_set_position_target_global_int_message(
             int(now * 1000), self.target_sysid, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask,
-            round(g.lat * 1e7), round(g.lon * 1e7), self.altitude_m, 0, 0, 0, 0, 0, 0, 0, 0))
+            round(g.lat * 1e7), round(g.lon * 1e7), self.altitude_m, 0, 0, 0, 0, 0, 0, 0, 0),
+            now)
         self._next_setpoint = now + 1.0
 
-    # -- input --------------------------------------------------------------------------------
     def receive_bytes(self, data: bytes, now: float) -> list[Any]:
-        """Feed bytes from the radio; returns the parsed messages (for logging)."""
-        msgs = self.mav.parse_buffer(data) or []
+        """Feed bytes from the radio; returns the parsed messages."""
+        msgs = self.port.feed(data, now)
         for m in msgs:
-            self._handle(m, now)
+            if m.get_srcSystem() == self.target_sysid:
+                self.commands.handle(m, now)
+                self._handle(m, now)
         return msgs
 
     def _handle(self, m: Any, now: float) -> None:
         kind = m.get_type()
-        if m.get_srcSystem() != self.target_sysid:
-            return
         if kind == "HEARTBEAT" and m.get_srcComponent() == 1:
             self.armed = bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-            self.mode = m.custom_mode
             if self.state == "wait_heartbeat":
                 self._event(now, "vehicle heartbeat")
-                self.state = "streams"
+                self.state = "setup"
+                q = self.commands
+                for msg_id, hz in ((M.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
+                                   (M.MAVLINK_MSG_ID_SYSTEM_TIME, 1.0)):
+                    q.push(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+                q.push(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                       1e6 / 4.0, on_done=self._then("setup", "streams accepted"))
+                q.push(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4,
+                       on_done=self._then("setup", "GUIDED accepted"))
+                q.push(M.MAV_CMD_COMPONENT_ARM_DISARM, 1,
+                       on_done=self._then("setup", "arm accepted"))
+                q.push(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.altitude_m,
+                       on_done=self._then("climb", "takeoff accepted"))
         elif kind == "GLOBAL_POSITION_INT":
             n, e, _ = geodetic_to_ned(self.home, m.lat * 1e-7, m.lon * 1e-7, 0.0)
             self.position = (n, e, m.relative_alt * 1e-3)
-        elif kind == "COMMAND_ACK" and self._pending is not None \
-                and m.command == self._pending.command:
-            ok = m.result == M.MAV_RESULT_ACCEPTED
-            self._on_ack(now, m.command, ok, m.result)
         elif kind == "STATUSTEXT":
             self._event(now, f"vehicle: {m.text}")
 
-    def _on_ack(self, now: float, command: int, ok: bool, result: int) -> None:
-        if not ok:
-            # Pre-arm checks fail until the EKF is ready: try again later, as a user would.
-            self._pending.sent_at = now + 1.0  # type: ignore[union-attr]
-            return
-        self._pending = None
-        nxt = {"streams": "mode", "mode": "arm", "arm": "takeoff"}
-        if self.state in nxt:
-            self._event(now, f"{self.state} accepted")
-            self.state = nxt[self.state]
-            self._start_state(now)
-        elif self.state == "takeoff":
-            self._event(now, "takeoff accepted")
-            self.state = "climb"
-        elif self.state == "land_cmd":
-            self._event(now, "land accepted")
-            self.state = "landing"
-
-    def _start_state(self, now: float) -> None:
-        if self.state == "mode":
-            self._command(now, M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4)
-        elif self.state == "arm":
-            self._command(now, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        elif self.state == "takeoff":
-            self._command(now, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.altitude_m)
-
-    # -- time ---------------------------------------------------------------------------------
     def poll(self, now: float) -> bytes:
         """Advance the script to ``now``; the bytes to write to the radio."""
         if now >= self._next_hb:
-            self._send(M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0,
-                                                   0, M.MAV_STATE_ACTIVE, 3))
+            self.port.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID,
+                                                       0, 0, M.MAV_STATE_ACTIVE, 3), now)
             self._next_hb = now + 1.0
-        if self.state == "streams" and self._pending is None:
-            for msg_id, hz in ((M.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
-                               (M.MAVLINK_MSG_ID_SYSTEM_TIME, 1.0)):
-                self._send(M.MAVLink_command_long_message(
-                    self.target_sysid, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id,
-                    1e6 / hz, 0, 0, 0, 0, 0))
-            # The last one is retried until acked; the state moves on with its ack.
-            self._command(now, M.MAV_CMD_SET_MESSAGE_INTERVAL,
-                          M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1e6 / 4.0)
-        self._retry(now)
+        self.commands.poll(now)
         pos = self.position
         if self.state == "climb" and pos is not None and pos[2] >= self.altitude_m - 1.0:
             self._event(now, f"at {pos[2]:.1f} m, flying out")
@@ -194,16 +146,15 @@ class DemoGcs:
                 else:
                     self._event(now, "back over the ground station, landing")
                     self.state = "land_cmd"
-                    self._command(now, M.MAV_CMD_NAV_LAND)
+                    self.commands.push(M.MAV_CMD_NAV_LAND,
+                                       on_done=self._then("landing", "land accepted"))
         elif self.state == "hold" and now >= self._hold_until:
             self.state = "return"
             self._goto(now, 0.0, 0.0)
         elif self.state == "landing" and not self.armed:
             self._event(now, "landed and disarmed")
             self.state = "done"
-        out = bytes(self._out)
-        self._out.clear()
-        return out
+        return self.port.take()
 
 
 @dataclass
@@ -236,20 +187,6 @@ class DemoReport:
         return "\n".join(lines)
 
 
-class _FrameLog:
-    """Splits a byte stream into frames (pymavlink's parser) and writes them to a tlog."""
-
-    def __init__(self, path: Path) -> None:
-        self.tlog = TlogWriter(path, epoch_s=EPOCH_UNIX)
-        self.mav = M.MAVLink(None)
-        self.mav.robust_parsing = True
-
-    def feed(self, data: bytes, now: float) -> None:
-        for m in self.mav.parse_buffer(data) or []:
-            if m.get_type() != "BAD_DATA":
-                self.tlog.write_frame(bytes(m.get_msgbuf()), now)
-
-
 def run_demo(run_dir: str | Path, seed: int = 1, max_distance_m: float = 450.0,
              duration_s: float | None = None) -> DemoReport:
     """Run the demo into ``run_dir`` and return its report."""
@@ -264,9 +201,11 @@ def run_demo(run_dir: str | Path, seed: int = 1, max_distance_m: float = 450.0,
                                        epoch_unix=EPOCH_UNIX))
     link = SikLink(seed=seed)
     channel = ChannelModel(2, seed=seed)
-    gcs = DemoGcs(target_sysid=1, home=DEMO_HOME, max_distance_m=max_distance_m)
-    ground_log = _FrameLog(out / "ground.tlog")
-    vehicle_log = _FrameLog(out / "vehicle.tlog")
+    ground_tlog = TlogWriter(out / "ground.tlog", epoch_s=EPOCH_UNIX)
+    gcs = DemoGcs(target_sysid=1, home=DEMO_HOME, max_distance_m=max_distance_m,
+                  tlog=ground_tlog)
+    # What the autopilot's radio port received, frame by frame (sysid 0: a passive tap).
+    vehicle_tap = MavPort(0, 0, TlogWriter(out / "vehicle.tlog", epoch_s=EPOCH_UNIX))
     ground_pos = np.array([0.0, 0.0, GROUND_ANTENNA_M])
     limit = duration_s if duration_s is not None else 120.0 + 2.0 * max_distance_m
     rows: list[dict[str, Any]] = []
@@ -289,13 +228,12 @@ def run_demo(run_dir: str | Path, seed: int = 1, max_distance_m: float = 450.0,
         link.advance(t)
         to_gcs = link.receive("a")
         if to_gcs:
-            ground_log.feed(to_gcs, t)
             for m in gcs.receive_bytes(to_gcs, t):
                 if m.get_type() == "RADIO_STATUS":
                     last_rs = m
         to_vehicle = link.receive("b")
         if to_vehicle:
-            vehicle_log.feed(to_vehicle, t)
+            vehicle_tap.feed(to_vehicle, t)
             vehicle.receive_bytes(RADIO_PORT, to_vehicle, t)
         if t >= next_row:
             ca, cb = link.counters("a"), link.counters("b")
@@ -313,13 +251,13 @@ def run_demo(run_dir: str | Path, seed: int = 1, max_distance_m: float = 450.0,
                 "packets_lost_ab": ca.packets_lost, "packets_lost_ba": cb.packets_lost,
             })
             next_row = t + 1.0
-            ground_log.tlog.flush()
-            vehicle_log.tlog.flush()
+            ground_tlog.flush()
+            vehicle_tap.tlog.flush()  # type: ignore[union-attr]
         if gcs.state == "done" and duration_s is None:
             break
         t = round(t + STEP_S, 9)
-    ground_log.tlog.close()
-    vehicle_log.tlog.close()
+    ground_tlog.close()
+    vehicle_tap.tlog.close()  # type: ignore[union-attr]
     wall = time.perf_counter() - wall0
 
     _write_metrics(out, rows)

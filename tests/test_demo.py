@@ -23,7 +23,7 @@ def test_demo_flies_the_mission_over_the_emulated_link(demo_run):
     assert d["final_state"] == "done"
     assert d["max_distance_m"] == pytest.approx(120.0, abs=3.0)
     texts = [e[1] for e in d["events"]]
-    for step in ("streams accepted", "mode accepted", "arm accepted", "takeoff accepted",
+    for step in ("streams accepted", "GUIDED accepted", "arm accepted", "takeoff accepted",
                  "landed and disarmed"):
         assert step in texts
     # Arming was refused until the EKF was ready, and the script retried.
