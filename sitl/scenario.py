@@ -236,6 +236,26 @@ def line_scenario(n: int, spacing_m: float = 30.0, seed: int = 0,
                     workspace=workspace, seed=seed, source=f"line_scenario({n})")
 
 
+def grid_scenario(n: int, spacing_m: float = 40.0, seed: int = 0,
+                  altitude_m: float = DEFAULT_ALTITUDE_M) -> Scenario:
+    """``n`` vehicles on a square grid (row-major, jittered by up to 10% of the spacing, seeded)
+    with the Delaunay topology of that configuration; vehicle 1 is a fixed base station."""
+    if n < 1:
+        raise ValueError("need at least one vehicle")
+    cols = math.ceil(math.sqrt(n))
+    rng = np.random.default_rng(seed)
+    jitter = rng.uniform(-0.1, 0.1, (n, 2)) * spacing_m
+    vehicles = [VehicleSpec(k + 1, k + 1, (k % cols) * spacing_m + jitter[k, 0],
+                            (k // cols) * spacing_m + jitter[k, 1], altitude_m, fixed=(k == 0))
+                for k in range(n)]
+    pos = np.array([v.position for v in vehicles])
+    lo, hi = pos.min(axis=0) - 50.0, pos.max(axis=0) + 50.0
+    workspace = np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]])
+    return Scenario(name=f"grid-{n}", origin=DEFAULT_ORIGIN, vehicles=vehicles,
+                    links=topology_links("delaunay", pos, [v.id for v in vehicles]),
+                    workspace=workspace, seed=seed, source=f"grid_scenario({n})")
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and check a scenario file."""
     p = Path(path)
