@@ -1,0 +1,197 @@
+"""mavswarm's own MAVLink traffic: every custom message, in one place.
+
+Standard messages are used wherever their meaning fits: ``HEARTBEAT`` on every link (it also
+makes the SiK radio report ``RADIO_STATUS``), ``GLOBAL_POSITION_INT`` for a neighbour's
+position, ``SYSTEM_TIME`` for the shared period clock, ``COMMAND_ACK``-style acknowledgements
+where a command was sent.  What has no standard message travels in ``TUNNEL`` (id 385), whose
+``payload_type`` values above 32767 are reserved for local protocols (MAVLink Tunnel Protocol,
+mavlink.io/en/services/tunnel.html).  The ground station imports this module; nothing here
+imports the rest of the agent.
+
+All payloads are little-endian ``struct`` layouts, versioned by their payload type, and every
+decoder rejects a wrong length or a non-finite number with :class:`ProtocolError` (the caller
+counts and logs it, and keeps running).
+
+====== ======== ====================== ==================================================
+type   name     direction              layout (after the u32 period)
+====== ======== ====================== ==================================================
+0x8D01 FLOODMIN agent -> neighbours    round u8, best_id u8, sender u8, best_dist f32
+0x8D02 EVENT    event source -> agents east f32, north f32
+0x8D03 XHAT     agent -> ground        id u8, east, north, east_hat, north_hat f32
+0x8D04 PLAN     ground -> agent        id u8, feasible u8, east, north f32, n u8,
+                                       n x (neighbour id u8, power dBm f32)
+0x8D05 PLAN_ACK agent -> ground        id u8, result u8 (MAV_RESULT)
+====== ======== ====================== ==================================================
+
+Positions are metres east/north of the swarm's shared geodetic origin (DESIGN.md, "Frames").
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+M = mavlink2
+#: Component id agents use on radio ports (MAV_COMP_ID_ONBOARD_COMPUTER).
+AGENT_COMPID = 191
+#: TUNNEL payload capacity.
+TUNNEL_MAX = 128
+
+
+class ProtocolError(ValueError):
+    """A TUNNEL payload that is not a valid mavswarm message."""
+
+
+def _finite(*xs: float) -> None:
+    for x in xs:
+        if not math.isfinite(x):
+            raise ProtocolError(f"non-finite value {x!r}")
+
+
+@dataclass(frozen=True)
+class _Payload:
+    TYPE: ClassVar[int] = 0
+    FMT: ClassVar[str] = "<"
+
+    def pack(self) -> bytes:
+        return struct.pack(self.FMT, *self._fields())
+
+    def _fields(self) -> tuple[Any, ...]:
+        return tuple(getattr(self, f.name) for f in fields(self))
+
+    @classmethod
+    def unpack(cls, data: bytes) -> _Payload:
+        size = struct.calcsize(cls.FMT)
+        if len(data) != size:
+            raise ProtocolError(f"{cls.__name__}: {len(data)} bytes, expected {size}")
+        return cls(*struct.unpack(cls.FMT, data))
+
+    def to_tunnel(self, target_system: int = 0, target_component: int = 0) -> Any:
+        """This payload as a MAVLink TUNNEL message."""
+        body = self.pack()
+        return M.MAVLink_tunnel_message(target_system, target_component, self.TYPE, len(body),
+                                        list(body.ljust(TUNNEL_MAX, b"\0")))
+
+
+@dataclass(frozen=True)
+class Floodmin(_Payload):
+    """One Floodmin round (Lynch, Distributed Algorithms, 1996): the smallest (dist, id) known."""
+
+    TYPE: ClassVar[int] = 0x8D01
+    FMT: ClassVar[str] = "<IBBBf"
+    period: int
+    round: int
+    best_id: int
+    sender: int
+    best_dist: float
+
+    def __post_init__(self) -> None:
+        _finite(self.best_dist)
+        if self.best_dist < 0:
+            raise ProtocolError("negative distance")
+
+
+@dataclass(frozen=True)
+class Event(_Payload):
+    """The event ``Z^k`` of period ``k`` (Section II), in the shared frame."""
+
+    TYPE: ClassVar[int] = 0x8D02
+    FMT: ClassVar[str] = "<Iff"
+    period: int
+    east: float
+    north: float
+
+    def __post_init__(self) -> None:
+        _finite(self.east, self.north)
+
+
+@dataclass(frozen=True)
+class XHat(_Payload):
+    """An agent's position and unconstrained next position ``x_hat_i`` (24) for the planner."""
+
+    TYPE: ClassVar[int] = 0x8D03
+    FMT: ClassVar[str] = "<IBffff"
+    period: int
+    id: int
+    east: float
+    north: float
+    east_hat: float
+    north_hat: float
+
+    def __post_init__(self) -> None:
+        _finite(self.east, self.north, self.east_hat, self.north_hat)
+
+
+@dataclass(frozen=True)
+class Plan(_Payload):
+    """The ground station's projected waypoint (25) and per-link transmit powers for one agent."""
+
+    TYPE: ClassVar[int] = 0x8D04
+    HEAD: ClassVar[str] = "<IBBffB"
+    LINK: ClassVar[str] = "<Bf"
+    period: int
+    id: int
+    feasible: bool
+    east: float
+    north: float
+    powers_dbm: tuple[tuple[int, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        _finite(self.east, self.north, *(p for _, p in self.powers_dbm))
+        if struct.calcsize(self.HEAD) + len(self.powers_dbm) * struct.calcsize(self.LINK) \
+                > TUNNEL_MAX:
+            raise ProtocolError("too many links for one PLAN message")
+
+    def pack(self) -> bytes:
+        out = struct.pack(self.HEAD, self.period, self.id, int(self.feasible), self.east,
+                          self.north, len(self.powers_dbm))
+        return out + b"".join(struct.pack(self.LINK, j, p) for j, p in self.powers_dbm)
+
+    @classmethod
+    def unpack(cls, data: bytes) -> Plan:
+        h = struct.calcsize(cls.HEAD)
+        if len(data) < h:
+            raise ProtocolError("PLAN: truncated header")
+        period, vid, feasible, east, north, n = struct.unpack(cls.HEAD, data[:h])
+        size = struct.calcsize(cls.LINK)
+        if len(data) != h + n * size:
+            raise ProtocolError(f"PLAN: {len(data)} bytes for {n} links")
+        links = tuple(struct.unpack(cls.LINK, data[h + k * size:h + (k + 1) * size])
+                      for k in range(n))
+        return cls(period, vid, bool(feasible), east, north, links)
+
+
+@dataclass(frozen=True)
+class PlanAck(_Payload):
+    """An agent's answer to a PLAN: ``result`` is a MAV_RESULT."""
+
+    TYPE: ClassVar[int] = 0x8D05
+    FMT: ClassVar[str] = "<IBB"
+    period: int
+    id: int
+    result: int
+
+
+PAYLOADS: dict[int, type[_Payload]] = {c.TYPE: c for c in (Floodmin, Event, XHat, Plan,
+                                                           PlanAck)}
+
+
+def decode_tunnel(msg: Any) -> _Payload | None:
+    """The mavswarm payload of a TUNNEL message; None if the type is not ours.
+
+    Raises :class:`ProtocolError` for one of our types with a malformed body.
+    """
+    cls = PAYLOADS.get(int(msg.payload_type))
+    if cls is None:
+        return None
+    n = int(msg.payload_length)
+    if not 0 <= n <= TUNNEL_MAX:
+        raise ProtocolError(f"payload_length {n}")
+    try:
+        return cls.unpack(bytes(msg.payload[:n]))
+    except struct.error as e:
+        raise ProtocolError(str(e)) from None

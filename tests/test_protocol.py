@@ -1,0 +1,71 @@
+"""onboard.protocol: every custom payload round-trips through real MAVLink 2 frames."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from onboard.protocol import (
+    Event,
+    Floodmin,
+    Plan,
+    PlanAck,
+    ProtocolError,
+    XHat,
+    decode_tunnel,
+)
+
+M = mavlink2
+
+
+def _through_frame(payload):
+    mav = M.MAVLink(None, srcSystem=3, srcComponent=191)
+    frame = payload.to_tunnel().pack(mav)
+    rx = M.MAVLink(None)
+    (msg,) = rx.parse_buffer(frame)
+    assert msg.get_type() == "TUNNEL" and msg.payload_type > 32767
+    return decode_tunnel(msg)
+
+
+@pytest.mark.parametrize("payload", [
+    Floodmin(period=7, round=2, best_id=4, sender=3, best_dist=12.5),
+    Event(period=7, east=-30.25, north=401.5),
+    XHat(period=9, id=2, east=1.0, north=2.0, east_hat=3.5, north_hat=-4.25),
+    Plan(period=9, id=2, feasible=True, east=10.0, north=-5.0,
+         powers_dbm=((1, 17.0), (3, 20.0))),
+    Plan(period=10, id=5, feasible=False, east=0.0, north=0.0),
+    PlanAck(period=9, id=2, result=0),
+])
+def test_payloads_round_trip(payload):
+    assert _through_frame(payload) == payload
+
+
+@given(st.floats(allow_nan=False, allow_infinity=False, width=32),
+       st.floats(allow_nan=False, allow_infinity=False, width=32))
+def test_event_round_trip_any_finite_float32(e, n):
+    assert _through_frame(Event(1, e, n)) == Event(1, e, n)
+
+
+def test_bad_payloads_are_rejected():
+    with pytest.raises(ProtocolError):
+        Event(1, math.nan, 0.0)
+    with pytest.raises(ProtocolError):
+        Floodmin(1, 0, 1, 1, -1.0)
+    with pytest.raises(ProtocolError):
+        Plan(1, 1, True, 0.0, 0.0, tuple((k, 1.0) for k in range(40)))
+    msg = Event(1, 2.0, 3.0).to_tunnel()
+    msg.payload_length = 5
+    with pytest.raises(ProtocolError):
+        decode_tunnel(msg)
+    # A NaN smuggled into the bytes is caught on decode.
+    import struct
+    bad = M.MAVLink_tunnel_message(0, 0, Event.TYPE, 12,
+                                   list(struct.pack("<Iff", 1, math.nan, 0.0).ljust(128, b"\0")))
+    with pytest.raises(ProtocolError):
+        decode_tunnel(bad)
+    other = M.MAVLink_tunnel_message(0, 0, 200, 3, [1, 2, 3] + [0] * 125)
+    assert decode_tunnel(other) is None
