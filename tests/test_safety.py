@@ -1,0 +1,71 @@
+"""The setpoint safety filter: fence, step limit, separation, fallbacks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from onboard.safety import SafetyFilter, polygon_halfplanes
+
+SQUARE = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0]])
+TRI = np.array([[0.0, 0.0], [0.0, 80.0], [120.0, 0.0]])   # clockwise on purpose
+
+
+def test_halfplanes_either_orientation():
+    A, b = polygon_halfplanes(TRI)
+    assert np.all(A @ np.array([10.0, 10.0]) <= b)
+    assert not np.all(A @ np.array([100.0, 60.0]) <= b)
+
+
+def test_inside_target_within_step_passes_unchanged():
+    f = SafetyFilter(SQUARE, max_step=10.0)
+    r = f.filter(np.array([52.0, 53.0]), np.array([50.0, 50.0]))
+    assert r.status == "ok" and r.x == pytest.approx([52.0, 53.0], abs=1e-5)
+
+
+def test_step_limit_and_fence_clamp():
+    f = SafetyFilter(SQUARE, max_step=10.0)
+    r = f.filter(np.array([90.0, 50.0]), np.array([50.0, 50.0]))
+    assert r.status == "clamped"
+    assert np.linalg.norm(r.x - [50.0, 50.0]) <= 10.0 + 1e-6
+    # Due east is a vertex of the inscribed 16-gon, which lies on the 10 m circle.
+    assert r.x == pytest.approx([60.0, 50.0], abs=1e-3)
+    r = f.filter(np.array([150.0, 95.0]), np.array([97.0, 95.0]))
+    assert r.x[0] <= 100.0 + 1e-6 and r.x == pytest.approx([100.0, 95.0], abs=1e-4)
+
+
+def test_separation_is_kept():
+    f = SafetyFilter(SQUARE, max_step=20.0, min_separation=8.0)
+    nb = np.array([60.0, 50.0])
+    r = f.filter(np.array([60.0, 50.0]), np.array([45.0, 50.0]), [nb])
+    assert np.linalg.norm(r.x - nb) >= 8.0 - 1e-5
+    assert r.x[0] == pytest.approx(52.0, abs=1e-3)
+
+
+def test_infeasible_separation_falls_back_and_outside_vehicle_is_brought_in():
+    f = SafetyFilter(SQUARE, max_step=5.0, min_separation=30.0)
+    # Crowded in a corner by two neighbours: separation cannot hold within the step.
+    r = f.filter(np.array([0.0, 0.0]), np.array([2.0, 2.0]),
+                 [np.array([20.0, 2.0]), np.array([2.0, 20.0])])
+    assert r.status in ("no_separation", "clamped", "ok")
+    assert f.inside_fence(r.x) and np.linalg.norm(r.x - [2.0, 2.0]) <= 5.0 + 1e-6
+    # Blown outside the fence: the setpoint is the nearest fence point.
+    r = f.filter(np.array([130.0, 50.0]), np.array([120.0, 50.0]))
+    assert f.inside_fence(r.x, 1e-4) and r.x == pytest.approx([100.0, 50.0], abs=1e-3)
+    # NaN desired: hold.
+    r = f.filter(np.array([np.nan, 1.0]), np.array([40.0, 40.0]))
+    assert r.x == pytest.approx([40.0, 40.0], abs=1e-4)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4), st.floats(0, 120), st.floats(0, 80),
+       st.floats(0.5, 50))
+def test_never_outside_fence_nor_beyond_step(xd, yd, x0, y0, step):
+    f = SafetyFilter(TRI, max_step=step)
+    start = np.array([x0, y0])
+    r = f.filter(np.array([xd, yd]), start)
+    assert f.inside_fence(r.x, 1e-4)
+    if f.inside_fence(start):
+        assert np.linalg.norm(r.x - start) <= step + 1e-4
