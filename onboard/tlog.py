@@ -1,0 +1,48 @@
+"""Telemetry logs (``.tlog``) in the format MAVProxy and Mission Planner write.
+
+Each record is an 8-byte big-endian timestamp in microseconds since the Unix epoch followed by
+one raw MAVLink frame; ``pymavlink.mavutil.mavlink_connection(path)`` replays it.  The writer
+takes its timestamps from the caller, so the fast simulator stamps virtual time.
+"""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+from types import TracebackType
+from typing import BinaryIO
+
+_STAMP = struct.Struct(">Q")
+
+
+class TlogWriter:
+    """Append MAVLink frames with timestamps; flushed on :meth:`flush` and on close."""
+
+    def __init__(self, path: str | Path, epoch_s: float = 0.0) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.epoch_s = float(epoch_s)
+        self._f: BinaryIO = open(self.path, "ab")  # noqa: SIM115 - closed in close()
+        self.frames = 0
+
+    def write_frame(self, frame: bytes, t_s: float) -> None:
+        """One complete frame received or sent at time ``t_s`` (seconds, relative to epoch)."""
+        usec = round((self.epoch_s + t_s) * 1e6)
+        self._f.write(_STAMP.pack(usec) + frame)
+        self.frames += 1
+
+    def flush(self) -> None:
+        """Push buffered records to the file."""
+        self._f.flush()
+
+    def close(self) -> None:
+        """Flush and close."""
+        if not self._f.closed:
+            self._f.close()
+
+    def __enter__(self) -> TlogWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
