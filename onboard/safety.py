@@ -109,7 +109,7 @@ class SafetyFilter:
         if self._solver is None or A.shape[0] != self._rows:
             self._solver = osqp.OSQP()
             self._solver.setup(P=sp.csc_matrix(2.0 * np.eye(2)), q=q, A=A, l=lo, u=up,
-                               verbose=False, eps_abs=1e-7, eps_rel=1e-7, polishing=True,
+                               verbose=False, eps_abs=1e-7, eps_rel=1e-7, polishing=False,
                                max_iter=4000)
             self._rows = A.shape[0]
         else:
@@ -132,7 +132,7 @@ class SafetyFilter:
                     ) -> np.ndarray | None:
         solver = osqp.OSQP()
         solver.setup(P=sp.csc_matrix(2.0 * np.eye(2)), q=q, A=A, l=lo, u=up, verbose=False,
-                     eps_abs=1e-7, eps_rel=1e-7, polishing=True, max_iter=4000)
+                     eps_abs=1e-7, eps_rel=1e-7, polishing=False, max_iter=4000)
         res = solver.solve(raise_error=False)
         self.solves += 1
         if res.x is None or not np.all(np.isfinite(res.x)) or not self.inside_fence(res.x, 1e-4):

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,7 @@ import numpy as np
 
 from radio_sim.sik import SikLink
 from sitl.companion import AUTOPILOT, HoverCompanion
-from sitl.scenario import Scenario
+from sitl.scenario import Scenario, VehicleSpec
 from sitl.vehicle import SimVehicle, VehicleConfig
 from sitl.vehicle_geo import geodetic_to_ned
 
@@ -44,12 +44,6 @@ from sitl.vehicle_geo import geodetic_to_ned
 COMPANION_PORT = 2
 #: Default Unix time of virtual time 0 (tlog timestamps).
 DEFAULT_EPOCH = 1_765_000_000.0
-
-
-@dataclass
-class _Entry:
-    node: int
-    gen: int
 
 
 class _Node:
@@ -136,12 +130,41 @@ class _ChannelNode(_Node):
         self.next = now + self.step_s
 
 
+class _TimerNode(_Node):
+    def __init__(self) -> None:
+        self.timers: list[tuple[float, int, Callable[[float], None]]] = []
+        self._seq = 0
+
+    def add(self, t: float, fn: Callable[[float], None]) -> None:
+        heapq.heappush(self.timers, (t, self._seq, fn))
+        self._seq += 1
+
+    def deadline(self) -> float:
+        return self.timers[0][0] if self.timers else math.inf
+
+    def run(self, sim: FastSim, now: float) -> None:
+        while self.timers and self.timers[0][0] <= now:
+            _, _, fn = heapq.heappop(self.timers)
+            fn(now)
+
+
+#: Builds the endpoint on a vehicle's companion computer:
+#: (spec, radio port name -> neighbour id, tlog folder or None, epoch) -> endpoint.
+CompanionFactory = Callable[[VehicleSpec, dict[str, int], Path | None, float], Any]
+
+
 class FastSim:
-    """A scenario's team on the virtual clock; :meth:`run_until` advances it."""
+    """A scenario's team on the virtual clock; :meth:`run_until` advances it.
+
+    ``companion`` builds each vehicle's endpoint (default: ``HoverCompanion``); it must offer
+    ``deadline()``, ``run(now) -> {port: bytes}``, ``deliver(port, data, now)``, ``flush()`` and
+    ``close()``, with an ``"autopilot"`` port and one port per radio link.
+    """
 
     def __init__(self, scenario: Scenario, run_dir: str | Path | None = None,
                  channel_step_s: float = 0.1, epoch_s: float = DEFAULT_EPOCH,
-                 takeoff: bool = True, streams: dict[int, float] | None = None) -> None:
+                 takeoff: bool = True, streams: dict[int, float] | None = None,
+                 companion: CompanionFactory | None = None) -> None:
         self.scenario = scenario
         self.now = 0.0
         self.run_dir = Path(run_dir) if run_dir is not None else None
@@ -152,21 +175,25 @@ class FastSim:
         self._nodes: list[_Node] = []
         self._heap: list[tuple[float, int, int]] = []
 
-        ports: dict[int, list[str]] = {v.id: [] for v in scenario.vehicles}
+        ports: dict[int, dict[str, int]] = {v.id: {} for v in scenario.vehicles}
         for a, b in scenario.links:
-            ports[a].append(f"link{a}-{b}")
-            ports[b].append(f"link{a}-{b}")
+            ports[a][f"link{a}-{b}"] = b
+            ports[b][f"link{a}-{b}"] = a
         tlog_dir = self.run_dir
         if tlog_dir is not None:
             tlog_dir.mkdir(parents=True, exist_ok=True)
         self.vehicles: dict[int, SimVehicle] = {}
-        self.companions: dict[int, HoverCompanion] = {}
+        self.companions: dict[int, Any] = {}
         self._fixed_pos: dict[int, np.ndarray] = {}
         comp_nodes: dict[int, _CompanionNode] = {}
         for k, spec in enumerate(scenario.vehicles):
-            comp = HoverCompanion(spec.sysid, ports[spec.id], altitude_m=spec.altitude_m,
-                                  streams=streams, takeoff=takeoff and not spec.fixed,
-                                  tlog_dir=tlog_dir, epoch_s=epoch_s)
+            if companion is not None:
+                comp = companion(spec, ports[spec.id], tlog_dir, epoch_s)
+            else:
+                comp = HoverCompanion(spec.sysid, list(ports[spec.id]),
+                                      altitude_m=spec.altitude_m, streams=streams,
+                                      takeoff=takeoff and not spec.fixed, tlog_dir=tlog_dir,
+                                      epoch_s=epoch_s)
             cnode = _CompanionNode(comp)
             self.companions[spec.id] = comp
             comp_nodes[spec.id] = cnode
@@ -195,7 +222,15 @@ class FastSim:
             self._links.append(lnode)
             self._add(lnode)
         self._add(_ChannelNode(channel_step_s))
+        self._timers = _TimerNode()
+        self._add(self._timers)
+        self.epoch_s = epoch_s
         self.events = 0
+
+    def at(self, t: float, fn: Callable[[float], None]) -> None:
+        """Call ``fn(now)`` at virtual time ``t`` (e.g. an event source announcing ``Z^k``)."""
+        self._timers.add(t, fn)
+        self.touch(self._timers)
 
     @property
     def links(self) -> list[SikLink]:
@@ -274,8 +309,9 @@ class FastSim:
         """A few numbers about the run so far."""
         return {
             "t_s": self.now, "events": self.events,
-            "hovering": sum(c.hovering for c in self.companions.values()),
+            "hovering": sum(bool(getattr(c, "hovering", False))
+                            for c in self.companions.values()),
             "vehicles": len(self.vehicles), "links": len(self._links),
             "radio_reports": sum(st.reports for c in self.companions.values()
-                                 for st in c.radio.values()),
+                                 for st in getattr(c, "radio", {}).values()),
         }

@@ -1,0 +1,584 @@
+"""The onboard agent's sans-IO core: Algorithm 1 on one vehicle.
+
+``Agent`` is handed bytes per port and the time, and returns bytes per port, like h11's
+``Connection``; a runtime (``onboard.runtime`` in real time, ``sitl.fastsim`` on a virtual
+clock) moves the bytes.  Ports: ``"autopilot"`` (the flight controller), one port per
+neighbour link (its SiK radio; ``AgentConfig.radios`` maps port names to neighbour ids), and
+``"events"`` (where the events ``Z^k`` are announced, e.g. by the ground station).
+
+Top-level states (``STATES``), each with the only transitions it allows:
+
+============ =========================================================================
+bringup      heartbeat seen; streams, GUIDED, arm (retried while pre-arm fails), takeoff
+to_start     climbing and flying to the configured start position
+ready        waiting for the next period boundary on the shared clock
+period       running a period's phases (below)
+pilot        the vehicle left GUIDED (a pilot took over): no setpoints until GUIDED again
+no_autopilot no autopilot heartbeat for ``heartbeat_timeout_s``: no setpoints
+link_lost    a radio link had no valid reports for ``link_timeout_s``: retreat to where
+             it was last good, hold there until it is back, then ``ready``
+============ =========================================================================
+
+A period (``PeriodTiming``) has a fixed schedule on the clock all vehicles share (the
+autopilot's GPS-derived ``SYSTEM_TIME``; period ``k`` starts at ``mission_start + k P``):
+
+======= ===================================================================================
+flood   Floodmin over the radio links (``floodmin_rounds`` rounds) to agree on ``i*`` (6)
+move1   fly to ``x - eps Delta``
+dwell1  filters reset; after their settle time, collect RSSI; snapshot ``h^1`` at the end
+move2   fly to ``x + eps Delta``
+dwell2  same, snapshot ``h^2``; compute (16)-(18), add (5) if ``i*``, safety filter, set
+        the new ``x``
+move3   fly to the new ``x`` (the next period starts from there)
+======= ===================================================================================
+
+If Floodmin does not complete (a neighbour's message missing in some round), the agent does
+not take the coverage step this period, whatever it believes ``i*`` is: two robots moving for
+one event is worse than none.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from onboard import spsa
+from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
+from onboard.mavio import CommandQueue, MavPort
+from onboard.protocol import (
+    AGENT_COMPID,
+    Event,
+    Floodmin,
+    ProtocolError,
+    decode_tunnel,
+)
+from onboard.rssi import FilterParams, LinkGains
+from onboard.safety import SafetyFilter
+from onboard.tlog import TlogWriter
+
+log = logging.getLogger(__name__)
+M = mavlink2
+AUTOPILOT = "autopilot"
+EVENTS = "events"
+GUIDED = 4
+STATES = ("bringup", "to_start", "ready", "period", "pilot", "no_autopilot", "link_lost")
+_TRANSITIONS: dict[str, set[str]] = {
+    "bringup": {"to_start", "no_autopilot"},
+    "to_start": {"ready", "pilot", "no_autopilot"},
+    "ready": {"period", "pilot", "no_autopilot", "link_lost"},
+    "period": {"ready", "pilot", "no_autopilot", "link_lost"},
+    "pilot": {"ready", "no_autopilot"},
+    "no_autopilot": {"ready", "pilot", "bringup"},
+    "link_lost": {"ready", "pilot", "no_autopilot"},
+}
+#: Streams the agent asks for (message id -> Hz); real ArduPilot sends none until asked.
+STREAMS = {M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 4.0, M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+           M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0}
+_POS_MASK = 0b0000_1111_1111_1000  # SET_POSITION_TARGET: position only
+
+
+@dataclass(frozen=True)
+class PeriodTiming:
+    """Lengths of a period's phases in seconds (see the module docstring)."""
+
+    flood_s: float = 2.0
+    move_s: float = 5.0
+    dwell_s: float = 6.0   # includes the filters' settle time
+
+    @property
+    def period_s(self) -> float:
+        """Length of one period."""
+        return self.flood_s + 3 * self.move_s + 2 * self.dwell_s
+
+    def phases(self) -> list[tuple[str, float, float]]:
+        """(name, start, end) of each phase, relative to the period start."""
+        out, t = [], 0.0
+        for name, d in (("flood", self.flood_s), ("move1", self.move_s),
+                        ("dwell1", self.dwell_s), ("move2", self.move_s),
+                        ("dwell2", self.dwell_s), ("move3", self.move_s)):
+            out.append((name, t, t + d))
+            t += d
+        return out
+
+
+@dataclass
+class AlgorithmParams:
+    """Algorithm 1's constants, with the paper's symbols."""
+
+    kappa_1: float = 2.0
+    h_1: float = 1.0                      # dB above the noise floor (onboard.rssi units)
+    penalty: str = "hinge"
+    softness_db: float = 2.0
+    gamma: spsa.StepSchedule = field(default_factory=lambda: spsa.PAPER_GAMMA)
+    eps: spsa.StepSchedule = field(default_factory=lambda: spsa.StepSchedule("constant", 5.0))
+    cost: str = "quadratic"
+    floodmin_rounds: int = 3
+
+
+@dataclass
+class AgentConfig:
+    """One agent's configuration (keys documented in README, Configuration)."""
+
+    id: int
+    sysid: int
+    origin: Geodetic
+    radios: Mapping[str, int]                  # radio port name -> neighbour id
+    neighbour_sysids: Mapping[int, int] = field(default_factory=dict)
+    altitude_m: float = 20.0
+    start: tuple[float, float] | None = None   # east, north; None: where it takes off
+    workspace: np.ndarray | None = None        # convex polygon, east/north
+    max_step_m: float = 20.0
+    min_separation_m: float = 5.0
+    timing: PeriodTiming = field(default_factory=PeriodTiming)
+    algorithm: AlgorithmParams = field(default_factory=AlgorithmParams)
+    filter: FilterParams = field(default_factory=FilterParams)
+    mission_start_unix: float = 0.0
+    radio_heartbeat_hz: float = 4.0
+    heartbeat_timeout_s: float = 3.0
+    link_timeout_s: float = 12.0
+    takeoff: bool = True
+    seed: int = 0
+
+
+@dataclass
+class PeriodRecord:
+    """What one period did, for the run's metrics."""
+
+    k: int
+    x: list[float]
+    event: list[float] | None
+    i_star: int | None
+    floodmin_complete: bool
+    u1: list[float]
+    u2: list[float]
+    new_x: list[float]
+    safety: str
+    links: dict[int, dict[str, float | None]]
+
+
+class Agent:
+    """See the module docstring."""
+
+    def __init__(self, cfg: AgentConfig, tlog_dir: Any = None, epoch_s: float = 0.0) -> None:
+        self.cfg = cfg
+        self.state = "bringup"
+        self.events: list[tuple[float, str, str]] = []
+        self.records: list[PeriodRecord] = []
+        self.rng = np.random.default_rng(cfg.seed)
+        names = [AUTOPILOT, EVENTS, *cfg.radios]
+        self.ports = {n: MavPort(cfg.sysid, AGENT_COMPID,
+                                 TlogWriter(tlog_dir / f"agent{cfg.id}-{n}.tlog", epoch_s)
+                                 if tlog_dir is not None else None) for n in names}
+        self.links = {n: LinkGains(n, cfg.filter) for n in cfg.radios}
+        self.commands = CommandQueue(self.ports[AUTOPILOT], cfg.sysid)
+        ws = cfg.workspace if cfg.workspace is not None else np.array(
+            [[-1e4, -1e4], [1e4, -1e4], [1e4, 1e4], [-1e4, 1e4]])
+        self.safety = SafetyFilter(ws, cfg.max_step_m, cfg.min_separation_m)
+        self.position: np.ndarray | None = None     # east, north (true, from telemetry)
+        self.rel_alt: float | None = None
+        self.x: np.ndarray | None = None             # the iterate x_i^k
+        self.neighbour_pos: dict[int, np.ndarray] = {}
+        self.event_z: dict[int, np.ndarray] = {}
+        self.armed = False
+        self.mode = -1
+        self.unix_offset: float | None = None        # shared clock = now + offset
+        self.last_hb = -math.inf
+        self.last_good_pos: dict[str, np.ndarray] = {}
+        self.retreat_to: np.ndarray | None = None
+        self._k = -1
+        self._phase = ""
+        self._delta = np.zeros(2)
+        self._eps = 0.0
+        self._h1: dict[str, tuple[float | None, float | None]] = {}
+        self._flood: dict[int, dict[str, Floodmin]] = {}
+        self._best: tuple[float, int] = (math.inf, cfg.id)
+        self._flood_complete = True
+        self._next_radio_hb = 0.0
+        self._next_pos_share = 0.0
+        self._next_setpoint = math.inf
+        self._setpoint: np.ndarray | None = None
+        self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0}
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _event(self, now: float, kind: str, detail: str = "") -> None:
+        self.events.append((round(now, 3), kind, detail))
+        log.info("agent %d: %s %s", self.cfg.id, kind, detail)
+
+    def _go(self, now: float, state: str, why: str = "") -> None:
+        if state == self.state:
+            return
+        if state not in _TRANSITIONS[self.state]:
+            raise RuntimeError(f"illegal transition {self.state} -> {state}")
+        self._event(now, f"state {self.state} -> {state}", why)
+        self.state = state
+
+    def shared_time(self, now: float) -> float | None:
+        """Unix time on the shared clock, once the autopilot has told it."""
+        return None if self.unix_offset is None else now + self.unix_offset
+
+    def _period_of(self, unix: float) -> tuple[int, float]:
+        p = self.cfg.timing.period_s
+        k = math.floor((unix - self.cfg.mission_start_unix) / p)
+        return k, unix - (self.cfg.mission_start_unix + k * p)
+
+    def _setpoint_to(self, now: float, en: np.ndarray) -> None:
+        """Command a position (east, north) at the deployment altitude, re-sent every second."""
+        self._setpoint = np.asarray(en, dtype=float)
+        g = ned_to_geodetic(self.cfg.origin, float(en[1]), float(en[0]), 0.0)
+        self.ports[AUTOPILOT].send(M.MAVLink_set_position_target_global_int_message(
+            int(now * 1000) & 0xFFFFFFFF, self.cfg.sysid, 1,
+            M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, _POS_MASK, round(g.lat * 1e7),
+            round(g.lon * 1e7), self.cfg.altitude_m, 0, 0, 0, 0, 0, 0, 0, 0), now)
+        self.counters["setpoints"] += 1
+        self._next_setpoint = now + 1.0
+
+    def _commanding(self) -> bool:
+        return self.state in ("to_start", "ready", "period", "link_lost")
+
+    # -- input --------------------------------------------------------------------------------
+    def deliver(self, port: str, data: bytes, now: float) -> None:
+        """Bytes received on ``port``."""
+        p = self.ports.get(port)
+        if p is None:
+            log.warning("agent %d: data on unknown port %r dropped", self.cfg.id, port)
+            return
+        for m in p.feed(data, now):
+            if port == AUTOPILOT:
+                self._autopilot(m, now)
+            elif port == EVENTS:
+                self._tunnel(m, now, port)
+            else:
+                self._radio(port, m, now)
+
+    def _autopilot(self, m: Any, now: float) -> None:
+        if m.get_srcSystem() != self.cfg.sysid or m.get_srcComponent() != 1:
+            return
+        self.commands.handle(m, now)
+        kind = m.get_type()
+        if kind == "HEARTBEAT":
+            self.last_hb = now
+            self.armed = bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.mode = int(m.custom_mode)
+            if self.state == "bringup" and not self._bringup_started:
+                self._start_bringup(now)
+            elif self.state == "no_autopilot":
+                if self.x is None:
+                    self._bringup_started = False
+                    self._go(now, "bringup", "heartbeat back before start")
+                else:
+                    self._go(now, "ready" if self.mode == GUIDED else "pilot", "heartbeat back")
+            if self._commanding() and self.mode != GUIDED:
+                self._go(now, "pilot", f"mode {self.mode}")
+            elif self.state == "pilot" and self.mode == GUIDED and self.armed:
+                self.x = self.position.copy() if self.position is not None else self.x
+                self._go(now, "ready", "GUIDED again")
+        elif kind == "GLOBAL_POSITION_INT":
+            n, e, _ = geodetic_to_ned(self.cfg.origin, m.lat * 1e-7, m.lon * 1e-7, 0.0)
+            if math.isfinite(n) and math.isfinite(e):
+                self.position = np.array([e, n])
+                self.rel_alt = m.relative_alt * 1e-3
+        elif kind == "SYSTEM_TIME" and m.time_unix_usec > 0:
+            self.unix_offset = m.time_unix_usec * 1e-6 - now
+
+    _bringup_started = False
+
+    def _start_bringup(self, now: float) -> None:
+        self._bringup_started = True
+        self._event(now, "autopilot heartbeat")
+        q = self.commands
+        for mid, hz in STREAMS.items():
+            q.push(M.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / hz)
+        if not self.cfg.takeoff:
+            q.push(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_SYSTEM_TIME,
+                   on_done=lambda t: self._go(t, "to_start", "no takeoff configured"))
+            return
+        q.push(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+        q.push(M.MAV_CMD_COMPONENT_ARM_DISARM, 1,
+               on_done=lambda t: self._event(t, "armed"))
+        q.push(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.cfg.altitude_m,
+               on_done=lambda t: self._go(t, "to_start", "takeoff accepted"))
+
+    def _radio(self, port: str, m: Any, now: float) -> None:
+        link = self.links[port]
+        kind = m.get_type()
+        if kind in ("RADIO_STATUS", "RADIO"):
+            r = link.feed(m, now)
+            if r is not None and r.h_out_db is not None and self.position is not None \
+                    and r.h_out_db >= self.cfg.algorithm.h_1:
+                self.last_good_pos[port] = self.position.copy()
+            return
+        nb = self.cfg.radios[port]
+        if kind == "GLOBAL_POSITION_INT" and m.get_srcSystem() == \
+                self.cfg.neighbour_sysids.get(nb, nb):
+            n, e, _ = geodetic_to_ned(self.cfg.origin, m.lat * 1e-7, m.lon * 1e-7, 0.0)
+            if math.isfinite(n) and math.isfinite(e):
+                self.neighbour_pos[nb] = np.array([e, n])
+        elif kind == "TUNNEL":
+            self._tunnel(m, now, port)
+
+    def _tunnel(self, m: Any, now: float, port: str) -> None:
+        try:
+            p = decode_tunnel(m)
+        except ProtocolError as e:
+            self.counters["bad_tunnel"] += 1
+            log.warning("agent %d: bad TUNNEL on %s: %s", self.cfg.id, port, e)
+            return
+        if isinstance(p, Event):
+            self.event_z[p.period] = np.array([p.east, p.north])
+        elif isinstance(p, Floodmin) and port in self.cfg.radios \
+                and p.sender == self.cfg.radios[port]:
+            self._flood.setdefault(p.round, {})[port] = p
+
+    def set_event(self, k: int, z: Sequence[float]) -> None:
+        """Announce ``Z^k`` directly (an event source wired to the agent)."""
+        self.event_z[k] = np.asarray(z, dtype=float)
+
+    # -- time ---------------------------------------------------------------------------------
+    def deadline(self) -> float:
+        """Next time the agent has something to do."""
+        t = min(self._next_radio_hb, self.commands.next_deadline(), self._next_setpoint)
+        if self.state in ("ready", "period") and self.unix_offset is not None:
+            t = min(t, self._next_phase_time())
+        return min(t, self.last_hb + self.cfg.heartbeat_timeout_s
+                   if self.last_hb > -math.inf else math.inf)
+
+    def _next_phase_time(self) -> float:
+        _, into = self._period_of(self.shared_time(self._now))
+        for edge in self._edges:
+            if edge > into + 1e-9:
+                return self._now + (edge - into)
+        return self._now + (self.cfg.timing.period_s - into)
+
+    @property
+    def _edges(self) -> list[float]:
+        """Phase boundaries and Floodmin round starts within a period, sorted."""
+        tm, rounds = self.cfg.timing, self.cfg.algorithm.floodmin_rounds
+        edges = {s for _, s, _ in tm.phases()} | {tm.period_s}
+        edges |= {r * tm.flood_s / rounds for r in range(rounds)}
+        return sorted(edges)
+
+    _now = 0.0
+
+    def run(self, now: float) -> dict[str, bytes]:
+        """Advance to ``now``; returns the bytes to send per port."""
+        self._now = now
+        if self.last_hb > -math.inf and now - self.last_hb > self.cfg.heartbeat_timeout_s \
+                and self.state not in ("no_autopilot", "bringup"):
+            self._go(now, "no_autopilot", f"no heartbeat for {now - self.last_hb:.1f} s")
+            self._next_setpoint = math.inf
+        self.commands.poll(now)
+        self._radio_chatter(now)
+        if self.state == "to_start":
+            self._to_start(now)
+        elif self.state in ("ready", "period"):
+            self._check_links(now)
+            if self.state in ("ready", "period"):
+                self._periods(now)
+        elif self.state == "link_lost":
+            self._link_lost(now)
+        if self._commanding() and now >= self._next_setpoint and self._setpoint is not None:
+            self._setpoint_to(now, self._setpoint)
+        elif not self._commanding():
+            self._next_setpoint = math.inf
+        return {n: d for n, p in self.ports.items() if (d := p.take())}
+
+    def _radio_chatter(self, now: float) -> None:
+        if now < self._next_radio_hb:
+            return
+        self._next_radio_hb = now + 1.0 / self.cfg.radio_heartbeat_hz
+        hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
+                                         0, 0, M.MAV_STATE_ACTIVE, 3)
+        share = now >= self._next_pos_share and self.position is not None
+        if share:
+            self._next_pos_share = now + 1.0
+            g = ned_to_geodetic(self.cfg.origin, float(self.position[1]),
+                                float(self.position[0]), 0.0)
+            pos = M.MAVLink_global_position_int_message(
+                int(now * 1000) & 0xFFFFFFFF, round(g.lat * 1e7), round(g.lon * 1e7), 0,
+                round((self.rel_alt or 0.0) * 1000), 0, 0, 0, 65535)
+        for name in self.cfg.radios:
+            self.ports[name].send(hb, now)
+            if share:
+                self.ports[name].send(pos, now)
+
+    def _to_start(self, now: float) -> None:
+        if self.position is None or self.rel_alt is None:
+            return
+        if self.rel_alt < self.cfg.altitude_m - 1.0:
+            return
+        target = np.asarray(self.cfg.start if self.cfg.start is not None else self.position,
+                            dtype=float)
+        if self._setpoint is None or not np.allclose(self._setpoint, target):
+            self._setpoint_to(now, self.safety.filter(target, target).x)
+        if np.linalg.norm(self.position - self._setpoint) < 2.0:
+            self.x = self._setpoint.copy()
+            self._go(now, "ready", "at start position")
+
+    def _check_links(self, now: float) -> None:
+        for port, link in self.links.items():
+            since = link.last_valid_t if link.last_valid_t > -math.inf else None
+            if since is None:
+                continue   # never heard yet: nothing to retreat to
+            if now - since > self.cfg.link_timeout_s:
+                self.retreat_to = self.last_good_pos.get(port, self.x)
+                self._lost_port = port
+                self._go(now, "link_lost", f"{port}: no valid report for {now - since:.0f} s")
+                if self.retreat_to is not None:
+                    self._setpoint_to(now, self.safety.filter(
+                        self.retreat_to, self.position if self.position is not None
+                        else self.retreat_to).x)
+                return
+
+    _lost_port = ""
+
+    def _link_lost(self, now: float) -> None:
+        link = self.links[self._lost_port]
+        if now - link.last_valid_t <= 2.0:
+            self.x = self._setpoint.copy() if self._setpoint is not None else self.x
+            self._go(now, "ready", f"{self._lost_port} back")
+        elif self.retreat_to is not None and self.position is not None and \
+                self._setpoint is not None and \
+                np.linalg.norm(self._setpoint - self.retreat_to) > 0.5:
+            # Retreat in safe steps towards the last good position, then hold there.
+            self._setpoint_to(now, self.safety.filter(self.retreat_to, self.position).x)
+
+    # -- periods ------------------------------------------------------------------------------
+    def _periods(self, now: float) -> None:
+        unix = self.shared_time(now)
+        if unix is None or self.x is None:
+            return
+        k, into = self._period_of(unix)
+        if self.state == "ready":
+            if k <= self._k or into > self.cfg.timing.flood_s * 0.5:
+                return   # join at the start of a period, never halfway
+            self._go(now, "period", f"period {k}")
+            self._begin_period(now, k)
+        if k != self._k:
+            if self._phase == "move3":
+                self._leave_phase(now, "move3")
+                self._begin_period(now, k)   # the normal case: straight into the next one
+            else:
+                self._go(now, "ready", f"period {self._k} cut short at {self._phase}")
+                return
+        phase = next((n for n, s, e in self.cfg.timing.phases() if s <= into < e), "move3")
+        if phase != self._phase:
+            self._leave_phase(now, self._phase)
+            self._phase = phase
+            self._enter_phase(now, phase)
+        if phase == "flood":
+            self._flood_round(now, into)
+
+    def _begin_period(self, now: float, k: int) -> None:
+        self._k = k
+        self._phase = ""
+        alg = self.cfg.algorithm
+        self._delta = spsa.perturbation(self.rng)
+        self._eps = alg.eps(k)
+        self._flood = {}
+        self._round_sent = -1
+        z = self.event_z.get(k)
+        d = float(np.linalg.norm(z - self.x)) if z is not None else math.inf
+        self._best = (d, self.cfg.id)
+        self._flood_complete = z is not None
+
+    _round_sent = -1
+
+    def _flood_round(self, now: float, into: float) -> None:
+        rounds = self.cfg.algorithm.floodmin_rounds
+        r = min(int(into / (self.cfg.timing.flood_s / rounds)), rounds - 1)
+        if r <= self._round_sent:
+            return
+        # Before sending round r, fold in what arrived for round r - 1.
+        if r > 0:
+            self._fold(r - 1)
+        self._round_sent = r
+        d, best_id = self._best
+        msg = Floodmin(self._k % 2**32, r, best_id, self.cfg.id,
+                       d if math.isfinite(d) else 3.0e38).to_tunnel()
+        for name in self.cfg.radios:
+            self.ports[name].send(msg, now)
+        self.counters["floodmin_sent"] += 1
+
+    def _fold(self, r: int) -> None:
+        got = self._flood.get(r, {})
+        for port in self.cfg.radios:
+            m = got.get(port)
+            if m is None or m.period != self._k % 2**32:
+                self._flood_complete = False
+                continue
+            self._best = min(self._best, (m.best_dist, m.best_id))
+
+    def _enter_phase(self, now: float, phase: str) -> None:
+        x, eps, delta = self.x, self._eps, self._delta
+        here = self.position if self.position is not None else x
+        if phase == "move1":
+            self._setpoint_to(now, self.safety.filter(x - eps * delta, here).x)
+        elif phase == "move2":
+            self._setpoint_to(now, self.safety.filter(x + eps * delta, here).x)
+        elif phase in ("dwell1", "dwell2"):
+            for link in self.links.values():
+                link.reset(now)
+
+    def _leave_phase(self, now: float, phase: str) -> None:
+        if phase == "flood":
+            self._fold(self.cfg.algorithm.floodmin_rounds - 1)
+        elif phase == "dwell1":
+            self._h1 = {p: self._snapshot(link) for p, link in self.links.items()}
+        elif phase == "dwell2":
+            self._update(now, {p: self._snapshot(link) for p, link in self.links.items()})
+
+    @staticmethod
+    def _snapshot(link: LinkGains) -> tuple[float | None, float | None]:
+        e_out, e_in = link.h_out.estimate, link.h_in.estimate
+        return (e_out[0] if e_out else None, e_in[0] if e_in else None)
+
+    def _update(self, now: float, h2: dict[str, tuple[float | None, float | None]]) -> None:
+        alg = self.cfg.algorithm
+        k, x = self._k, self.x
+        gamma = alg.gamma(k)
+        meas = []
+        link_log: dict[int, dict[str, float | None]] = {}
+        for port, (h2_out, h2_in) in h2.items():
+            h1_out, h1_in = self._h1.get(port, (None, None))
+            m = spsa.LinkMeasurement(h1_out, h2_out, h1_in, h2_in)
+            meas.append(m)
+            link_log[self.cfg.radios[port]] = {"h1_out": h1_out, "h2_out": h2_out,
+                                               "h1_in": h1_in, "h2_in": h2_in}
+        u2 = spsa.connectivity_step(meas, self._eps, self._delta, gamma, alg.kappa_1, alg.h_1,
+                                    alg.penalty, alg.softness_db)
+        z = self.event_z.get(k)
+        i_star = self._best[1] if self._flood_complete else None
+        u1 = np.zeros(2)
+        if z is not None and i_star == self.cfg.id:
+            u1 = spsa.coverage_step(z, x, gamma, alg.cost)
+        desired = x + u1 + u2
+        nb = list(self.neighbour_pos.values())
+        res = self.safety.filter(desired, x, nb)
+        if res.status not in ("ok", "clamped"):
+            self._event(now, "safety fallback", res.status)
+        self.records.append(PeriodRecord(
+            k, x.tolist(), None if z is None else z.tolist(), i_star, self._flood_complete,
+            u1.tolist(), u2.tolist(), res.x.tolist(), res.status, link_log))
+        self.x = res.x
+        self._setpoint_to(now, self.x)
+        self.event_z.pop(k, None)
+        for old in [kk for kk in self.event_z if kk < k]:
+            del self.event_z[old]
+
+    def close(self) -> None:
+        """Flush and close the tlogs."""
+        for p in self.ports.values():
+            if p.tlog is not None:
+                p.tlog.close()
+
+    def flush(self) -> None:
+        """Flush the tlogs."""
+        for p in self.ports.values():
+            if p.tlog is not None:
+                p.tlog.flush()

@@ -1,0 +1,150 @@
+"""The onboard agent on the fast simulator: bring-up, periods, Floodmin, safety, failsafes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from onboard.agent import AUTOPILOT, Agent, AgentConfig, AlgorithmParams, PeriodTiming
+from onboard.geo import Geodetic
+from onboard.spsa import StepSchedule
+from sitl.fastsim import FastSim
+from sitl.scenario import line_scenario, parse_scenario
+
+M = mavlink2
+START = 40.0   # virtual seconds after which periods begin
+
+
+def _team(sc, alg=None, timing=None, **kw):
+    agents = {}
+
+    def factory(spec, radios, tlog_dir, epoch):
+        cfg = AgentConfig(id=spec.id, sysid=spec.sysid, origin=sc.origin, radios=radios,
+                          start=spec.position, workspace=sc.workspace,
+                          mission_start_unix=epoch + START, seed=spec.id,
+                          algorithm=alg or AlgorithmParams(), timing=timing or PeriodTiming(),
+                          takeoff=not spec.fixed, **kw)
+        agents[spec.id] = Agent(cfg)
+        return agents[spec.id]
+
+    sim = FastSim(sc, companion=factory)
+    return sim, agents
+
+
+def _announce(sim, agents, events):
+    P = next(iter(agents.values())).cfg.timing.period_s
+    for k, z in enumerate(events):
+        sim.at(START + k * P - 1.0,
+               lambda now, k=k, z=z: [a.set_event(k, z) for a in agents.values()])
+    return P
+
+
+def test_team_brings_up_runs_periods_and_only_the_closest_covers():
+    sc = line_scenario(3, spacing_m=40.0, seed=2)
+    sim, agents = _team(sc)
+    events = [np.array([150.0, 10.0])] * 6
+    P = _announce(sim, agents, events)
+    sim.run_until(START + 5 * P + 1.0)
+    for a in agents.values():
+        assert [e[1] for e in a.events][:3] == ["autopilot heartbeat", "armed",
+                                                "state bringup -> to_start"]
+        assert a.state == "period" and len(a.records) == 5
+        for r in a.records:
+            assert r.floodmin_complete and r.i_star == 3   # vehicle 3 is nearest (80 m east)
+            assert np.linalg.norm(np.subtract(r.new_x, r.x)) <= a.cfg.max_step_m + 1e-6
+    far = agents[3]
+    assert all(np.linalg.norm(r.u1) > 0 for r in far.records)
+    assert all(np.linalg.norm(r.u1) == 0 for r in agents[1].records + agents[2].records)
+    # It moved towards the event.
+    assert far.x[0] > 80.0 + 10.0
+    # The vehicle followed its setpoints (the true position is near the iterate).
+    v = sim.vehicles[3]
+    assert np.linalg.norm(sim.positions()[2, :2] - far._setpoint) < 3.0
+    assert v.mode_name == "GUIDED"
+
+
+def test_printed_penalty_pulls_a_stretched_pair_together():
+    # No events: only the connectivity term acts.  With (13) as printed every neighbour pulls,
+    # so a pair 150 m apart closes in (the direction test of (16)-(18) on the real pipeline).
+    sc = parse_scenario({"seed": 4, "vehicles": [{"position": [0, 0]}, {"position": [150, 0]}],
+                         "workspace": {"polygon": [[-100, -100], [300, -100], [300, 100],
+                                                   [-100, 100]]}})
+    alg = AlgorithmParams(kappa_1=20.0, penalty="printed",
+                          gamma=StepSchedule("constant", 0.5),
+                          eps=StepSchedule("constant", 5.0))
+    sim, agents = _team(sc, alg)
+    P = agents[1].cfg.timing.period_s
+    sim.run_until(START + 8 * P + 1.0)
+    d0 = 150.0
+    d = float(np.linalg.norm(agents[1].x - agents[2].x))
+    assert len(agents[1].records) == 8
+    assert d < d0 - 15.0
+
+
+def test_pilot_taking_over_stops_setpoints_until_guided_again():
+    sc = line_scenario(2, spacing_m=30.0, seed=1)
+    sim, agents = _team(sc)
+    P = _announce(sim, agents, [np.array([10.0, 0.0])] * 4)
+    sim.run_until(START + P)
+    a, v = agents[1], sim.vehicles[1]
+    gcs = M.MAVLink(None, 255, 190)
+    v.receive_bytes(0, M.MAVLink_set_mode_message(1, 1, 5).pack(gcs), sim.now)   # LOITER
+    sim.run_until(sim.now + 3.0)
+    assert a.state == "pilot" and v.mode_name == "LOITER"
+    n = a.counters["setpoints"]
+    sim.run_until(sim.now + 20.0)
+    assert a.counters["setpoints"] == n            # nothing sent while the pilot has it
+    v.receive_bytes(0, M.MAVLink_set_mode_message(1, 1, 4).pack(gcs), sim.now)   # GUIDED
+    sim.run_until(sim.now + P + 2.0)
+    assert a.state in ("ready", "period") and a.counters["setpoints"] > n
+    kinds = [e[1] for e in a.events]
+    assert "state period -> pilot" in kinds and "state pilot -> ready" in kinds
+
+
+def _hb(sysid=1, mode=4, armed=True):
+    mav = M.MAVLink(None, sysid, 1)
+    return M.MAVLink_heartbeat_message(2, 3, 217 if armed else 89, mode, 4, 3).pack(mav)
+
+
+def test_heartbeat_loss_stops_commanding():
+    cfg = AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0), radios={},
+                      heartbeat_timeout_s=3.0)
+    a = Agent(cfg)
+    a.state, a.x, a._setpoint, a._next_setpoint = "ready", np.zeros(2), np.zeros(2), 0.0
+    a.deliver(AUTOPILOT, _hb(), 0.0)
+    out = a.run(1.0)
+    assert AUTOPILOT in out   # the setpoint is re-sent while the autopilot is there
+    a.run(4.5)
+    assert a.state == "no_autopilot"
+    assert not any(m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"
+                   for m in M.MAVLink(None).parse_buffer(a.run(7.0).get(AUTOPILOT, b"")) or [])
+    a.deliver(AUTOPILOT, _hb(), 8.0)
+    a.run(8.0)
+    assert a.state == "ready"
+
+
+def _radio_status(remrssi, remnoise=20):
+    mav = M.MAVLink(None, 51, 68)
+    return M.MAVLink_radio_status_message(120, remrssi, 100, 20, remnoise, 0, 0).pack(mav)
+
+
+def test_link_loss_retreats_to_the_last_good_position_and_holds():
+    cfg = AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0), radios={"r": 2},
+                      link_timeout_s=10.0, max_step_m=50.0)
+    a = Agent(cfg)
+    a.state, a.x, a._setpoint = "ready", np.array([0.0, 0.0]), np.array([0.0, 0.0])
+    a.deliver(AUTOPILOT, _hb(), 0.0)
+    a.position = np.array([5.0, 5.0])
+    a.deliver("r", _radio_status(100), 0.5)          # good link here
+    a.position = np.array([30.0, 5.0])
+    for t in np.arange(1.0, 14.0, 1.0):
+        a.deliver(AUTOPILOT, _hb(), t)
+        a.deliver("r", _radio_status(0, 0), t)       # far radio unheard from now on
+        a.run(t)
+    assert a.state == "link_lost"
+    assert a._setpoint == pytest.approx([5.0, 5.0])
+    a.deliver("r", _radio_status(90), 14.5)
+    a.deliver(AUTOPILOT, _hb(), 14.5)
+    a.run(14.6)
+    assert a.state == "ready"
