@@ -2,8 +2,10 @@
 
 Modelled on the ArduPilot/SiK firmware (``Firmware/radio/``: ``tdm.c``, ``packet.c``,
 ``mavlink.c``, ``serial.c``, ``radio.c``, ``at.c``, ``parameters.c``).  No sockets, no clock:
-time is passed in (seconds, any origin, never decreasing) and every random draw comes from one
-``numpy.random.default_rng(seed)``, so the same seed and inputs give byte-identical outputs.
+time is passed in (seconds, any origin, never decreasing) and every random draw comes from
+``seed`` (the TDM and link-update phases from ``numpy.random.default_rng(seed)``, per-packet draws
+from streams spawned from it and fetched in batches), so the same seed and inputs give
+byte-identical outputs, however often ``advance`` is called.
 
 API
 ---
@@ -25,8 +27,9 @@ API
     bytes the radio on ``side`` has put out of its serial port by ``now`` (air data and its own
     reports), in order.  With ``now`` it advances first.
 ``link.next_deadline() -> float | None``
-    when to call again: the end of the next pending serial-output chunk, or the next internal
-    event while any data, command or report is in the pipeline; ``None`` when nothing can come out
+    when to call again: the earliest time more output may be complete (the end of the next
+    pending serial-output chunk, of the chunk an in-flight packet would make, or a transmit
+    opportunity of a radio with something to send or report); ``None`` when nothing can come out
     without new input.  Calling ``advance`` earlier or later is always correct.
 ``link.set_tx_power(side, dbm) -> int``
     TXPOWER of that radio, snapped to the board's levels (as ``ATS4=n`` does); returns the level.
@@ -69,6 +72,10 @@ Models (and where they come from)
   whatever fading it wants, e.g. from ``radio_sim.fading``).  With ``fading_k_db`` = K each packet
   draws an independent Rician power factor (K = -inf: Rayleigh); successive packets hop
   frequency, so independence is a fair model.  The RSSI average below then averages the fades.
+* Cost: a window whose owner has nothing to send (statistics packet when due, yield, the far
+  radio's bonus opportunity) runs in one piece, with the same draws in the same order as stepping
+  it, so an idle link costs a few microseconds per window; the stepper handles windows with data,
+  commands or reports, and those with a link update inside.
 * RSSI and noise (tdm.c, radio.c): the register reads total power (signal + noise +
   interference) as ``(dBm + 127) * 1.9`` clipped to 0..254 (``radio_sim.units``), plus Gaussian
   jitter ``rssi_jitter_raw``; it is latched when a packet's preamble is detected.  Per decoded
@@ -96,7 +103,9 @@ from __future__ import annotations
 import heapq
 import math
 from collections import deque
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
+from itertools import chain, repeat
 from typing import Any
 
 import numpy as np
@@ -276,6 +285,14 @@ class _Radio:
     corrected_packets: int = 0
     noise_mw: float = 0.0
     interference_mw: float = 0.0
+    rssi_jitter: float = 0.0
+    #: idle register reading (noise + interference), unclipped and without jitter
+    idle_raw: float = 0.0
+    #: reception constants for packets from the far radio under the current channel (None: stale)
+    rxc: tuple | None = None
+    #: idle (noise) register readings, jittered and clipped, drawn ahead from noise_rng
+    noise_rng: np.random.Generator | None = None
+    noise_reads: Iterator[int] | None = None
     remote_cmd: bytes | None = None
     injected: bytes = b""
     at_token: int = 0
@@ -294,11 +311,24 @@ class _Radio:
     def out_space(self, t: float) -> int:
         return self.p.tx_buf_size - 1 - self.out_used(t)
 
+    def has_work(self) -> bool:
+        """Whether this radio has anything to send or report (else its windows are all idle)."""
+        return bool(self.rx_buf or self.wire or self.remote_cmd is not None or self.injected
+                    or (self.framer.seen_mavlink and self.framing and not self.at.mode_active))
 
-# event kinds
-_EV_TX, _EV_RX, _EV_LINK, _EV_WIRE, _EV_AT = range(5)
+
+# input events (the TDM schedule and the link updates are kept outside the heap)
+_EV_WIRE, _EV_AT = range(2)
+# steps queued inside a transmit window
+_ST_TX, _ST_RX = range(2)
 # packet kinds
 _PK_DATA, _PK_STATS, _PK_YIELD, _PK_CMD = range(4)
+_INF = float("inf")
+# reception constants when the far radio is not heard at all / fades per packet
+_NO_SIGNAL = ("no signal",)
+_FADING = ("fading",)
+#: random draws fetched from numpy per call
+_BATCH = 256
 
 
 def _mw(dbm: float | None) -> float:
@@ -317,8 +347,16 @@ def _clip_raw(x: float) -> int:
     return 0 if v < 0 else (SIK_RAW_MAX if v > SIK_RAW_MAX else v)
 
 
+def _stream(draw: Callable[[int], np.ndarray]) -> Iterator[float]:
+    """Endless Python floats from ``draw``, fetched ``_BATCH`` at a time."""
+    return chain.from_iterable(iter(lambda: draw(_BATCH).tolist(), None))
+
+
 class SikLink:
     """One SiK radio pair; see the module docstring for the API and the models."""
+
+    #: run idle windows in one piece (same draws, same results as stepping them); tests turn it off
+    _fast = True
 
     def __init__(self, a: SikParams | None = None, b: SikParams | None = None, seed: int = 0,
                  t0: float = 0.0, host_buffer: int = 4096) -> None:
@@ -327,20 +365,35 @@ class SikLink:
         for name in ("air_speed", "ecc", "netid", "max_window", "num_channels"):
             if getattr(a, name) != getattr(b, name):
                 raise ValueError(f"radios disagree on {name}: they would never link")
-        self._rng = np.random.default_rng(seed)
+        # The TDM and link-update phases come from default_rng(seed) as they always have; the
+        # per-packet draws from two child streams, each fetched in batches.
+        init = np.random.default_rng(seed)
+        normal, uniform, *noise = (np.random.default_rng(s)
+                                   for s in np.random.SeedSequence(seed).spawn(4))
+        self._normal = _stream(normal.standard_normal)
+        self._uniform = _stream(uniform.random)
         self._host_buffer = host_buffer
         self._now = t0
-        self._heap: list[tuple[float, int, int, Any]] = []
+        self._heap: list[tuple[float, int, int, Any]] = []   # input events
         self._seq = 0
+        self._q: deque[tuple] = deque()   # steps of the current window, in time order
         self._inflight = 0  # data/command packets on the air
         self._gain_db: list[float | None] = [None, None]  # [A->B, B->A]
         self._setup_tdm(a)
         self._r = [self._make_radio(0, a), self._make_radio(1, b)]
+        for r, rng in zip(self._r, noise, strict=True):
+            r.noise_rng = rng
+            self._set_idle(r, 0.0)
+        self._sides = {"a": self._r[0], "b": self._r[1]}
         # TDM phase and link-update phases are arbitrary on real radios
-        self._epoch = t0 + float(self._rng.uniform(0.0, self.round_s))
-        self._push(self._epoch, _EV_TX, (0, 0, self.tx_window_width, False, True))
-        for r in self._r:
-            self._push(t0 + float(self._rng.uniform(0.0, LINK_UPDATE_S)), _EV_LINK, r.idx)
+        self._epoch = t0 + float(init.uniform(0.0, self.round_s))
+        self._win_idx = 0      # whose window starts next, at tick _win_tick (time _win_t)
+        self._win_tick = 0
+        self._win_t = self._epoch
+        self._link_t = [t0 + float(init.uniform(0.0, LINK_UPDATE_S)) for _ in self._r]
+        self._due = min(self._win_t, *self._link_t)   # earliest pending event
+        self._quiet = False   # True: known that neither radio has anything to send
+        self._deadline: float | None = None           # cached next_deadline (None: stale)
 
     @classmethod
     def from_preset(cls, name: str, seed: int = 0, t0: float = 0.0, **common: Any) -> SikLink:
@@ -376,6 +429,20 @@ class SikLink:
         self.round_ticks = 2 * (window + silence)
         self.round_s = self.round_ticks * TICK_S
         self._ecc = p.ecc
+        self._air_yield = latency + TRAILER_LEN * tpb
+        self._air_stats = latency + (4 + TRAILER_LEN) * tpb
+        # An idle window runs in one piece only if every opportunity in it is a real one (always
+        # so unless MAX_WINDOW is tiny): the last is the bonus after statistics and yield.
+        self._idle_ok = self._max_xmit(window - self._air_stats - self._air_yield) >= 4
+
+    def _max_xmit(self, remaining: int) -> int:
+        """Bytes a packet may carry with ``remaining`` ticks left in the window; -1: no packet."""
+        if remaining < self.packet_latency:
+            return -1
+        max_xmit = (remaining - self.packet_latency) // self.ticks_per_byte
+        if max_xmit < PACKET_OVERHEAD:
+            return -1
+        return min(max_xmit - (TRAILER_LEN + 1), self.max_data_packet_length)
 
     def _make_radio(self, idx: int, p: SikParams) -> _Radio:
         r = _Radio(idx=idx, p=p, byte_time=10.0 / p.baud)
@@ -385,12 +452,13 @@ class SikLink:
         r.framer = MavlinkFramer(p.mavlink, self.mav_max_xmit, serial_rate)
         r.reports = ReportBuilder(p.legacy_radio_report)
         r.noise_mw = _mw(p.noise_floor_dbm)
+        r.rssi_jitter = p.rssi_jitter_raw
         values = {"SERIAL_SPEED": p.serial_speed, "AIR_SPEED": p.air_rate, "NETID": p.netid,
                   "TXPOWER": r.txpower, "ECC": int(p.ecc), "MAVLINK": int(p.mavlink),
                   "NUM_CHANNELS": p.num_channels, "MAX_WINDOW": p.max_window}
 
         def set_txpower(dbm: int) -> int:
-            r.txpower = snap_tx_power(p.board, dbm)
+            self._set_txpower(r, snap_tx_power(p.board, dbm))
             return r.txpower
 
         def set_framing(on: bool) -> None:
@@ -427,9 +495,21 @@ class SikLink:
                     interference_b_dbm: float | None = None) -> None:
         """Channel truth from ``now`` on (gains in dB, interference at each receiver in dBm)."""
         self.advance(now)
-        self._gain_db = [gain_ab_db, gain_ba_db]
-        self._r[0].interference_mw = _mw(interference_a_dbm)
-        self._r[1].interference_mw = _mw(interference_b_dbm)
+        ra, rb = self._r
+        gains = self._gain_db
+        if gain_ab_db != gains[0]:
+            gains[0] = gain_ab_db
+            rb.rxc = None
+        if gain_ba_db != gains[1]:
+            gains[1] = gain_ba_db
+            ra.rxc = None
+        if (interference_a_dbm is None and interference_b_dbm is None
+                and ra.interference_mw == 0.0 and rb.interference_mw == 0.0):
+            return
+        for r, dbm in ((ra, interference_a_dbm), (rb, interference_b_dbm)):
+            mw = 0.0 if dbm is None else 10.0 ** (dbm / 10.0)
+            if mw != r.interference_mw:
+                self._set_idle(r, mw)
 
     def send(self, side: str, data: bytes, now: float) -> int:
         """The endpoint on ``side`` writes ``data`` to its radio's serial port at ``now``."""
@@ -453,22 +533,54 @@ class SikLink:
 
     def advance(self, now: float) -> None:
         """Run both radios up to ``now``."""
+        if now < self._due:
+            if now > self._now:
+                self._now = now
+            elif now < self._now - 1e-12:
+                raise ValueError(f"time went backwards: {now} < {self._now}")
+            return
         if now < self._now - 1e-12:
             raise ValueError(f"time went backwards: {now} < {self._now}")
+        self._deadline = None
         heap = self._heap
-        pop = heapq.heappop
-        while heap and heap[0][0] <= now:
-            t, _, kind, data = pop(heap)
-            if kind == _EV_TX:
-                self._tx(t, *data)
-            elif kind == _EV_RX:
-                self._rx(t, *data)
-            elif kind == _EV_LINK:
-                self._link_update(t, data)
-            elif kind == _EV_WIRE:
-                self._wire(t, *data)
+        q = self._q
+        link_t = self._link_t
+        # Three sources in time order (ties: window steps, then link updates, then input).
+        while True:
+            t = q[0][0] if q else self._win_t
+            la, lb = link_t
+            tl = la if la <= lb else lb
+            ti = heap[0][0] if heap else _INF
+            if t <= tl and t <= ti:
+                if t > now:
+                    self._due = t
+                    break
+                if q:
+                    self._quiet = False
+                    step = q.popleft()
+                    if step[1] == _ST_TX:
+                        self._tx(*step)
+                    else:
+                        self._rx(*step)
+                elif not (self._fast and self._idle_ok
+                          and self._idle_windows(now if now < ti else ti)):
+                    self._quiet = False
+                    self._window()
+            elif tl <= ti:
+                if tl > now:
+                    self._due = tl
+                    break
+                self._link_update(tl, 0 if la <= lb else 1)
             else:
-                self._at_timer(t, *data)
+                if ti > now:
+                    self._due = ti
+                    break
+                self._quiet = False
+                t, _, kind, data = heapq.heappop(heap)
+                if kind == _EV_WIRE:
+                    self._wire(t, *data)
+                else:
+                    self._at_timer(t, *data)
         if now > self._now:
             self._now = now
 
@@ -476,11 +588,16 @@ class SikLink:
         """Bytes the radio on ``side`` has sent out of its serial port so far, in order."""
         if now is not None:
             self.advance(now)
-        r = self._radio(side)
+        try:
+            r = self._sides[side]
+        except (KeyError, TypeError):
+            raise ValueError(f"side must be 'a' or 'b', not {side!r}") from None
+        out = r.out
+        if not out:
+            return b""
         now = self._now
         bt = r.byte_time
         parts = []
-        out = r.out
         while out:
             ch = out[0]
             start, data, done = ch
@@ -490,26 +607,52 @@ class SikLink:
             parts.append(data[done:n])
             if n == len(data):
                 out.popleft()
+                self._deadline = None
             else:
                 ch[2] = n
                 break
         return b"".join(parts)
 
     def next_deadline(self) -> float | None:
-        """Next time something observable may happen; ``None`` if only new input can cause it."""
-        best: float | None = None
+        """Next time more bytes may be complete at either serial port; ``None`` if only new
+        input can cause it.  A lower bound: waking earlier finds nothing new and asks again."""
+        best = self._deadline
+        if best is None:
+            best = self._deadline = self._next_output()
+        if best == _INF:
+            return None
+        return best if best > self._now else self._now
+
+    def _next_output(self) -> float:
+        best = _INF
+        now = self._now
+        quiet = self._quiet
         for r in self._r:
             if r.out:
                 start, data, _ = r.out[0]
-                end = max(start + len(data) * r.byte_time, self._now)
-                best = end if best is None else min(best, end)
-        active = self._inflight > 0 or any(
-            r.wire or r.wire_free > self._now or r.rx_buf or r.injected or r.remote_cmd is not None
-            or r.at_pending is not None or (r.framer.seen_mavlink and r.framing)
-            for r in self._r)
-        if active and self._heap:
-            t = self._heap[0][0]
-            best = t if best is None else min(best, t)
+                end = start + len(data) * r.byte_time
+                if end < best:
+                    best = end
+            if r.at_pending is not None and r.at_pending < best:
+                best = r.at_pending
+            if r.wire_free > now or (not quiet and r.has_work()):
+                if r.at.mode_active and self._heap and self._heap[0][0] < best:
+                    best = self._heap[0][0]   # typed bytes are echoed
+                t = self._next_opportunity(r.idx)
+                if t < best:
+                    best = t
+        if self._inflight:
+            for step in self._q:
+                if step[1] == _ST_RX:
+                    if step[3] == _PK_DATA:
+                        # its bytes, if it is decoded, are all out no earlier than this
+                        t = step[0] + len(step[4]) * self._r[step[2]].byte_time
+                    elif step[3] == _PK_CMD:
+                        t = step[0]
+                    else:
+                        continue
+                    if t < best:
+                        best = t
         return best
 
     def set_tx_power(self, side: str, dbm: float) -> int:
@@ -517,7 +660,7 @@ class SikLink:
         self.advance(self._now)
         r = self._radio(side)
         level = snap_tx_power(r.p.board, dbm)
-        r.txpower = level
+        self._set_txpower(r, level)
         r.at.values[PARAM_INDEX["TXPOWER"]] = level
         return level
 
@@ -548,16 +691,38 @@ class SikLink:
     # ---- internals ---------------------------------------------------------------------------
     def _radio(self, side: str) -> _Radio:
         try:
-            return self._r[SIDES.index(side)]
-        except ValueError:
+            return self._sides[side]
+        except (KeyError, TypeError):
             raise ValueError(f"side must be 'a' or 'b', not {side!r}") from None
 
     def _push(self, t: float, kind: int, data: Any) -> None:
         self._seq += 1
         heapq.heappush(self._heap, (t, self._seq, kind, data))
+        self._deadline = None
+        if t < self._due:
+            self._due = t
 
     def _t(self, ticks: int) -> float:
         return self._epoch + ticks * TICK_S
+
+    def _set_txpower(self, r: _Radio, level: int) -> None:
+        if level != r.txpower:
+            r.txpower = level
+            self._r[1 - r.idx].rxc = None
+
+    def _next_opportunity(self, idx: int) -> float:
+        """Earliest time radio ``idx`` may get a transmit opportunity."""
+        for step in self._q:
+            if step[1] == _ST_TX:
+                if step[2] == idx:
+                    return step[0]
+                # the other radio's next packet (a yield, at best) lands no earlier
+                return self._t(step[3] + self._air_yield)
+            if step[2] == idx and step[3] == _PK_YIELD and not step[7]:
+                return step[0]   # the bonus opportunity after the other radio's yield
+        if self._win_idx == idx:
+            return self._win_t
+        return self._t(self._win_tick + self._air_yield)
 
     def _txbuf(self, r: _Radio) -> int:
         """serial.c ``serial_read_space``"""
@@ -606,10 +771,24 @@ class SikLink:
         return len(data)
 
     def _noise_sample(self, r: _Radio) -> None:
-        reading = _raw(r.noise_mw + r.interference_mw)
-        if r.p.noise_jitter_raw > 0.0:
-            reading += r.p.noise_jitter_raw * float(self._rng.standard_normal())
-        r.average_noise = (_clip_raw(reading) + 3 * r.average_noise) // 4
+        r.average_noise = (next(r.noise_reads) + 3 * r.average_noise) // 4
+
+    def _set_idle(self, r: _Radio, interference_mw: float) -> None:
+        """Interference at ``r`` changed: new idle level, new noise readings."""
+        r.interference_mw = interference_mw
+        r.idle_raw = _raw(r.noise_mw + interference_mw)
+        r.rxc = None
+        jitter = r.p.noise_jitter_raw
+        if jitter > 0.0:
+            draw = r.noise_rng.standard_normal
+
+            def batch() -> list[int]:
+                x = np.floor(r.idle_raw + jitter * draw(_BATCH) + 0.5)
+                return np.clip(x, 0, SIK_RAW_MAX).astype(np.int64).tolist()
+
+            r.noise_reads = chain.from_iterable(iter(batch, None))
+        else:
+            r.noise_reads = repeat(_clip_raw(r.idle_raw))
 
     def _report(self, r: _Radio, t: float) -> None:
         """mavlink.c ``MAVLink_report``"""
@@ -625,21 +804,85 @@ class SikLink:
             self._serial_out(r, t, f)
             r.c.reports_sent += 1
 
+    # TDM: the next window starts; it belongs to radio _win_idx.
+    def _window(self) -> None:
+        idx, tick, t = self._win_idx, self._win_tick, self._win_t
+        end = tick + self.tx_window_width
+        nxt = end + self.silence_period
+        self._win_idx, self._win_tick, self._win_t = 1 - idx, nxt, self._t(nxt)
+        self._tx(t, _ST_TX, idx, tick, end, False)
+
+    def _idle_windows(self, limit: float) -> bool:
+        """Run whole windows whose owner has nothing to send, and the link updates between them,
+        while they end by ``limit``; returns whether it ran anything.
+
+        Each window does what ``_tx``/``_rx`` would do step by step, in the same order and with
+        the same draws: the owner samples noise and sends its statistics packet if due (the far
+        radio receives it), samples noise again, yields; if the far radio decodes the yield it
+        samples noise at its bonus opportunity, or, if it has something to send, the bonus
+        opportunity is left to the stepper.  A link update inside a window (it may re-arm the
+        statistics) leaves that window to the stepper.
+        """
+        r0, r1 = self._r
+        busy = (False, False)
+        if not self._quiet:
+            busy = (r0.has_work(), r1.has_work())
+            self._quiet = busy == (False, False)
+        link_t = self._link_t
+        air_yield = self._air_yield
+        air_both = air_yield + self._air_stats
+        width = self.tx_window_width
+        step = width + self.silence_period
+        epoch = self._epoch
+        recv = self._receive
+        ran = False
+        t = self._win_t
+        while t <= limit:
+            la, lb = link_t
+            tl = la if la <= lb else lb
+            if tl < t:
+                self._link_update(tl, 0 if la <= lb else 1)
+                ran = True
+                continue
+            i = self._win_idx
+            if busy[i]:
+                break
+            r, far = (r0, r1) if i == 0 else (r1, r0)
+            tick = self._win_tick
+            stats = r.send_statistics
+            last = tick + (air_both if stats else air_yield)
+            t_last = epoch + last * TICK_S
+            if t_last > limit or tl <= t_last:
+                break
+            end = tick + width
+            tick += step
+            t = epoch + tick * TICK_S
+            self._win_idx, self._win_tick, self._win_t = 1 - i, tick, t
+            r.average_noise = (next(r.noise_reads) + 3 * r.average_noise) // 4
+            c = r.c
+            if stats:
+                r.send_statistics = False
+                c.packets_sent += 1
+                rssi, noise = r.average_rssi, r.average_noise
+                if recv(far, 4):
+                    far.remote_rssi, far.remote_noise = rssi, noise
+                    far.receive_count -= 1
+                r.average_noise = (next(r.noise_reads) + 3 * r.average_noise) // 4
+            c.packets_sent += 1
+            ran = True
+            if recv(far, 0):
+                if busy[1 - i]:
+                    self._q.append((t_last, _ST_TX, far.idx, last, end, True))
+                    break
+                far.average_noise = (next(far.noise_reads) + 3 * far.average_noise) // 4
+        return ran
+
     # TDM: one transmit opportunity of radio ``idx`` at ``tick``; the window ends at ``end``.
-    def _tx(self, t: float, idx: int, tick: int, end: int, bonus: bool, first: bool) -> None:
-        if first:
-            # window k belongs to radio k % 2; schedule the next window's first opportunity
-            nxt = end + self.silence_period
-            self._push(self._t(nxt), _EV_TX,
-                       (1 - idx, nxt, nxt + self.tx_window_width, False, True))
+    def _tx(self, t: float, _step: int, idx: int, tick: int, end: int, bonus: bool) -> None:
+        max_xmit = self._max_xmit(end - tick)
+        if max_xmit < 0:
+            return
         r = self._r[idx]
-        remaining = end - tick
-        if remaining < self.packet_latency:
-            return
-        max_xmit = (remaining - self.packet_latency) // self.ticks_per_byte
-        if max_xmit < PACKET_OVERHEAD:
-            return
-        max_xmit = min(max_xmit - (TRAILER_LEN + 1), self.max_data_packet_length)
         self._noise_sample(r)
         kind = _PK_DATA
         if r.remote_cmd is not None and max_xmit >= len(r.remote_cmd):
@@ -651,8 +894,9 @@ class SikLink:
             payload, r.injected = r.injected[:n], r.injected[n:]
             kind = _PK_CMD
         else:
-            self._ingest(r, t)
-            payload = r.framer.get_next(r.rx_buf, max_xmit, t)
+            if r.wire:
+                self._ingest(r, t)
+            payload = r.framer.get_next(r.rx_buf, max_xmit, t) if r.rx_buf else b""
             if r.framer.seen_mavlink and r.framing and not r.at.mode_active:
                 self._report(r, t)
         if not payload and kind == _PK_DATA:
@@ -665,75 +909,25 @@ class SikLink:
                 kind = _PK_STATS
             else:
                 kind = _PK_YIELD
-        airtime = self.packet_latency + (len(payload) + TRAILER_LEN) * self.ticks_per_byte
-        arrive = tick + airtime
+        arrive = tick + self.packet_latency + (len(payload) + TRAILER_LEN) * self.ticks_per_byte
+        ta = self._epoch + arrive * TICK_S
         r.c.packets_sent += 1
         if kind == _PK_DATA:
             r.c.data_packets_sent += 1
             r.c.bytes_air_sent += len(payload)
         if kind in (_PK_DATA, _PK_CMD):
             self._inflight += 1
-        self._push(self._t(arrive), _EV_RX, (1 - idx, kind, payload, arrive, end, bonus))
+        self._q.append((ta, _ST_RX, 1 - idx, kind, payload, arrive, end, bonus))
         if kind != _PK_YIELD:
-            self._push(self._t(arrive), _EV_TX, (idx, arrive, end, bonus, False))
+            self._q.append((ta, _ST_TX, idx, arrive, end, bonus))
 
-    def _rx(self, t: float, idx: int, kind: int, payload: bytes, tick: int, end: int,
+    def _rx(self, t: float, _step: int, idx: int, kind: int, payload: bytes, tick: int, end: int,
             bonus: bool) -> None:
         if kind in (_PK_DATA, _PK_CMD):
             self._inflight -= 1
         r = self._r[idx]
-        far = self._r[1 - idx]
-        gain = self._gain_db[1 - idx]
-        if gain is None:
-            r.c.packets_lost += 1
+        if not self._receive(r, len(payload)):
             return
-        s_mw = 10.0 ** ((far.txpower + gain) / 10.0)
-        k_db = r.p.fading_k_db
-        if k_db is not None:
-            k = 0.0 if k_db == float("-inf") else 10.0 ** (k_db / 10.0)
-            x, y = self._rng.standard_normal(2)
-            los = math.sqrt(k / (k + 1.0))
-            sc = math.sqrt(0.5 / (k + 1.0))
-            s_mw *= (los + sc * float(x)) ** 2 + (sc * float(y)) ** 2
-        n_mw = r.noise_mw + r.interference_mw
-        ebn0 = s_mw / n_mw * 10.0 ** (r.p.ebn0_offset_db / 10.0)
-        ber = 0.5 * math.exp(-0.5 * ebn0)
-        log_ok_bit = math.log1p(-ber)
-        rng = self._rng
-        if ber > 0.0 and rng.random() >= math.exp(DETECT_BITS * log_ok_bit):
-            r.c.packets_lost += 1
-            return
-        # preamble seen: the RSSI register is latched
-        idle = _raw(n_mw)
-        reading = _raw(s_mw + n_mw)
-        if r.p.rssi_scale != 1.0 or r.p.rssi_offset_raw != 0.0:
-            reading = idle + r.p.rssi_offset_raw + r.p.rssi_scale * (reading - idle)
-        if r.p.rssi_jitter_raw > 0.0:
-            reading += r.p.rssi_jitter_raw * float(rng.standard_normal())
-        r.last_rssi = _clip_raw(reading)
-        n = len(payload) + TRAILER_LEN
-        if ber > 0.0:
-            u = rng.random()
-            if not self._ecc:
-                ok = u < math.exp((n + 3) * 8 * log_ok_bit)
-            else:
-                words = (((n + 2) // 3) * 3 + 6) * 2 * 8 // 24
-                p0 = math.exp(24 * log_ok_bit)
-                q = 1.0 - ber
-                p3 = sum(math.comb(24, j) * ber ** j * q ** (24 - j) for j in range(4))
-                ok = u < p3 ** words
-                if ok and u >= p0 ** words:
-                    r.corrected_packets += 1
-                    r.c.fixed += 1
-            if not ok:
-                r.rx_errors += 1
-                r.c.rx_errors += 1
-                r.c.packets_lost += 1
-                return
-        r.received_packet = True
-        r.average_rssi = (r.last_rssi + 7 * r.average_rssi) // 8
-        r.receive_count += 1
-        r.c.packets_received += 1
         if kind == _PK_DATA:
             if not r.at.mode_active:
                 self._serial_out(r, t, payload)
@@ -744,7 +938,89 @@ class SikLink:
             self._handle_at_command(r, t, payload)
         elif not bonus:
             # the far radio yielded the rest of its window
-            self._push(t, _EV_TX, (idx, tick, end, True, False))
+            self._q.append((t, _ST_TX, idx, tick, end, True))
+
+    def _reception(self, r: _Radio) -> tuple:
+        """Constants for receiving the far radio at ``r`` under the current channel."""
+        gain = self._gain_db[1 - r.idx]
+        if gain is None:
+            return _NO_SIGNAL
+        if r.p.fading_k_db is not None:
+            return _FADING
+        return self._link_budget(r, 10.0 ** ((self._r[1 - r.idx].txpower + gain) / 10.0))
+
+    def _link_budget(self, r: _Radio, s_mw: float) -> tuple:
+        """(bit error rate, log P(bit ok), P(detect), RSSI reading without jitter, P(word ok),
+        P(word fixable)) for a received power ``s_mw``."""
+        p = r.p
+        n_mw = r.noise_mw + r.interference_mw
+        ebn0 = s_mw / n_mw * 10.0 ** (p.ebn0_offset_db / 10.0)
+        ber = 0.5 * math.exp(-0.5 * ebn0)
+        reading = _raw(s_mw + n_mw)
+        if p.rssi_scale != 1.0 or p.rssi_offset_raw != 0.0:
+            reading = r.idle_raw + p.rssi_offset_raw + p.rssi_scale * (reading - r.idle_raw)
+        if ber <= 0.0:
+            return (0.0, 0.0, 1.0, reading, 1.0, 1.0)
+        log_ok_bit = math.log1p(-ber)
+        p0 = p3 = 1.0
+        if self._ecc:
+            p0 = math.exp(24 * log_ok_bit)
+            q = 1.0 - ber
+            p3 = sum(math.comb(24, j) * ber ** j * q ** (24 - j) for j in range(4))
+        return (ber, log_ok_bit, math.exp(DETECT_BITS * log_ok_bit), reading, p0, p3)
+
+    def _faded_budget(self, r: _Radio) -> tuple:
+        """Link budget of one packet with its own Rician fade (K = ``fading_k_db``)."""
+        s_mw = 10.0 ** ((self._r[1 - r.idx].txpower + self._gain_db[1 - r.idx]) / 10.0)
+        k_db = r.p.fading_k_db
+        k = 0.0 if k_db == float("-inf") else 10.0 ** (k_db / 10.0)
+        x = next(self._normal)
+        y = next(self._normal)
+        los = math.sqrt(k / (k + 1.0))
+        sc = math.sqrt(0.5 / (k + 1.0))
+        return self._link_budget(r, s_mw * ((los + sc * x) ** 2 + (sc * y) ** 2))
+
+    def _receive(self, r: _Radio, length: int) -> bool:
+        """radio.c ``radio_receive_packet`` for a ``length``-byte payload from the far radio:
+        detection, RSSI latch, CRC (or Golay repair); True if the packet was decoded."""
+        c = r.rxc
+        if c is None:
+            c = r.rxc = self._reception(r)
+        if c is _NO_SIGNAL:
+            r.c.packets_lost += 1
+            return False
+        if c is _FADING:
+            c = self._faded_budget(r)
+        ber, log_ok_bit, p_detect, reading, p0, p3 = c
+        if ber > 0.0 and next(self._uniform) >= p_detect:
+            r.c.packets_lost += 1
+            return False
+        # preamble seen: the RSSI register is latched
+        if r.rssi_jitter > 0.0:
+            reading += r.rssi_jitter * next(self._normal)
+        v = math.floor(reading + 0.5)
+        last = r.last_rssi = 0 if v < 0 else (SIK_RAW_MAX if v > SIK_RAW_MAX else v)
+        if ber > 0.0:
+            u = next(self._uniform)
+            n = length + TRAILER_LEN
+            if not self._ecc:
+                ok = u < math.exp((n + 3) * 8 * log_ok_bit)
+            else:
+                words = (((n + 2) // 3) * 3 + 6) * 2 * 8 // 24
+                ok = u < p3 ** words
+                if ok and u >= p0 ** words:
+                    r.corrected_packets += 1
+                    r.c.fixed += 1
+            if not ok:
+                r.rx_errors += 1
+                r.c.rx_errors += 1
+                r.c.packets_lost += 1
+                return False
+        r.received_packet = True
+        r.average_rssi = (last + 7 * r.average_rssi) // 8
+        r.receive_count += 1
+        r.c.packets_received += 1
+        return True
 
     def _link_update(self, t: float, idx: int) -> None:
         """tdm.c ``link_update``"""
@@ -762,7 +1038,7 @@ class SikLink:
         if r.unlock_count > 5:
             r.remote_rssi = r.remote_noise = 0
         r.send_statistics = True
-        self._push(t + LINK_UPDATE_S, _EV_LINK, idx)
+        self._link_t[idx] = t + LINK_UPDATE_S
 
     # ---- serial input and AT mode --------------------------------------------------------------
     def _wire(self, t: float, idx: int, data: bytes) -> None:

@@ -23,6 +23,7 @@ Nothing here raises on arbitrary input bytes: the scanner only compares bytes an
 from __future__ import annotations
 
 import re
+import struct
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -158,22 +159,49 @@ def _take(buf: bytearray, n: int) -> bytes:
 
 
 class ReportBuilder:
-    """Packs SiK status reports with pymavlink (source 51/68), one sequence number per frame."""
+    """Packs SiK status reports as pymavlink would (source 51/68), one sequence number per frame.
+
+    The frames are built directly (header, payload with MAVLink 2 zero truncation, CRC-16/MCRF4XX
+    with the message's CRC extra): byte for byte what ``MAVLink_radio_status_message.pack`` gives,
+    at a fraction of the cost.
+    """
 
     def __init__(self, legacy_radio: bool) -> None:
         self.legacy_radio = legacy_radio
-        self._mav = mavlink2.MAVLink(None, srcSystem=RADIO_SOURCE_SYSTEM,
-                                     srcComponent=RADIO_SOURCE_COMPONENT)
+        self.seq = 0
+        msgs = [mavlink2.MAVLink_radio_status_message]
+        if legacy_radio:
+            msgs.append(mavlink2.MAVLink_radio_message)
+        self._msgs = [(m.id, bytes((m.crc_extra,))) for m in msgs]
 
     def frames(self, version: int, rssi: int, remrssi: int, txbuf: int, noise: int,
                remnoise: int, rxerrors: int, fixed: int) -> list[bytes]:
         """``RADIO_STATUS`` (and ``RADIO`` if enabled) as MAVLink ``version`` (1 or 2) frames."""
-        fields = (rssi, remrssi, txbuf, noise, remnoise, rxerrors, fixed)
-        msgs = [mavlink2.MAVLink_radio_status_message(*fields)]
-        if self.legacy_radio:
-            msgs.append(mavlink2.MAVLink_radio_message(*fields))
+        payload = _RADIO_PAYLOAD.pack(rxerrors, fixed, rssi, remrssi, txbuf, noise, remnoise)
+        if version != 1:
+            payload = payload.rstrip(b"\0") or payload[:1]
+        n = len(payload)
         out = []
-        for msg in msgs:
-            out.append(msg.pack(self._mav, force_mavlink1=(version == 1)))
-            self._mav.seq = (self._mav.seq + 1) % 256
+        for msgid, extra in self._msgs:
+            if version == 1:
+                head = bytes((n, self.seq, RADIO_SOURCE_SYSTEM, RADIO_SOURCE_COMPONENT, msgid))
+                stx = _STX1
+            else:
+                head = bytes((n, 0, 0, self.seq, RADIO_SOURCE_SYSTEM, RADIO_SOURCE_COMPONENT,
+                              msgid & 0xFF, (msgid >> 8) & 0xFF, msgid >> 16))
+                stx = _STX2
+            body = head + payload
+            out.append(stx + body + _crc16(body + extra).to_bytes(2, "little"))
+            self.seq = (self.seq + 1) % 256
         return out
+
+
+#: RADIO_STATUS and RADIO share one payload layout (fields in wire order)
+_RADIO_PAYLOAD = struct.Struct("<HHBBBBB")
+_STX1 = bytes((MAVLINK10_STX,))
+_STX2 = bytes((MAVLINK20_STX,))
+
+
+def _crc16(data: bytes) -> int:
+    """CRC-16/MCRF4XX of ``data`` (MAVLink's X.25 checksum), with pymavlink's implementation."""
+    return mavlink2.x25crc(data).crc
