@@ -46,6 +46,64 @@ def _cmd_radio_stats(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    import os
+
+    # BLAS worker threads spin-wait between the channel's small matrix products and would take
+    # a whole core from the real-time loop; one thread is plenty (set before numpy loads).
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    from .harness import run_cli
+
+    return run_cli(args)
+
+
+def _add_sitl_parser(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser(
+        "sitl", help="a scenario's vehicles and radio links in real time on loopback ports "
+                     "(simulated ArduCopter, or real ArduPilot SITL), until Ctrl-C",
+        description="Serve each vehicle like ArduPilot SITL -I k (TCP 5760+10k SERIAL0, "
+                    "5762/5763+10k SERIAL1/2, UDP 14600+10k for a GCS) and each radio link "
+                    "end as a UDP port; UDP ports reply to whoever sent to them last. "
+                    "A port base of 0 picks free ports; --endpoints says where everything is.")
+    s.add_argument("scenario", nargs="?", help="scenario file (TOML)")
+    s.add_argument("--vehicles", type=int, help="instead of a file: N vehicles on a line")
+    s.add_argument("--spacing", type=float, default=30.0, help="line spacing, m (--vehicles)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the line scenario")
+    s.add_argument("--out", help="run directory (default runs/sitl-<UTC time>)")
+    s.add_argument("--duration", type=float, help="stop after S simulated seconds")
+    s.add_argument("--speedup", type=float, default=1.0,
+                   help="simulated time runs S times wall time (SITL's --speedup)")
+    s.add_argument("--realistic-warmup", action="store_true",
+                   help="real SITL's start-up timeline (arming possible after 43 s)")
+    s.add_argument("--endpoints", help="write the JSON table of connection strings here")
+    s.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback)")
+    s.add_argument("--tcp-base", "--base-port", dest="tcp_base", type=int, default=None,
+                   help="SERIAL0 TCP port of the first vehicle (default 5760; 6760 for the "
+                        "harness's proxies with --autopilot arducopter)")
+    s.add_argument("--udp-base", type=int, default=14600,
+                   help="UDP GCS port of the first vehicle (default 14600)")
+    s.add_argument("--link-base", type=int, default=15600,
+                   help="UDP port of the first radio link's first end (default 15600)")
+    s.add_argument("--stream-rate", type=float, default=4.0,
+                   help="stream rate of the UDP GCS ports, Hz, as MAVProxy's (default 4)")
+    s.add_argument("--tcp-stream-rate", type=float, default=0.0,
+                   help="stream rate of the TCP serial ports at boot, Hz (default 0: "
+                        "nothing until asked, like SITL)")
+    s.add_argument("--autopilot", choices=("sim", "arducopter"), default="sim",
+                   help="simulated vehicles (default) or real ArduCopter SITL processes")
+    s.add_argument("--ardupilot-bin",
+                   help="arducopter binary (default $MAVSWARM_ARDUPILOT_BIN)")
+    s.add_argument("--model", default="+", help="SITL frame model (default +)")
+    s.add_argument("--defaults", action="append",
+                   help="SITL parameter defaults file (repeatable; default copter.parm "
+                        "from the binary's source tree when found)")
+    s.add_argument("--sitl-base-port", type=int, default=5760,
+                   help="SERIAL0 port of the first SITL instance (passed as --base-port "
+                        "when not 5760)")
+    s.set_defaults(func=_cmd_sitl)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     p = argparse.ArgumentParser(
@@ -71,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--vehicle-sysid", type=int, default=None,
                    help="system whose GLOBAL_POSITION_INT gives the distance (default: first)")
     r.set_defaults(func=_cmd_radio_stats)
+
+    _add_sitl_parser(sub)
     return p
 
 
