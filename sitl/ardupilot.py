@@ -1,0 +1,418 @@
+"""Real ArduPilot SITL behind the harness: ``mavswarm sitl --autopilot arducopter``.
+
+Each vehicle of the scenario is one ``arducopter`` process, started as sim_vehicle.py starts it
+(DESIGN.md, "Real ArduCopter SITL, as measured")::
+
+    arducopter -w --model + --speedup S -I k --home LAT,LON,ALT,0 --sysid N \\
+        --defaults copter.parm[,more.parm] [--base-port P]
+
+in its own working directory ``<run dir>/ardupilot/vehicle<id>/`` (``eeprom.bin``, ``logs/``,
+and the process's ``stdout.log``/``stderr.log``).  ``-w`` wipes the eeprom so every run starts
+from the defaults files; ``--sysid`` gives each instance its own ``SYSID_THISMAV``; each has its
+own home and EKF origin.  The defaults are ``--defaults`` files given by the user, or else
+``Tools/autotest/default_params/copter.parm`` of the source tree the binary was built in, when
+it can be found.
+
+The simulation does not start until its first client connects to SERIAL0 (TCP 5760+10k) and
+each TCP serial port serves one client, so the harness is that client, as MAVProxy is behind
+sim_vehicle.py.  It asks for the streams a ground station needs the way MAVProxy does
+(``REQUEST_DATA_STREAM`` for all groups at ``stream_rate``, 4 Hz by default), plus
+``SET_MESSAGE_INTERVAL`` for ``GLOBAL_POSITION_INT`` at ``POSITION_RATE_HZ`` for the radio
+channel, and asks again whenever positions stop coming (an instance that was slow to boot or
+rebooted).  Positions for the radio links are read from that stream.
+
+Outside clients (MAVSDK, MAVProxy, QGC, an onboard agent) use the harness's proxy ports listed in
+``--endpoints``: TCP ``tcp_base + 10k`` (6760 by default, since 5760+10k belong to the
+instances) and UDP ``udp_base + 10k``.  Bytes from a client go to the instance's SERIAL0 as they
+are; every frame from the instance goes to every connected client, except replies addressed to
+the harness itself.  Clients share the streams the harness asked for, so MAVSDK, which asks for
+none, gets telemetry.  SERIAL1/SERIAL2 (5762/5763+10k) stay free for direct connections.
+
+Processes are ended by PID on shutdown (SIGTERM, then SIGKILL after ``STOP_TIMEOUT_S``), and on
+Linux also if the harness itself dies (``PR_SET_PDEATHSIG``).  A missing binary, an instance
+that exits before listening, or a port already taken is an :class:`ArduPilotError` naming the
+path, the port and the log file.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from sitl.harness import PORT_STRIDE, HarnessError, VehicleNode, geodetic_enu
+from sitl.harness_net import FrameTap, LazyTlog, TcpPort, UdpPort
+from sitl.vehicle_geo import Geodetic
+
+M = mavlink2
+ENV_BIN = "MAVSWARM_ARDUPILOT_BIN"
+#: GLOBAL_POSITION_INT rate the harness asks for (the channel is sampled at 10 Hz).
+POSITION_RATE_HZ = 10.0
+#: Ask for the streams again after this long (wall s) without a position.
+STREAM_RETRY_S = 3.0
+STOP_TIMEOUT_S = 5.0
+#: The harness's own MAVLink identity on SERIAL0 (MAV_COMP_ID_UDP_BRIDGE).
+HARNESS_SYSID = 255
+HARNESS_COMPID = 240
+#: SITL's SERIAL0..2 TCP ports relative to its base port.
+SERIAL_OFFSETS = (0, 2, 3)
+
+
+class ArduPilotError(HarnessError):
+    """An ArduPilot SITL instance cannot be started or reached."""
+
+
+@dataclass
+class ArduPilotOptions:
+    """How to start the instances."""
+
+    binary: Path
+    model: str = "+"
+    defaults: list[Path] = field(default_factory=list)
+    #: SERIAL0 port of instance 0; instance k uses base + 10k (SITL's 5760 by default)
+    sitl_base_port: int = 5760
+    #: seconds to wait for an instance to listen on SERIAL0
+    start_timeout_s: float = 60.0
+    wipe: bool = True
+
+
+def find_ardupilot_bin(path: str | os.PathLike[str] | None = None) -> Path:
+    """The binary from ``path`` or ``$MAVSWARM_ARDUPILOT_BIN``; ArduPilotError if unusable."""
+    given = path or os.environ.get(ENV_BIN)
+    if not given:
+        raise ArduPilotError(f"no ArduPilot SITL binary: pass --ardupilot-bin PATH or set "
+                             f"{ENV_BIN} (build one with ./waf configure --board sitl && "
+                             f"./waf copter; it is build/sitl/bin/arducopter)")
+    p = Path(given).expanduser()
+    if not p.is_file():
+        raise ArduPilotError(f"ArduPilot SITL binary {p}: no such file")
+    if not os.access(p, os.X_OK):
+        raise ArduPilotError(f"ArduPilot SITL binary {p}: not executable")
+    return p.resolve()
+
+
+def default_param_files(binary: Path) -> list[Path]:
+    """``copter.parm`` of the ArduPilot tree ``binary`` was built in (build/sitl/bin/...)."""
+    for root in list(binary.resolve().parents)[:5]:
+        p = root / "Tools" / "autotest" / "default_params" / "copter.parm"
+        if p.is_file():
+            return [p]
+    return []
+
+
+def instance_command(opts: ArduPilotOptions, instance: int, home: Geodetic, sysid: int,
+                     speedup: float, defaults: list[Path]) -> list[str]:
+    """The command line of instance ``instance``."""
+    cmd = [str(opts.binary)]
+    if opts.wipe:
+        cmd.append("-w")
+    cmd += ["--model", opts.model, "--speedup", f"{speedup:g}", "-I", str(instance),
+            "--home", f"{home.lat:.7f},{home.lon:.7f},{home.alt:.2f},0", "--sysid", str(sysid)]
+    if defaults:
+        cmd += ["--defaults", ",".join(str(p) for p in defaults)]
+    if opts.sitl_base_port != 5760:
+        # after -I, so that it wins over the instance offset
+        cmd += ["--base-port", str(opts.sitl_base_port + PORT_STRIDE * instance)]
+    return cmd
+
+
+def _die_with_parent() -> None:
+    """In the child: SIGTERM when the harness dies, so no SITL outlives it."""
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _tail(path: Path, n: int = 8) -> str:
+    try:
+        lines = path.read_text(errors="replace").splitlines()[-n:]
+    except OSError:
+        return ""
+    return "\n    ".join(lines)
+
+
+class ArduPilotInstance:
+    """One ``arducopter`` process: started, watched, connected to, stopped by PID."""
+
+    def __init__(self, opts: ArduPilotOptions, instance: int, workdir: Path, cmd: list[str],
+                 host: str) -> None:
+        self.opts = opts
+        self.instance = instance
+        self.workdir = workdir
+        self.cmd = cmd
+        self.host = host
+        self.serial0 = opts.sitl_base_port + PORT_STRIDE * instance
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.stdout_path = workdir / "stdout.log"
+        self.stderr_path = workdir / "stderr.log"
+
+    @property
+    def pid(self) -> int | None:
+        """PID of the running process."""
+        return self.proc.pid if self.proc is not None else None
+
+    def check_ports(self) -> None:
+        """ArduPilotError if one of this instance's TCP serial ports is taken."""
+        for k, off in enumerate(SERIAL_OFFSETS):
+            port = self.serial0 + off
+            with socket.socket() as s:
+                try:
+                    s.bind((self.host, port))
+                except OSError:
+                    raise ArduPilotError(
+                        f"TCP port {port} (SERIAL{k} of ArduPilot instance {self.instance}) is "
+                        f"already in use: is another SITL running? Stop it or move the "
+                        f"instances with --sitl-base-port") from None
+
+    def start(self) -> None:
+        """Start the process (its output into its working directory)."""
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        (self.workdir / "cmdline.txt").write_text(" ".join(self.cmd) + "\n")
+        with self.stdout_path.open("wb") as out, self.stderr_path.open("wb") as err:
+            try:
+                self.proc = subprocess.Popen(
+                    self.cmd, cwd=self.workdir, stdin=subprocess.DEVNULL, stdout=out,
+                    stderr=err, start_new_session=True,  # Ctrl-C reaches the harness only
+                    preexec_fn=_die_with_parent if sys.platform == "linux" else None)
+            except OSError as e:
+                raise ArduPilotError(f"cannot start {self.cmd[0]}: {e}") from None
+
+    def _exited_error(self) -> ArduPilotError:
+        assert self.proc is not None
+        return ArduPilotError(
+            f"ArduPilot SITL instance {self.instance} ({self.cmd[0]}) exited with status "
+            f"{self.proc.returncode} before serving TCP {self.serial0}; its output is in "
+            f"{self.stdout_path} and {self.stderr_path}:\n    "
+            f"{_tail(self.stdout_path)}\n    {_tail(self.stderr_path)}".rstrip())
+
+    async def connect(self, protocol_factory: Any) -> asyncio.Transport:
+        """Connect to SERIAL0 (retrying until it listens); the instance then starts."""
+        loop = asyncio.get_running_loop()
+        deadline = time.monotonic() + self.opts.start_timeout_s
+        while True:
+            if self.proc is not None and self.proc.poll() is not None:
+                raise self._exited_error()
+            try:
+                transport, _ = await loop.create_connection(protocol_factory, "127.0.0.1",
+                                                            self.serial0)
+                return transport  # type: ignore[return-value]
+            except OSError:
+                pass
+            if time.monotonic() > deadline:
+                raise ArduPilotError(
+                    f"ArduPilot SITL instance {self.instance} ({self.cmd[0]}) did not listen "
+                    f"on TCP {self.serial0} within {self.opts.start_timeout_s:g} s; see "
+                    f"{self.stdout_path}:\n    {_tail(self.stdout_path)}")
+            await asyncio.sleep(0.05)
+
+    async def stop(self) -> int | None:
+        """SIGTERM, then SIGKILL after STOP_TIMEOUT_S; returns the exit status."""
+        p = self.proc
+        if p is None:
+            return None
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                p.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + STOP_TIMEOUT_S
+            while p.poll() is None and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.kill()
+                await asyncio.to_thread(p.wait, 5)
+        return p.returncode
+
+
+class _AutopilotProtocol(asyncio.Protocol):
+    def __init__(self, node: ArduPilotNode) -> None:
+        self.node = node
+
+    def data_received(self, data: bytes) -> None:
+        self.node._from_autopilot(data)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.node._autopilot_lost()
+
+
+class ArduPilotNode(VehicleNode):
+    """One ArduPilot SITL instance, its SERIAL0 session and the proxy ports in front of it."""
+
+    def __init__(self, harness: Any, spec: Any, index: int, ports: list[int],
+                 defaults: list[Path]) -> None:
+        self.h = harness
+        self.spec = spec
+        self.index = index
+        cfg = harness.config
+        opts: ArduPilotOptions = cfg.ardupilot
+        self.home = harness.scenario.home_of(spec.id)
+        workdir = cfg.out / "ardupilot" / f"vehicle{spec.id}"
+        self.sitl = ArduPilotInstance(
+            opts, index, workdir,
+            instance_command(opts, index, self.home, spec.sysid, cfg.speedup, defaults),
+            cfg.host)
+        clock = harness.clock
+        self.tlog = LazyTlog(cfg.out / f"vehicle{spec.id}-autopilot.tlog", clock)
+        self.tap_in = FrameTap(self.tlog.write)   # instance -> harness
+        self.tap_out = FrameTap(self.tlog.write)  # harness and clients -> instance
+        self.ports = [
+            TcpPort(f"vehicle{spec.id}-tcp", cfg.host, ports[0], clock,
+                    cfg.out / f"vehicle{spec.id}-tcp.tlog", self._to_autopilot,
+                    what=f"vehicle {spec.id} proxy"),
+            UdpPort(f"vehicle{spec.id}-udp", cfg.host, ports[3], clock,
+                    cfg.out / f"vehicle{spec.id}-udp.tlog", self._to_autopilot,
+                    what=f"vehicle {spec.id} UDP proxy"),
+        ]
+        self.mav = M.MAVLink(None, srcSystem=HARNESS_SYSID, srcComponent=HARNESS_COMPID)
+        self._transport: asyncio.Transport | None = None
+        self._enu = (spec.east_m, spec.north_m, 0.0)
+        self._last_position = -1e9
+        self._last_request = -1e9
+        self.heartbeats = 0
+        self.positions = 0
+        self.stream_requests = 0
+        self._task: asyncio.Task[None] | None = None
+
+    # ---- bring-up ----------------------------------------------------------------------------
+    async def connect(self) -> None:
+        """Connect to the (already started) instance and keep its streams coming."""
+        self._transport = await self.sitl.connect(lambda: _AutopilotProtocol(self))
+        self._task = asyncio.create_task(self._keep_streams())
+
+    async def _keep_streams(self) -> None:
+        while True:
+            now = time.monotonic()
+            if (self.heartbeats and now - self._last_position > STREAM_RETRY_S
+                    and now - self._last_request > STREAM_RETRY_S):
+                self.request_streams()
+            await asyncio.sleep(0.25)
+
+    def request_streams(self) -> None:
+        """MAVProxy's request for every stream group, and the position rate the radios need."""
+        sysid = self.spec.sysid
+        rate = max(1, round(self.h.config.stream_rate))
+        self._send(self.mav.request_data_stream_encode(sysid, 1, M.MAV_DATA_STREAM_ALL, rate, 1))
+        self._send(self.mav.command_long_encode(
+            sysid, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+            1e6 / POSITION_RATE_HZ, 0, 0, 0, 0, 0))
+        self._last_request = time.monotonic()
+        self.stream_requests += 1
+
+    def _send(self, msg: Any) -> None:
+        frame = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self._to_autopilot(frame)
+
+    # ---- data paths --------------------------------------------------------------------------
+    def _to_autopilot(self, data: bytes) -> None:
+        t = self._transport
+        if t is None or t.is_closing():
+            return
+        self.tap_out.feed(data)
+        t.write(data)
+
+    def _from_autopilot(self, data: bytes) -> None:
+        msgs = self.tap_in.feed(data)
+        frames = []
+        for m in msgs:
+            kind = m.get_type()
+            if m.get_srcSystem() == self.spec.sysid:
+                if kind == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    if not self.heartbeats:
+                        self.request_streams()
+                    self.heartbeats += 1
+                elif kind == "GLOBAL_POSITION_INT" and (m.lat or m.lon):
+                    self._enu = geodetic_enu(self.h.scenario.origin, m.lat * 1e-7,
+                                             m.lon * 1e-7, m.alt * 1e-3)
+                    self._last_position = time.monotonic()
+                    self.positions += 1
+            if (kind == "COMMAND_ACK" and m.target_system == HARNESS_SYSID
+                    and m.target_component == HARNESS_COMPID):
+                continue  # the answer to the harness's own request
+            frames.append(bytes(m.get_msgbuf()))
+        for p in self.ports:
+            p.send_frames(frames)
+
+    def _autopilot_lost(self) -> None:
+        self._transport = None
+        if not self.h._closed:
+            self.h.log_problem(f"vehicle {self.spec.id}: ArduPilot SITL closed SERIAL0 "
+                               f"(see {self.sitl.stdout_path})")
+
+    # ---- VehicleNode -------------------------------------------------------------------------
+    def position_enu(self) -> tuple[float, float, float]:
+        """The last position the instance reported, in the shared frame."""
+        return self._enu
+
+    def endpoint(self) -> dict[str, Any]:
+        """Proxy ports, plus the instance's own free serial ports."""
+        s0 = self.sitl.serial0
+        return {"id": self.spec.id, "sysid": self.spec.sysid, "fixed": self.spec.fixed,
+                "instance": self.index, "tcp": self.ports[0].url(), "udp": self.ports[1].url(),
+                "serial1": f"tcp:127.0.0.1:{s0 + 2}", "serial2": f"tcp:127.0.0.1:{s0 + 3}",
+                "home": {"lat": self.home.lat, "lon": self.home.lon, "alt": self.home.alt},
+                "autopilot": {"pid": self.sitl.pid, "serial0": f"tcp:127.0.0.1:{s0}",
+                              "workdir": str(self.sitl.workdir), "command": self.sitl.cmd}}
+
+    def flush(self) -> None:
+        """Flush the tlogs."""
+        super().flush()
+        self.tlog.flush()
+
+    async def close(self) -> None:
+        """Proxies, SERIAL0 session, then the process (by PID)."""
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        await super().close()
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        self.exit_status = await self.sitl.stop()
+        self.tlog.close()
+
+    def summary(self) -> dict[str, Any]:
+        """Counters plus what the instance did."""
+        s = super().summary()
+        s["autopilot"] = {"pid": self.sitl.pid, "exit_status": getattr(self, "exit_status", None),
+                          "heartbeats": self.heartbeats, "positions": self.positions,
+                          "stream_requests": self.stream_requests,
+                          "frames_in": self.tap_in.frames, "frames_out": self.tap_out.frames}
+        return s
+
+
+async def start_ardupilot_nodes(harness: Any) -> list[VehicleNode]:
+    """Start every instance, connect to each, then open the proxy ports."""
+    cfg = harness.config
+    opts: ArduPilotOptions = cfg.ardupilot
+    if opts is None:
+        raise ArduPilotError("--autopilot arducopter needs ArduPilotOptions (the binary)")
+    defaults = [Path(p).resolve() for p in opts.defaults] or default_param_files(opts.binary)
+    for p in defaults:
+        if not p.is_file():
+            raise ArduPilotError(f"defaults file {p}: no such file")
+    nodes = [ArduPilotNode(harness, spec, k, harness.layout["vehicles"][k], defaults)
+             for k, spec in enumerate(harness.scenario.vehicles)]
+    harness.vehicles = nodes  # so that a failure below still stops what was started
+    for n in nodes:
+        n.sitl.check_ports()
+    for n in nodes:
+        n.sitl.start()
+    results = await asyncio.gather(*(n.connect() for n in nodes), return_exceptions=True)
+    for r in results:
+        if isinstance(r, BaseException):
+            raise r
+    for n in nodes:
+        for p in n.ports:
+            await p.start()
+    return nodes
