@@ -272,8 +272,7 @@ class FastSim:
         g = self.channel.gains_db(now, self.positions())[0]
         for lnode in self._links:
             i, j = lnode.nodes
-            lnode.link.advance(now)
-            lnode.link.set_channel(now, float(g[i, j]), float(g[j, i]))
+            lnode.link.set_channel(now, float(g[i, j]), float(g[j, i]))  # advances to now
             self.touch(lnode)
 
     def run_until(self, t_end: float) -> None:
