@@ -3,7 +3,9 @@
 Real-time factor (simulated seconds per wall second) of the fast simulator for 1, 10 and 50
 hovering vehicles on a Delaunay topology of SiK links, at the telemetry rates the companion asks
 for (GLOBAL_POSITION_INT 4 Hz, SYS_STATUS and SYSTEM_TIME 1 Hz, heartbeats 1 Hz on every port);
-and pymavlink frames packed+parsed per second.  The baseline of a real-time factor is the wall
+pymavlink frames packed+parsed per second; and, from ``harness_connect.py``, the networked
+harness's seconds until a pymavlink client has a heartbeat and a position from each of 1, 10
+and 50 vehicles (``--no-harness`` skips it).  The baseline of a real-time factor is the wall
 clock itself; the vehicle-alone case (no links, no companion) is measured in the same run to show
 what the radio emulation costs.  Goals on one core: >= 500x for 10 vehicles, >= 50x for 50.
 
@@ -27,6 +29,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import harness_connect
 from _common import machine
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -111,6 +114,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter runs")
     ap.add_argument("--profile", type=int, metavar="N", help="print a profile of N vehicles")
+    ap.add_argument("--no-harness", action="store_true", help="skip the networked harness")
     args = ap.parse_args()
     if args.profile:
         print(profile_team(args.profile, 10.0))
@@ -125,6 +129,8 @@ def main() -> None:
         "teams": teams,
         "vehicle_alone": bench_vehicle_alone(120.0 * scale),
         "pymavlink": bench_pack_parse(),
+        "harness_udp": None if args.no_harness else
+        [harness_connect.run(n, "udp", 1.0) for n in (1, 10, 50)],
         "meets_goals": all(t["ratio_to_goal"] is None or t["ratio_to_goal"] >= 1.0
                            for t in teams),
         "wall_s": time.perf_counter() - t0,
