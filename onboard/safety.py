@@ -126,7 +126,21 @@ class SafetyFilter:
         if not self.inside_fence(x, 1e-4) or \
                 np.any(self.A_step @ (x - x0) > self.apothem + 1e-4):
             return None
-        return x
+        return self._tighten(x, x0)
+
+    def _tighten(self, x: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """Pull ``x`` towards ``x0`` by the solver's residual so fence and step hold exactly."""
+        d = x - x0
+        f = 1.0
+        reach = self.A_step @ d
+        if reach.max() > self.apothem:
+            f = min(f, self.apothem / float(reach.max()))
+        if self.inside_fence(x0, 0.0):
+            ad, slack = self.A_fence @ d, self.b_fence - self.A_fence @ x0
+            over = ad * f > slack
+            if over.any():
+                f = min(f, float(np.min(slack[over] / ad[over])))
+        return x0 + f * (1.0 - 1e-12) * d if f < 1.0 else x
 
     def _solve_once(self, A: sp.csc_matrix, q: np.ndarray, lo: np.ndarray, up: np.ndarray
                     ) -> np.ndarray | None:

@@ -33,6 +33,28 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sim_connectivity(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from .connectivity import ConnectivitySetup, run_connectivity
+    from .scenario import ScenarioError, load_scenario
+
+    path = Path(args.scenario) if args.scenario else Path(__file__).parent / "scenarios" / \
+        "fig1.toml"
+    try:
+        sc = load_scenario(path)
+        setup = ConnectivitySetup.from_scenario(sc, args.periods)
+    except (ScenarioError, ValueError) as e:
+        print(f"mavswarm sim connectivity: {e}", file=sys.stderr)
+        return 2
+    if args.paper_constants:
+        setup = replace(setup, algorithm=replace(setup.algorithm, kappa_1=2.0, h_1=1.0))
+    out = Path(args.out) if args.out else default_run_dir("connectivity")
+    report = run_connectivity(sc, out, args.periods, args.seeds, setup)
+    print(report.text())
+    return 0
+
+
 def _cmd_radio_stats(args: argparse.Namespace) -> int:
     from .radiostats import radio_stats
 
@@ -129,6 +151,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--vehicle-sysid", type=int, default=None,
                    help="system whose GLOBAL_POSITION_INT gives the distance (default: first)")
     r.set_defaults(func=_cmd_radio_stats)
+
+    sim = sub.add_parser("sim", help="simulated experiments on the fast simulator")
+    simsub = sim.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
+    c = simsub.add_parser("connectivity", help="the paper's Fig. 1/2 experiment: SPSA agents "
+                                              "(Algorithm 1) against the model-based oracle")
+    c.add_argument("scenario", nargs="?", help="scenario file (default: the packaged fig1)")
+    c.add_argument("--periods", type=int, default=None, help="periods (default: the file's)")
+    c.add_argument("--seeds", type=int, default=1, help="seeds to pool the curves over")
+    c.add_argument("--out", help="run directory (default runs/connectivity-<UTC time>)")
+    c.add_argument("--paper-constants", action="store_true",
+                   help="kappa_1 = 2, h_1 = 1 as printed (units as in onboard.rssi)")
+    c.set_defaults(func=_cmd_sim_connectivity)
 
     _add_sitl_parser(sub)
     return p

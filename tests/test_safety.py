@@ -68,4 +68,4 @@ def test_never_outside_fence_nor_beyond_step(xd, yd, x0, y0, step):
     r = f.filter(np.array([xd, yd]), start)
     assert f.inside_fence(r.x, 1e-4)
     if f.inside_fence(start):
-        assert np.linalg.norm(r.x - start) <= step + 1e-4
+        assert np.linalg.norm(r.x - start) <= step + 1e-9

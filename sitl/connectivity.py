@@ -1,0 +1,366 @@
+"""The paper's connectivity experiment (Section IV, Figs. 1 and 2) and its model-based oracle.
+
+``run_spsa`` flies the scenario's team in the fast simulator with one onboard ``Agent`` per
+vehicle (RSSI from emulated SiK radios over the channel truth: log-distance path loss,
+correlated shadowing, fading) and an event source announcing ``Z^k`` at each period start.
+
+``run_oracle`` is the reference: the same events, the same safety filter and step limit, but the
+*deterministic* gradient of (13) computed from the true mean path loss, no SPSA, no noise, no
+flight (positions jump to the update) -- what Algorithm 1 would do with perfect gradients.
+
+``metrics`` scores a trajectory the same way for both: the service cost ``c(min_i |Z^k - x_i|)``
+of each event and its average over a sliding window (Fig. 2, top), the minimum and mean true
+link gain over the topology (Fig. 2, bottom; the channel's mean path loss plus its frozen
+shadowing, in the agents' unit: dB above the receiver's noise floor) and the mean link length.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard import spsa
+from onboard.agent import Agent, AgentConfig, AlgorithmParams, PeriodTiming
+from onboard.safety import SafetyFilter
+from radio_sim.pathloss import LogDistancePathLoss
+from sitl.fastsim import FastSim
+from sitl.scenario import Scenario
+
+#: Events are announced this long before their period starts (the ground station's lead).
+EVENT_LEAD_S = 1.0
+#: Virtual time at which period 0 starts: bring-up (warm-up, takeoff, fly to start) fits in it.
+MISSION_START_S = 45.0
+
+
+@dataclass
+class ConnectivitySetup:
+    """Everything about a run that is not the scenario file itself."""
+
+    periods: int = 100
+    window: int = 50
+    max_step_m: float = 20.0
+    min_separation_m: float = 5.0
+    tx_power_dbm: float = 20.0
+    algorithm: AlgorithmParams = field(default_factory=AlgorithmParams)
+    timing: PeriodTiming = field(default_factory=PeriodTiming)
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario, periods: int | None = None) -> ConnectivitySetup:
+        """Read the scenario's ``[algorithm]`` table (unknown keys are errors)."""
+        a = dict(sc.algorithm)
+        timing = PeriodTiming(**a.pop("timing", {}))
+        kw: dict[str, Any] = {}
+        for key in ("max_step_m", "min_separation_m", "window", "tx_power_dbm"):
+            if key in a:
+                kw[key] = a.pop(key)
+        alg_kw: dict[str, Any] = {}
+        for key in ("kappa_1", "h_1", "penalty", "softness_db", "cost", "floodmin_rounds"):
+            if key in a:
+                alg_kw[key] = a.pop(key)
+        for key in ("gamma", "eps"):
+            if key in a:
+                alg_kw[key] = spsa.StepSchedule.from_config(a.pop(key))
+        if a:
+            raise ValueError(f"{sc.source}: algorithm: unknown key(s) {sorted(a)}")
+        return cls(periods=periods or sc.periods, algorithm=AlgorithmParams(**alg_kw),
+                   timing=timing, **kw)
+
+
+def draw_events(sc: Scenario, periods: int, seed: int) -> np.ndarray:
+    """The events ``Z^0..Z^{K-1}`` (east, north) from the scenario's distribution."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xE7E7]))
+    return sc.events.sample(rng, sc.workspace, periods)
+
+
+def _noise_offset_db(sc: Scenario, setup: ConnectivitySetup) -> float:
+    """Gain (dB) -> the agents' unit, dB above the noise floor: add TX power, remove noise."""
+    ch = sc.channel_model()
+    return setup.tx_power_dbm - ch.bands[0].noise_dbm
+
+
+def run_oracle(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup) -> np.ndarray:
+    """Positions ``x^k`` (K+1, n, 2) under the exact gradient of (13) with the mean path loss."""
+    ch = sc.channel_model()
+    pl = ch.bands[0].pathloss
+    off = _noise_offset_db(sc, setup)
+    alg = setup.algorithm
+    n = len(sc.vehicles)
+    fixed = np.array([v.fixed for v in sc.vehicles])
+    x = np.array([v.position for v in sc.vehicles], dtype=float)
+    alt = np.array([v.altitude_m for v in sc.vehicles])
+    nbrs = {i: [] for i in range(n)}
+    for a, b in sc.links:
+        i, j = sc.index(a), sc.index(b)
+        nbrs[i].append(j)
+        nbrs[j].append(i)
+    filters = [SafetyFilter(sc.workspace, setup.max_step_m, setup.min_separation_m)
+               for _ in range(n)]
+    traj = [x.copy()]
+    for k, z in enumerate(events):
+        gamma = alg.gamma(k)
+        mobile = [i for i in range(n) if not fixed[i]]
+        i_star = min(mobile, key=lambda i: (float(np.linalg.norm(z - x[i])), i)) \
+            if mobile else None
+        new = x.copy()
+        for i in mobile:
+            u = np.zeros(2)
+            for j in nbrs[i]:
+                dvec = x[i] - x[j]
+                d2 = float(dvec @ dvec) + (alt[i] - alt[j]) ** 2
+                d = math.sqrt(d2)
+                level = float(pl.gain_db(d)) + off
+                w = spsa.penalty_weight(alg.penalty, level, alg.h_1, alg.softness_db)
+                grad_l = _grad_l(pl, dvec, d)
+                # Both directions of the link (h_ij and h_ji) have the same mean gradient.
+                u += gamma * alg.kappa_1 * w * 2.0 * grad_l
+            if i == i_star:
+                u += spsa.coverage_step(z, x[i], gamma, alg.cost)
+            others = [x[j] for j in nbrs[i]]
+            new[i] = filters[i].filter(x[i] + u, x[i], others).x
+        x = new
+        traj.append(x.copy())
+    return np.array(traj)
+
+
+def _grad_l(pl: Any, dvec: np.ndarray, d: float) -> np.ndarray:
+    """d l / d x_i of the mean path loss at horizontal offset ``dvec``, 3-D distance ``d``."""
+    if isinstance(pl, LogDistancePathLoss):
+        if d <= pl.d0_m:
+            return np.zeros(2)
+        return -10.0 * pl.exponent / math.log(10.0) * dvec / (d * d)
+    h = 0.01
+    base = float(pl.gain_db(d))
+    g = np.zeros(2)
+    for m in range(2):
+        e = dvec.copy()
+        e[m] += h
+        g[m] = (float(pl.gain_db(math.sqrt(d * d - dvec @ dvec + e @ e))) - base) / h
+    return g
+
+
+def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
+             run_dir: Path | None = None) -> tuple[np.ndarray, dict[int, Agent], dict[str, Any]]:
+    """Fly Algorithm 1 in the fast simulator; returns ``x^k`` (K+1, n, 2), agents, timings."""
+    agents: dict[int, Agent] = {}
+
+    def factory(spec: Any, radios: dict[str, int], tlog_dir: Path | None, epoch: float) -> Agent:
+        cfg = AgentConfig(id=spec.id, sysid=spec.sysid, origin=sc.origin, radios=radios,
+                          neighbour_sysids={v.id: v.sysid for v in sc.vehicles},
+                          altitude_m=spec.altitude_m, start=spec.position,
+                          workspace=sc.workspace, max_step_m=setup.max_step_m,
+                          min_separation_m=setup.min_separation_m, timing=setup.timing,
+                          algorithm=setup.algorithm, mission_start_unix=epoch + MISSION_START_S,
+                          takeoff=not spec.fixed, seed=sc.seed * 1000 + spec.id)
+        agent = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
+        if spec.fixed:
+            agent.x = np.asarray(spec.position, dtype=float)
+        agents[spec.id] = agent
+        return agent
+
+    wall0 = time.perf_counter()
+    sim = FastSim(sc, run_dir=run_dir, companion=factory)
+    period = setup.timing.period_s
+    for k, z in enumerate(events):
+        sim.at(MISSION_START_S + k * period - EVENT_LEAD_S,
+               lambda now, k=k, z=z: [a.set_event(k, z) for a in agents.values()])
+    t_end = MISSION_START_S + len(events) * period + 1.0
+    sim.run_until(t_end)
+    sim.close()
+    wall = time.perf_counter() - wall0
+    n = len(sc.vehicles)
+    traj = np.full((len(events) + 1, n, 2), np.nan)
+    for idx, spec in enumerate(sc.vehicles):
+        a = agents[spec.id]
+        traj[0, idx] = spec.position
+        if spec.fixed:
+            traj[:, idx] = spec.position
+            continue
+        for r in a.records:
+            if 0 <= r.k < len(events):
+                traj[r.k + 1, idx] = r.new_x
+    # A period an agent missed (failsafe) keeps its previous position.
+    for k in range(1, len(traj)):
+        bad = np.isnan(traj[k])
+        traj[k][bad] = traj[k - 1][bad]
+    info = {"wall_s": wall, "simulated_s": t_end, "realtime_factor": t_end / wall,
+            "period_s": period, "flight_s": len(events) * period}
+    return traj, agents, info
+
+
+def metrics(sc: Scenario, traj: np.ndarray, events: np.ndarray, setup: ConnectivitySetup
+            ) -> dict[str, np.ndarray]:
+    """Per-period scores of a trajectory (see the module docstring)."""
+    ch = sc.channel_model()
+    off = _noise_offset_db(sc, setup)
+    cost_fn = spsa.COSTS[setup.algorithm.cost][0]
+    alt = np.array([v.altitude_m for v in sc.vehicles])
+    pairs = np.array([(sc.index(a), sc.index(b)) for a, b in sc.links], dtype=int)
+    mobile = np.array([not v.fixed for v in sc.vehicles])
+    K = len(events)
+    cost = np.empty(K)
+    gmin, gmean, length = np.empty(K), np.empty(K), np.empty(K)
+    for k in range(K):
+        x = traj[k]
+        d_ev = np.linalg.norm(x[mobile] - events[k], axis=1)
+        cost[k] = cost_fn(float(d_ev.min()))
+        pos = np.column_stack([x, alt])
+        if len(pairs):
+            g = ch.mean_gain_db(pos)[0]
+            if ch.shadowing is not None:
+                g = g + ch.shadowing.matrix_db(pos)
+            lg = g[pairs[:, 0], pairs[:, 1]] + off
+            gmin[k], gmean[k] = lg.min(), lg.mean()
+            length[k] = float(np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1).mean())
+        else:
+            gmin[k] = gmean[k] = length[k] = np.nan
+    w = max(1, setup.window)
+    csum = np.cumsum(np.insert(cost, 0, 0.0))
+    idx = np.arange(1, K + 1)
+    lo = np.maximum(0, idx - w)
+    windowed = (csum[idx] - csum[lo]) / (idx - lo)
+    return {"cost": cost, "windowed_cost": windowed, "min_gain_db": gmin,
+            "mean_gain_db": gmean, "mean_link_m": length}
+
+
+@dataclass
+class ConnectivityReport:
+    """What ``mavswarm sim connectivity`` prints and writes."""
+
+    run_dir: Path
+    data: dict[str, Any]
+
+    def text(self) -> str:
+        """A short human-readable summary."""
+        d = self.data
+        s, o = d["spsa"], d["oracle"]
+        lines = [f"mavswarm sim connectivity: {d['scenario']}, {d['periods']} periods, "
+                 f"seeds {d['seeds']}, penalty {d['penalty']!r} (kappa_1 {d['kappa_1']}, "
+                 f"h_1 {d['h_1']} dB above noise)"]
+        for label, k in (("first", 0), ("last", -1)):
+            lines.append(f"  {label} window: cost SPSA {s['windowed_cost'][k]:.1f} vs oracle "
+                         f"{o['windowed_cost'][k]:.1f}; min gain {s['min_gain_db'][k]:.1f} vs "
+                         f"{o['min_gain_db'][k]:.1f} dB; mean link {s['mean_link_m'][k]:.0f} vs "
+                         f"{o['mean_link_m'][k]:.0f} m")
+        lines.append(f"  flight time {d['flight_s'] / 60:.1f} min ({d['period_s']:.0f} s per "
+                     f"period); simulated in {d['wall_s']:.1f} s")
+        lines.append(f"  outputs in {self.run_dir}/: " + ", ".join(d["files"]))
+        return "\n".join(lines)
+
+
+def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds: int = 1,
+                     setup: ConnectivitySetup | None = None) -> ConnectivityReport:
+    """SPSA and oracle on ``seeds`` seeds (pooled means), with metrics, tlogs and plots."""
+    setup = setup or ConnectivitySetup.from_scenario(sc, periods)
+    if periods is not None:
+        setup = replace(setup, periods=periods)
+    out.mkdir(parents=True, exist_ok=True)
+    pooled: dict[str, list[dict[str, np.ndarray]]] = {"spsa": [], "oracle": []}
+    wall = 0.0
+    first: dict[str, Any] = {}
+    for s in range(seeds):
+        sc_s = replace(sc, seed=sc.seed + s)
+        events = draw_events(sc_s, setup.periods, sc_s.seed)
+        traj, agents, info = run_spsa(sc_s, events, setup, out / "tlogs" if s == 0 else None)
+        wall += info["wall_s"]
+        otraj = run_oracle(sc_s, events, setup)
+        pooled["spsa"].append(metrics(sc_s, traj, events, setup))
+        pooled["oracle"].append(metrics(sc_s, otraj, events, setup))
+        if s == 0:
+            first = {"traj": traj, "oracle": otraj, "events": events, "info": info,
+                     "agents": agents}
+    mean = {k: {m: np.mean([r[m] for r in v], axis=0) for m in v[0]} for k, v in pooled.items()}
+    files = _write(out, sc, setup, mean, first)
+    data = {
+        "scenario": sc.name, "periods": setup.periods, "seeds": seeds,
+        "penalty": setup.algorithm.penalty, "kappa_1": setup.algorithm.kappa_1,
+        "h_1": setup.algorithm.h_1, "period_s": first["info"]["period_s"],
+        "flight_s": first["info"]["flight_s"], "wall_s": wall,
+        "spsa": {k: v.tolist() for k, v in mean["spsa"].items()},
+        "oracle": {k: v.tolist() for k, v in mean["oracle"].items()},
+        "files": files,
+    }
+    (out / "report.json").write_text(json.dumps(data))
+    return ConnectivityReport(out, data)
+
+
+def _write(out: Path, sc: Scenario, setup: ConnectivitySetup, mean: dict[str, Any],
+           first: dict[str, Any]) -> list[str]:
+    rows = []
+    for k in range(setup.periods):
+        row: dict[str, Any] = {"period": k}
+        for who in ("spsa", "oracle"):
+            for m, v in mean[who].items():
+                row[f"{who}_{m}"] = round(float(v[k]), 4)
+        rows.append(row)
+    (out / "metrics.json").write_text(json.dumps(rows))
+    with (out / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    agents = first["agents"]
+    (out / "agents.json").write_text(json.dumps(
+        {vid: {"events": a.events, "records": [asdict(r) for r in a.records]}
+         for vid, a in agents.items()}, default=float))
+    files = ["metrics.json", "metrics.csv", "agents.json", "report.json", "tlogs/"]
+    files += _plots(out, sc, setup, mean, first)
+    return files
+
+
+def _plots(out: Path, sc: Scenario, setup: ConnectivitySetup, mean: dict[str, Any],
+           first: dict[str, Any]) -> list[str]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    traj, otraj, events = first["traj"], first["oracle"], first["events"]
+    pairs = [(sc.index(a), sc.index(b)) for a, b in sc.links]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5), sharex=True, sharey=True)
+    for ax, x, title in ((axes[0], traj[0], "start"), (axes[1], traj[-1], "end (SPSA)")):
+        ws = np.vstack([sc.workspace, sc.workspace[:1]])
+        ax.plot(ws[:, 0], ws[:, 1], "k-", lw=0.8)
+        for i, j in pairs:
+            ax.plot(x[[i, j], 0], x[[i, j], 1], "-", color="tab:blue", lw=1)
+        fixed = np.array([v.fixed for v in sc.vehicles])
+        ax.plot(x[~fixed, 0], x[~fixed, 1], "o", color="tab:red", label="robot")
+        ax.plot(x[fixed, 0], x[fixed, 1], "s", color="k", label="base station")
+        ax.plot(*events.mean(axis=0), "o", color="tab:green", ms=10, label="event mean")
+        if title.startswith("end"):
+            xo = otraj[-1]
+            ax.plot(xo[~fixed, 0], xo[~fixed, 1], "x", color="tab:purple", label="oracle end")
+        ax.set_title(title)
+        ax.set_aspect("equal")
+        ax.set_xlabel("east (m)")
+        ax.legend(fontsize=7, loc="lower right")
+    axes[0].set_ylabel("north (m)")
+    fig.suptitle("Adaptive coverage with connectivity constraints (cf. Fig. 1)")
+    fig.tight_layout()
+    fig.savefig(out / "fig1.png", dpi=100)
+    plt.close(fig)
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    k = np.arange(setup.periods)
+    a1.plot(k, mean["spsa"]["windowed_cost"], label="SPSA (Algorithm 1)")
+    a1.plot(k, mean["oracle"]["windowed_cost"], "--", label="oracle (true gradient)")
+    a1.set_ylabel(f"service cost, {setup.window}-event window")
+    a1.legend()
+    a2.plot(k, mean["spsa"]["min_gain_db"], label="SPSA min link gain")
+    a2.plot(k, mean["oracle"]["min_gain_db"], "--", label="oracle min link gain")
+    a2.axhline(setup.algorithm.h_1, color="k", lw=0.8, label="h_1")
+    a2.set_ylabel("dB above noise floor")
+    a2.set_xlabel("period")
+    a2.legend()
+    fig.suptitle("Service cost and minimum channel gain (cf. Fig. 2)")
+    fig.tight_layout()
+    fig.savefig(out / "fig2.png", dpi=100)
+    plt.close(fig)
+    return ["fig1.png", "fig2.png"]
