@@ -73,6 +73,17 @@ class ConnectivitySetup:
                    timing=timing, **kw)
 
 
+def fig1_like(n: int, seed: int = 0) -> Scenario:
+    """The packaged fig1 scenario with ``n`` nodes: a base station at the origin and ``n - 1``
+    robots on a jittered 35 m grid beside it, Delaunay links, the same events and constants."""
+    from sitl.scenario import grid_scenario, load_scenario
+
+    base = load_scenario(Path(__file__).parent / "scenarios" / "fig1.toml")
+    grid = grid_scenario(n, spacing_m=35.0, seed=seed)
+    return replace(base, name=f"fig1-n{n}", vehicles=grid.vehicles, links=grid.links,
+                   seed=seed, source=f"fig1_like({n})")
+
+
 def draw_events(sc: Scenario, periods: int, seed: int) -> np.ndarray:
     """The events ``Z^0..Z^{K-1}`` (east, north) from the scenario's distribution."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xE7E7]))

@@ -1,0 +1,137 @@
+"""Agent benchmark, as JSON: core cost, scenario wall time, SPSA against the oracle.
+
+- ``core``: the onboard agent's own CPU time (``Agent.deliver`` + ``Agent.run``) per period and
+  per message it handles, measured inside the fig1 scenario on the fast simulator;
+- ``scenario``: wall time of the fig1 connectivity scenario for ``--periods`` periods, and its
+  extrapolation to 500 periods against the goal (under 30 s on one core);
+- ``pooled``: for n = 10 and 20 nodes (fig1-like teams), pooled over ``--seeds`` seeds, the
+  SPSA/oracle ratio of the windowed service cost at periods 100, 300 and 500 (those within
+  ``--periods``), the minimum link gain and mean link length beside the oracle's, and the
+  simulated flight time.
+
+    python bench/agent.py [--periods 500] [--seeds 20] [--quick]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine
+
+from onboard.agent import Agent
+from sitl import connectivity as cn
+from sitl.scenario import load_scenario
+
+FIG1 = Path(__file__).resolve().parents[1] / "sitl" / "scenarios" / "fig1.toml"
+GOAL_500_S = 30.0
+
+
+def bench_core(periods: int) -> dict[str, float]:
+    """Agent CPU time inside a fig1 run, by wrapping the two entry points."""
+    spent = {"t": 0.0, "msgs": 0}
+    orig_deliver, orig_run = Agent.deliver, Agent.run
+
+    def deliver(self, port, data, now):
+        t0 = time.perf_counter()
+        before = sum(p.received for p in self.ports.values())
+        orig_deliver(self, port, data, now)
+        spent["msgs"] += sum(p.received for p in self.ports.values()) - before
+        spent["t"] += time.perf_counter() - t0
+
+    def run(self, now):
+        t0 = time.perf_counter()
+        out = orig_run(self, now)
+        spent["t"] += time.perf_counter() - t0
+        return out
+
+    Agent.deliver, Agent.run = deliver, run
+    try:
+        sc = load_scenario(FIG1)
+        setup = cn.ConnectivitySetup.from_scenario(sc, periods)
+        ev = cn.draw_events(sc, periods, sc.seed)
+        t0 = time.perf_counter()
+        _, agents, info = cn.run_spsa(sc, ev, setup)
+        wall = time.perf_counter() - t0
+    finally:
+        Agent.deliver, Agent.run = orig_deliver, orig_run
+    n = len(agents)
+    return {"agents": n, "periods": periods, "agent_cpu_s": spent["t"],
+            "per_agent_period_ms": 1e3 * spent["t"] / (n * periods),
+            "messages": spent["msgs"], "per_message_us": 1e6 * spent["t"] / max(spent["msgs"], 1),
+            "share_of_wall": spent["t"] / wall, "wall_s": wall,
+            "realtime_factor": info["realtime_factor"]}
+
+
+def bench_pooled(n: int, seeds: int, periods: int) -> dict[str, object]:
+    ratios, rows = {}, []
+    wall = 0.0
+    flight = 0.0
+    for s in range(seeds):
+        sc = cn.fig1_like(n, seed=s)
+        setup = cn.ConnectivitySetup.from_scenario(sc, periods)
+        ev = cn.draw_events(sc, periods, s)
+        t0 = time.perf_counter()
+        traj, _, info = cn.run_spsa(sc, ev, setup)
+        wall += time.perf_counter() - t0
+        flight = info["flight_s"]
+        rows.append((cn.metrics(sc, traj, ev, setup),
+                     cn.metrics(sc, cn.run_oracle(sc, ev, setup), ev, setup)))
+    out: dict[str, object] = {"nodes": n, "seeds": seeds, "periods": periods,
+                              "flight_min_per_run": flight / 60.0, "wall_s": wall}
+    for k in (100, 300, 500):
+        if k > periods:
+            continue
+        i = k - 1
+        sp = {m: float(np.mean([r[0][m][i] for r in rows])) for m in rows[0][0]}
+        orc = {m: float(np.mean([r[1][m][i] for r in rows])) for m in rows[0][1]}
+        ratios[str(k)] = {"cost_ratio": sp["windowed_cost"] / orc["windowed_cost"],
+                          "min_gain_db": sp["min_gain_db"], "oracle_min_gain_db":
+                          orc["min_gain_db"], "mean_link_m": sp["mean_link_m"],
+                          "oracle_mean_link_m": orc["mean_link_m"]}
+    last = periods - 1
+    sp = {m: float(np.mean([r[0][m][last] for r in rows])) for m in rows[0][0]}
+    orc = {m: float(np.mean([r[1][m][last] for r in rows])) for m in rows[0][1]}
+    ratios[f"{periods} (last)"] = {"cost_ratio": sp["windowed_cost"] / orc["windowed_cost"],
+                                   "min_gain_db": sp["min_gain_db"],
+                                   "oracle_min_gain_db": orc["min_gain_db"],
+                                   "mean_link_m": sp["mean_link_m"],
+                                   "oracle_mean_link_m": orc["mean_link_m"]}
+    out["at_period"] = ratios
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--periods", type=int, default=500)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--quick", action="store_true", help="30 periods, 2 seeds")
+    args = ap.parse_args()
+    periods, seeds = (30, 2) if args.quick else (args.periods, args.seeds)
+    t0 = time.perf_counter()
+    core = bench_core(periods)
+    out = {
+        "benchmark": "agent", "machine": machine(), "core": core,
+        "scenario": {"periods": periods, "wall_s": core["wall_s"],
+                     "extrapolated_500_periods_s": core["wall_s"] * 500 / periods,
+                     "goal_500_periods_s": GOAL_500_S,
+                     "ratio_to_goal": core["wall_s"] * 500 / periods / GOAL_500_S},
+        "pooled": [bench_pooled(n, seeds, periods) for n in (10, 20)],
+        "wall_s": time.perf_counter() - t0,
+    }
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
