@@ -16,7 +16,6 @@ shadowing, in the agents' unit: dB above the receiver's noise floor) and the mea
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import time
@@ -31,6 +30,7 @@ from onboard.agent import Agent, AgentConfig, AlgorithmParams, PeriodTiming
 from onboard.safety import SafetyFilter
 from radio_sim.pathloss import LogDistancePathLoss
 from sitl.fastsim import FastSim
+from sitl.outputs import write_metrics
 from sitl.scenario import Scenario
 
 #: Events are announced this long before their period starts (the ground station's lead).
@@ -310,11 +310,7 @@ def _write(out: Path, sc: Scenario, setup: ConnectivitySetup, mean: dict[str, An
             for m, v in mean[who].items():
                 row[f"{who}_{m}"] = round(float(v[k]), 4)
         rows.append(row)
-    (out / "metrics.json").write_text(json.dumps(rows))
-    with (out / "metrics.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_metrics(out, rows)
     agents = first["agents"]
     (out / "agents.json").write_text(json.dumps(
         {vid: {"events": a.events, "records": [asdict(r) for r in a.records]}

@@ -17,7 +17,6 @@ received), ``metrics.json`` and ``metrics.csv`` (one row per second), ``report.j
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 from collections.abc import Callable
@@ -31,6 +30,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from radio_sim.channel import ChannelModel
 from radio_sim.sik import SikLink
 from sitl.mavclient import CommandQueue, MavPort
+from sitl.outputs import write_metrics
 from sitl.radiostats import radio_stats
 from sitl.tlog import TlogWriter
 from sitl.vehicle import SimVehicle, VehicleConfig
@@ -260,7 +260,7 @@ def run_demo(run_dir: str | Path, seed: int = 1, max_distance_m: float = 450.0,
     vehicle_tap.tlog.close()  # type: ignore[union-attr]
     wall = time.perf_counter() - wall0
 
-    _write_metrics(out, rows)
+    write_metrics(out, rows)
     files = ["ground.tlog", "vehicle.tlog", "metrics.json", "metrics.csv", "report.json"]
     if _plot(out / "radio.png", rows):
         files.append("radio.png")
@@ -273,14 +273,6 @@ def run_demo(run_dir: str | Path, seed: int = 1, max_distance_m: float = 450.0,
     }
     (out / "report.json").write_text(json.dumps(data, indent=1, default=float))
     return DemoReport(out, data)
-
-
-def _write_metrics(out: Path, rows: list[dict[str, Any]]) -> None:
-    (out / "metrics.json").write_text(json.dumps(rows, indent=0))
-    with (out / "metrics.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["t_s"])
-        w.writeheader()
-        w.writerows(rows)
 
 
 def _plot(path: Path, rows: list[dict[str, Any]]) -> bool:
