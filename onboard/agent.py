@@ -4,7 +4,10 @@
 ``Connection``; a runtime (``onboard.runtime`` in real time, ``sitl.fastsim`` on a virtual
 clock) moves the bytes.  Ports: ``"autopilot"`` (the flight controller), one port per
 neighbour link (its SiK radio; ``AgentConfig.radios`` maps port names to neighbour ids), and
-``"events"`` (where the events ``Z^k`` are announced, e.g. by the ground station).
+``"events"`` (where the events ``Z^k`` are announced, e.g. by the ground station).  The
+vehicle sits behind ``onboard.autopilot.Autopilot``: by default the pymavlink backend on the
+``"autopilot"`` port; with the MAVSDK backend there is no such port, and the runtime hands the
+core the backend's events through :meth:`Agent.on_vehicle`.
 
 Top-level states (``STATES``), each with the only transitions it allows:
 
@@ -43,14 +46,27 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard import spsa
+from onboard.autopilot import (
+    GUIDED,
+    STREAMS,
+    Autopilot,
+    Bringup,
+    Clock,
+    Heartbeat,
+    MavlinkAutopilot,
+    Position,
+    Refused,
+    VehicleEvent,
+)
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
-from onboard.mavio import CommandQueue, MavPort
+from onboard.mavio import MavPort
 from onboard.protocol import (
     AGENT_COMPID,
     Event,
@@ -66,7 +82,6 @@ log = logging.getLogger(__name__)
 M = mavlink2
 AUTOPILOT = "autopilot"
 EVENTS = "events"
-GUIDED = 4
 STATES = ("bringup", "to_start", "ready", "period", "pilot", "no_autopilot", "link_lost")
 _TRANSITIONS: dict[str, set[str]] = {
     "bringup": {"to_start", "no_autopilot"},
@@ -77,10 +92,8 @@ _TRANSITIONS: dict[str, set[str]] = {
     "no_autopilot": {"ready", "pilot", "bringup"},
     "link_lost": {"ready", "pilot", "no_autopilot"},
 }
-#: Streams the agent asks for (message id -> Hz); real ArduPilot sends none until asked.
-STREAMS = {M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 4.0, M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
-           M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0}
-_POS_MASK = 0b0000_1111_1111_1000  # SET_POSITION_TARGET: position only
+__all__ = ["AUTOPILOT", "EVENTS", "GUIDED", "STATES", "STREAMS", "Agent", "AgentConfig",
+           "AlgorithmParams", "PeriodRecord", "PeriodTiming"]
 
 
 @dataclass(frozen=True)
@@ -165,18 +178,25 @@ class PeriodRecord:
 class Agent:
     """See the module docstring."""
 
-    def __init__(self, cfg: AgentConfig, tlog_dir: Any = None, epoch_s: float = 0.0) -> None:
+    def __init__(self, cfg: AgentConfig, tlog_dir: Any = None, epoch_s: float = 0.0,
+                 autopilot: Autopilot | None = None) -> None:
+        """``autopilot``: the vehicle's backend; by default pymavlink on the "autopilot" port.
+
+        Another backend (``onboard.autopilot.MavsdkAutopilot``) has no port here: its driver
+        hands the core its events through :meth:`on_vehicle`.
+        """
         self.cfg = cfg
         self.state = "bringup"
         self.events: list[tuple[float, str, str]] = []
         self.records: list[PeriodRecord] = []
         self.rng = np.random.default_rng(cfg.seed)
-        names = [AUTOPILOT, EVENTS, *cfg.radios]
+        names = [*([AUTOPILOT] if autopilot is None else []), EVENTS, *cfg.radios]
         self.ports = {n: MavPort(cfg.sysid, AGENT_COMPID,
-                                 TlogWriter(tlog_dir / f"agent{cfg.id}-{n}.tlog", epoch_s)
+                                 TlogWriter(Path(tlog_dir) / f"agent{cfg.id}-{n}.tlog", epoch_s)
                                  if tlog_dir is not None else None) for n in names}
         self.links = {n: LinkGains(n, cfg.filter) for n in cfg.radios}
-        self.commands = CommandQueue(self.ports[AUTOPILOT], cfg.sysid)
+        self.autopilot: Autopilot = autopilot if autopilot is not None else \
+            MavlinkAutopilot(self.ports[AUTOPILOT], cfg.sysid, cfg.origin)
         ws = cfg.workspace if cfg.workspace is not None else np.array(
             [[-1e4, -1e4], [1e4, -1e4], [1e4, 1e4], [-1e4, 1e4]])
         self.safety = SafetyFilter(ws, cfg.max_step_m, cfg.min_separation_m)
@@ -203,12 +223,16 @@ class Agent:
         self._next_pos_share = 0.0
         self._next_setpoint = math.inf
         self._setpoint: np.ndarray | None = None
-        self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0}
+        self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0, "refused": 0}
 
     # -- helpers ------------------------------------------------------------------------------
     def _event(self, now: float, kind: str, detail: str = "") -> None:
         self.events.append((round(now, 3), kind, detail))
         log.info("agent %d: %s %s", self.cfg.id, kind, detail)
+
+    def note(self, now: float, kind: str, detail: str = "") -> None:
+        """Log an event of the runtime's (a port failing, a stop) with the agent's own."""
+        self._event(now, kind, detail)
 
     def _go(self, now: float, state: str, why: str = "") -> None:
         if state == self.state:
@@ -230,11 +254,7 @@ class Agent:
     def _setpoint_to(self, now: float, en: np.ndarray) -> None:
         """Command a position (east, north) at the deployment altitude, re-sent every second."""
         self._setpoint = np.asarray(en, dtype=float)
-        g = ned_to_geodetic(self.cfg.origin, float(en[1]), float(en[0]), 0.0)
-        self.ports[AUTOPILOT].send(M.MAVLink_set_position_target_global_int_message(
-            int(now * 1000) & 0xFFFFFFFF, self.cfg.sysid, 1,
-            M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, _POS_MASK, round(g.lat * 1e7),
-            round(g.lon * 1e7), self.cfg.altitude_m, 0, 0, 0, 0, 0, 0, 0, 0), now)
+        self.autopilot.goto(now, float(en[0]), float(en[1]), self.cfg.altitude_m)
         self.counters["setpoints"] += 1
         self._next_setpoint = now + 1.0
 
@@ -248,23 +268,22 @@ class Agent:
         if p is None:
             log.warning("agent %d: data on unknown port %r dropped", self.cfg.id, port)
             return
+        if port == AUTOPILOT and isinstance(self.autopilot, MavlinkAutopilot):
+            for ev in self.autopilot.feed(data, now):
+                self.on_vehicle(ev, now)
+            return
         for m in p.feed(data, now):
-            if port == AUTOPILOT:
-                self._autopilot(m, now)
-            elif port == EVENTS:
+            if port == EVENTS:
                 self._tunnel(m, now, port)
             else:
                 self._radio(port, m, now)
 
-    def _autopilot(self, m: Any, now: float) -> None:
-        if m.get_srcSystem() != self.cfg.sysid or m.get_srcComponent() != 1:
-            return
-        self.commands.handle(m, now)
-        kind = m.get_type()
-        if kind == "HEARTBEAT":
+    def on_vehicle(self, ev: VehicleEvent, now: float) -> None:
+        """An event from the autopilot backend (``onboard.autopilot``)."""
+        if isinstance(ev, Heartbeat):
             self.last_hb = now
-            self.armed = bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-            self.mode = int(m.custom_mode)
+            self.armed = ev.armed
+            self.mode = ev.mode
             if self.state == "bringup" and not self._bringup_started:
                 self._start_bringup(now)
             elif self.state == "no_autopilot":
@@ -272,37 +291,35 @@ class Agent:
                     self._bringup_started = False
                     self._go(now, "bringup", "heartbeat back before start")
                 else:
-                    self._go(now, "ready" if self.mode == GUIDED else "pilot", "heartbeat back")
-            if self._commanding() and self.mode != GUIDED:
+                    self._go(now, "ready" if ev.guided else "pilot", "heartbeat back")
+            if self._commanding() and not ev.guided:
                 self._go(now, "pilot", f"mode {self.mode}")
-            elif self.state == "pilot" and self.mode == GUIDED and self.armed:
+            elif self.state == "pilot" and ev.guided and self.armed:
                 self.x = self.position.copy() if self.position is not None else self.x
                 self._go(now, "ready", "GUIDED again")
-        elif kind == "GLOBAL_POSITION_INT":
-            n, e, _ = geodetic_to_ned(self.cfg.origin, m.lat * 1e-7, m.lon * 1e-7, 0.0)
-            if math.isfinite(n) and math.isfinite(e):
-                self.position = np.array([e, n])
-                self.rel_alt = m.relative_alt * 1e-3
-        elif kind == "SYSTEM_TIME" and m.time_unix_usec > 0:
-            self.unix_offset = m.time_unix_usec * 1e-6 - now
+        elif isinstance(ev, Position):
+            self.position = np.array([ev.east, ev.north])
+            self.rel_alt = ev.rel_alt
+        elif isinstance(ev, Clock):
+            self.unix_offset = ev.unix_s - now
+        elif isinstance(ev, Bringup):
+            if ev.step == "armed":
+                self._event(now, "armed")
+            elif ev.step == "takeoff accepted":
+                self._go(now, "to_start", "takeoff accepted")
+            elif ev.step == "no takeoff":
+                self._go(now, "to_start", "no takeoff configured")
+        elif isinstance(ev, Refused):
+            self.counters["refused"] += 1
+            log.info("agent %d: %s refused (result %d); retrying", self.cfg.id, ev.command,
+                     ev.result)
 
     _bringup_started = False
 
     def _start_bringup(self, now: float) -> None:
         self._bringup_started = True
         self._event(now, "autopilot heartbeat")
-        q = self.commands
-        for mid, hz in STREAMS.items():
-            q.push(M.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / hz)
-        if not self.cfg.takeoff:
-            q.push(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_SYSTEM_TIME,
-                   on_done=lambda t: self._go(t, "to_start", "no takeoff configured"))
-            return
-        q.push(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
-        q.push(M.MAV_CMD_COMPONENT_ARM_DISARM, 1,
-               on_done=lambda t: self._event(t, "armed"))
-        q.push(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.cfg.altitude_m,
-               on_done=lambda t: self._go(t, "to_start", "takeoff accepted"))
+        self.autopilot.start_bringup(now, self.cfg.altitude_m, self.cfg.takeoff)
 
     def _radio(self, port: str, m: Any, now: float) -> None:
         link = self.links[port]
@@ -315,7 +332,7 @@ class Agent:
             return
         nb = self.cfg.radios[port]
         if kind == "GLOBAL_POSITION_INT" and m.get_srcSystem() == \
-                self.cfg.neighbour_sysids.get(nb, nb):
+                self.cfg.neighbour_sysids.get(nb, nb) and (m.lat != 0 or m.lon != 0):
             n, e, _ = geodetic_to_ned(self.cfg.origin, m.lat * 1e-7, m.lon * 1e-7, 0.0)
             if math.isfinite(n) and math.isfinite(e):
                 self.neighbour_pos[nb] = np.array([e, n])
@@ -342,7 +359,7 @@ class Agent:
     # -- time ---------------------------------------------------------------------------------
     def deadline(self) -> float:
         """Next time the agent has something to do."""
-        t = min(self._next_radio_hb, self.commands.next_deadline(), self._next_setpoint)
+        t = min(self._next_radio_hb, self.autopilot.deadline(), self._next_setpoint)
         if self.state in ("ready", "period") and self.unix_offset is not None:
             t = min(t, self._next_phase_time())
         return min(t, self.last_hb + self.cfg.heartbeat_timeout_s
@@ -372,7 +389,7 @@ class Agent:
                 and self.state not in ("no_autopilot", "bringup"):
             self._go(now, "no_autopilot", f"no heartbeat for {now - self.last_hb:.1f} s")
             self._next_setpoint = math.inf
-        self.commands.poll(now)
+        self.autopilot.poll(now)
         self._radio_chatter(now)
         if self.state == "to_start":
             self._to_start(now)
