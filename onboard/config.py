@@ -1,0 +1,305 @@
+"""The agent's configuration file (TOML), read and checked completely before anything connects.
+
+A bad file fails with :class:`ConfigError` naming the file, the key and what was expected.
+Positions are metres east/north of the swarm's shared geodetic ``origin`` (DESIGN.md,
+"Frames"); times are seconds; gains are dB above the receiving radio's noise floor
+(``onboard.rssi``).  ``onboard/examples/agent.toml`` has every key with its default.
+
+Only ``id`` and ``[origin]`` are required::
+
+    id = 2                       # the agent's id (the paper's i); Floodmin compares ids
+    sysid = 2                    # its autopilot's MAVLink system id (default: id)
+    seed = 2                     # seed of the SPSA perturbations (default: id)
+    mission_start = 1765000000.0 # Unix s, or a TOML date-time with offset; period k starts
+                                 # at mission_start + k P on the autopilots' SYSTEM_TIME clock
+
+    [origin]                     # the swarm's shared geodetic origin
+    lat = 49.2574
+    lon = -123.2432
+    alt = 80.0
+
+    [flight]
+    altitude_m = 20.0            # deployment altitude above home
+    start = [30.0, 0.0]          # where to fly after takeoff (default: where it took off)
+    takeoff = true               # false: the vehicle is already flying (or is a base)
+
+    [workspace]                  # convex polygon (east, north); default: unbounded
+    polygon = [[-50, -50], [250, -50], [250, 150], [-50, 150]]
+
+    [radios]                     # one entry per --radio, in the order given on the command line
+    neighbours = [1, 3]          # the neighbour id each radio links to
+    sysids = [1, 3]              # their autopilots' system ids (default: the neighbour ids)
+    heartbeat_hz = 4.0           # HEARTBEAT rate on each radio (SiK reports once per heartbeat)
+
+    [timing]                     # onboard.agent.PeriodTiming
+    flood_s = 2.0
+    move_s = 5.0
+    dwell_s = 6.0
+
+    [algorithm]                  # onboard.agent.AlgorithmParams; gamma/eps: a number or a table
+    kappa_1 = 2.0                # of onboard.spsa.StepSchedule fields
+    h_1 = 1.0
+    penalty = "hinge"            # "printed", "hinge" or "softplus"
+    gamma = {kind = "paper", a = 0.05, b = 0.1, c = 0.01}
+    eps = 5.0
+
+    [filter]                     # onboard.rssi.FilterParams
+    [safety]
+    max_step_m = 20.0
+    min_separation_m = 5.0
+
+    [failsafe]
+    heartbeat_timeout_s = 3.0
+    link_timeout_s = 12.0
+
+    [autopilot]
+    backend = "mavlink"          # "mavlink" (pymavlink, ArduPilot) or "mavsdk" (PX4 style)
+
+Radio port names inside the agent (and in its tlog names) are ``radio<neighbour id>``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard import spsa
+from onboard.agent import AgentConfig, AlgorithmParams, PeriodTiming
+from onboard.autopilot import BACKENDS
+from onboard.geo import Geodetic
+from onboard.rssi import FilterParams
+
+_TOP = {"id", "sysid", "seed", "mission_start", "origin", "flight", "workspace", "radios",
+        "timing", "algorithm", "filter", "safety", "failsafe", "autopilot"}
+
+
+class ConfigError(ValueError):
+    """An agent configuration that cannot be used: which file, which key, what was expected."""
+
+    def __init__(self, source: str, key: str, expected: str) -> None:
+        super().__init__(f"{source}: {key}: {expected}")
+        self.source, self.key, self.expected = source, key, expected
+
+
+@dataclass(frozen=True)
+class AgentFile:
+    """A loaded configuration: the core's config plus what the runtime needs."""
+
+    config: AgentConfig
+    backend: str
+    #: agent port name of each --radio, in command-line order
+    radio_ports: tuple[str, ...]
+    source: str
+
+
+def radio_port_name(neighbour: int) -> str:
+    """The agent's port name for the radio that links to ``neighbour``."""
+    return f"radio{neighbour}"
+
+
+class _Reader:
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def err(self, key: str, expected: str) -> ConfigError:
+        return ConfigError(self.source, key, expected)
+
+    def table(self, d: dict[str, Any], key: str, allowed: set[str]) -> dict[str, Any]:
+        v = d.get(key, {})
+        if not isinstance(v, dict):
+            raise self.err(key, f"expected a table, got {type(v).__name__}")
+        unknown = set(v) - allowed
+        if unknown:
+            raise self.err(f"{key}.{sorted(unknown)[0]}",
+                           f"unknown key (expected one of {sorted(allowed)})")
+        return v
+
+    def number(self, d: dict[str, Any], key: str, name: str, default: float | None = None,
+               lo: float = -math.inf, hi: float = math.inf, positive: bool = False) -> float:
+        if key not in d:
+            if default is None:
+                raise self.err(name, "required")
+            return default
+        v = d[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise self.err(name, f"expected a finite number, got {v!r}")
+        if positive and not v > 0:
+            raise self.err(name, f"expected a positive number, got {v!r}")
+        if not lo <= v <= hi:
+            raise self.err(name, f"expected a number in [{lo:g}, {hi:g}], got {v!r}")
+        return float(v)
+
+    def integer(self, d: dict[str, Any], key: str, name: str, default: int | None = None,
+                lo: int = -(2**31), hi: int = 2**31) -> int:
+        if key not in d:
+            if default is None:
+                raise self.err(name, "required")
+            return default
+        v = d[key]
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise self.err(name, f"expected an integer in [{lo}, {hi}], got {v!r}")
+        return v
+
+    def point(self, v: Any, name: str) -> tuple[float, float]:
+        if not isinstance(v, list) or len(v) != 2 or not all(
+                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+                for x in v):
+            raise self.err(name, f"expected [east, north] in metres, got {v!r}")
+        return float(v[0]), float(v[1])
+
+
+def _convex(poly: np.ndarray) -> bool:
+    e = np.roll(poly, -1, axis=0) - poly
+    cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
+    return bool(np.all(cross > 1e-9) or np.all(cross < -1e-9))
+
+
+def _inside(poly: np.ndarray, p: tuple[float, float]) -> bool:
+    e = np.roll(poly, -1, axis=0) - poly
+    rel = np.asarray(p) - poly
+    cross = e[:, 0] * rel[:, 1] - e[:, 1] * rel[:, 0]
+    return bool(np.all(cross >= -1e-9) or np.all(cross <= 1e-9))
+
+
+def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentFile:
+    """An :class:`AgentFile` from a parsed TOML document; :class:`ConfigError` if unusable."""
+    r = _Reader(source)
+    unknown = set(data) - _TOP
+    if unknown:
+        raise r.err(sorted(unknown)[0], f"unknown key (expected one of {sorted(_TOP)})")
+    aid = r.integer(data, "id", "id", lo=0, hi=255)
+    sysid = r.integer(data, "sysid", "sysid", aid, lo=1, hi=255)
+    seed = r.integer(data, "seed", "seed", aid, lo=0)
+    mission_start = 0.0
+    if "mission_start" in data:
+        v = data["mission_start"]
+        if isinstance(v, datetime):
+            if v.tzinfo is None:
+                raise r.err("mission_start", "a date-time needs a UTC offset (e.g. ...Z)")
+            mission_start = v.timestamp()
+        else:
+            mission_start = r.number(data, "mission_start", "mission_start", lo=0.0)
+
+    if "origin" not in data:
+        raise r.err("origin", "required table with lat, lon, alt")
+    o = r.table(data, "origin", {"lat", "lon", "alt"})
+    origin = Geodetic(r.number(o, "lat", "origin.lat", lo=-90, hi=90),
+                      r.number(o, "lon", "origin.lon", lo=-180, hi=180),
+                      r.number(o, "alt", "origin.alt", 0.0))
+
+    f = r.table(data, "flight", {"altitude_m", "start", "takeoff"})
+    altitude = r.number(f, "altitude_m", "flight.altitude_m", 20.0, lo=1.0, hi=1000.0)
+    start = r.point(f["start"], "flight.start") if "start" in f else None
+    takeoff = f.get("takeoff", True)
+    if not isinstance(takeoff, bool):
+        raise r.err("flight.takeoff", f"expected true or false, got {takeoff!r}")
+
+    w = r.table(data, "workspace", {"polygon"})
+    workspace = None
+    if "polygon" in w:
+        pts = w["polygon"]
+        if not isinstance(pts, list) or len(pts) < 3:
+            raise r.err("workspace.polygon", "expected at least 3 [east, north] points")
+        workspace = np.array([r.point(p, f"workspace.polygon[{i}]")
+                              for i, p in enumerate(pts)])
+        if not _convex(workspace):
+            raise r.err("workspace.polygon", "expected a convex polygon (the safety filter's "
+                                             "fence is its half-planes)")
+        if start is not None and not _inside(workspace, start):
+            raise r.err("flight.start", f"{list(start)} lies outside workspace.polygon")
+
+    rd = r.table(data, "radios", {"neighbours", "sysids", "heartbeat_hz"})
+    nbs = rd.get("neighbours", [])
+    if not isinstance(nbs, list) or not all(isinstance(x, int) and not isinstance(x, bool)
+                                            and 0 <= x <= 255 for x in nbs):
+        raise r.err("radios.neighbours", f"expected a list of neighbour ids, got {nbs!r}")
+    if len(set(nbs)) != len(nbs):
+        raise r.err("radios.neighbours", f"a neighbour appears twice in {nbs}: one radio per "
+                                         f"neighbour link")
+    if aid in nbs:
+        raise r.err("radios.neighbours", f"contains the agent's own id {aid}")
+    sysids = rd.get("sysids", list(nbs))
+    if not isinstance(sysids, list) or len(sysids) != len(nbs) or not all(
+            isinstance(x, int) and not isinstance(x, bool) and 1 <= x <= 255 for x in sysids):
+        raise r.err("radios.sysids", f"expected {len(nbs)} system ids (one per neighbour), "
+                                     f"got {sysids!r}")
+    hb_hz = r.number(rd, "heartbeat_hz", "radios.heartbeat_hz", 4.0, lo=0.1, hi=50.0)
+    ports = tuple(radio_port_name(n) for n in nbs)
+
+    t = r.table(data, "timing", {f.name for f in fields(PeriodTiming)})
+    timing = PeriodTiming(**{f.name: r.number(t, f.name, f"timing.{f.name}", f.default,
+                                              positive=True) for f in fields(PeriodTiming)})
+
+    alg_d = r.table(data, "algorithm", {f.name for f in fields(AlgorithmParams)})
+    base = AlgorithmParams()
+    kw: dict[str, Any] = {}
+    for key in ("kappa_1", "h_1", "softness_db"):
+        kw[key] = r.number(alg_d, key, f"algorithm.{key}", getattr(base, key))
+    kw["floodmin_rounds"] = r.integer(alg_d, "floodmin_rounds", "algorithm.floodmin_rounds",
+                                      base.floodmin_rounds, lo=1, hi=255)
+    for key, choices in (("penalty", spsa.PENALTIES), ("cost", tuple(spsa.COSTS))):
+        v = alg_d.get(key, getattr(base, key))
+        if v not in choices:
+            raise r.err(f"algorithm.{key}", f"expected one of {list(choices)}, got {v!r}")
+        kw[key] = v
+    for key in ("gamma", "eps"):
+        if key in alg_d:
+            v = alg_d[key]
+            try:
+                if isinstance(v, bool) or not isinstance(v, int | float | dict):
+                    raise ValueError(f"expected a number or a table, got {v!r}")
+                kw[key] = spsa.StepSchedule.from_config(v)
+                kw[key](0)
+            except (TypeError, ValueError) as e:
+                raise r.err(f"algorithm.{key}", str(e)) from None
+    algorithm = AlgorithmParams(**kw)
+
+    fd = r.table(data, "filter", {f.name for f in fields(FilterParams)})
+    fp: dict[str, Any] = {}
+    for fl in fields(FilterParams):
+        if fl.name == "reinit_after":
+            fp[fl.name] = r.integer(fd, fl.name, f"filter.{fl.name}", fl.default, lo=1)
+        else:
+            fp[fl.name] = r.number(fd, fl.name, f"filter.{fl.name}", fl.default, lo=0.0)
+    filt = FilterParams(**fp)
+
+    s = r.table(data, "safety", {"max_step_m", "min_separation_m"})
+    max_step = r.number(s, "max_step_m", "safety.max_step_m", 20.0, positive=True)
+    min_sep = r.number(s, "min_separation_m", "safety.min_separation_m", 5.0, lo=0.0)
+
+    fs = r.table(data, "failsafe", {"heartbeat_timeout_s", "link_timeout_s"})
+    hb_to = r.number(fs, "heartbeat_timeout_s", "failsafe.heartbeat_timeout_s", 3.0,
+                     positive=True)
+    link_to = r.number(fs, "link_timeout_s", "failsafe.link_timeout_s", 12.0, positive=True)
+
+    ap = r.table(data, "autopilot", {"backend"})
+    backend = ap.get("backend", "mavlink")
+    if backend not in BACKENDS:
+        raise r.err("autopilot.backend", f"expected one of {list(BACKENDS)}, got {backend!r}")
+
+    cfg = AgentConfig(
+        id=aid, sysid=sysid, origin=origin, radios=dict(zip(ports, nbs, strict=True)),
+        neighbour_sysids=dict(zip(nbs, sysids, strict=True)), altitude_m=altitude,
+        start=start, workspace=workspace, max_step_m=max_step, min_separation_m=min_sep,
+        timing=timing, algorithm=algorithm, filter=filt, mission_start_unix=mission_start,
+        radio_heartbeat_hz=hb_hz, heartbeat_timeout_s=hb_to, link_timeout_s=link_to,
+        takeoff=takeoff, seed=seed)
+    return AgentFile(cfg, backend, ports, source)
+
+
+def load_agent_config(path: str | Path) -> AgentFile:
+    """Read and check an agent configuration file."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(str(p), "(file)", "no such file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(str(p), "(syntax)", f"not valid TOML: {e}") from None
+    return parse_agent_config(data, str(p))

@@ -1,0 +1,457 @@
+"""The agent in real time: ``mavswarm agent``, one process per vehicle.
+
+One asyncio loop moves raw bytes between pymavlink connections and the sans-IO
+``onboard.agent.Agent``: each port's descriptor is watched by the loop (``add_reader``),
+whatever arrives goes to ``Agent.deliver(port, data, now)`` at once, and ``Agent.run(now)`` is
+called whenever something arrived or its ``deadline()`` is due (at least every
+``MAX_SLEEP_S``, so the period clock is checked often whatever its offset does).  ``now`` is
+``time.monotonic()``; the shared period clock comes from the autopilot's ``SYSTEM_TIME``
+inside the agent, so a runtime never needs the wall clock to agree with other vehicles.
+
+Connections (``CONN``) are pymavlink connection strings: ``udpout:HOST:PORT``,
+``udpin:HOST:PORT`` (port 0: any free port, reported in ``agent.json``), ``tcp:HOST:PORT``, and
+serial ports as ``/dev/ttyUSB0:57600`` (or pymavlink's own ``/dev/ttyUSB0,57600``; a bare
+device is 57600 baud, the SiK default).  pymavlink would read ``DEV:BAUD`` as a UDP address,
+so the runtime splits the baud rate off itself.  A port that fails (a TCP peer closing, a
+serial device unplugged) is logged as an event and reopened every ``REOPEN_S``.
+
+On a ``udpout`` autopilot or events port the runtime sends a HEARTBEAT (onboard controller) at
+1 Hz through the agent's own port, as a companion computer does: a UDP server that replies to
+its last sender (MAVProxy's ``--out``, ``mavswarm sitl``'s GCS port) learns where the agent is.
+
+Run directory (``--out``):
+
+=================== ============================================================================
+``agent.json``      configuration source, backend, every port's connection string and local
+                    address, process id; written once everything is open
+``agent<i>-*.tlog`` both directions of each port (the agent's own tlogs; Unix time stamps)
+``events.json``     every logged agent event (state changes, failsafes), Unix time
+``metrics.json``    one record per period (``onboard.agent.PeriodRecord``); ``metrics.csv`` too
+``status.json``     state, position, counters, per-radio report counters, bytes per port
+=================== ============================================================================
+
+Outputs are rewritten (atomically) within a second of a change and tlogs flushed every
+second, so a run directory is readable while the agent flies.  SIGINT/SIGTERM stop the agent
+cleanly: no further commands go to the autopilot (ArduCopter in GUIDED holds its last target;
+the vehicle is never disarmed), outputs are written, ports closed, exit status 0.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import csv
+import io
+import json
+import logging
+import math
+import os
+import signal
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from onboard.agent import AUTOPILOT, EVENTS, Agent
+from onboard.autopilot import MavsdkAutopilot, run_mavsdk
+from onboard.config import AgentFile
+from onboard.protocol import AGENT_COMPID
+
+log = logging.getLogger("mavswarm.agent")
+M = mavlink2
+#: Longest time between two calls of ``Agent.run``.
+MAX_SLEEP_S = 0.05
+#: How often outputs are checked for changes and tlogs flushed.
+OUTPUT_S = 1.0
+#: Wait between attempts to reopen a failed port.
+REOPEN_S = 1.0
+#: Serial baud rate when a device is given without one (SiK's default).
+DEFAULT_BAUD = 57600
+#: Bytes asked of a stream (TCP, serial) per read.
+READ_SIZE = 4096
+
+
+class AgentStartError(RuntimeError):
+    """The agent cannot start: the message says why and what to change."""
+
+
+def split_serial(conn: str) -> tuple[str, int] | None:
+    """``(device, baud)`` if ``conn`` names a serial device, else None."""
+    if conn.startswith(("udp", "tcp", "uds:", "unix:", "ws", "mcast:")):
+        return None
+    dev, sep, baud = conn.replace(",", ":").rpartition(":")
+    if sep and baud.isdigit() and dev:
+        return dev, int(baud)
+    if conn.startswith("/dev/") or conn.upper().startswith("COM"):
+        return conn, DEFAULT_BAUD
+    return None
+
+
+def open_connection(conn: str, sysid: int) -> Any:
+    """A pymavlink connection for ``conn`` (see the module docstring for the forms)."""
+    serial = split_serial(conn)
+    kw = {"source_system": sysid, "source_component": AGENT_COMPID, "dialect": "ardupilotmega"}
+    if serial is not None:
+        dev, baud = serial
+        return mavutil.mavlink_connection(dev, baud=baud, **kw)
+    if not conn.startswith(("udpin:", "udpout:", "udp:", "tcp:", "tcpin:")):
+        raise ValueError(f"{conn!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, "
+                         f"tcp:HOST:PORT or a serial device /dev/...:BAUD")
+    return mavutil.mavlink_connection(conn, **kw)
+
+
+class Port:
+    """One agent port on one pymavlink connection."""
+
+    def __init__(self, name: str, conn: str, sysid: int) -> None:
+        self.name = name
+        self.conn_str = conn
+        self.sysid = sysid
+        self.conn: Any = None
+        self.stream = False
+        self.udpout = conn.startswith("udpout:")
+        self.bytes_in = 0
+        self.bytes_out = 0
+        self.errors = 0
+        self.opened = 0
+
+    def open(self) -> None:
+        """Open (or reopen) the connection; raises OSError/ValueError on failure."""
+        self.conn = open_connection(self.conn_str, self.sysid)
+        self.stream = not self.conn_str.startswith("udp")
+        self.opened += 1
+
+    @property
+    def fd(self) -> int:
+        """The descriptor the loop watches."""
+        return self.conn.port.fileno()
+
+    def local_address(self) -> str | None:
+        """``host:port`` of a socket, or the device of a serial port."""
+        try:
+            host, port = self.conn.port.getsockname()[:2]
+            return f"{host}:{port}"
+        except (AttributeError, OSError):
+            return getattr(self.conn, "device", None)
+
+    def read(self) -> bytes:
+        """Everything readable now (b"" if nothing); raises EOFError when a stream closed."""
+        out = bytearray()
+        for _ in range(64):
+            data = self.conn.recv(READ_SIZE) if self.stream else self.conn.recv()
+            if not data:
+                if self.stream and not out and self.conn_str.startswith("tcp"):
+                    raise EOFError(f"{self.conn_str}: connection closed")
+                break
+            out += data
+            if self.stream and len(data) < READ_SIZE:
+                break
+        self.bytes_in += len(out)
+        return bytes(out)
+
+    def write(self, data: bytes) -> None:
+        """Send bytes (a UDP server with no client yet drops them, as on a real link)."""
+        self.conn.write(data)
+        self.bytes_out += len(data)
+
+    def close(self) -> None:
+        """Close the connection."""
+        if self.conn is not None:
+            with contextlib.suppress(Exception):
+                self.conn.close()
+            self.conn = None
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Readers see the old file or the new one, never half of one."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _json_default(x: Any) -> Any:
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    return str(x)
+
+
+def _metrics_csv(records: list[Any]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["k", "x_east", "x_north", "event_east", "event_north", "i_star",
+                "floodmin_complete", "u1_east", "u1_north", "u2_east", "u2_north",
+                "new_east", "new_north", "safety", "min_h_out_db", "mean_h_out_db"])
+    for r in records:
+        h = [v for lk in r.links.values() for v in (lk.get("h1_out"), lk.get("h2_out"))
+             if v is not None]
+        ev = r.event or [None, None]
+        w.writerow([r.k, *r.x, *ev, r.i_star, int(r.floodmin_complete), *r.u1, *r.u2,
+                    *r.new_x, r.safety, min(h) if h else "", sum(h) / len(h) if h else ""])
+    return buf.getvalue()
+
+
+class AgentRuntime:
+    """One agent on real connections; ``await run(stop)`` until ``stop`` is set."""
+
+    def __init__(self, af: AgentFile, autopilot: str, radios: list[str],
+                 events: str | None = None, out: str | Path | None = None) -> None:
+        if len(radios) != len(af.radio_ports):
+            raise AgentStartError(
+                f"{af.source}: radios.neighbours lists {len(af.radio_ports)} neighbour(s) but "
+                f"{len(radios)} --radio given: give one --radio per neighbour, in the same order")
+        self.af = af
+        self.cfg = af.config
+        self.out = Path(out) if out is not None else None
+        # tlog stamps and outputs in Unix time; the agent itself runs on monotonic time
+        self.epoch = time.time() - time.monotonic()
+        self.mavsdk = MavsdkAutopilot() if af.backend == "mavsdk" else None
+        if self.out is not None:
+            self.out.mkdir(parents=True, exist_ok=True)
+        self.agent = Agent(self.cfg, tlog_dir=self.out, epoch_s=self.epoch,
+                           autopilot=self.mavsdk)
+        self.autopilot_conn = autopilot
+        self.ports: dict[str, Port] = {}
+        if self.mavsdk is None:
+            self.ports[AUTOPILOT] = Port(AUTOPILOT, autopilot, self.cfg.sysid)
+        for name, conn in zip(af.radio_ports, radios, strict=True):
+            self.ports[name] = Port(name, conn, self.cfg.sysid)
+        if events is not None:
+            self.ports[EVENTS] = Port(EVENTS, events, self.cfg.sysid)
+        self._wake = asyncio.Event()
+        self._stop = asyncio.Event()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._written: tuple[int, int] = (-1, -1)
+        self._next_output = 0.0
+        self._next_keepalive = 0.0
+        self.stopped_by: str | None = None
+        self.loop_runs = 0
+
+    # ---- ports -------------------------------------------------------------------------------
+    def _watch(self, p: Port) -> None:
+        assert self._loop is not None
+        self._loop.add_reader(p.fd, self._on_readable, p)
+
+    def _on_readable(self, p: Port) -> None:
+        try:
+            data = p.read()
+        except Exception as e:   # any port failure is logged and retried
+            self._port_failed(p, e)
+            return
+        if data:
+            self.agent.deliver(p.name, data, time.monotonic())
+            self._wake.set()
+
+    def _port_failed(self, p: Port, e: BaseException) -> None:
+        p.errors += 1
+        self.agent.note(time.monotonic(), "port failed", f"{p.name}: {e}")
+        if self._loop is not None and p.conn is not None:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(p.fd)
+        p.close()
+        if self._loop is not None:
+            self._loop.create_task(self._reopen(p))
+
+    async def _reopen(self, p: Port) -> None:
+        assert self._loop is not None
+        while not self._stop.is_set():
+            await asyncio.sleep(REOPEN_S)
+            try:
+                await self._loop.run_in_executor(None, p.open)
+            except Exception as e:
+                log.debug("reopen %s failed: %s", p.name, e)
+                continue
+            self._watch(p)
+            self.agent.note(time.monotonic(), "port reopened", p.name)
+            return
+
+    def _write(self, out: dict[str, bytes]) -> None:
+        for name, data in out.items():
+            p = self.ports.get(name)
+            if p is None or p.conn is None:
+                continue
+            try:
+                p.write(data)
+            except Exception as e:
+                self._port_failed(p, e)
+
+    def _keepalive(self, now: float) -> None:
+        if now < self._next_keepalive:
+            return
+        self._next_keepalive = now + 1.0
+        hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
+                                         0, 0, M.MAV_STATE_ACTIVE, 3)
+        for name in (AUTOPILOT, EVENTS):
+            p = self.ports.get(name)
+            if p is not None and p.udpout and name in self.agent.ports:
+                self.agent.ports[name].send(hb, now)
+
+    # ---- outputs -----------------------------------------------------------------------------
+    def describe(self) -> dict[str, Any]:
+        """``agent.json``: where everything is."""
+        return {"id": self.cfg.id, "sysid": self.cfg.sysid, "config": self.af.source,
+                "backend": self.af.backend, "pid": os.getpid(),
+                "autopilot": self.autopilot_conn,
+                "ports": {n: {"conn": p.conn_str, "local": p.local_address()}
+                          for n, p in self.ports.items()},
+                "radios": dict(self.cfg.radios)}
+
+    def status(self) -> dict[str, Any]:
+        """``status.json``: what the agent is doing and what went through each port."""
+        a = self.agent
+        ap = a.autopilot
+        st: dict[str, Any] = {
+            "t_unix": time.time(), "state": a.state, "armed": a.armed, "mode": a.mode,
+            "position": None if a.position is None else [float(v) for v in a.position],
+            "rel_alt": a.rel_alt, "x": None if a.x is None else [float(v) for v in a.x],
+            "setpoint": None if a._setpoint is None else [float(v) for v in a._setpoint],
+            "shared_time": a.shared_time(time.monotonic()), "periods": len(a.records),
+            "counters": dict(a.counters), "loop_runs": self.loop_runs,
+            "autopilot_texts": list(getattr(ap, "texts", [])),
+            "radios": {n: {"neighbour": a.cfg.radios[n], **asdict(lk.decoder.counters),
+                           "h_in_rejected": lk.h_in.rejected, "h_out_rejected": lk.h_out.rejected,
+                           "last_valid_unix": (lk.last_valid_t + self.epoch
+                                               if math.isfinite(lk.last_valid_t) else None)}
+                       for n, lk in a.links.items()},
+            "ports": {n: {"bytes_in": p.bytes_in, "bytes_out": p.bytes_out, "errors": p.errors,
+                          "frames_in": a.ports[n].received if n in a.ports else None,
+                          "frames_out": a.ports[n].sent if n in a.ports else None}
+                      for n, p in self.ports.items()},
+        }
+        if isinstance(ap, MavsdkAutopilot):
+            st["mavsdk"] = {**ap.counters, "offboard_started": ap.offboard_started}
+        else:
+            st["refused"] = [list(r) for r in ap.commands.refused]
+        return st
+
+    def write_outputs(self, force: bool = False) -> None:
+        """Rewrite the run directory's JSON/CSV files if something changed; flush tlogs."""
+        if self.out is None:
+            return
+        a = self.agent
+        key = (len(a.events), len(a.records))
+        if force or key != self._written:
+            self._written = key
+            write_json_atomic(self.out / "events.json",
+                              [{"t_unix": round(t + self.epoch, 3), "t": t, "kind": k,
+                                "detail": d} for t, k, d in a.events])
+            write_json_atomic(self.out / "metrics.json", [asdict(r) for r in a.records])
+            tmp = self.out / ".metrics.csv.tmp"
+            tmp.write_text(_metrics_csv(a.records))
+            os.replace(tmp, self.out / "metrics.csv")
+        write_json_atomic(self.out / "status.json", self.status())
+        a.flush()
+
+    # ---- main loop ---------------------------------------------------------------------------
+    async def open(self) -> None:
+        """Open every port (blocking opens run in a worker thread)."""
+        self._loop = asyncio.get_running_loop()
+        for p in self.ports.values():
+            try:
+                await self._loop.run_in_executor(None, p.open)
+            except Exception as e:   # reported with the port name
+                for q in self.ports.values():
+                    q.close()
+                raise AgentStartError(f"cannot open {p.name} port {p.conn_str!r}: {e}") from None
+        for p in self.ports.values():
+            self._watch(p)
+        if self.out is not None:
+            write_json_atomic(self.out / "agent.json", self.describe())
+
+    def _sink(self, ev: Any) -> None:
+        self.agent.on_vehicle(ev, time.monotonic())
+        self._wake.set()
+
+    async def run(self, stop: asyncio.Event) -> None:
+        """Run until ``stop`` is set; then stop commanding and close."""
+        self._stop = stop
+        if self._loop is None:
+            await self.open()
+        driver = None
+        if self.mavsdk is not None:
+            driver = asyncio.create_task(run_mavsdk(self.mavsdk, self.autopilot_conn,
+                                                    self.cfg.origin, self._sink, stop))
+        stopper = asyncio.create_task(stop.wait())
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                self._keepalive(now)
+                self._write(self.agent.run(now))
+                self.loop_runs += 1
+                if now >= self._next_output:
+                    self._next_output = now + OUTPUT_S
+                    self.write_outputs()
+                if driver is not None and driver.done():
+                    if driver.exception() is not None:
+                        raise AgentStartError(f"MAVSDK backend: {driver.exception()}")
+                    break
+                sleep = min(max(self.agent.deadline() - time.monotonic(), 0.0), MAX_SLEEP_S)
+                self._wake.clear()
+                waker = asyncio.create_task(self._wake.wait())
+                await asyncio.wait({waker, stopper}, timeout=sleep,
+                                   return_when=asyncio.FIRST_COMPLETED)
+                waker.cancel()
+        finally:
+            stopper.cancel()
+            self.agent.note(time.monotonic(), "stopped",
+                              self.stopped_by or "stop requested")
+            if driver is not None:
+                stop.set()
+                with contextlib.suppress(Exception, asyncio.CancelledError):
+                    await asyncio.wait_for(driver, 5.0)
+            await self.close()
+
+    async def close(self) -> None:
+        """Write the outputs, close the tlogs and ports."""
+        for p in self.ports.values():
+            if self._loop is not None and p.conn is not None:
+                with contextlib.suppress(Exception):
+                    self._loop.remove_reader(p.fd)
+            p.close()
+        with contextlib.suppress(OSError):
+            self.write_outputs(force=True)
+        self.agent.close()
+
+
+async def serve(af: AgentFile, autopilot: str, radios: list[str], events: str | None,
+                out: Path | None, handle_signals: bool = True) -> AgentRuntime:
+    """Run an agent until SIGINT/SIGTERM; returns the stopped runtime."""
+    rt = AgentRuntime(af, autopilot, radios, events, out)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    installed = []
+    if handle_signals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            def on_signal(sig: signal.Signals = sig) -> None:
+                rt.stopped_by = sig.name
+                stop.set()
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, on_signal)
+                installed.append(sig)
+    try:
+        await rt.open()
+        print(f"mavswarm agent {af.config.id}: {af.backend} autopilot {autopilot}, "
+              f"{len(radios)} radio(s); run directory {out}", flush=True)
+        await rt.run(stop)
+    finally:
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+    return rt
+
+
+def run_cli(args: Any) -> int:
+    """``mavswarm agent``: returns the exit status."""
+    import sys
+
+    from onboard.config import ConfigError, load_agent_config
+
+    try:
+        af = load_agent_config(args.config)
+        out = Path(args.out) if args.out else None
+        asyncio.run(serve(af, args.autopilot, list(args.radio or []), args.events, out))
+    except (ConfigError, AgentStartError) as e:
+        print(f"mavswarm agent: {e}", file=sys.stderr)
+        return 2
+    return 0

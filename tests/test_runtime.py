@@ -1,0 +1,246 @@
+"""``mavswarm agent``: configuration checks, connection strings, and the process on a harness.
+
+The helpers here (``AgentProcess``, ``write_toml``, ``agent_config``) are shared with
+``test_hil.py``, ``test_autopilot.py`` and ``test_bringup.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from onboard.autopilot import mavsdk_url
+from onboard.config import ConfigError, load_agent_config, parse_agent_config
+from onboard.runtime import split_serial
+from tests.test_harness import REPO, HarnessProcess
+
+ORIGIN = {"lat": 49.2574, "lon": -123.2432, "alt": 80.0}
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(v)
+
+
+def write_toml(path: Path, data: dict[str, Any]) -> Path:
+    """A small TOML writer: top-level scalars, then one table per dict value."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines.append(f"\n[{k}]")
+            lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def agent_config(aid: int, origin: dict[str, float] | None = None, **tables: Any) -> dict:
+    """A config document: id, origin, and any tables/keys given."""
+    return {"id": aid, **{k: v for k, v in tables.items() if not isinstance(v, dict)},
+            "origin": origin or ORIGIN, **{k: v for k, v in tables.items() if isinstance(v, dict)}}
+
+
+class AgentProcess:
+    """``mavswarm agent`` in a subprocess; ``stop()`` sends SIGINT and waits (kills by PID)."""
+
+    def __init__(self, out: Path, config: Path, autopilot: str, radios: list[str] = (),
+                 events: str | None = None, env: dict[str, str] | None = None) -> None:
+        self.out = out
+        cmd = [sys.executable, "-m", "sitl.cli", "-v", "agent", "--autopilot", autopilot,
+               "--config", str(config), "--out", str(out)]
+        for r in radios:
+            cmd += ["--radio", r]
+        if events:
+            cmd += ["--events", events]
+        self.log = open(out.parent / f"{out.name}.log", "w")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT,
+                                     env={**os.environ, **(env or {})})
+
+    def output(self) -> str:
+        if not self.log.closed:
+            self.log.flush()
+        return Path(self.log.name).read_text()
+
+    def wait_for(self, pred: Any, timeout: float, what: str) -> None:
+        """Poll ``pred()`` until true; fails with the agent's output on timeout or exit."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                if pred():
+                    return
+            except (OSError, ValueError, KeyError):
+                pass   # a file not written yet
+            if self.proc.poll() is not None:
+                raise AssertionError(f"agent exited ({self.proc.returncode}) before {what}:\n"
+                                     f"{self.output()[-3000:]}")
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {what} after {timeout} s:\n{self.output()[-3000:]}")
+            time.sleep(0.1)
+
+    def json(self, name: str) -> Any:
+        return json.loads((self.out / name).read_text())
+
+    def kinds(self) -> list[str]:
+        return [e["kind"] for e in self.json("events.json")]
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int | None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if not self.log.closed:
+            self.log.close()
+        return self.proc.returncode
+
+
+# ---------------------------------------------------------------------------------------------
+# configuration
+def test_example_config_loads_with_documented_values():
+    af = load_agent_config(REPO / "onboard" / "examples" / "agent.toml")
+    c = af.config
+    assert (c.id, c.sysid, af.backend) == (2, 2, "mavlink")
+    assert af.radio_ports == ("radio1", "radio3")
+    assert dict(c.radios) == {"radio1": 1, "radio3": 3}
+    assert c.timing.period_s == pytest.approx(29.0)
+    assert c.mission_start_unix == pytest.approx(1780308000.0)   # 2026-06-01T10:00:00Z
+    assert c.algorithm.gamma(0) == pytest.approx(0.15) and c.algorithm.eps(7) == 5.0
+    assert c.workspace.shape == (4, 2) and c.start == (30.0, 0.0)
+
+
+@pytest.mark.parametrize(("doc", "key", "words"), [
+    ({"id": 1}, "origin", "required"),
+    ({"id": 1, "origin": {"lat": 95, "lon": 0}}, "origin.lat", "[-90, 90]"),
+    ({"id": 1, "origin": ORIGIN, "flight": {"altitude_m": "high"}}, "flight.altitude_m",
+     "finite number"),
+    ({"id": 1, "origin": ORIGIN, "radios": {"neighbours": [2, 2]}}, "radios.neighbours",
+     "twice"),
+    ({"id": 1, "origin": ORIGIN, "radios": {"neighbours": [2], "sysids": [2, 3]}},
+     "radios.sysids", "1 system ids"),
+    ({"id": 1, "origin": ORIGIN, "timing": {"dwell_s": 0}}, "timing.dwell_s", "positive"),
+    ({"id": 1, "origin": ORIGIN, "algorithm": {"penalty": "square"}}, "algorithm.penalty",
+     "hinge"),
+    ({"id": 1, "origin": ORIGIN, "algorithm": {"eps": {"kind": "wild"}}}, "algorithm.eps",
+     "wild"),
+    ({"id": 1, "origin": ORIGIN, "workspace": {"polygon": [[0, 0], [10, 0], [5, 1],
+                                                            [10, 10], [0, 10]]}},
+     "workspace.polygon", "convex"),
+    ({"id": 1, "origin": ORIGIN, "flight": {"start": [500, 0]},
+      "workspace": {"polygon": [[0, 0], [10, 0], [10, 10], [0, 10]]}}, "flight.start",
+     "outside"),
+    ({"id": 1, "origin": ORIGIN, "autopilot": {"backend": "px4"}}, "autopilot.backend",
+     "mavsdk"),
+    ({"id": 1, "origin": ORIGIN, "safety": {"max_stp_m": 3}}, "safety.max_stp_m",
+     "unknown key"),
+    ({"id": 1, "origin": ORIGIN, "extra": 1}, "extra", "unknown key"),
+])
+def test_config_errors_name_file_key_and_expectation(doc, key, words):
+    with pytest.raises(ConfigError) as e:
+        parse_agent_config(doc, "team/agent1.toml")
+    assert e.value.key == key and words in e.value.expected
+    assert str(e.value).startswith(f"team/agent1.toml: {key}: ")
+
+
+def test_config_error_before_anything_connects(tmp_path):
+    bad = write_toml(tmp_path / "bad.toml", {"id": 1, "origin": ORIGIN,
+                                             "radios": {"neighbours": [2, 3]}})
+    t0 = time.monotonic()
+    # two neighbours, one --radio; the autopilot port would block if it were opened
+    r = subprocess.run([sys.executable, "-m", "sitl.cli", "agent", "--autopilot",
+                        "tcp:127.0.0.1:9", "--radio", "udpout:127.0.0.1:9", "--config",
+                        str(bad), "--out", str(tmp_path / "run")], cwd=REPO,
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2
+    assert f"{bad}: radios.neighbours lists 2 neighbour(s) but 1 --radio" in r.stderr
+    assert time.monotonic() - t0 < 10
+    r = subprocess.run([sys.executable, "-m", "sitl.cli", "agent", "--autopilot", "tcp:x:1",
+                        "--config", str(tmp_path / "missing.toml")], cwd=REPO,
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "missing.toml: (file): no such file" in r.stderr
+
+
+def test_agent_command_never_loads_the_simulator():
+    code = ("import sys; from sitl.cli import build_parser; "
+            "a = build_parser().parse_args(['agent', '--autopilot', 'x', '--config', 'y']); "
+            "import onboard.runtime, onboard.config; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('sitl', 'radio_sim', 'groundstation')))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "['sitl', 'sitl.cli']"
+
+
+def test_connection_strings():
+    assert split_serial("/dev/ttyUSB0:57600") == ("/dev/ttyUSB0", 57600)
+    assert split_serial("/dev/pts/7,115200") == ("/dev/pts/7", 115200)
+    assert split_serial("/dev/ttyACM0") == ("/dev/ttyACM0", 57600)
+    assert split_serial("udpout:127.0.0.1:14550") is None
+    assert split_serial("tcp:127.0.0.1:5760") is None
+    assert mavsdk_url("udpout:127.0.0.1:14550") == "udpout://127.0.0.1:14550"
+    assert mavsdk_url("udpin:0.0.0.0:14540") == "udpin://0.0.0.0:14540"
+    assert mavsdk_url("tcp:127.0.0.1:5760") == "tcpout://127.0.0.1:5760"
+    assert mavsdk_url("/dev/ttyUSB0:57600") == "serial:///dev/ttyUSB0:57600"
+
+
+# ---------------------------------------------------------------------------------------------
+# the process against a simulated vehicle
+def test_agent_over_udp_flies_to_start_and_stops_cleanly_on_sigterm(tmp_path):
+    """UDP autopilot link (the harness's GCS port replies to its last sender), no radios."""
+    h = HarnessProcess(tmp_path / "sitl", "--vehicles", "1", "--tcp-base", "0", "--udp-base",
+                       "0", "--link-base", "0", "--stream-rate", "0")
+    try:
+        ep = h.endpoints
+        cfg = write_toml(tmp_path / "a.toml", agent_config(
+            1, ep["origin"], flight={"altitude_m": 6.0, "start": [8.0, -6.0]},
+            mission_start=time.time() + 3600.0))
+        t0 = time.monotonic()
+        a = AgentProcess(tmp_path / "agent", cfg, ep["vehicles"][0]["udp"])
+        try:
+            a.wait_for(lambda: "state to_start -> ready" in a.kinds(), 40, "start position")
+            t_ready = time.monotonic() - t0
+            a.wait_for(lambda: math.dist(a.json("status.json")["position"], (8.0, -6.0)) < 0.2,
+                       15, "arrival")
+            assert a.stop(signal.SIGTERM) == 0
+            time.sleep(1.0)
+        finally:
+            a.stop()
+        st = a.json("status.json")
+        ev = a.json("events.json")
+        assert [e["kind"] for e in ev][-1] == "stopped" and ev[-1]["detail"] == "SIGTERM"
+        assert st["state"] == "ready" and st["armed"] is True and st["mode"] == 4
+        assert math.dist(st["position"], (8.0, -6.0)) < 0.2
+        assert abs(st["rel_alt"] - 6.0) < 0.5
+        assert st["ports"]["autopilot"]["bytes_in"] > 1000
+        agent_json = a.json("agent.json")
+        assert agent_json["ports"]["autopilot"]["conn"] == ep["vehicles"][0]["udp"]
+        assert t_ready < 30
+        # metrics and tlogs are there and readable
+        assert (tmp_path / "agent" / "agent1-autopilot.tlog").stat().st_size > 1000
+        assert a.json("metrics.json") == []
+    finally:
+        h.stop()
+    pos = json.loads((tmp_path / "sitl" / "harness.json").read_text())["positions_enu"]["1"]
+    # after the stop the vehicle was neither disarmed nor sent elsewhere: it holds at start
+    assert math.dist(pos[:2], (8.0, -6.0)) < 0.3 and abs(pos[2] - 6.0) < 0.3
