@@ -24,12 +24,20 @@ def default_run_dir(command: str, root: str | Path = "runs") -> Path:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from .connectivity import run_connectivity
     from .demo import run_demo
+    from .scenario import load_scenario
 
     out = Path(args.out) if args.out else default_run_dir("demo")
-    report = run_demo(out, seed=args.seed, max_distance_m=args.max_distance,
+    report = run_demo(out / "radio", seed=args.seed, max_distance_m=args.max_distance,
                       duration_s=args.duration)
     print(report.text())
+    if args.periods > 0:
+        sc = load_scenario(Path(__file__).parent / "scenarios" / "fig1.toml")
+        swarm = run_connectivity(replace(sc, seed=args.seed), out / "swarm", args.periods)
+        print(swarm.text())
     return 0
 
 
@@ -78,6 +86,37 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     from .harness import run_cli
 
     return run_cli(args)
+
+
+def _cmd_agent(args: argparse.Namespace) -> int:
+    import os
+
+    # As for sitl: spinning BLAS workers would take a core of the companion computer.
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    # Field code only: the agent on a companion computer never loads the simulator.
+    from onboard.runtime import run_cli
+
+    if not args.out:
+        args.out = str(default_run_dir("agent"))
+    return run_cli(args)
+
+
+def _add_agent_parser(sub: argparse._SubParsersAction) -> None:
+    a = sub.add_parser(
+        "agent", help="the onboard agent in real time: its autopilot, one radio port per "
+                      "neighbour link, events from the ground station",
+        description="CONN is a pymavlink connection string: udpout:HOST:PORT, udpin:HOST:PORT, "
+                    "tcp:HOST:PORT, or a serial device /dev/ttyUSB0:57600. Stops cleanly on "
+                    "Ctrl-C/SIGTERM (no more commands; the vehicle is not disarmed).")
+    a.add_argument("--autopilot", required=True, metavar="CONN", help="the flight controller")
+    a.add_argument("--radio", action="append", metavar="CONN",
+                   help="one SiK radio port per neighbour, in the order of the config's "
+                        "radios.neighbours (repeatable)")
+    a.add_argument("--config", required=True, metavar="FILE", help="agent configuration (TOML)")
+    a.add_argument("--events", metavar="CONN", help="where events are announced (TUNNEL)")
+    a.add_argument("--out", metavar="DIR", help="run directory (default runs/agent-<UTC time>)")
+    a.set_defaults(func=_cmd_agent)
 
 
 def _add_sitl_parser(sub: argparse._SubParsersAction) -> None:
@@ -135,8 +174,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    d = sub.add_parser("demo", help="simulated run: a vehicle flying over an emulated SiK "
-                                    "link, with tlogs, metrics, plots and a report")
+    d = sub.add_parser("demo", help="simulated runs with reports: a vehicle flying over an "
+                                    "emulated SiK link (radio/), then a swarm mission of "
+                                    "onboard agents against the oracle (swarm/)")
+    d.add_argument("--periods", type=int, default=20,
+                   help="periods of the swarm mission (0: radio flight only)")
     d.add_argument("--out", help="run directory (default runs/demo-<UTC time>)")
     d.add_argument("--seed", type=int, default=1, help="seed of every random process")
     d.add_argument("--max-distance", type=float, default=450.0,
@@ -165,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_cmd_sim_connectivity)
 
     _add_sitl_parser(sub)
+    _add_agent_parser(sub)
     return p
 
 

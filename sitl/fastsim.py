@@ -37,7 +37,7 @@ import numpy as np
 from radio_sim.sik import SikLink
 from sitl.companion import AUTOPILOT, HoverCompanion
 from sitl.scenario import Scenario, VehicleSpec
-from sitl.vehicle import SimVehicle, VehicleConfig
+from sitl.vehicle import SimVehicle, VehicleConfig, Warmup
 from sitl.vehicle_geo import geodetic_to_ned
 
 #: Vehicle serial port the companion computer is wired to.
@@ -164,7 +164,10 @@ class FastSim:
     def __init__(self, scenario: Scenario, run_dir: str | Path | None = None,
                  channel_step_s: float = 0.1, epoch_s: float = DEFAULT_EPOCH,
                  takeoff: bool = True, streams: dict[int, float] | None = None,
-                 companion: CompanionFactory | None = None) -> None:
+                 companion: CompanionFactory | None = None,
+                 warmup: Warmup | None = None) -> None:
+        """``warmup``: the vehicles' start-up timeline (default: ``Warmup()``, a short one;
+        ``sitl.vehicle.REALISTIC_WARMUP`` for real SITL's)."""
         self.scenario = scenario
         self.now = 0.0
         self.run_dir = Path(run_dir) if run_dir is not None else None
@@ -203,7 +206,8 @@ class FastSim:
             else:
                 v = SimVehicle(VehicleConfig(sysid=spec.sysid, home=scenario.home_of(spec.id),
                                              seed=int(vehicle_seeds[k]),
-                                             epoch_unix=epoch_s, ports=3))
+                                             epoch_unix=epoch_s, ports=3,
+                                             warmup=warmup or Warmup()))
                 self.vehicles[spec.id] = v
                 vnode = _VehicleNode(v)
                 vnode.companion, cnode.vehicle = cnode, vnode

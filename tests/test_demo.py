@@ -71,10 +71,13 @@ def test_demo_is_deterministic(demo_run, tmp_path):
 def test_cli_lists_commands_and_runs_demo(tmp_path, capsys):
     help_text = build_parser().format_help()
     assert "demo" in help_text and "radio-stats" in help_text
-    assert main(["demo", "--out", str(tmp_path), "--max-distance", "40", "--seed", "2"]) == 0
+    assert main(["demo", "--out", str(tmp_path), "--max-distance", "40", "--seed", "2",
+                 "--periods", "2"]) == 0
     out = capsys.readouterr().out
-    assert "mission: done" in out and str(tmp_path) in out
-    assert main(["radio-stats", str(tmp_path / "ground.tlog")]) == 0
+    assert "mission: done" in out and str(tmp_path / "radio") in out
+    assert "mavswarm sim connectivity: fig1, 2 periods" in out
+    assert (tmp_path / "swarm" / "fig2.png").stat().st_size > 0
+    assert main(["radio-stats", str(tmp_path / "radio" / "ground.tlog")]) == 0
     stats = json.loads(capsys.readouterr().out)
     assert stats["reports"] > 10
 

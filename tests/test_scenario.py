@@ -30,7 +30,8 @@ def test_fig1_scenario_loads_with_delaunay_links():
             a, b = sorted((int(s[i]) + 1, int(s[j]) + 1))
             expected.add((a, b))
     assert set(sc.links) == expected
-    assert sc.algorithm == {"kappa_1": 2.0, "h_1": 1.0}
+    assert sc.algorithm["kappa_1"] == 200.0 and sc.algorithm["h_1"] == 20.0
+    assert sc.algorithm["gamma"] == {"kind": "paper", "a": 0.05, "b": 0.1, "c": 0.01}
     ch = sc.channel_model()
     assert ch.n_nodes == 7
     assert sc.sik_params().txpower == 20
