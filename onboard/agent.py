@@ -42,6 +42,7 @@ one event is worse than none.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -325,7 +326,9 @@ class Agent:
         link = self.links[port]
         kind = m.get_type()
         if kind in ("RADIO_STATUS", "RADIO"):
-            r = link.feed(m, now)
+            # Filters only matter while measuring (a dwell); elsewhere just check the report.
+            r = link.feed(m, now, filtering=self.state == "period" and
+                          self._phase in ("dwell1", "dwell2"))
             if r is not None and r.h_out_db is not None and self.position is not None \
                     and r.h_out_db >= self.cfg.algorithm.h_1:
                 self.last_good_pos[port] = self.position.copy()
@@ -359,26 +362,34 @@ class Agent:
     # -- time ---------------------------------------------------------------------------------
     def deadline(self) -> float:
         """Next time the agent has something to do."""
-        t = min(self._next_radio_hb, self.autopilot.deadline(), self._next_setpoint)
-        if self.state in ("ready", "period") and self.unix_offset is not None:
-            t = min(t, self._next_phase_time())
+        t = min(self._next_radio_hb, self.autopilot.deadline(), self._next_setpoint,
+                self._phase_deadline)
         return min(t, self.last_hb + self.cfg.heartbeat_timeout_s
                    if self.last_hb > -math.inf else math.inf)
 
     def _next_phase_time(self) -> float:
+        if self.state not in ("ready", "period") or self.unix_offset is None:
+            return math.inf
         _, into = self._period_of(self.shared_time(self._now))
         for edge in self._edges:
             if edge > into + 1e-9:
                 return self._now + (edge - into)
         return self._now + (self.cfg.timing.period_s - into)
 
-    @property
+    @functools.cached_property
     def _edges(self) -> list[float]:
         """Phase boundaries and Floodmin round starts within a period, sorted."""
         tm, rounds = self.cfg.timing, self.cfg.algorithm.floodmin_rounds
-        edges = {s for _, s, _ in tm.phases()} | {tm.period_s}
+        edges = {s for _, s, _ in self._phases} | {tm.period_s}
         edges |= {r * tm.flood_s / rounds for r in range(rounds)}
         return sorted(edges)
+
+    @functools.cached_property
+    def _phases(self) -> list[tuple[str, float, float]]:
+        return self.cfg.timing.phases()
+
+    # Recomputed at the end of every run(); the shared clock only moves then.
+    _phase_deadline = math.inf
 
     _now = 0.0
 
@@ -403,6 +414,7 @@ class Agent:
             self._setpoint_to(now, self._setpoint)
         elif not self._commanding():
             self._next_setpoint = math.inf
+        self._phase_deadline = self._next_phase_time()
         return {n: d for n, p in self.ports.items() if (d := p.take())}
 
     def _radio_chatter(self, now: float) -> None:
@@ -483,7 +495,7 @@ class Agent:
             else:
                 self._go(now, "ready", f"period {self._k} cut short at {self._phase}")
                 return
-        phase = next((n for n, s, e in self.cfg.timing.phases() if s <= into < e), "move3")
+        phase = next((n for n, s, e in self._phases if s <= into < e), "move3")
         if phase != self._phase:
             self._leave_phase(now, self._phase)
             self._phase = phase

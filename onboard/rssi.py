@@ -222,16 +222,22 @@ class LinkGains:
         self.last_report: RadioReport | None = None
         self.last_valid_t = -math.inf           # last report with a usable remote value
 
-    def feed(self, msg: Any, t: float) -> RadioReport | None:
-        """Give every message from this radio port; reports update the filters."""
+    def feed(self, msg: Any, t: float, filtering: bool = True) -> RadioReport | None:
+        """Give every message from this radio port; reports update the filters.
+
+        ``filtering=False`` decodes and checks the report (validity, link liveness) without
+        running the filters: while flying between measuring positions the estimate is going to
+        be reset anyway, so filtering then is wasted work.
+        """
         r = self.decoder.accept(msg, t)
         if r is None:
             return None
         self.last_report = r
-        if r.h_in_db is not None:
+        if r.h_in_db is not None and filtering:
             self.h_in.update(r.h_in_db, t)
         if r.h_out_db is not None:
-            self.h_out.update(r.h_out_db, t)
+            if filtering:
+                self.h_out.update(r.h_out_db, t)
             self.last_valid_t = t
         return r
 
