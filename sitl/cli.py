@@ -165,6 +165,47 @@ def _add_sitl_parser(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=_cmd_sitl)
 
 
+def _cmd_plan(args: argparse.Namespace) -> int:
+    # Ground-station code only: the planner never loads the simulator.
+    from groundstation.plan_io import ConfigError, load_config, write_plan
+    from groundstation.planner import Planner
+
+    try:
+        request = load_config(args.config)
+    except ConfigError as e:
+        print(f"mavswarm plan: {e}", file=sys.stderr)
+        return 2
+    plan = Planner(request).project()
+    write_plan(plan, args.out)
+    if args.plot:
+        from groundstation.plot import plot_plan
+
+        plot_plan(plan, args.plot)
+    print(json.dumps({"out": str(args.out), "feasible": plan.feasible,
+                      "objective_m2": plan.objective, "iterations": plan.iterations,
+                      "start": plan.start, "solve_s": round(plan.solve_s, 4),
+                      "solver": plan.solver, "total_power_w": plan.total_power(),
+                      "unmet": [{"flow": phi, "node": i, "rate": s}
+                                for (phi, i), s in plan.unmet.items()],
+                      "violations": list(plan.violations)}, indent=1))
+    # 1: the file is written but says feasible: false (keep flying the last feasible plan)
+    return 0 if plan.feasible else 1
+
+
+def _add_plan_parser(sub: argparse._SubParsersAction) -> None:
+    pl = sub.add_parser(
+        "plan", help="one projection (25) of a configuration onto the rate constraints: "
+                     "waypoints, per-link powers, per-flow routing rates (plan JSON)",
+        description="Reads CONFIG (TOML: channel, planner, nodes, flows; see "
+                    "groundstation/examples/fig3.toml), writes the plan file. Exit status 0 "
+                    "when the plan is feasible, 1 when it is written with feasible: false, "
+                    "2 for a bad configuration.")
+    pl.add_argument("config", help="planner configuration (TOML)")
+    pl.add_argument("--out", required=True, help="plan file to write (JSON)")
+    pl.add_argument("--plot", help="also draw the plan as in the paper's Fig. 3 (PNG)")
+    pl.set_defaults(func=_cmd_plan)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     p = argparse.ArgumentParser(
@@ -208,6 +249,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_sitl_parser(sub)
     _add_agent_parser(sub)
+    _add_plan_parser(sub)
     return p
 
 

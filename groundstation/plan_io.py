@@ -1,0 +1,313 @@
+"""Planner configuration (TOML) in, plan files (JSON) out.
+
+A bad configuration fails with :class:`ConfigError` naming the file and the key.
+``groundstation/examples/fig3.toml`` has every key; the layout::
+
+    [channel]                   # path loss (19) in dB, capacity (21), SINR (22)
+    c1_db = -40.0               # l = c1_db - c2_db_per_m * d, h = 10^(l/10)
+    c2_db_per_m = 0.2
+    noise_w = 1e-10             # receiver noise sigma, W
+    K = 5.0                     # C = K ln(1 + SINR), in the demands' rate units per nat
+    interference = "paper"      # "paper" (22 as printed), "physical" or "none"
+    # several bands instead of the three band keys above:
+    # bands = [{c1_db = -40.0, c2_db_per_m = 0.2, noise_w = 1e-10}, {...}]
+
+    [planner]                   # groundstation.planner.Settings
+    trust_region_m = 30.0       # motion bound around the current positions
+    max_iterations = 30         # SCA iterations
+    tolerance = 1e-4            # stop when the objective changes by less (relative)
+    candidates = "all"          # "all" pairs, or "gain": l (19) >= min_gain_db
+    min_gain_db = -70.0
+    slack_penalty = 1000.0      # elastic demands: weight of the unmet fraction
+    start = "auto"              # "auto", "high_sinr" or "split"
+
+    [[nodes]]                   # one table per node; positions in metres (east, north)
+    id = 0
+    position = [0.0, 0.0]       # current position
+    target = [0.0, 0.0]         # x_hat (default: position)
+    fixed = true                # a base station (default false)
+    p_max = 0.1                 # transmit power budget (10), W
+
+    [[flows]]                   # one table per flow
+    dest = 0
+    demand = {1 = 1.0, 2 = 1.0} # a_i at each source (node id -> rate)
+
+The plan file has exactly the keys of :func:`plan_to_dict`; with several bands, link and
+channel entries carry ``"band"`` and ``"channel"`` is a list of per-band entries.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from .planner import (
+    CANDIDATE_RULES,
+    INTERFERENCE_MODELS,
+    STARTS,
+    Band,
+    Channel,
+    Flow,
+    FlowPlan,
+    LinkPlan,
+    Node,
+    Plan,
+    PlanRequest,
+    Settings,
+)
+
+NODE_KEYS = {"id", "position", "target", "fixed", "p_max"}
+CHANNEL_KEYS = {"c1_db", "c2_db_per_m", "noise_w", "K", "interference"}
+LINK_KEYS = {"from", "to", "power_w", "capacity"}
+FLOW_KEYS = {"dest", "demand", "link_rates"}
+RATE_KEYS = {"from", "to", "rate"}
+PLAN_KEYS = {"nodes", "channel", "links", "flows", "objective", "feasible", "iterations",
+             "solve_s", "solver"}
+_BAND_KEYS = {"c1_db", "c2_db_per_m", "noise_w"}
+_TOP = {"channel", "planner", "nodes", "flows"}
+_PLANNER_KEYS = {"trust_region_m", "max_iterations", "tolerance", "candidates", "min_gain_db",
+                 "slack_penalty", "start", "zero_capacity", "feas_tol"}
+
+
+class ConfigError(ValueError):
+    """A planner configuration that cannot be used: which file, which key, what was expected."""
+
+    def __init__(self, source: str, key: str, expected: str) -> None:
+        super().__init__(f"{source}: {key}: {expected}")
+        self.source, self.key, self.expected = source, key, expected
+
+
+class _Reader:
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def err(self, key: str, expected: str) -> ConfigError:
+        return ConfigError(self.source, key, expected)
+
+    def keys(self, d: Any, name: str, allowed: set[str]) -> dict[str, Any]:
+        if not isinstance(d, dict):
+            raise self.err(name, f"expected a table, got {type(d).__name__}")
+        unknown = set(d) - allowed
+        if unknown:
+            key = sorted(unknown)[0]
+            raise self.err(f"{name}.{key}" if name else key,
+                           f"unknown key (expected one of {sorted(allowed)})")
+        return d
+
+    def number(self, d: dict[str, Any], key: str, name: str, default: float | None = None,
+               positive: bool = False, lo: float = -math.inf) -> float:
+        if key not in d:
+            if default is None:
+                raise self.err(name, "required")
+            return default
+        v = d[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v):
+            raise self.err(name, f"expected a number, got {v!r}")
+        if positive and not (v > 0 and math.isfinite(v)):
+            raise self.err(name, f"expected a positive number, got {v!r}")
+        if v < lo:
+            raise self.err(name, f"expected a number >= {lo:g}, got {v!r}")
+        return float(v)
+
+    def integer(self, d: dict[str, Any], key: str, name: str, default: int | None = None,
+                lo: int = 0) -> int:
+        if key not in d:
+            if default is None:
+                raise self.err(name, "required")
+            return default
+        v = d[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise self.err(name, f"expected an integer >= {lo}, got {v!r}")
+        return v
+
+    def choice(self, d: dict[str, Any], key: str, name: str, options: tuple[str, ...],
+               default: str) -> str:
+        v = d.get(key, default)
+        if v not in options:
+            raise self.err(name, f"expected one of {list(options)}, got {v!r}")
+        return v
+
+    def point(self, v: Any, name: str) -> tuple[float, float]:
+        if not isinstance(v, list) or len(v) != 2 or not all(
+                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+                for x in v):
+            raise self.err(name, f"expected [east, north] in metres, got {v!r}")
+        return float(v[0]), float(v[1])
+
+
+def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
+    """A :class:`PlanRequest` from a parsed TOML document; :class:`ConfigError` if unusable."""
+    r = _Reader(source)
+    r.keys(data, "", _TOP)
+    if "channel" not in data:
+        raise r.err("channel", "required table")
+    ch = r.keys(data["channel"], "channel", CHANNEL_KEYS | {"bands"})
+    if "bands" in ch:
+        if _BAND_KEYS & set(ch):
+            raise r.err("channel.bands", "give either bands or c1_db/c2_db_per_m/noise_w")
+        if not isinstance(ch["bands"], list) or not ch["bands"]:
+            raise r.err("channel.bands", "expected a non-empty array of tables")
+        raw_bands = [(r.keys(b, f"channel.bands[{k}]", _BAND_KEYS), f"channel.bands[{k}]")
+                     for k, b in enumerate(ch["bands"])]
+    else:
+        raw_bands = [(ch, "channel")]
+    bands = tuple(Band(r.number(b, "c1_db", f"{name}.c1_db"),
+                       r.number(b, "c2_db_per_m", f"{name}.c2_db_per_m", lo=0.0),
+                       r.number(b, "noise_w", f"{name}.noise_w", positive=True))
+                  for b, name in raw_bands)
+    channel = Channel(bands, r.number(ch, "K", "channel.K", positive=True),
+                      r.choice(ch, "interference", "channel.interference", INTERFERENCE_MODELS,
+                               "paper"))
+
+    pl = r.keys(data.get("planner", {}), "planner", _PLANNER_KEYS)
+    d = Settings()
+    settings = Settings(
+        trust_region_m=r.number(pl, "trust_region_m", "planner.trust_region_m",
+                                d.trust_region_m, positive=True),
+        max_iterations=r.integer(pl, "max_iterations", "planner.max_iterations",
+                                 d.max_iterations, lo=1),
+        tolerance=r.number(pl, "tolerance", "planner.tolerance", d.tolerance, positive=True),
+        candidates=r.choice(pl, "candidates", "planner.candidates", CANDIDATE_RULES,
+                            d.candidates),
+        min_gain_db=r.number(pl, "min_gain_db", "planner.min_gain_db", d.min_gain_db),
+        slack_penalty=r.number(pl, "slack_penalty", "planner.slack_penalty", d.slack_penalty,
+                               positive=True),
+        zero_capacity=r.number(pl, "zero_capacity", "planner.zero_capacity", d.zero_capacity,
+                               positive=True),
+        start=r.choice(pl, "start", "planner.start", STARTS, d.start),
+        feas_tol=r.number(pl, "feas_tol", "planner.feas_tol", d.feas_tol, positive=True))
+    if settings.candidates == "gain" and "min_gain_db" not in pl:
+        raise r.err("planner.min_gain_db", "required with candidates = \"gain\"")
+
+    raw_nodes = data.get("nodes")
+    if not isinstance(raw_nodes, list) or len(raw_nodes) < 2:
+        raise r.err("nodes", "expected an array of at least two [[nodes]] tables")
+    nodes = []
+    for k, nd in enumerate(raw_nodes):
+        name = f"nodes[{k}]"
+        r.keys(nd, name, NODE_KEYS)
+        nid = r.integer(nd, "id", f"{name}.id")
+        if "position" not in nd:
+            raise r.err(f"{name}.position", "required")
+        pos = r.point(nd["position"], f"{name}.position")
+        tgt = r.point(nd["target"], f"{name}.target") if "target" in nd else pos
+        fixed = nd.get("fixed", False)
+        if not isinstance(fixed, bool):
+            raise r.err(f"{name}.fixed", f"expected true or false, got {fixed!r}")
+        nodes.append(Node(nid, pos, tgt, fixed,
+                          r.number(nd, "p_max", f"{name}.p_max", positive=True)))
+    ids = [nd.id for nd in nodes]
+    for k, nid in enumerate(ids):
+        if nid in ids[:k]:
+            raise r.err(f"nodes[{k}].id", f"duplicate node id {nid}")
+
+    raw_flows = data.get("flows")
+    if not isinstance(raw_flows, list) or not raw_flows:
+        raise r.err("flows", "expected an array of [[flows]] tables")
+    flows = []
+    for k, f in enumerate(raw_flows):
+        name = f"flows[{k}]"
+        r.keys(f, name, {"dest", "demand"})
+        dest = r.integer(f, "dest", f"{name}.dest")
+        if dest not in ids:
+            raise r.err(f"{name}.dest", f"no node with id {dest}")
+        dem = f.get("demand")
+        if not isinstance(dem, dict) or not dem:
+            raise r.err(f"{name}.demand", "expected a table {node id = a_i, ...}")
+        demand = {}
+        for key in dem:
+            kname = f"{name}.demand.{key}"
+            try:
+                src = int(key)
+            except ValueError:
+                raise r.err(kname, "expected a node id as key") from None
+            if src not in ids:
+                raise r.err(kname, f"no node with id {src}")
+            if src == dest:
+                raise r.err(kname, "the destination's a_i is implied (minus the sum)")
+            demand[src] = r.number(dem, key, kname, positive=True)
+        flows.append(Flow(dest, demand))
+    return PlanRequest(tuple(nodes), tuple(flows), channel, settings)
+
+
+def load_config(path: str | Path) -> PlanRequest:
+    """Read and check a planner configuration file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as e:
+        raise ConfigError(str(path), "<file>", f"cannot read: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(str(path), "<file>", f"not TOML: {e}") from None
+    return parse_config(data, str(path))
+
+
+def _num(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def plan_to_dict(plan: Plan) -> dict[str, Any]:
+    """The plan file's content (exact schema)."""
+    ch = plan.channel
+    multi = len(ch.bands) > 1
+
+    def band_entry(b: int) -> dict[str, Any]:
+        bd = ch.bands[b]
+        e: dict[str, Any] = {"c1_db": bd.c1_db, "c2_db_per_m": bd.c2_db_per_m,
+                             "noise_w": bd.noise_w, "K": ch.K, "interference": ch.interference}
+        if multi:
+            e = {"band": b, **e}
+        return e
+
+    links = []
+    for lk in plan.links:
+        e: dict[str, Any] = {"from": lk.src, "to": lk.dst, "power_w": lk.power_w,
+                             "capacity": lk.capacity}
+        if multi:
+            e["band"] = lk.band
+        links.append(e)
+    return {
+        "nodes": [{"id": nd.id, "position": list(nd.position), "target": list(nd.target),
+                   "fixed": nd.fixed, "p_max": nd.p_max} for nd in plan.nodes],
+        "channel": [band_entry(b) for b in range(len(ch.bands))] if multi else band_entry(0),
+        "links": links,
+        "flows": [{"dest": f.dest, "demand": {str(i): a for i, a in f.demand.items()},
+                   "link_rates": [{"from": i, "to": j, "rate": r}
+                                  for (i, j), r in f.rates.items()]} for f in plan.flows],
+        "objective": _num(plan.objective),
+        "feasible": bool(plan.feasible),
+        "iterations": int(plan.iterations),
+        "solve_s": float(plan.solve_s),
+        "solver": plan.solver,
+    }
+
+
+def plan_from_dict(d: dict[str, Any]) -> Plan:
+    """A :class:`Plan` from a plan file's content (the file's fields only)."""
+    chs = d["channel"] if isinstance(d["channel"], list) else [d["channel"]]
+    chs = sorted(chs, key=lambda e: e.get("band", 0))
+    channel = Channel(tuple(Band(e["c1_db"], e["c2_db_per_m"], e["noise_w"]) for e in chs),
+                      chs[0]["K"], chs[0]["interference"])
+    nodes = tuple(Node(int(n["id"]), tuple(n["position"]), tuple(n["target"]), bool(n["fixed"]),
+                       float(n["p_max"])) for n in d["nodes"])
+    links = tuple(LinkPlan(int(e["from"]), int(e["to"]), int(e.get("band", 0)),
+                           float(e["power_w"]), float(e["capacity"])) for e in d["links"])
+    flows = tuple(FlowPlan(int(f["dest"]), {int(k): float(v) for k, v in f["demand"].items()},
+                           {(int(e["from"]), int(e["to"])): float(e["rate"])
+                            for e in f["link_rates"]}) for f in d["flows"])
+    obj = d["objective"]
+    return Plan(nodes, channel, links, flows, math.nan if obj is None else float(obj),
+                bool(d["feasible"]), int(d["iterations"]), float(d["solve_s"]), str(d["solver"]))
+
+
+def write_plan(plan: Plan, path: str | Path) -> None:
+    """Write the plan file (strict JSON)."""
+    Path(path).write_text(json.dumps(plan_to_dict(plan), indent=1, allow_nan=False) + "\n")
+
+
+def read_plan(path: str | Path) -> Plan:
+    """Read a plan file written by :func:`write_plan`."""
+    return plan_from_dict(json.loads(Path(path).read_text()))

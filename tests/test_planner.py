@@ -1,0 +1,287 @@
+"""The ground-station planner: the projection (25) by sequential convex approximation."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from groundstation.plan_io import (
+    CHANNEL_KEYS,
+    LINK_KEYS,
+    NODE_KEYS,
+    PLAN_KEYS,
+    RATE_KEYS,
+    ConfigError,
+    load_config,
+    plan_to_dict,
+    read_plan,
+)
+from groundstation.planner import (
+    Band,
+    Channel,
+    Flow,
+    Node,
+    Planner,
+    PlanRequest,
+    Settings,
+    check_plan,
+)
+from sitl.cli import main
+
+SIGMA = 1e-10
+
+
+def independent_check(d: dict, model: str | None = None, tol: float = 1e-7) -> list[str]:
+    """(8)-(12) recomputed from a plan file's positions and powers alone, (19) in dB."""
+    model = model or (d["channel"] if isinstance(d["channel"], dict)
+                      else d["channel"][0])["interference"]
+    chans = d["channel"] if isinstance(d["channel"], list) else [d["channel"]]
+    pos = {n["id"]: np.array(n["position"]) for n in d["nodes"]}
+    bad = []
+
+    def h(b: int, i: int, j: int) -> float:
+        ch = chans[b]
+        dist = float(np.linalg.norm(pos[i] - pos[j]))
+        return 10 ** ((ch["c1_db"] - ch["c2_db_per_m"] * dist) / 10)
+
+    links = d["links"]
+    for e in links:
+        b = e.get("band", 0)
+        interf = 0.0
+        for g in links:
+            if g is e or g.get("band", 0) != b:
+                continue
+            if model == "paper":
+                interf += h(b, g["from"], g["to"]) * g["power_w"]
+            elif model == "physical" and g["from"] != e["to"]:
+                interf += h(b, g["from"], e["to"]) * g["power_w"]
+        sinr = h(b, e["from"], e["to"]) * e["power_w"] / (chans[b]["noise_w"] + interf)
+        C = chans[b]["K"] * math.log1p(sinr)
+        if e["capacity"] > C * (1 + tol) + 1e-12:
+            bad.append(f"capacity {e} > {C}")
+    for n in d["nodes"]:
+        if sum(e["power_w"] for e in links if e["from"] == n["id"]) > n["p_max"] * (1 + tol):
+            bad.append(f"budget {n['id']}")
+    cap: dict = {}
+    for e in links:
+        cap[e["from"], e["to"]] = cap.get((e["from"], e["to"]), 0.0) + e["capacity"]
+    used: dict = {}
+    for f in d["flows"]:
+        for lr in f["link_rates"]:
+            assert lr["rate"] >= 0
+            used[lr["from"], lr["to"]] = used.get((lr["from"], lr["to"]), 0.0) + lr["rate"]
+    for key, r in used.items():
+        if r > cap.get(key, 0.0) * (1 + tol) + 1e-12:
+            bad.append(f"rates {key} {r} > {cap.get(key)}")
+    return bad
+
+
+def balance(d: dict, phi: int = 0) -> dict[int, float]:
+    """out - in of flow phi at every node."""
+    out = {n["id"]: 0.0 for n in d["nodes"]}
+    for lr in d["flows"][phi]["link_rates"]:
+        out[lr["from"]] += lr["rate"]
+        out[lr["to"]] -= lr["rate"]
+    return out
+
+
+def fig3_request(interference: str = "paper", p_max: float = 2e-5, n_robots: int = 4,
+                 trust: float = 200.0) -> PlanRequest:
+    cur = [(0, 0), (40, 10), (30, -35), (-20, 45), (70, 40), (-45, -20)][:n_robots + 1]
+    far = [(0, 0), (120, 30), (90, -100), (-60, 130), (200, 120), (-150, -60)]
+    nodes = tuple(Node(i, (float(cur[i][0]), float(cur[i][1])),
+                       (float(far[i][0]), float(far[i][1])), i == 0, p_max)
+                  for i in range(n_robots + 1))
+    ch = Channel((Band(-40.0, 0.2, SIGMA),), K=5.0, interference=interference)
+    return PlanRequest(nodes, (Flow(0, dict.fromkeys(range(1, n_robots + 1), 1.0)),), ch,
+                       Settings(trust_region_m=trust))
+
+
+# --- Section V's 2-node example -------------------------------------------------------------
+
+def test_two_node_sequential_needs_less_power_than_high_sinr():
+    a, K, d = 0.1, 1.0, 50.0
+    ch = Channel((Band(-40.0, 0.2, SIGMA),), K=K, interference="paper")
+    nodes = (Node(1, (0.0, 0.0), (0.0, 0.0), True, 0.1), Node(2, (d, 0.0), (d, 0.0), False, 0.1))
+    plan = Planner(PlanRequest(nodes, (Flow(1, {2: a}),), ch)).project()
+    assert plan.feasible and plan.start == "high_sinr"
+    assert plan.initial is not None and plan.initial.feasible
+    dist = np.linalg.norm(np.subtract(plan.nodes[1].position, plan.nodes[0].position))
+    assert dist == pytest.approx(d, abs=0.01)
+    h = 10 ** ((-40.0 - 0.2 * dist) / 10)
+    (link,) = plan.links
+    assert (link.src, link.dst) == (2, 1) and link.capacity == pytest.approx(a, rel=1e-9)
+    # least power for K ln(1 + SINR) >= a, against K ln SINR >= a for the high-SINR problem
+    assert link.power_w == pytest.approx(SIGMA * math.expm1(a / K) / h, rel=1e-6)
+    hs = plan.initial.total_power()
+    assert hs == pytest.approx(SIGMA * math.exp(a / K) / h, rel=1e-4)
+    assert plan.total_power() < hs / 10
+    assert plan.flows[0].rates[(2, 1)] == pytest.approx(a, abs=1e-9)
+
+
+# --- Fig. 3-like: robots sending a_i = 1 to a base station on one band ----------------------
+
+def test_fig3_like_projection_is_feasible_and_pulls_targets_in():
+    req = fig3_request("paper")
+    plan = Planner(req).project()
+    assert plan.feasible, plan.violations
+    assert plan.unmet == {} and plan.violations == ()
+    d = plan_to_dict(plan)
+    assert independent_check(d, "paper") == []
+    bal = balance(d)
+    for i in range(1, 5):
+        assert bal[i] == pytest.approx(1.0, abs=1e-6)
+    assert bal[0] == pytest.approx(-4.0, abs=1e-6)
+    # rates <= capacities <= exact capacities (paper's (22)), budgets
+    assert check_plan(plan, {nd.id: nd.position for nd in req.nodes}, 200.0) == []
+    for nd_plan, nd_req in zip(plan.nodes[1:], req.nodes[1:], strict=True):
+        r_plan = np.hypot(*nd_plan.position)
+        assert r_plan < np.hypot(*nd_req.target) - 30.0     # far targets projected inward
+    # with four equal links into the base, (22) as printed needs S/(sigma + 3S) >= e^(1/K) - 1
+    g = math.expm1(1 / 5.0)
+    s_min = g * SIGMA / (1 - 3 * g)
+    d_max = (-40.0 - 10 * math.log10(s_min / 2e-5)) / 0.2
+    radii = [np.hypot(*nd.position) for nd in plan.nodes[1:]]
+    # every target is beyond d_max: each robot stops on that circle, the closest to its target
+    assert radii == pytest.approx([d_max] * 4, abs=0.05)
+    # robot 4 starts at 80.6 m, beyond d_max: the projection pulls it towards the base
+    assert d_max < np.hypot(70, 40) - 5
+
+
+def test_infeasible_demand_is_reported_and_last_feasible_kept():
+    req = fig3_request("paper", n_robots=2)
+    planner = Planner(req)
+    ok = planner.project()
+    assert ok.feasible and planner.last_feasible is ok
+    greedy = (Flow(0, {1: 1.0, 2: 40.0}),)
+    bad = planner.project(flows=greedy)
+    assert not bad.feasible
+    assert planner.last_feasible is ok                     # the caller keeps applying this
+    assert set(bad.unmet) == {(0, 2)} and 0 < bad.unmet[0, 2] < 40.0
+    d = plan_to_dict(bad)
+    assert d["feasible"] is False
+    # what is sent is consistent: node 2 delivers its demand minus the unmet slack
+    assert balance(d)[2] == pytest.approx(40.0 - bad.unmet[0, 2], abs=1e-6)
+    assert balance(d)[1] == pytest.approx(1.0, abs=1e-6)
+    assert independent_check(d) == []
+    # one structure, re-solved with new demand values
+    assert len(planner.cache) == 1
+
+
+def test_dpp_problem_built_once_and_resolved():
+    req = fig3_request("paper", n_robots=5, trust=40.0)
+    planner = Planner(req)
+    first = planner.project()
+    (sub,) = planner.cache.values()
+    assert sub.is_dpp() and sub.problem.is_dcp(dpp=True)
+    problem = sub.problem
+    compile_first = first.compile_s
+    assert compile_first > 0
+    moved = {nd.id: (nd.target[0] + 5.0, nd.target[1] - 3.0) for nd in req.nodes
+             if not nd.fixed}
+    second = planner.project(targets=moved)
+    assert len(planner.cache) == 1 and next(iter(planner.cache.values())).problem is problem
+    assert second.compile_s == 0.0 and first.feasible and second.feasible
+    # a re-solve only maps parameter values into the cached problem data (cvxpy's own
+    # "compilation" time of the last solve), far cheaper than the first canonicalisation
+    assert problem.compilation_time * 3 <= compile_first
+
+
+# --- physical interference ------------------------------------------------------------------
+
+def test_physical_plan_is_feasible_under_physical_interference():
+    # two parallel pairs close to each other: the printed (22) under-counts what receiver 2
+    # hears from transmitter 3 (h_32 p_34 vs h_34 p_34)
+    nodes = (Node(1, (0.0, 0.0), (0.0, 0.0), False, 1e-4),
+             Node(2, (30.0, 0.0), (60.0, 0.0), False, 1e-4),
+             Node(3, (40.0, 10.0), (50.0, 10.0), False, 1e-4),
+             Node(4, (70.0, 10.0), (110.0, 10.0), False, 1e-4))
+    flows = (Flow(2, {1: 1.0}), Flow(4, {3: 1.0}))
+    plans = {}
+    for model in ("paper", "physical"):
+        ch = Channel((Band(-40.0, 0.2, SIGMA),), K=2.0, interference=model)
+        s = Settings(trust_region_m=40.0, candidates="gain", min_gain_db=-60.0)
+        plans[model] = Planner(PlanRequest(nodes, flows, ch, s)).project()
+    phys = plan_to_dict(plans["physical"])
+    assert plans["physical"].feasible, plans["physical"].violations
+    assert independent_check(phys, "physical") == []
+    for phi, (src, dst) in enumerate(((1, 2), (3, 4))):
+        b = balance(phys, phi)
+        assert b[src] == pytest.approx(1.0, abs=1e-6) and b[dst] == pytest.approx(-1.0, abs=1e-6)
+    # the paper-model plan, re-checked under physical interference, is not feasible
+    assert plans["paper"].feasible
+    assert independent_check(plan_to_dict(plans["paper"]), "physical") != []
+
+
+# --- CLI and plan file -------------------------------------------------------------------------
+
+def test_cli_plan_writes_exact_schema_and_png(tmp_path, capsys):
+    from pathlib import Path
+
+    cfg = Path(__file__).resolve().parents[1] / "groundstation" / "examples" / "fig3.toml"
+    out, png = tmp_path / "plan.json", tmp_path / "plan.png"
+    assert main(["plan", str(cfg), "--out", str(out), "--plot", str(png)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["feasible"] is True
+    d = json.loads(out.read_text())
+    assert set(d) == PLAN_KEYS
+    assert set(d["channel"]) == CHANNEL_KEYS
+    assert all(set(n) == NODE_KEYS for n in d["nodes"])
+    assert all(set(e) == LINK_KEYS for e in d["links"]) and d["links"]
+    for f in d["flows"]:
+        assert set(f) == {"dest", "demand", "link_rates"}
+        assert all(set(r) == RATE_KEYS for r in f["link_rates"])
+        assert all(isinstance(k, str) for k in f["demand"])
+    assert isinstance(d["objective"], float) and d["feasible"] is True
+    assert isinstance(d["iterations"], int) and d["solver"] == "CLARABEL"
+    assert independent_check(d) == []
+    b = balance(d)
+    assert all(b[i] == pytest.approx(1.0, abs=1e-6) for i in range(1, 6))
+    assert check_plan(read_plan(out)) == []
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_several_bands_add_band_keys(tmp_path):
+    cfg = tmp_path / "two.toml"
+    cfg.write_text("""
+[channel]
+K = 2.0
+interference = "paper"
+bands = [{c1_db = -40.0, c2_db_per_m = 0.2, noise_w = 1e-10},
+         {c1_db = -45.0, c2_db_per_m = 0.2, noise_w = 1e-10}]
+[[nodes]]
+id = 0
+position = [0.0, 0.0]
+fixed = true
+p_max = 1e-5
+[[nodes]]
+id = 1
+position = [40.0, 0.0]
+target = [80.0, 0.0]
+p_max = 1e-5
+[[flows]]
+dest = 0
+demand = {1 = 3.0}
+""")
+    out = tmp_path / "p.json"
+    assert main(["plan", str(cfg), "--out", str(out)]) == 0
+    d = json.loads(out.read_text())
+    assert [set(c) for c in d["channel"]] == [CHANNEL_KEYS | {"band"}] * 2
+    assert all(set(e) == LINK_KEYS | {"band"} for e in d["links"])
+    assert {e["band"] for e in d["links"]} == {0, 1}           # both bands carry the flow
+    assert independent_check(d) == [] and balance(d)[1] == pytest.approx(3.0, abs=1e-6)
+
+
+def test_bad_config_names_file_and_key(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('[channel]\nc1_db = -40.0\nc2_db_per_m = 0.2\nnoise_w = 1e-10\nK = 1.0\n'
+                   'interference = "cellular"\n')
+    with pytest.raises(ConfigError) as e:
+        load_config(cfg)
+    assert e.value.key == "channel.interference" and str(cfg) in str(e.value)
+    assert main(["plan", str(cfg), "--out", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert str(cfg) in err and "channel.interference" in err
