@@ -26,6 +26,7 @@ from pymavlink import mavutil
 from sitl.ardupilot import ENV_BIN, ArduPilotError, ArduPilotOptions, find_ardupilot_bin
 from sitl.ardupilot import instance_command as ap_command
 from sitl.vehicle_geo import Geodetic
+from tests.conftest import real_ardupilot_bin
 from tests.test_harness import (
     REPO,
     HarnessProcess,
@@ -211,17 +212,7 @@ def test_find_binary_and_command_line(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------
-def _real_binary() -> Path | None:
-    p = os.environ.get(ENV_BIN)
-    if not p:
-        return None
-    try:
-        return find_ardupilot_bin(p)
-    except ArduPilotError:
-        return None
-
-
-@pytest.mark.skipif(_real_binary() is None,
+@pytest.mark.skipif(real_ardupilot_bin() is None,
                     reason=f"no ArduPilot SITL binary: set {ENV_BIN} to build/sitl/bin/"
                            f"arducopter of an ArduPilot checkout to run this test")
 def test_real_arducopter_three_instances(tmp_path):
@@ -229,7 +220,7 @@ def test_real_arducopter_three_instances(tmp_path):
     base = free_ports_base([10 * k + o for k in range(3) for o in (0, 2, 3)])
     speedup = 5.0
     h = HarnessProcess(tmp_path / "run", "--autopilot", "arducopter", "--ardupilot-bin",
-                       str(_real_binary()), "--vehicles", "3", "--sitl-base-port", str(base),
+                       str(real_ardupilot_bin()), "--vehicles", "3", "--sitl-base-port", str(base),
                        "--tcp-base", "0", "--udp-base", "0", "--link-base", "0",
                        "--speedup", str(speedup), timeout=90)
     try:

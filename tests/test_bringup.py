@@ -12,7 +12,6 @@ binary of ``tests/fake_arducopter.py`` (same process handling and proxy, short w
 from __future__ import annotations
 
 import math
-import os
 import time
 
 import pytest
@@ -21,10 +20,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.agent import Agent, AgentConfig
 from onboard.autopilot import MavlinkAutopilot
-from sitl.ardupilot import ENV_BIN, ArduPilotError, find_ardupilot_bin
+from sitl.ardupilot import ENV_BIN
 from sitl.fastsim import FastSim
 from sitl.scenario import line_scenario
 from sitl.vehicle import REALISTIC_WARMUP
+from tests.conftest import real_ardupilot_bin
 from tests.test_ardupilot import make_wrapper
 from tests.test_harness import HarnessProcess, free_ports_base
 from tests.test_runtime import AgentProcess, agent_config, write_toml
@@ -158,16 +158,6 @@ def test_agent_process_retries_arming_through_realistic_warmup(tmp_path, backend
 
 
 # ---------------------------------------------------------------------------------------------
-def _real_binary():
-    p = os.environ.get(ENV_BIN)
-    if not p:
-        return None
-    try:
-        return find_ardupilot_bin(p)
-    except ArduPilotError:
-        return None
-
-
 def _bringup_via_arducopter_backend(tmp_path, binary, speedup, timeout):
     base = free_ports_base([0, 2, 3])
     h = HarnessProcess(tmp_path / "sitl", "--autopilot", "arducopter", "--ardupilot-bin",
@@ -192,13 +182,13 @@ def _bringup_via_arducopter_backend(tmp_path, binary, speedup, timeout):
         assert h.stop() == 0
 
 
-@pytest.mark.skipif(_real_binary() is None,
+@pytest.mark.skipif(real_ardupilot_bin() is None,
                     reason=f"no ArduPilot SITL binary: set {ENV_BIN} to build/sitl/bin/"
                            f"arducopter of an ArduPilot checkout to run this test")
 def test_bringup_against_real_arducopter(tmp_path):
     # speedup 5: the EKF is ready after about 9 s wall (DESIGN.md); the agent retries on wall
     # time, about every 1-1.5 s
-    st, kinds = _bringup_via_arducopter_backend(tmp_path, _real_binary(), 5.0, 120)
+    st, kinds = _bringup_via_arducopter_backend(tmp_path, real_ardupilot_bin(), 5.0, 120)
     assert st["counters"]["refused"] >= 1   # real SITL refuses arming while the EKF warms up
     assert any(s.startswith("PreArm") for s in st["autopilot_texts"])
     assert st["armed"] and st["mode"] == 4 and abs(st["rel_alt"] - 10.0) < 1.0

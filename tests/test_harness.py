@@ -27,6 +27,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from sitl.harness import HarnessConfig, HarnessError, port_layout, split_frames
 from sitl.harness_net import pack_datagrams
 from sitl.vehicle_geo import Geodetic, geodetic_to_ned, ned_to_geodetic
+from tests.conftest import stop_process
 
 M = mavlink2
 REPO = Path(__file__).resolve().parents[1]
@@ -68,15 +69,9 @@ class HarnessProcess:
         return Path(self.log.name).read_text()
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        rc = stop_process(self.proc, sig, timeout)
         self.log.close()
-        return self.proc.returncode
+        return rc
 
 
 def free_ports_base(offsets: list[int], kind: int = socket.SOCK_STREAM, tries: int = 200) -> int:

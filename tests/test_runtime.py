@@ -21,6 +21,7 @@ import pytest
 from onboard.autopilot import mavsdk_url
 from onboard.config import ConfigError, load_agent_config, parse_agent_config
 from onboard.runtime import split_serial
+from tests.conftest import stop_process
 from tests.test_harness import REPO, HarnessProcess
 
 ORIGIN = {"lat": 49.2574, "lon": -123.2432, "alt": 80.0}
@@ -103,16 +104,10 @@ class AgentProcess:
         return [e["kind"] for e in self.json("events.json")]
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 10.0) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        rc = stop_process(self.proc, sig, timeout)
         if not self.log.closed:
             self.log.close()
-        return self.proc.returncode
+        return rc
 
 
 # ---------------------------------------------------------------------------------------------
