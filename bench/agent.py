@@ -21,8 +21,10 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import json
+import multiprocessing as mp
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -74,22 +76,27 @@ def bench_core(periods: int) -> dict[str, float]:
             "realtime_factor": info["realtime_factor"]}
 
 
-def bench_pooled(n: int, seeds: int, periods: int) -> dict[str, object]:
-    ratios, rows = {}, []
-    wall = 0.0
-    flight = 0.0
-    for s in range(seeds):
-        sc = cn.fig1_like(n, seed=s)
-        setup = cn.ConnectivitySetup.from_scenario(sc, periods)
-        ev = cn.draw_events(sc, periods, s)
-        t0 = time.perf_counter()
-        traj, _, info = cn.run_spsa(sc, ev, setup)
-        wall += time.perf_counter() - t0
-        flight = info["flight_s"]
-        rows.append((cn.metrics(sc, traj, ev, setup),
-                     cn.metrics(sc, cn.run_oracle(sc, ev, setup), ev, setup)))
+def _pooled_seed(n: int, s: int, periods: int):
+    sc = cn.fig1_like(n, seed=s)
+    setup = cn.ConnectivitySetup.from_scenario(sc, periods)
+    ev = cn.draw_events(sc, periods, s)
+    t0 = time.perf_counter()
+    traj, _, info = cn.run_spsa(sc, ev, setup)
+    wall = time.perf_counter() - t0
+    return (cn.metrics(sc, traj, ev, setup),
+            cn.metrics(sc, cn.run_oracle(sc, ev, setup), ev, setup), wall, info["flight_s"])
+
+
+def bench_pooled(n: int, seeds: int, periods: int, jobs: int) -> dict[str, object]:
+    ratios = {}
+    # Seeds are independent: ``jobs`` processes share them (the summed run time is reported).
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+        res = list(ex.map(_pooled_seed, [n] * seeds, range(seeds), [periods] * seeds))
+    rows = [(r[0], r[1]) for r in res]
+    wall, flight = sum(r[2] for r in res), res[0][3]
     out: dict[str, object] = {"nodes": n, "seeds": seeds, "periods": periods,
-                              "flight_min_per_run": flight / 60.0, "wall_s": wall}
+                              "flight_min_per_run": flight / 60.0, "run_s_summed": wall,
+                              "jobs": jobs}
     for k in (100, 300, 500):
         if k > periods:
             continue
@@ -117,6 +124,9 @@ def main() -> None:
     ap.add_argument("--periods", type=int, default=500)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--quick", action="store_true", help="30 periods, 2 seeds")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                    help="processes for the pooled runs (default: one per CPU)")
+    ap.add_argument("--nodes", type=int, nargs="+", default=[10, 20])
     args = ap.parse_args()
     periods, seeds = (30, 2) if args.quick else (args.periods, args.seeds)
     t0 = time.perf_counter()
@@ -127,7 +137,7 @@ def main() -> None:
                      "extrapolated_500_periods_s": core["wall_s"] * 500 / periods,
                      "goal_500_periods_s": GOAL_500_S,
                      "ratio_to_goal": core["wall_s"] * 500 / periods / GOAL_500_S},
-        "pooled": [bench_pooled(n, seeds, periods) for n in (10, 20)],
+        "pooled": [bench_pooled(n, seeds, periods, args.jobs) for n in args.nodes],
         "wall_s": time.perf_counter() - t0,
     }
     print(json.dumps(out, indent=1))

@@ -80,6 +80,25 @@ class ConfigError(ValueError):
         self.source, self.key, self.expected = source, key, expected
 
 
+def _finite(v: Any) -> float | None:
+    """``v`` as a finite float; None for anything else (NaN, inf, a bool, an int too large)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _short(v: Any) -> str:
+    try:
+        r = repr(v)
+    except ValueError:   # an int with more digits than str() allows
+        return f"an integer of {v.bit_length()} bits"
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
 class _Reader:
     def __init__(self, source: str) -> None:
         self.source = source
@@ -103,14 +122,14 @@ class _Reader:
             if default is None:
                 raise self.err(name, "required")
             return default
-        v = d[key]
-        if isinstance(v, bool) or not isinstance(v, int | float) or math.isnan(v):
-            raise self.err(name, f"expected a number, got {v!r}")
-        if positive and not (v > 0 and math.isfinite(v)):
+        v = _finite(d[key])
+        if v is None:
+            raise self.err(name, f"expected a finite number, got {_short(d[key])}")
+        if positive and not v > 0:
             raise self.err(name, f"expected a positive number, got {v!r}")
         if v < lo:
             raise self.err(name, f"expected a number >= {lo:g}, got {v!r}")
-        return float(v)
+        return v
 
     def integer(self, d: dict[str, Any], key: str, name: str, default: int | None = None,
                 lo: int = 0) -> int:
@@ -120,7 +139,7 @@ class _Reader:
             return default
         v = d[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            raise self.err(name, f"expected an integer >= {lo}, got {v!r}")
+            raise self.err(name, f"expected an integer >= {lo}, got {_short(v)}")
         return v
 
     def choice(self, d: dict[str, Any], key: str, name: str, options: tuple[str, ...],
@@ -131,11 +150,10 @@ class _Reader:
         return v
 
     def point(self, v: Any, name: str) -> tuple[float, float]:
-        if not isinstance(v, list) or len(v) != 2 or not all(
-                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-                for x in v):
-            raise self.err(name, f"expected [east, north] in metres, got {v!r}")
-        return float(v[0]), float(v[1])
+        xy = [_finite(x) for x in v] if isinstance(v, list) and len(v) == 2 else [None]
+        if None in xy:
+            raise self.err(name, f"expected [east, north] in metres, got {_short(v)}")
+        return xy[0], xy[1]
 
 
 def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
@@ -237,10 +255,13 @@ def load_config(path: str | Path) -> PlanRequest:
     """Read and check a planner configuration file."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as e:
         raise ConfigError(str(path), "<file>", f"cannot read: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
+    except UnicodeDecodeError as e:
+        raise ConfigError(str(path), "<file>", f"not UTF-8 text: {e.reason} at byte "
+                          f"{e.start}") from None
+    except (ValueError, RecursionError) as e:   # TOMLDecodeError, or an int too long to read
         raise ConfigError(str(path), "<file>", f"not TOML: {e}") from None
     return parse_config(data, str(path))
 
@@ -285,22 +306,98 @@ def plan_to_dict(plan: Plan) -> dict[str, Any]:
     }
 
 
-def plan_from_dict(d: dict[str, Any]) -> Plan:
-    """A :class:`Plan` from a plan file's content (the file's fields only)."""
-    chs = d["channel"] if isinstance(d["channel"], list) else [d["channel"]]
-    chs = sorted(chs, key=lambda e: e.get("band", 0))
-    channel = Channel(tuple(Band(e["c1_db"], e["c2_db_per_m"], e["noise_w"]) for e in chs),
-                      chs[0]["K"], chs[0]["interference"])
-    nodes = tuple(Node(int(n["id"]), tuple(n["position"]), tuple(n["target"]), bool(n["fixed"]),
-                       float(n["p_max"])) for n in d["nodes"])
-    links = tuple(LinkPlan(int(e["from"]), int(e["to"]), int(e.get("band", 0)),
-                           float(e["power_w"]), float(e["capacity"])) for e in d["links"])
-    flows = tuple(FlowPlan(int(f["dest"]), {int(k): float(v) for k, v in f["demand"].items()},
-                           {(int(e["from"]), int(e["to"])): float(e["rate"])
-                            for e in f["link_rates"]}) for f in d["flows"])
+def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
+    """A :class:`Plan` from a plan file's content (the file's fields only).
+
+    A malformed plan (a missing key, a wrong type, a non-finite or negative number) fails with
+    :class:`ConfigError` naming the key, never with whatever the conversion would raise.
+    """
+    r = _Reader(source)
+    r.keys(d, "", PLAN_KEYS)
+    for key in sorted(PLAN_KEYS):
+        if key not in d:
+            raise r.err(key, "required")
+
+    def items(v: Any, name: str) -> list[Any]:
+        if not isinstance(v, list):
+            raise r.err(name, f"expected an array, got {_short(v)}")
+        return v
+
+    def table(v: Any, name: str, keys: set[str], optional: set[str] = frozenset()) -> dict:
+        t = r.keys(v, name, keys | optional)
+        for key in sorted(keys - set(t)):
+            raise r.err(f"{name}.{key}", "required")
+        return t
+
+    multi = isinstance(d["channel"], list)
+    chs = items(d["channel"], "channel") if multi else [d["channel"]]
+    if not chs:
+        raise r.err("channel", "expected at least one band")
+    bands = []
+    for k, e in enumerate(chs):
+        name = f"channel[{k}]" if multi else "channel"
+        e = table(e, name, CHANNEL_KEYS, {"band"} if multi else set())
+        bands.append((r.integer(e, "band", f"{name}.band", 0), name, e, Band(
+            r.number(e, "c1_db", f"{name}.c1_db"),
+            r.number(e, "c2_db_per_m", f"{name}.c2_db_per_m", lo=0.0),
+            r.number(e, "noise_w", f"{name}.noise_w", positive=True))))
+    bands.sort(key=lambda b: b[0])
+    _, name, first, _ = bands[0]     # K and the interference model: the first band's entry
+    channel = Channel(tuple(b for *_, b in bands),
+                      r.number(first, "K", f"{name}.K", positive=True),
+                      r.choice(first, "interference", f"{name}.interference",
+                               INTERFERENCE_MODELS, "paper"))
+    nodes = []
+    for k, n in enumerate(items(d["nodes"], "nodes")):
+        name = f"nodes[{k}]"
+        n = table(n, name, NODE_KEYS)
+        if not isinstance(n["fixed"], bool):
+            raise r.err(f"{name}.fixed", f"expected true or false, got {_short(n['fixed'])}")
+        nodes.append(Node(r.integer(n, "id", f"{name}.id"),
+                          r.point(n["position"], f"{name}.position"),
+                          r.point(n["target"], f"{name}.target"), n["fixed"],
+                          r.number(n, "p_max", f"{name}.p_max", positive=True)))
+    links = []
+    for k, e in enumerate(items(d["links"], "links")):
+        name = f"links[{k}]"
+        e = table(e, name, LINK_KEYS, {"band"})
+        links.append(LinkPlan(r.integer(e, "from", f"{name}.from"),
+                              r.integer(e, "to", f"{name}.to"),
+                              r.integer(e, "band", f"{name}.band", 0),
+                              r.number(e, "power_w", f"{name}.power_w", lo=0.0),
+                              r.number(e, "capacity", f"{name}.capacity", lo=0.0)))
+    flows = []
+    for k, f in enumerate(items(d["flows"], "flows")):
+        name = f"flows[{k}]"
+        f = table(f, name, FLOW_KEYS)
+        dem = f["demand"]
+        if not isinstance(dem, dict):
+            raise r.err(f"{name}.demand", "expected a table {node id = a_i, ...}")
+        demand = {}
+        for key in dem:
+            if not isinstance(key, str) or not (key.isascii() and key.isdigit()):
+                raise r.err(f"{name}.demand", f"expected node ids as keys, got {_short(key)}")
+            demand[int(key)] = r.number(dem, key, f"{name}.demand.{key}", positive=True)
+        rates = {}
+        for j, e in enumerate(items(f["link_rates"], f"{name}.link_rates")):
+            rn = f"{name}.link_rates[{j}]"
+            e = table(e, rn, RATE_KEYS)
+            rates[(r.integer(e, "from", f"{rn}.from"), r.integer(e, "to", f"{rn}.to"))] = \
+                r.number(e, "rate", f"{rn}.rate", lo=0.0)
+        flows.append(FlowPlan(r.integer(f, "dest", f"{name}.dest"), demand, rates))
     obj = d["objective"]
-    return Plan(nodes, channel, links, flows, math.nan if obj is None else float(obj),
-                bool(d["feasible"]), int(d["iterations"]), float(d["solve_s"]), str(d["solver"]))
+    objective = math.nan if obj is None else r.number(d, "objective", "objective", lo=0.0)
+    if not isinstance(d["feasible"], bool):
+        raise r.err("feasible", f"expected true or false, got {_short(d['feasible'])}")
+    if not isinstance(d["solver"], str):
+        raise r.err("solver", f"expected a string, got {_short(d['solver'])}")
+    return Plan(tuple(nodes), channel, tuple(links), tuple(flows), objective, d["feasible"],
+                r.integer(d, "iterations", "iterations"),
+                r.number(d, "solve_s", "solve_s", lo=0.0), d["solver"])
+
+
+def _no_constant(name: str) -> float:
+    raise ValueError(f"{name} is not strict JSON")
 
 
 def write_plan(plan: Plan, path: str | Path) -> None:
@@ -309,5 +406,17 @@ def write_plan(plan: Plan, path: str | Path) -> None:
 
 
 def read_plan(path: str | Path) -> Plan:
-    """Read a plan file written by :func:`write_plan`."""
-    return plan_from_dict(json.loads(Path(path).read_text()))
+    """Read a plan file written by :func:`write_plan`; :class:`ConfigError` if unusable."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"), parse_constant=_no_constant)
+    except OSError as e:
+        raise ConfigError(str(path), "<file>", f"cannot read: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(str(path), "<file>", f"not UTF-8 text: {e.reason} at byte "
+                          f"{e.start}") from None
+    except ValueError as e:   # json.JSONDecodeError, NaN/Infinity, over-deep nesting
+        raise ConfigError(str(path), "<file>", f"not a JSON plan: {e}") from None
+    except RecursionError:
+        raise ConfigError(str(path), "<file>", "not a JSON plan: nested too deep") from None
+    return plan_from_dict(data, str(path))

@@ -35,6 +35,9 @@ dwell2  same, snapshot ``h^2``; compute (16)-(18), add (5) if ``i*``, safety fil
 move3   fly to the new ``x`` (the next period starts from there)
 ======= ===================================================================================
 
+With ``PeriodTiming.pairs = m > 1`` the four phases move1..dwell2 repeat ``m`` times with a
+fresh ``Delta`` each (``move1#2`` ...), and the update uses the mean of the ``m`` estimates.
+
 If Floodmin does not complete (a neighbour's message missing in some round), the agent does
 not take the coverage step this period, whatever it believes ``i*`` is: two robots moving for
 one event is worse than none.
@@ -65,6 +68,7 @@ from onboard.autopilot import (
     Position,
     Refused,
     VehicleEvent,
+    valid_latlon_e7,
 )
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import MavPort
@@ -77,6 +81,7 @@ from onboard.protocol import (
 )
 from onboard.rssi import FilterParams, LinkGains
 from onboard.safety import SafetyFilter
+from onboard.signing import Signing
 from onboard.tlog import TlogWriter
 
 log = logging.getLogger(__name__)
@@ -97,6 +102,21 @@ __all__ = ["AUTOPILOT", "EVENTS", "GUIDED", "STATES", "STREAMS", "Agent", "Agent
            "AlgorithmParams", "PeriodRecord", "PeriodTiming"]
 
 
+#: Events are kept for at most this many periods ahead, and at most this many in all.
+EVENT_HORIZON = 8
+MAX_EVENTS = 64
+#: A change of the autopilot clock's offset larger than this needs a second reading.
+CLOCK_JUMP_S = 5.0
+
+#: On a radio port the agent reads only the radio's reports, neighbours' positions and TUNNEL
+#: payloads: neighbours' heartbeats are framed and logged but not decoded, and the legacy
+#: ``RADIO`` that SiK sends after each ``RADIO_STATUS`` with the same payload is dropped unread.
+RADIO_PORT_FRAMING: dict[str, Any] = {
+    "ignore": (M.MAVLINK_MSG_ID_HEARTBEAT,),
+    "twins": {M.MAVLINK_MSG_ID_RADIO: M.MAVLINK_MSG_ID_RADIO_STATUS},
+}
+
+
 @dataclass(frozen=True)
 class PeriodTiming:
     """Lengths of a period's phases in seconds (see the module docstring)."""
@@ -104,18 +124,34 @@ class PeriodTiming:
     flood_s: float = 2.0
     move_s: float = 5.0
     dwell_s: float = 6.0   # includes the filters' settle time
+    #: perturbation pairs per period: their gradient estimates are averaged (less noise per
+    #: step, for 2 moves and 2 dwells more flight each)
+    pairs: int = 1
+
+    def __post_init__(self) -> None:
+        if self.pairs < 1:
+            raise ValueError(f"pairs must be at least 1, got {self.pairs}")
 
     @property
     def period_s(self) -> float:
         """Length of one period."""
-        return self.flood_s + 3 * self.move_s + 2 * self.dwell_s
+        m = self.pairs
+        return self.flood_s + (2 * m + 1) * self.move_s + 2 * m * self.dwell_s
 
     def phases(self) -> list[tuple[str, float, float]]:
-        """(name, start, end) of each phase, relative to the period start."""
+        """(name, start, end) of each phase, relative to the period start.
+
+        Pair ``p > 0`` (0-based) has its phases named with the suffix ``#p+1``
+        (``move1#2``, ``dwell1#2``, ...).
+        """
+        seq = [("flood", self.flood_s)]
+        for p in range(self.pairs):
+            sfx = f"#{p + 1}" if p else ""
+            seq += [(f"move1{sfx}", self.move_s), (f"dwell1{sfx}", self.dwell_s),
+                    (f"move2{sfx}", self.move_s), (f"dwell2{sfx}", self.dwell_s)]
+        seq.append(("move3", self.move_s))
         out, t = [], 0.0
-        for name, d in (("flood", self.flood_s), ("move1", self.move_s),
-                        ("dwell1", self.dwell_s), ("move2", self.move_s),
-                        ("dwell2", self.dwell_s), ("move3", self.move_s)):
+        for name, d in seq:
             out.append((name, t, t + d))
             t += d
         return out
@@ -153,11 +189,15 @@ class AgentConfig:
     algorithm: AlgorithmParams = field(default_factory=AlgorithmParams)
     filter: FilterParams = field(default_factory=FilterParams)
     mission_start_unix: float = 0.0
-    radio_heartbeat_hz: float = 4.0
+    radio_heartbeat_hz: float = 4.0            # while measuring (a dwell)
+    radio_idle_heartbeat_hz: float = 1.0       # otherwise: keeps the link and its reports alive
     heartbeat_timeout_s: float = 3.0
     link_timeout_s: float = 12.0
     takeoff: bool = True
     seed: int = 0
+    #: the swarm's MAVLink 2 signing key (onboard.signing); None: links unsigned
+    signing_key: bytes | None = field(default=None, repr=False)
+    sign_autopilot: bool = False   # the autopilot link too (the autopilot must hold the key)
 
 
 @dataclass
@@ -194,7 +234,20 @@ class Agent:
         names = [*([AUTOPILOT] if autopilot is None else []), EVENTS, *cfg.radios]
         self.ports = {n: MavPort(cfg.sysid, AGENT_COMPID,
                                  TlogWriter(Path(tlog_dir) / f"agent{cfg.id}-{n}.tlog", epoch_s)
-                                 if tlog_dir is not None else None) for n in names}
+                                 if tlog_dir is not None else None,
+                                 **(RADIO_PORT_FRAMING if n in cfg.radios else {}),
+                                 signing=self._signing(n, link_id), epoch_s=epoch_s)
+                      for link_id, n in enumerate(names)}
+        eps0 = cfg.algorithm.eps(0)
+        if 2.0 * math.sqrt(2.0) * eps0 > cfg.max_step_m:
+            # The move from x - eps Delta to x + eps Delta is 2 sqrt(2) eps long; the step limit
+            # would cut it short and (16) would divide by a displacement never flown.
+            log.warning("agent %d: eps %.1f m needs max_step_m >= %.1f m for its perturbation "
+                        "moves (max_step_m is %.1f): the gradient estimate will be biased",
+                        cfg.id, eps0, 2.0 * math.sqrt(2.0) * eps0, cfg.max_step_m)
+        if cfg.signing_key is None:
+            log.warning("agent %d: MAVLink signing is off: anyone on the radio band can send "
+                        "this agent Floodmin, events and positions ([signing] key_file)", cfg.id)
         self.links = {n: LinkGains(n, cfg.filter) for n in cfg.radios}
         self.autopilot: Autopilot = autopilot if autopilot is not None else \
             MavlinkAutopilot(self.ports[AUTOPILOT], cfg.sysid, cfg.origin)
@@ -224,7 +277,9 @@ class Agent:
         self._next_pos_share = 0.0
         self._next_setpoint = math.inf
         self._setpoint: np.ndarray | None = None
-        self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0, "refused": 0}
+        self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0, "refused": 0,
+                         "foreign_source": 0, "not_for_us": 0, "bad_position": 0,
+                         "event_out_of_range": 0, "clock_jumps": 0}
 
     # -- helpers ------------------------------------------------------------------------------
     def _event(self, now: float, kind: str, detail: str = "") -> None:
@@ -252,6 +307,15 @@ class Agent:
         k = math.floor((unix - self.cfg.mission_start_unix) / p)
         return k, unix - (self.cfg.mission_start_unix + k * p)
 
+    def _signing(self, port: str, link_id: int) -> Signing | None:
+        """Each port signs with its own link id; radio ports also take the radio's reports."""
+        key = self.cfg.signing_key
+        if key is None or (port == AUTOPILOT and not self.cfg.sign_autopilot):
+            return None
+        if port in self.cfg.radios:
+            return Signing.radio_port(key, link_id)
+        return Signing(key, link_id)
+
     def _setpoint_to(self, now: float, en: np.ndarray) -> None:
         """Command a position (east, north) at the deployment altitude, re-sent every second."""
         self._setpoint = np.asarray(en, dtype=float)
@@ -265,6 +329,7 @@ class Agent:
     # -- input --------------------------------------------------------------------------------
     def deliver(self, port: str, data: bytes, now: float) -> None:
         """Bytes received on ``port``."""
+        self._now = max(self._now, now)
         p = self.ports.get(port)
         if p is None:
             log.warning("agent %d: data on unknown port %r dropped", self.cfg.id, port)
@@ -275,7 +340,8 @@ class Agent:
             return
         for m in p.feed(data, now):
             if port == EVENTS:
-                self._tunnel(m, now, port)
+                if m.get_type() == "TUNNEL":   # a ground station's heartbeats etc. come too
+                    self._tunnel(m, now, port)
             else:
                 self._radio(port, m, now)
 
@@ -302,7 +368,21 @@ class Agent:
             self.position = np.array([ev.east, ev.north])
             self.rel_alt = ev.rel_alt
         elif isinstance(ev, Clock):
-            self.unix_offset = ev.unix_s - now
+            off = ev.unix_s - now
+            if self.unix_offset is not None and abs(off - self.unix_offset) > CLOCK_JUMP_S:
+                # One absurd SYSTEM_TIME must not move the period clock: a jump is taken only
+                # when the next reading confirms it.
+                self.counters["clock_jumps"] += 1
+                if self._clock_candidate is None or \
+                        abs(off - self._clock_candidate) > CLOCK_JUMP_S:
+                    self._clock_candidate = off
+                    log.warning("agent %d: autopilot clock jumped by %.1f s: waiting for the "
+                                "next SYSTEM_TIME to confirm", self.cfg.id,
+                                off - self.unix_offset)
+                    return
+                self._event(now, "clock jump", f"{off - self.unix_offset:+.1f} s")
+            self._clock_candidate = None
+            self.unix_offset = off
         elif isinstance(ev, Bringup):
             if ev.step == "armed":
                 self._event(now, "armed")
@@ -316,6 +396,7 @@ class Agent:
                      ev.result)
 
     _bringup_started = False
+    _clock_candidate: float | None = None
 
     def _start_bringup(self, now: float) -> None:
         self._bringup_started = True
@@ -327,30 +408,58 @@ class Agent:
         kind = m.get_type()
         if kind in ("RADIO_STATUS", "RADIO"):
             # Filters only matter while measuring (a dwell); elsewhere just check the report.
-            r = link.feed(m, now, filtering=self.state == "period" and
-                          self._phase in ("dwell1", "dwell2"))
+            # Measuring means holding a position: the dwell's readings are averaged.
+            measuring = self._measuring()
+            r = link.feed(m, now, filtering=measuring, hovering=measuring)
             if r is not None and r.h_out_db is not None and self.position is not None \
                     and r.h_out_db >= self.cfg.algorithm.h_1:
                 self.last_good_pos[port] = self.position.copy()
             return
         nb = self.cfg.radios[port]
-        if kind == "GLOBAL_POSITION_INT" and m.get_srcSystem() == \
-                self.cfg.neighbour_sysids.get(nb, nb) and (m.lat != 0 or m.lon != 0):
+        if m.get_srcSystem() != self.cfg.neighbour_sysids.get(nb, nb):
+            # Only the neighbour this radio links to speaks on it (and the radio, above).
+            self._refuse(now, "foreign_source", port, m)
+            return
+        if kind == "GLOBAL_POSITION_INT" and (m.lat != 0 or m.lon != 0):
+            if not valid_latlon_e7(m.lat, m.lon):
+                self._refuse(now, "bad_position", port, m)
+                return
             n, e, _ = geodetic_to_ned(self.cfg.origin, m.lat * 1e-7, m.lon * 1e-7, 0.0)
             if math.isfinite(n) and math.isfinite(e):
                 self.neighbour_pos[nb] = np.array([e, n])
         elif kind == "TUNNEL":
             self._tunnel(m, now, port)
 
+    def _refuse(self, now: float, counter: str, port: str, m: Any) -> None:
+        self.counters[counter] += 1
+        n = self.counters[counter]
+        if n <= 3 or n % 1000 == 0:   # logged, but a flood of them must not flood the log
+            log.warning("agent %d: %s from %d/%d on %s refused (%s, %d so far)", self.cfg.id,
+                        m.get_type(), m.get_srcSystem(), m.get_srcComponent(), port, counter, n)
+
     def _tunnel(self, m: Any, now: float, port: str) -> None:
+        if m.target_system not in (0, self.cfg.sysid):
+            self._refuse(now, "not_for_us", port, m)
+            return
         try:
             p = decode_tunnel(m)
         except ProtocolError as e:
             self.counters["bad_tunnel"] += 1
-            log.warning("agent %d: bad TUNNEL on %s: %s", self.cfg.id, port, e)
+            n = self.counters["bad_tunnel"]
+            if n <= 3 or n % 1000 == 0:
+                log.warning("agent %d: bad TUNNEL on %s: %s (%d so far)", self.cfg.id, port, e,
+                            n)
             return
         if isinstance(p, Event):
+            # Only the coming periods' events are kept: a table for every u32 period would grow
+            # without bound (before the first period, the newest few are kept).
+            ahead = (p.period - self._k) % 2**32 if self._k >= 0 else 0
+            if ahead > EVENT_HORIZON:
+                self.counters["event_out_of_range"] += 1
+                return
             self.event_z[p.period] = np.array([p.east, p.north])
+            while len(self.event_z) > MAX_EVENTS:
+                del self.event_z[next(iter(self.event_z))]
         elif isinstance(p, Floodmin) and port in self.cfg.radios \
                 and p.sender == self.cfg.radios[port]:
             self._flood.setdefault(p.round, {})[port] = p
@@ -362,6 +471,8 @@ class Agent:
     # -- time ---------------------------------------------------------------------------------
     def deadline(self) -> float:
         """Next time the agent has something to do."""
+        if any(p.pending for p in self.ports.values()):
+            return self._now   # a reply queued while handling input (e.g. the next command)
         t = min(self._next_radio_hb, self.autopilot.deadline(), self._next_setpoint,
                 self._phase_deadline)
         return min(t, self.last_hb + self.cfg.heartbeat_timeout_s
@@ -420,7 +531,11 @@ class Agent:
     def _radio_chatter(self, now: float) -> None:
         if now < self._next_radio_hb:
             return
-        self._next_radio_hb = now + 1.0 / self.cfg.radio_heartbeat_hz
+        # SiK reports once per heartbeat it forwards; reports are only needed fast while
+        # measuring, and every heartbeat costs airtime on every radio.
+        hz = self.cfg.radio_heartbeat_hz if self._measuring() else \
+            self.cfg.radio_idle_heartbeat_hz
+        self._next_radio_hb = now + 1.0 / hz
         hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
                                          0, 0, M.MAV_STATE_ACTIVE, 3)
         share = now >= self._next_pos_share and self.position is not None
@@ -435,6 +550,9 @@ class Agent:
             self.ports[name].send(hb, now)
             if share:
                 self.ports[name].send(pos, now)
+
+    def _measuring(self) -> bool:
+        return self.state == "period" and self._phase.startswith("dwell")
 
     def _to_start(self, now: float) -> None:
         if self.position is None or self.rel_alt is None:
@@ -484,8 +602,8 @@ class Agent:
             return
         k, into = self._period_of(unix)
         if self.state == "ready":
-            if k <= self._k or into > self.cfg.timing.flood_s * 0.5:
-                return   # join at the start of a period, never halfway
+            if k < 0 or k == self._k or into > self.cfg.timing.flood_s * 0.5:
+                return   # the mission has begun; join at a new period's start, never halfway
             self._go(now, "period", f"period {k}")
             self._begin_period(now, k)
         if k != self._k:
@@ -507,7 +625,11 @@ class Agent:
         self._k = k
         self._phase = ""
         alg = self.cfg.algorithm
-        self._delta = spsa.perturbation(self.rng)
+        # One Delta per perturbation pair (the first drawn as with a single pair).
+        self._deltas = [spsa.perturbation(self.rng) for _ in range(self.cfg.timing.pairs)]
+        self._delta = self._deltas[0]
+        self._u2s: list[np.ndarray] = []
+        self._link_log: dict[int, dict[str, float | None]] = {}
         self._eps = alg.eps(k)
         self._flood = {}
         self._round_sent = -1
@@ -543,44 +665,65 @@ class Agent:
                 continue
             self._best = min(self._best, (m.best_dist, m.best_id))
 
+    @staticmethod
+    def _split(phase: str) -> tuple[str, int]:
+        """``"dwell2#3"`` -> ``("dwell2", 2)``: the phase kind and its 0-based pair."""
+        kind, _, p = phase.partition("#")
+        return kind, int(p) - 1 if p else 0
+
     def _enter_phase(self, now: float, phase: str) -> None:
-        x, eps, delta = self.x, self._eps, self._delta
+        kind, pair = self._split(phase)
+        x, eps = self.x, self._eps
         here = self.position if self.position is not None else x
-        if phase == "move1":
-            self._setpoint_to(now, self.safety.filter(x - eps * delta, here).x)
-        elif phase == "move2":
-            self._setpoint_to(now, self.safety.filter(x + eps * delta, here).x)
-        elif phase in ("dwell1", "dwell2"):
+        if kind == "move1":
+            self._delta = self._deltas[pair]
+            self._setpoint_to(now, self.safety.filter(x - eps * self._delta, here).x)
+        elif kind == "move2":
+            self._setpoint_to(now, self.safety.filter(x + eps * self._delta, here).x)
+        elif kind in ("dwell1", "dwell2"):
             for link in self.links.values():
                 link.reset(now)
+            self._next_radio_hb = min(self._next_radio_hb, now)   # fast reports from now
 
     def _leave_phase(self, now: float, phase: str) -> None:
-        if phase == "flood":
+        kind, pair = self._split(phase)
+        if kind == "flood":
             self._fold(self.cfg.algorithm.floodmin_rounds - 1)
-        elif phase == "dwell1":
+        elif kind == "dwell1":
             self._h1 = {p: self._snapshot(link) for p, link in self.links.items()}
-        elif phase == "dwell2":
-            self._update(now, {p: self._snapshot(link) for p, link in self.links.items()})
+        elif kind == "dwell2":
+            self._pair_estimate({p: self._snapshot(link) for p, link in self.links.items()},
+                                pair == 0)
+            if pair == self.cfg.timing.pairs - 1:
+                self._update(now)
 
     @staticmethod
     def _snapshot(link: LinkGains) -> tuple[float | None, float | None]:
         e_out, e_in = link.h_out.estimate, link.h_in.estimate
         return (e_out[0] if e_out else None, e_in[0] if e_in else None)
 
-    def _update(self, now: float, h2: dict[str, tuple[float | None, float | None]]) -> None:
+    def _pair_estimate(self, h2: dict[str, tuple[float | None, float | None]],
+                       log_links: bool) -> None:
+        """(16)-(18) from one perturbation pair's two dwells."""
+        alg = self.cfg.algorithm
+        meas = []
+        for port, (h2_out, h2_in) in h2.items():
+            h1_out, h1_in = self._h1.get(port, (None, None))
+            meas.append(spsa.LinkMeasurement(h1_out, h2_out, h1_in, h2_in))
+            if log_links:
+                self._link_log[self.cfg.radios[port]] = {"h1_out": h1_out, "h2_out": h2_out,
+                                                         "h1_in": h1_in, "h2_in": h2_in}
+        self._u2s.append(spsa.connectivity_step(meas, self._eps, self._delta,
+                                                alg.gamma(self._k), alg.kappa_1, alg.h_1,
+                                                alg.penalty, alg.softness_db))
+
+    def _update(self, now: float) -> None:
         alg = self.cfg.algorithm
         k, x = self._k, self.x
         gamma = alg.gamma(k)
-        meas = []
-        link_log: dict[int, dict[str, float | None]] = {}
-        for port, (h2_out, h2_in) in h2.items():
-            h1_out, h1_in = self._h1.get(port, (None, None))
-            m = spsa.LinkMeasurement(h1_out, h2_out, h1_in, h2_in)
-            meas.append(m)
-            link_log[self.cfg.radios[port]] = {"h1_out": h1_out, "h2_out": h2_out,
-                                               "h1_in": h1_in, "h2_in": h2_in}
-        u2 = spsa.connectivity_step(meas, self._eps, self._delta, gamma, alg.kappa_1, alg.h_1,
-                                    alg.penalty, alg.softness_db)
+        link_log = self._link_log
+        # The pairs' estimates averaged: same expectation, variance over the number of pairs.
+        u2 = np.mean(self._u2s, axis=0) if self._u2s else np.zeros(2)
         z = self.event_z.get(k)
         i_star = self._best[1] if self._flood_complete else None
         u1 = np.zeros(2)

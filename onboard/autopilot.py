@@ -135,6 +135,11 @@ class Autopilot(Protocol):
         """Next time :meth:`poll` has something to do."""
 
 
+def valid_latlon_e7(lat: int, lon: int) -> bool:
+    """A GLOBAL_POSITION_INT latitude/longitude (1e-7 deg) that can be a place on Earth."""
+    return abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000
+
+
 _COMMAND_NAMES = {M.MAV_CMD_SET_MESSAGE_INTERVAL: "set_message_interval",
                   M.MAV_CMD_DO_SET_MODE: "set_mode", M.MAV_CMD_COMPONENT_ARM_DISARM: "arm",
                   M.MAV_CMD_NAV_TAKEOFF: "takeoff", M.MAV_CMD_REQUEST_MESSAGE: "request"}
@@ -153,6 +158,7 @@ class MavlinkAutopilot:
         self.origin = origin
         self.commands = CommandQueue(port, sysid)
         self.texts: deque[str] = deque(maxlen=100)   # the vehicle's last STATUSTEXTs
+        self.invalid = 0                               # positions no place on Earth has
         self._out: list[VehicleEvent] = []
 
     def feed(self, data: bytes, now: float) -> list[VehicleEvent]:
@@ -180,6 +186,9 @@ class MavlinkAutopilot:
         elif kind == "GLOBAL_POSITION_INT":
             if m.lat == 0 and m.lon == 0:
                 return self._out   # ArduPilot sends 0/0 until its EKF has a position
+            if not valid_latlon_e7(m.lat, m.lon):
+                self.invalid += 1  # INT32_MIN is what a C autopilot sends for NaN
+                return self._out
             n, e, _ = geodetic_to_ned(self.origin, m.lat * 1e-7, m.lon * 1e-7, 0.0)
             if math.isfinite(n) and math.isfinite(e):
                 self._out.append(Position(e, n, m.relative_alt * 1e-3))

@@ -29,12 +29,15 @@ Only ``id`` and ``[origin]`` are required::
     [radios]                     # one entry per --radio, in the order given on the command line
     neighbours = [1, 3]          # the neighbour id each radio links to
     sysids = [1, 3]              # their autopilots' system ids (default: the neighbour ids)
-    heartbeat_hz = 4.0           # HEARTBEAT rate on each radio (SiK reports once per heartbeat)
+    heartbeat_hz = 4.0           # HEARTBEAT rate on each radio while measuring (SiK reports
+                                 # once per heartbeat)
+    idle_heartbeat_hz = 1.0      # the rate otherwise
 
     [timing]                     # onboard.agent.PeriodTiming
     flood_s = 2.0
     move_s = 5.0
     dwell_s = 6.0
+    pairs = 1                    # perturbation pairs per period, estimates averaged
 
     [algorithm]                  # onboard.agent.AlgorithmParams; gamma/eps: a number or a table
     kappa_1 = 2.0                # of onboard.spsa.StepSchedule fields
@@ -55,6 +58,10 @@ Only ``id`` and ``[origin]`` are required::
     [autopilot]
     backend = "mavlink"          # "mavlink" (pymavlink, ArduPilot) or "mavsdk" (PX4 style)
 
+    [signing]                    # MAVLink 2 signing (onboard.signing); absent: unsigned
+    key_file = "swarm.key"       # from `mavswarm keygen`; relative to this file; mode 0600
+    autopilot = false            # sign the autopilot link too (the autopilot has the key)
+
 Radio port names inside the agent (and in its tlog names) are ``radio<neighbour id>``.
 """
 
@@ -74,8 +81,10 @@ from onboard.agent import AgentConfig, AlgorithmParams, PeriodTiming
 from onboard.autopilot import BACKENDS
 from onboard.geo import Geodetic
 from onboard.rssi import FilterParams
+from onboard.signing import SigningKeyError, load_key
 
-_TOP = {"id", "sysid", "seed", "mission_start", "origin", "flight", "workspace", "radios",
+_TOP = {"signing", "id", "sysid", "seed", "mission_start", "origin", "flight", "workspace",
+        "radios",
         "timing", "algorithm", "filter", "safety", "failsafe", "autopilot"}
 
 
@@ -214,7 +223,7 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
         if start is not None and not _inside(workspace, start):
             raise r.err("flight.start", f"{list(start)} lies outside workspace.polygon")
 
-    rd = r.table(data, "radios", {"neighbours", "sysids", "heartbeat_hz"})
+    rd = r.table(data, "radios", {"neighbours", "sysids", "heartbeat_hz", "idle_heartbeat_hz"})
     nbs = rd.get("neighbours", [])
     if not isinstance(nbs, list) or not all(isinstance(x, int) and not isinstance(x, bool)
                                             and 0 <= x <= 255 for x in nbs):
@@ -230,11 +239,16 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
         raise r.err("radios.sysids", f"expected {len(nbs)} system ids (one per neighbour), "
                                      f"got {sysids!r}")
     hb_hz = r.number(rd, "heartbeat_hz", "radios.heartbeat_hz", 4.0, lo=0.1, hi=50.0)
+    idle_hz = r.number(rd, "idle_heartbeat_hz", "radios.idle_heartbeat_hz", 1.0, lo=0.1,
+                       hi=50.0)
     ports = tuple(radio_port_name(n) for n in nbs)
 
     t = r.table(data, "timing", {f.name for f in fields(PeriodTiming)})
-    timing = PeriodTiming(**{f.name: r.number(t, f.name, f"timing.{f.name}", f.default,
-                                              positive=True) for f in fields(PeriodTiming)})
+    timing = PeriodTiming(**{f.name: (r.integer(t, f.name, f"timing.{f.name}", f.default,
+                                                lo=1, hi=20) if f.name == "pairs" else
+                                      r.number(t, f.name, f"timing.{f.name}", f.default,
+                                               positive=True))
+                             for f in fields(PeriodTiming)})
 
     alg_d = r.table(data, "algorithm", {f.name for f in fields(AlgorithmParams)})
     base = AlgorithmParams()
@@ -278,6 +292,25 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
                      positive=True)
     link_to = r.number(fs, "link_timeout_s", "failsafe.link_timeout_s", 12.0, positive=True)
 
+    sg = r.table(data, "signing", {"key_file", "autopilot"})
+    key = None
+    if "key_file" in sg:
+        kf = sg["key_file"]
+        if not isinstance(kf, str) or not kf:
+            raise r.err("signing.key_file", f"expected a file name, got {kf!r}")
+        kp = Path(kf)
+        if not kp.is_absolute() and source not in ("<config>", ""):
+            kp = Path(source).parent / kp
+        try:
+            key = load_key(kp)
+        except SigningKeyError as e:
+            raise r.err("signing.key_file", str(e)) from None
+    sign_ap = sg.get("autopilot", False)
+    if not isinstance(sign_ap, bool):
+        raise r.err("signing.autopilot", f"expected true or false, got {sign_ap!r}")
+    if sign_ap and key is None:
+        raise r.err("signing.autopilot", "needs signing.key_file")
+
     ap = r.table(data, "autopilot", {"backend"})
     backend = ap.get("backend", "mavlink")
     if backend not in BACKENDS:
@@ -288,8 +321,9 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
         neighbour_sysids=dict(zip(nbs, sysids, strict=True)), altitude_m=altitude,
         start=start, workspace=workspace, max_step_m=max_step, min_separation_m=min_sep,
         timing=timing, algorithm=algorithm, filter=filt, mission_start_unix=mission_start,
-        radio_heartbeat_hz=hb_hz, heartbeat_timeout_s=hb_to, link_timeout_s=link_to,
-        takeoff=takeoff, seed=seed)
+        radio_heartbeat_hz=hb_hz, radio_idle_heartbeat_hz=idle_hz, heartbeat_timeout_s=hb_to,
+        link_timeout_s=link_to,
+        takeoff=takeoff, seed=seed, signing_key=key, sign_autopilot=sign_ap)
     return AgentFile(cfg, backend, ports, source)
 
 

@@ -40,6 +40,8 @@ M = mavlink2
 AGENT_COMPID = 191
 #: TUNNEL payload capacity.
 TUNNEL_MAX = 128
+#: Largest finite float32.
+FLT32_MAX = 3.4028234663852886e38
 
 
 class ProtocolError(ValueError):
@@ -93,6 +95,12 @@ class Floodmin(_Payload):
         _finite(self.best_dist)
         if self.best_dist < 0:
             raise ProtocolError("negative distance")
+
+    def pack(self) -> bytes:
+        # A finite distance beyond float32 (to an absurd but finite event) goes as the largest
+        # float32: still "farther than anything", where struct would raise.
+        return struct.pack(self.FMT, self.period, self.round, self.best_id, self.sender,
+                           min(self.best_dist, FLT32_MAX))
 
 
 @dataclass(frozen=True)
@@ -183,8 +191,11 @@ PAYLOADS: dict[int, type[_Payload]] = {c.TYPE: c for c in (Floodmin, Event, XHat
 def decode_tunnel(msg: Any) -> _Payload | None:
     """The mavswarm payload of a TUNNEL message; None if the type is not ours.
 
-    Raises :class:`ProtocolError` for one of our types with a malformed body.
+    Raises :class:`ProtocolError` for one of our types with a malformed body.  Any other
+    message (a HEARTBEAT on the events port, say) is not ours either: None.
     """
+    if msg.get_type() != "TUNNEL":
+        return None
     cls = PAYLOADS.get(int(msg.payload_type))
     if cls is None:
         return None

@@ -90,6 +90,12 @@ class DecoderCounters:
     remote_unheard: int = 0   # remrssi = remnoise = 0: the remote direction is not usable
 
 
+def _loggable(n: int) -> bool:
+    """Log the first few of a kind of bad input, then every thousandth: a storm of bad reports
+    must not flood the log (the counters keep the exact numbers)."""
+    return n <= 3 or n % 1000 == 0
+
+
 class ReportDecoder:
     """Turns one radio port's ``RADIO_STATUS``/``RADIO`` messages into :class:`RadioReport`."""
 
@@ -106,8 +112,10 @@ class ReportDecoder:
         c = self.counters
         if (msg.get_srcSystem(), msg.get_srcComponent()) != (SIK_SYSID, SIK_COMPID):
             c.wrong_source += 1
-            log.warning("%s: radio report from %d/%d, not the radio (51/68): ignored",
-                        self.name, msg.get_srcSystem(), msg.get_srcComponent())
+            if _loggable(c.wrong_source):
+                log.warning("%s: radio report from %d/%d, not the radio (51/68): ignored "
+                            "(%d so far)", self.name, msg.get_srcSystem(),
+                            msg.get_srcComponent(), c.wrong_source)
             return None
         values = tuple(int(getattr(msg, f)) for f in _FIELDS)
         if values == self._last and t - self._last_t <= TWIN_WINDOW_S:
@@ -117,8 +125,9 @@ class ReportDecoder:
         if any(not 0 <= v <= SIK_RAW_MAX for v in (rssi, remrssi, noise, remnoise)) \
                 or not 0 <= txbuf <= 100:
             c.invalid += 1
-            log.warning("%s: invalid radio report %s at %.2f s: dropped", self.name,
-                        dict(zip(_FIELDS, values, strict=True)), t)
+            if _loggable(c.invalid):
+                log.warning("%s: invalid radio report %s at %.2f s: dropped (%d so far)",
+                            self.name, dict(zip(_FIELDS, values, strict=True)), t, c.invalid)
             return None
         self._last, self._last_t = values, t
         remote_valid = not (remrssi == 0 and remnoise == 0)
@@ -135,6 +144,9 @@ class FilterParams:
     #: random-walk process noise, dB^2 per second: how fast the gain may drift (2 follows a
     #: vehicle flying at a few m/s on the reference flights without visible lag)
     q_db2_per_s: float = 2.0
+    #: the same while the vehicle holds a measuring position: only the channel itself drifts
+    #: (shadowing is tied to positions), so the dwell's readings are averaged, not tracked
+    hover_q_db2_per_s: float = 0.05
     #: measurement noise of one report, dB^2: report-to-report std on the reference flights
     #: with the vehicle at rest is 1.7-3.1 dB (reading jitter and fading after SiK's averaging)
     r_db2: float = 4.0
@@ -170,8 +182,11 @@ class GainFilter:
         self._run = 0
         self.ignore_until = t + self.p.settle_s
 
-    def update(self, z_db: float, t: float) -> bool:
-        """Feed one reading; False if it was ignored (settling, not finite) or gated out."""
+    def update(self, z_db: float, t: float, hovering: bool = False) -> bool:
+        """Feed one reading; False if it was ignored (settling, not finite) or gated out.
+
+        ``hovering``: the vehicle holds its position, use ``hover_q_db2_per_s``.
+        """
         if not math.isfinite(z_db) or t < self.ignore_until:
             return False
         kf = self.kf
@@ -180,7 +195,8 @@ class GainFilter:
             kf.P = np.array([[self.p.r_db2]])
             self.initialised, self.t, self.samples, self._run = True, t, 1, 0
             return True
-        kf.Q = np.array([[self.p.q_db2_per_s * max(t - self.t, 0.0)]])
+        q = self.p.hover_q_db2_per_s if hovering else self.p.q_db2_per_s
+        kf.Q = np.array([[q * max(t - self.t, 0.0)]])
         kf.predict()
         self.t = t
         y = z_db - float(kf.x[0, 0])
@@ -222,22 +238,24 @@ class LinkGains:
         self.last_report: RadioReport | None = None
         self.last_valid_t = -math.inf           # last report with a usable remote value
 
-    def feed(self, msg: Any, t: float, filtering: bool = True) -> RadioReport | None:
+    def feed(self, msg: Any, t: float, filtering: bool = True, hovering: bool = False
+             ) -> RadioReport | None:
         """Give every message from this radio port; reports update the filters.
 
         ``filtering=False`` decodes and checks the report (validity, link liveness) without
         running the filters: while flying between measuring positions the estimate is going to
-        be reset anyway, so filtering then is wasted work.
+        be reset anyway, so filtering then is wasted work. ``hovering``: see
+        :meth:`GainFilter.update`.
         """
         r = self.decoder.accept(msg, t)
         if r is None:
             return None
         self.last_report = r
         if r.h_in_db is not None and filtering:
-            self.h_in.update(r.h_in_db, t)
+            self.h_in.update(r.h_in_db, t, hovering)
         if r.h_out_db is not None:
             if filtering:
-                self.h_out.update(r.h_out_db, t)
+                self.h_out.update(r.h_out_db, t, hovering)
             self.last_valid_t = t
         return r
 

@@ -317,7 +317,12 @@ class AgentRuntime:
                        for n, lk in a.links.items()},
             "ports": {n: {"bytes_in": p.bytes_in, "bytes_out": p.bytes_out, "errors": p.errors,
                           "frames_in": a.ports[n].received if n in a.ports else None,
-                          "frames_out": a.ports[n].sent if n in a.ports else None}
+                          "frames_out": a.ports[n].sent if n in a.ports else None,
+                          "frames_bad": a.ports[n].bad if n in a.ports else None,
+                          "frames_ignored": a.ports[n].ignored if n in a.ports else None,
+                          "twins_dropped": a.ports[n].twins_dropped if n in a.ports else None,
+                          "signing": (asdict(a.ports[n].sig) if n in a.ports
+                                      and a.ports[n].signing is not None else None)}
                       for n, p in self.ports.items()},
         }
         if isinstance(ap, MavsdkAutopilot):

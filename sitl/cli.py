@@ -58,7 +58,10 @@ def _cmd_sim_connectivity(args: argparse.Namespace) -> int:
     if args.paper_constants:
         setup = replace(setup, algorithm=replace(setup.algorithm, kappa_1=2.0, h_1=1.0))
     out = Path(args.out) if args.out else default_run_dir("connectivity")
-    report = run_connectivity(sc, out, args.periods, args.seeds, setup)
+    if args.jobs < 1 or args.seeds < 1:
+        print("mavswarm sim connectivity: --jobs and --seeds must be at least 1", file=sys.stderr)
+        return 2
+    report = run_connectivity(sc, out, args.periods, args.seeds, setup, jobs=args.jobs)
     print(report.text())
     return 0
 
@@ -73,6 +76,50 @@ def _cmd_radio_stats(args: argparse.Namespace) -> int:
             return 2
         result.append(radio_stats(path, args.vehicle_sysid))
     print(json.dumps(result if len(result) > 1 else result[0], indent=1))
+    return 0
+
+
+def _cmd_keygen(args: argparse.Namespace) -> int:
+    from onboard import signing
+
+    try:
+        if args.passphrase_stdin:
+            phrase = sys.stdin.readline().rstrip("\r\n")
+        else:
+            phrase = signing.generate_passphrase()
+        key = signing.passphrase_key(phrase)
+        path = signing.write_key(args.out, key, overwrite=args.force)
+    except (signing.SigningKeyError, OSError) as e:
+        print(f"mavswarm keygen: {e}", file=sys.stderr)
+        return 2
+    fp = signing.fingerprint(key)
+    print(f"wrote {path} (32-byte MAVLink 2 signing key, mode 0600, fingerprint {fp})")
+    if not args.passphrase_stdin:
+        print(f"passphrase (shown once; it is the key): {phrase}")
+    print(f"""
+Install it:
+  agents (every companion computer) and the ground station: copy it readable by the
+    service user only, e.g.  install -m 600 {path} /etc/mavswarm/swarm.key
+    and name it in the config:  [signing]  key_file = "/etc/mavswarm/swarm.key"
+  SiK radios need nothing: they forward signed frames; their own RADIO_STATUS/RADIO
+    reports are the only unsigned frames the agents accept on a radio port.
+  ArduPilot autopilots (to sign the companion <-> autopilot link too): over USB with
+    MAVProxy,  signing setup <passphrase>  (SETUP_SIGNING), or Mission Planner's
+    "MAVLink Signing" dialog with the same passphrase; the autopilot then ignores
+    unsigned commands on its non-USB MAVLink 2 ports (ArduPilot wiki, MAVLink2 Signing).
+  To watch with MAVProxy:  signing key <passphrase>
+Check a copy with:  mavswarm keygen --fingerprint FILE   (prints {fp})""")
+    return 0
+
+
+def _cmd_key_fingerprint(path: str) -> int:
+    from onboard import signing
+
+    try:
+        print(signing.fingerprint(signing.load_key(path)))
+    except signing.SigningKeyError as e:
+        print(f"mavswarm keygen: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -242,10 +289,22 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("scenario", nargs="?", help="scenario file (default: the packaged fig1)")
     c.add_argument("--periods", type=int, default=None, help="periods (default: the file's)")
     c.add_argument("--seeds", type=int, default=1, help="seeds to pool the curves over")
+    c.add_argument("--jobs", type=int, default=1,
+                   help="processes sharing the seeds (default 1; results do not depend on it)")
     c.add_argument("--out", help="run directory (default runs/connectivity-<UTC time>)")
     c.add_argument("--paper-constants", action="store_true",
                    help="kappa_1 = 2, h_1 = 1 as printed (units as in onboard.rssi)")
     c.set_defaults(func=_cmd_sim_connectivity)
+
+    k = sub.add_parser("keygen", help="write a MAVLink 2 signing key for the swarm (mode 0600) "
+                                      "and print how to install it")
+    k.add_argument("out", nargs="?", default="swarm.key", help="key file (default swarm.key)")
+    k.add_argument("--force", action="store_true", help="overwrite an existing file")
+    k.add_argument("--passphrase-stdin", action="store_true",
+                   help="derive the key from a passphrase read from stdin (as MAVProxy does)")
+    k.add_argument("--fingerprint", metavar="FILE", help="print a key file's fingerprint")
+    k.set_defaults(func=lambda a: _cmd_key_fingerprint(a.fingerprint) if a.fingerprint
+                   else _cmd_keygen(a))
 
     _add_sitl_parser(sub)
     _add_agent_parser(sub)

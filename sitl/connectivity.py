@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing as mp
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -28,6 +30,7 @@ import numpy as np
 from onboard import spsa
 from onboard.agent import Agent, AgentConfig, AlgorithmParams, PeriodTiming
 from onboard.safety import SafetyFilter
+from onboard.signing import passphrase_key
 from radio_sim.pathloss import LogDistancePathLoss
 from sitl.fastsim import FastSim
 from sitl.outputs import write_metrics
@@ -160,6 +163,8 @@ def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
              run_dir: Path | None = None) -> tuple[np.ndarray, dict[int, Agent], dict[str, Any]]:
     """Fly Algorithm 1 in the fast simulator; returns ``x^k`` (K+1, n, 2), agents, timings."""
     agents: dict[int, Agent] = {}
+    # Every agent <-> agent link is signed, as in the field; the run's key follows its seed.
+    key = passphrase_key(f"mavswarm-sim-{sc.seed}")
 
     def factory(spec: Any, radios: dict[str, int], tlog_dir: Path | None, epoch: float) -> Agent:
         cfg = AgentConfig(id=spec.id, sysid=spec.sysid, origin=sc.origin, radios=radios,
@@ -168,7 +173,8 @@ def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
                           workspace=sc.workspace, max_step_m=setup.max_step_m,
                           min_separation_m=setup.min_separation_m, timing=setup.timing,
                           algorithm=setup.algorithm, mission_start_unix=epoch + MISSION_START_S,
-                          takeoff=not spec.fixed, seed=sc.seed * 1000 + spec.id)
+                          takeoff=not spec.fixed, seed=sc.seed * 1000 + spec.id,
+                          signing_key=key)
         agent = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
         if spec.fixed:
             agent.x = np.asarray(spec.position, dtype=float)
@@ -265,27 +271,57 @@ class ConnectivityReport:
         return "\n".join(lines)
 
 
+def _one_seed(sc: Scenario, s: int, setup: ConnectivitySetup
+              ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], float]:
+    """SPSA and oracle metrics of seed offset ``s`` (runs in a worker process)."""
+    sc_s = replace(sc, seed=sc.seed + s)
+    events = draw_events(sc_s, setup.periods, sc_s.seed)
+    traj, _, info = run_spsa(sc_s, events, setup)
+    otraj = run_oracle(sc_s, events, setup)
+    return metrics(sc_s, traj, events, setup), metrics(sc_s, otraj, events, setup), \
+        info["wall_s"]
+
+
 def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds: int = 1,
-                     setup: ConnectivitySetup | None = None) -> ConnectivityReport:
-    """SPSA and oracle on ``seeds`` seeds (pooled means), with metrics, tlogs and plots."""
+                     setup: ConnectivitySetup | None = None, jobs: int = 1
+                     ) -> ConnectivityReport:
+    """SPSA and oracle on ``seeds`` seeds (pooled means), with metrics, tlogs and plots.
+
+    ``jobs`` processes share the seeds (``wall_s`` in the report is their summed run time).
+    """
     setup = setup or ConnectivitySetup.from_scenario(sc, periods)
     if periods is not None:
         setup = replace(setup, periods=periods)
     out.mkdir(parents=True, exist_ok=True)
     pooled: dict[str, list[dict[str, np.ndarray]]] = {"spsa": [], "oracle": []}
-    wall = 0.0
-    first: dict[str, Any] = {}
-    for s in range(seeds):
-        sc_s = replace(sc, seed=sc.seed + s)
-        events = draw_events(sc_s, setup.periods, sc_s.seed)
-        traj, agents, info = run_spsa(sc_s, events, setup, out / "tlogs" if s == 0 else None)
-        wall += info["wall_s"]
-        otraj = run_oracle(sc_s, events, setup)
-        pooled["spsa"].append(metrics(sc_s, traj, events, setup))
-        pooled["oracle"].append(metrics(sc_s, otraj, events, setup))
-        if s == 0:
-            first = {"traj": traj, "oracle": otraj, "events": events, "info": info,
-                     "agents": agents}
+    # Seeds are independent runs: seed 0 (tlogs, plots) here, the others shared by ``jobs``
+    # worker processes when ``jobs > 1`` (one process more while seed 0 runs); results do not
+    # depend on ``jobs``.
+    pool = ProcessPoolExecutor(max_workers=min(jobs, seeds - 1),
+                               mp_context=mp.get_context("spawn")) \
+        if jobs > 1 and seeds > 1 else None
+    try:
+        futures = [pool.submit(_one_seed, sc, s, setup) for s in range(1, seeds)] \
+            if pool is not None else []
+        sc0 = replace(sc, seed=sc.seed)
+        events = draw_events(sc0, setup.periods, sc0.seed)
+        traj, agents, info = run_spsa(sc0, events, setup, out / "tlogs")
+        otraj = run_oracle(sc0, events, setup)
+        first = {"traj": traj, "oracle": otraj, "events": events, "info": info,
+                 "agents": agents}
+        results = [(metrics(sc0, traj, events, setup), metrics(sc0, otraj, events, setup),
+                    info["wall_s"])]
+        if pool is not None:
+            results += [f.result() for f in futures]
+        else:
+            results += [_one_seed(sc, s, setup) for s in range(1, seeds)]
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    wall = sum(r[2] for r in results)
+    for m_spsa, m_oracle, _ in results:
+        pooled["spsa"].append(m_spsa)
+        pooled["oracle"].append(m_oracle)
     mean = {k: {m: np.mean([r[m] for r in v], axis=0) for m in v[0]} for k, v in pooled.items()}
     files = _write(out, sc, setup, mean, first)
     data = {

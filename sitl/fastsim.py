@@ -44,6 +44,9 @@ from sitl.vehicle_geo import geodetic_to_ned
 COMPANION_PORT = 2
 #: Default Unix time of virtual time 0 (tlog timestamps).
 DEFAULT_EPOCH = 1_765_000_000.0
+#: Physics ticks a vehicle may run without waking the scheduler (its outputs are all due at a
+#: deadline it reports; the channel update brings every vehicle's true state up to date).
+VEHICLE_BATCH_S = 1.0
 
 
 class _Node:
@@ -186,6 +189,7 @@ class FastSim:
         if tlog_dir is not None:
             tlog_dir.mkdir(parents=True, exist_ok=True)
         self.vehicles: dict[int, SimVehicle] = {}
+        self._vehicle_nodes: list[_VehicleNode] = []
         self.companions: dict[int, Any] = {}
         self._fixed_pos: dict[int, np.ndarray] = {}
         comp_nodes: dict[int, _CompanionNode] = {}
@@ -207,9 +211,11 @@ class FastSim:
                 v = SimVehicle(VehicleConfig(sysid=spec.sysid, home=scenario.home_of(spec.id),
                                              seed=int(vehicle_seeds[k]),
                                              epoch_unix=epoch_s, ports=3,
-                                             warmup=warmup or Warmup()))
+                                             warmup=warmup or Warmup(),
+                                             batch_s=VEHICLE_BATCH_S))
                 self.vehicles[spec.id] = v
                 vnode = _VehicleNode(v)
+                self._vehicle_nodes.append(vnode)
                 vnode.companion, cnode.vehicle = cnode, vnode
                 self._add(vnode)
             self._add(cnode)
@@ -273,6 +279,9 @@ class FastSim:
 
     def update_channel(self, now: float) -> None:
         """Sample the channel at the current positions and hand each link its gains."""
+        for vnode in self._vehicle_nodes:
+            vnode.vehicle.advance(now)   # batched physics: bring the true state up to now
+            self.touch(vnode)
         g = self.channel.gains_db(now, self.positions())[0]
         for lnode in self._links:
             i, j = lnode.nodes

@@ -69,6 +69,7 @@ stop), modes other than ``SIMULATED_MODES`` (refused with MAV_RESULT_FAILED).
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import random
 from collections.abc import Callable
@@ -77,12 +78,14 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from onboard.mavio import BAD_LOG_INTERVAL_S, parse_stream
 from sitl import vehicle_params as vp
 from sitl.vehicle_geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from sitl.vehicle_physics import GaussMarkov, Limits, PointMass, wrap_pi
 from sitl.vehicle_telemetry import SUPPORTED_MESSAGES, Telemetry
 
 M = mavlink2
+log = logging.getLogger(__name__)
 
 #: ArduPilot SITL's default location (CMAC, Canberra).
 DEFAULT_HOME = Geodetic(-35.363262, 149.165237, 584.0)
@@ -127,6 +130,10 @@ class VehicleConfig:
     #: Unix time (s) at caller time 0: SYSTEM_TIME.time_unix_usec = epoch + now, once GPS is up.
     epoch_unix: float = 1_704_067_200.0
     physics_hz: float = 50.0
+    #: Longest run of physics ticks ``next_deadline`` lets pass unobserved while nothing is due
+    #: (0: wake the caller every tick). Callers reading the true state in between must
+    #: ``advance`` first; outputs are unaffected, they are all due at a deadline.
+    batch_s: float = 0.0
     seed: int = 0
     #: Horizontal position error of the EKF (GPS), m (1-sigma), and its correlation time.
     gps_noise_m: float = 0.0
@@ -177,6 +184,21 @@ def _f(x: float) -> float:
     return 0.0 if math.isnan(x) else x
 
 
+_I32_MIN, _I32_MAX = -(2 ** 31), 2 ** 31 - 1
+
+
+def _i(x: float, scale: float = 1.0, rounding: bool = False) -> int:
+    """A float param cast to an integer: NaN as 0, and saturated to int32 like ARM's VCVT.
+
+    Python's ``int(inf)`` raises where ArduPilot's cast just gives a useless number, which its
+    range checks then refuse.
+    """
+    v = _f(x) * scale
+    if not _I32_MIN <= v <= _I32_MAX:
+        return _I32_MIN if v < 0 else _I32_MAX
+    return round(v) if rounding else int(v)
+
+
 class SimVehicle(Telemetry):
     """One simulated ArduCopter: feed it bytes and time, collect MAVLink 2 frames per port."""
 
@@ -195,8 +217,12 @@ class SimVehicle(Telemetry):
         self._tick = -1
         self._now = cfg.boot_time
         self._rng = random.Random(cfg.seed)
+        # invalid: setpoints and parameter values refused (NaN, out of range); refused:
+        # commands answered with anything but ACCEPTED / IN_PROGRESS
         self.stats: dict[str, int] = {"frames": 0, "bad_data": 0, "ignored": 0,
-                                      "not_for_us": 0, "before_boot": 0}
+                                      "not_for_us": 0, "before_boot": 0, "invalid": 0,
+                                      "refused": 0}
+        self._bad_logged, self._bad_log_t = 0, -math.inf
 
         self._init_params(cfg)
         self._ports = [_Port(self.sysid) for _ in range(cfg.ports)]
@@ -291,7 +317,7 @@ class SimVehicle(Telemetry):
             return
         p = self._ports[port]
         try:
-            msgs = p.mav.parse_buffer(data) or []
+            msgs = parse_stream(p.mav, data)
         except Exception:
             # robust_parsing makes pymavlink return bad data instead of raising; anything it
             # still raises is a garbled frame, never a reason to stop
@@ -299,6 +325,11 @@ class SimVehicle(Telemetry):
             return
         for msg in msgs:
             self._dispatch(port, msg)
+        bad = self.stats["bad_data"]
+        if bad > self._bad_logged and now - self._bad_log_t >= BAD_LOG_INTERVAL_S:
+            log.warning("vehicle %d: %d bad MAVLink chunks since the last report (%d in all)",
+                        self.sysid, bad - self._bad_logged, bad)
+            self._bad_logged, self._bad_log_t = bad, now
 
     def advance(self, now: float) -> None:
         """Run physics, timers and stream schedulers up to ``now`` (time never runs back)."""
@@ -329,6 +360,15 @@ class SimVehicle(Telemetry):
         """Earliest time at which the vehicle has something to do or to send (inf: nothing)."""
         if any(p.out for p in self._ports):
             return self._now
+        batch = self.config.batch_s
+        if batch > 0.0 and self._physics_running():
+            t = min(self._timer(), self._now + batch)
+            if self._events:
+                t = min(t, self._events[0][0])
+            for p in self._ports:
+                if p.due:
+                    t = min(t, min(p.due.values()))
+            return self._tick_time(max(self._ceil_tick(t), self._tick + 1))
         k = self._next_tick()
         return math.inf if k is None else self._tick_time(k)
 
@@ -464,6 +504,7 @@ class SimVehicle(Telemetry):
         p.intervals[msgid] = interval
         # first one at the next tick; the phase follows from there
         p.due[msgid] = max(self._tick_time(self._tick + 1), self._t0 + self.config.warmup.boot)
+        self._due_min = -math.inf
 
     # =========================================================================================
     # Scheduler
@@ -522,7 +563,12 @@ class SimVehicle(Telemetry):
             self._physics(t, self._dt)
         self._emit_streams(t)
 
+    # The earliest stream due time (-inf: recompute); most ticks have nothing due.
+    _due_min = -math.inf
+
     def _emit_streams(self, t: float) -> None:
+        if t + 1e-9 < self._due_min:
+            return
         for i, p in enumerate(self._ports):
             if not p.due:
                 continue
@@ -533,6 +579,8 @@ class SimVehicle(Telemetry):
                 nxt = due + iv
                 p.due[msgid] = nxt if nxt > t + 1e-9 else t + iv
                 self._send(i, msgid, t)
+        self._due_min = min((min(p.due.values()) for p in self._ports if p.due),
+                            default=math.inf)
 
     # =========================================================================================
     # Warm-up milestones
@@ -847,9 +895,9 @@ class SimVehicle(Telemetry):
             return
         command = msg.command
         if command in _LOCATION_COMMANDS:
-            x, y = round(_f(msg.param5) * 1e7), round(_f(msg.param6) * 1e7)
+            x, y = _i(msg.param5, 1e7, True), _i(msg.param6, 1e7, True)
         else:
-            x, y = int(_f(msg.param5)), int(_f(msg.param6))
+            x, y = _i(msg.param5), _i(msg.param6)
         frame = M.MAV_FRAME_GLOBAL
         if command in (M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_VTOL_TAKEOFF,
                        M.MAV_CMD_DO_SET_ROI_LOCATION):
@@ -869,6 +917,8 @@ class SimVehicle(Telemetry):
         self._after_ack = []
         handler = self._commands.get(cmd.command)
         result = M.MAV_RESULT_UNSUPPORTED if handler is None else handler(port, cmd)
+        if result not in (M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_IN_PROGRESS):
+            self.stats["refused"] += 1
         ack = self._ports[port].mav.command_ack_encode(cmd.command, result, 0, 0,
                                                         msg.get_srcSystem(),
                                                         msg.get_srcComponent())
@@ -937,9 +987,9 @@ class SimVehicle(Telemetry):
         if not self._for_me(msg):
             return
         name, value = msg.param_id, msg.param_value
-        if name not in self._params or math.isnan(value) or math.isinf(value):
-            return
-        if name == "SYSID_THISMAV" and not 1 <= round(value) <= 255:
+        if name not in self._params or math.isnan(value) or math.isinf(value) or \
+                (name == "SYSID_THISMAV" and not 1 <= round(value) <= 255):
+            self.stats["invalid"] += 1
             return
         self._set_param(name, value)
         for i in range(len(self._ports)):
@@ -988,11 +1038,9 @@ class SimVehicle(Telemetry):
             return
         pos = None
         if not msg.type_mask & 0x7:
-            if abs(msg.lat_int) > 90 * 10 ** 7 or abs(msg.lon_int) > 180 * 10 ** 7:
-                self._guided_hold()
-                return
             up = self._alt_to_up(msg.coordinate_frame, msg.alt)
-            if up is None:
+            if abs(msg.lat_int) > 90 * 10 ** 7 or abs(msg.lon_int) > 180 * 10 ** 7 or up is None:
+                self.stats["invalid"] += 1
                 self._guided_hold()
                 return
             n, e, _ = geodetic_to_ned(self.origin, msg.lat_int * 1e-7, msg.lon_int * 1e-7, 0.0)
@@ -1027,10 +1075,9 @@ class SimVehicle(Telemetry):
         if force and not acc_ignore:
             self._guided_hold()
             return
-        if vel is not None and not all(math.isfinite(v) and abs(v) <= 1000 for v in vel):
-            self._guided_hold()
-            return
-        if pos is not None and not all(math.isfinite(v) for v in pos):
+        bad_vel = vel is not None and not all(math.isfinite(v) and abs(v) <= 1000 for v in vel)
+        if bad_vel or (pos is not None and not all(math.isfinite(v) for v in pos)):
+            self.stats["invalid"] += 1
             self._guided_hold()
             return
         self._takeoff_active = False
@@ -1102,10 +1149,10 @@ class SimVehicle(Telemetry):
         return M.MAV_RESULT_ACCEPTED
 
     def _cmd_do_set_mode(self, port: int, c: _Cmd) -> int:
-        return self._set_mode_common(int(_f(c.param1)), int(_f(c.param2)))
+        return self._set_mode_common(_i(c.param1), _i(c.param2))
 
     def _cmd_set_message_interval(self, port: int, c: _Cmd) -> int:
-        msgid, interval_us = int(_f(c.param1)), int(_f(c.param2))
+        msgid, interval_us = _i(c.param1), _i(c.param2)
         if msgid not in SUPPORTED_MESSAGES:
             return M.MAV_RESULT_FAILED
         if interval_us == 0:
@@ -1127,18 +1174,19 @@ class SimVehicle(Telemetry):
         return M.MAV_RESULT_ACCEPTED
 
     def _cmd_get_message_interval(self, port: int, c: _Cmd) -> int:
-        msgid = int(_f(c.param1))
+        msgid = _i(c.param1)
         if msgid not in SUPPORTED_MESSAGES:
             interval_us = 0
         else:
             iv = self._ports[port].intervals.get(msgid, 0.0)
             interval_us = round(iv * 1e6) if iv > 0 else -1
         p = self._ports[port]
-        self._queue(port, p.mav.message_interval_encode(msgid, interval_us))
+        # the field is uint16: ArduPilot's C call truncates the id it was asked about
+        self._queue(port, p.mav.message_interval_encode(msgid & 0xFFFF, interval_us))
         return M.MAV_RESULT_ACCEPTED
 
     def _cmd_request_message(self, port: int, c: _Cmd) -> int:
-        msgid = int(_f(c.param1))
+        msgid = _i(c.param1)
         if msgid not in SUPPORTED_MESSAGES:
             return M.MAV_RESULT_FAILED
         self._after_ack.append((port, msgid))
@@ -1170,7 +1218,8 @@ class SimVehicle(Telemetry):
             if abs(c.x) > 90 * 10 ** 7 or abs(c.y) > 180 * 10 ** 7:
                 return M.MAV_RESULT_FAILED
             up = self._alt_to_up(c.frame, c.z)
-            if up is None:
+            if up is None or not math.isfinite(up):
+                # a NaN home would reach every HOME_POSITION and relative altitude sent
                 return M.MAV_RESULT_DENIED
             self._home = Geodetic(c.x * 1e-7, c.y * 1e-7, self.origin.alt + up)
             self._home_u = up
@@ -1182,7 +1231,7 @@ class SimVehicle(Telemetry):
         speed = _f(c.param2)
         if speed <= 0.0:
             return M.MAV_RESULT_DENIED
-        kind = {0: "xy", 1: "xy", 2: "up", 3: "dn"}.get(int(_f(c.param1)))
+        kind = {0: "xy", 1: "xy", 2: "up", 3: "dn"}.get(_i(c.param1))
         if kind is None:
             return M.MAV_RESULT_DENIED
         if self.mode != vp.GUIDED:
@@ -1203,7 +1252,7 @@ class SimVehicle(Telemetry):
         return M.MAV_RESULT_ACCEPTED
 
     def _cmd_do_reposition(self, port: int, c: _Cmd) -> int:
-        change_mode = int(_f(c.param2)) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+        change_mode = _i(c.param2) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
         if self.mode != vp.GUIDED and not change_mode:
             return M.MAV_RESULT_DENIED
         if abs(c.x) > 90 * 10 ** 7 or abs(c.y) > 180 * 10 ** 7 or (c.x == 0 and c.y == 0):

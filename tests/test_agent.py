@@ -82,6 +82,47 @@ def test_printed_penalty_pulls_a_stretched_pair_together():
     assert d < d0 - 15.0
 
 
+def test_two_perturbation_pairs_average_their_estimates():
+    # The same stretched pair with two perturbation pairs per period: four dwells, two Deltas,
+    # and the update is the mean of the two pairs' estimates of (16)-(18).
+    timing = PeriodTiming(pairs=2)
+    assert timing.period_s == 2.0 + 5 * 5.0 + 4 * 6.0
+    assert [n for n, _, _ in timing.phases()] == [
+        "flood", "move1", "dwell1", "move2", "dwell2", "move1#2", "dwell1#2", "move2#2",
+        "dwell2#2", "move3"]
+    with pytest.raises(ValueError):
+        PeriodTiming(pairs=0)
+    sc = parse_scenario({"seed": 4, "vehicles": [{"position": [0, 0]}, {"position": [150, 0]}],
+                         "workspace": {"polygon": [[-100, -100], [300, -100], [300, 100],
+                                                   [-100, 100]]}})
+    alg = AlgorithmParams(kappa_1=20.0, penalty="printed", gamma=StepSchedule("constant", 0.5),
+                          eps=StepSchedule("constant", 5.0))
+    sim, agents = _team(sc, alg, timing)
+    seen: list = []
+    orig = Agent._pair_estimate
+
+    def spy(self, h2, log_links):
+        orig(self, h2, log_links)
+        seen.append((self.cfg.id, self._k, self._delta.copy(), self._u2s[-1].copy()))
+
+    Agent._pair_estimate = spy
+    try:
+        sim.run_until(START + 5 * timing.period_s + 1.0)
+    finally:
+        Agent._pair_estimate = orig
+    a = agents[1]
+    assert len(a.records) == 5
+    for r in a.records:
+        pairs = [(d, u) for vid, k, d, u in seen if vid == 1 and k == r.k]
+        assert len(pairs) == 2
+        np.testing.assert_allclose(r.u2, (pairs[0][1] + pairs[1][1]) / 2)
+        # each estimate is (16)-(18) for its own Delta: its sign pattern follows 1/Delta
+        for d, u in pairs:
+            assert np.all((u == 0) | (np.sign(u) == np.sign(u[0] / d[0]) * np.sign(1 / d)))
+    # the pair still closes in
+    assert float(np.linalg.norm(agents[1].x - agents[2].x)) < 150.0 - 10.0
+
+
 def test_pilot_taking_over_stops_setpoints_until_guided_again():
     sc = line_scenario(2, spacing_m=30.0, seed=1)
     sim, agents = _team(sc)

@@ -253,8 +253,9 @@ def test_three_agents_on_serial_radio_ports_fly_two_periods(tmp_path):
             n_agent = _count_radio_status(a.out / f"agent{vid}-{port}.tlog")
             lo, hi = sorted((vid, nb))
             n_radio = _count_radio_status(tmp_path / "sitl" / f"link{lo}-{hi}-end{vid}.tlog")
-            # one report per agent heartbeat (4 Hz) for ~44 s: about 170 seen here
-            assert n_agent >= 120, (vid, port, n_agent)
+            # one report per agent heartbeat: 4 Hz in the dwells (6 s of each 15.5 s period),
+            # 1 Hz otherwise, for ~44 s: about 80 seen here
+            assert n_agent >= 50, (vid, port, n_agent)
             assert n_radio - 5 <= n_agent <= n_radio, (vid, port, n_agent, n_radio)
             assert st["radios"][port]["accepted"] >= 0.95 * n_agent
             assert st["radios"][port]["invalid"] == 0 and st["radios"][port]["wrong_source"] == 0

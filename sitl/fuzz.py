@@ -1,0 +1,1356 @@
+"""Hostile-input fuzzing of the agent, the ground station's input side and the simulated vehicle.
+
+Three targets, each behind a *rig* that owns the object under test and the valid traffic around
+it:
+
+``agent``
+    ``onboard.agent.Agent`` flying a ``SimVehicle`` (its ``"autopilot"`` port), with two
+    scripted neighbours on its radio ports (SiK ``RADIO_STATUS`` at 1 Hz, their position, and a
+    Floodmin reply to every round, so periods complete) and an event source on ``"events"``.
+    Hostile input goes to any of its ports.
+``vehicle``
+    ``sitl.vehicle.SimVehicle`` with a ground station on SERIAL0 and a companion on SERIAL2
+    (heartbeats, streams, bring-up, setpoints).  Hostile input goes to any serial port.
+``ground``
+    What the ground station parses: MAVLink frames carrying the agents' ``XHAT``/``PLAN_ACK``
+    (and the ``PLAN`` it sends, as an agent decodes it) through ``onboard.protocol``, planner
+    configurations (``groundstation.plan_io.parse_config``/``load_config``) and plan files
+    (``plan_from_dict``/``read_plan``).  There is no ground-station service object yet, so
+    :class:`GroundRig` is the stand-in that keeps the decoded state and the counters.
+
+Hostile inputs (:class:`Hostile`): random bytes; valid MAVLink 2 and 1 frames truncated,
+bit-flipped, with a wrong CRC, with a length byte that lies or an oversize payload (CRC
+recomputed, so only the length is wrong), with random incompat flags or a garbage signature,
+with an unknown message id, with random field bytes under a correct CRC; valid frames split
+across reads; and valid frames with absurd values (extreme and out-of-range lat/lon, NaN and
+inf where a field is a float, ``RADIO_STATUS`` 255 storms and 0/0, setpoints 10 km or
+10,000 km away or NaN, our TUNNEL payloads with NaN, negative or huge numbers, unknown types
+and wrong lengths, commands with NaN/inf parameters).  ``GLOBAL_POSITION_INT`` carries int32
+degrees*1e7 and millimetres, so NaN cannot travel in it: a C autopilot casting NaN to int32
+sends INT32_MIN, which the generators send instead, with the other int32 extremes.
+
+:func:`run` feeds ``n`` inputs, one per step of valid traffic, and after every batch checks:
+
+* no exception escaped (each is kept with the input that raised it, for a reproducer);
+* memory: every buffer, queue, dict and log list the rig names in ``sizes()`` is compared with
+  its cap in ``caps()``; optionally ``tracemalloc`` measures the growth after warm-up;
+* valid traffic still flows: ``probe()`` sends fresh valid frames until one is reflected in the
+  target's state (a heartbeat's time, a position, a radio report, an event, a command's
+  ``COMMAND_ACK``, a decoded ``XHAT``, a parsed configuration); it fails after ``PROBE_LIMIT``
+  frames.  After garbage a MAVLink parser may be holding a partial frame whose length byte lied,
+  so a few valid frames can be lost to resynchronisation: the report keeps the worst count;
+* invalid input is counted (the targets' own counters, in ``rejected()``) and logged (warnings
+  from the project's loggers, counted by :class:`LogCounter` while the run lasts).
+
+Everything is seeded: the same seed gives the same inputs and the same report (but wall time).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import random
+import struct
+import tempfile
+import time
+import tomllib
+import traceback
+import tracemalloc
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from groundstation import plan_io
+from groundstation.planner import Band, Channel, FlowPlan, LinkPlan, Node, Plan
+from onboard import protocol as proto
+from onboard.agent import AUTOPILOT, EVENT_HORIZON, EVENTS, Agent, AgentConfig
+from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
+from onboard.mavio import MavPort
+from onboard.rssi import SIK_COMPID, SIK_SYSID
+from sitl import vehicle_params as vp
+from sitl.vehicle import SimVehicle, VehicleConfig
+
+M = mavlink2
+log = logging.getLogger(__name__)
+
+#: Longest MAVLink frame: 10 header + 255 payload + 2 CRC + 13 signature bytes.
+MAX_FRAME = 280
+#: Valid frames a probe may send before the target must have reflected one.
+PROBE_LIMIT = 64
+#: Loggers whose warnings count as "invalid input logged".
+PROJECT_LOGGERS = ("onboard", "sitl", "groundstation", "radio_sim")
+#: Home of the rigs' vehicles and origin of their shared frame (ArduPilot SITL's CMAC).
+HOME = Geodetic(-35.363262, 149.165237, 584.0)
+EPOCH = 1_765_000_000.0
+
+I32_MIN, I32_MAX = -(2 ** 31), 2 ** 31 - 1
+#: int32 values a broken or hostile autopilot can put in a degrees*1e7 field.
+I32_EXTREMES = (I32_MIN, I32_MAX, I32_MIN + 1, 0, 1, -1, 90 * 10 ** 7 + 1, -90 * 10 ** 7 - 1,
+                180 * 10 ** 7 + 1, -180 * 10 ** 7 - 1, 10 ** 9, -10 ** 9)
+#: float32 values that break arithmetic: NaN, infinities, the largest finite, tiny, -0.
+F_ABSURD = (math.nan, math.inf, -math.inf, 3.4e38, -3.4e38, 1e38, -1e38, 1e-45, -0.0, 1e7,
+            -1e7, 2989.0, 21196.0)
+#: Message ids with no definition in the dialect (pymavlink hands them on as UNKNOWN_<id>).
+UNKNOWN_IDS = (255, 1000, 9999, 43000, 0xFFFFFF)
+
+
+# ---------------------------------------------------------------------------------------------
+# Framing helpers
+def crc_extra(msgid: int) -> int | None:
+    """The dialect's CRC extra byte of ``msgid`` (None: not in the dialect)."""
+    cls = M.mavlink_map.get(msgid)
+    return None if cls is None else cls.crc_extra
+
+
+def frame_v2(msgid: int, payload: bytes, sysid: int = 1, compid: int = 1, seq: int = 0,
+             incompat: int = 0, compat: int = 0, length: int | None = None,
+             crc: int | None = None) -> bytes:
+    """A MAVLink 2 frame built by hand: ``length`` may lie, ``crc`` may be wrong.
+
+    The CRC defaults to the right one over what is sent (the dialect's CRC extra; 0 for ids the
+    dialect does not have).
+    """
+    n = len(payload) if length is None else length
+    head = struct.pack("<BBBBBBBHB", 0xFD, n & 0xFF, incompat & 0xFF, compat & 0xFF, seq & 0xFF,
+                       sysid & 0xFF, compid & 0xFF, msgid & 0xFFFF, (msgid >> 16) & 0xFF)
+    if crc is None:
+        crc = M.x25crc(bytearray(head[1:] + payload + bytes([crc_extra(msgid) or 0]))).crc
+    return head + payload + struct.pack("<H", crc & 0xFFFF)
+
+
+def split_v2(frame: bytes) -> tuple[int, bytes] | None:
+    """(msgid, payload) of a well-formed MAVLink 2 frame, None for anything else."""
+    if len(frame) < 12 or frame[0] != 0xFD or len(frame) < 12 + frame[1]:
+        return None
+    return frame[7] | frame[8] << 8 | frame[9] << 16, bytes(frame[10:10 + frame[1]])
+
+
+class Encoder:
+    """Packs messages as MAVLink 2 or 1 frames for any (sysid, compid), advancing the sequence.
+
+    One pymavlink encoder for every sender, one sequence number per sender (65536 at most): a
+    fuzz run sends from random identities, and must not itself be what grows.
+    """
+
+    def __init__(self) -> None:
+        self._mav = M.MAVLink(None)
+        self._seq: dict[int, int] = {}
+
+    def __call__(self, msg: Any, sysid: int, compid: int, v1: bool = False) -> bytes:
+        """``msg`` framed as sent by ``sysid``/``compid``."""
+        mav, key = self._mav, sysid << 8 | compid
+        mav.srcSystem, mav.srcComponent, mav.seq = sysid, compid, self._seq.get(key, 0)
+        frame = msg.pack(mav, force_mavlink1=v1)
+        self._seq[key] = (mav.seq + 1) % 256
+        return frame
+
+
+# ---------------------------------------------------------------------------------------------
+# Hostile input generators
+class Hostile:
+    """Seeded source of hostile byte strings and absurd values."""
+
+    def __init__(self, seed: int) -> None:
+        self.rng = random.Random(seed)
+
+    def pick(self, seq: Iterable[Any]) -> Any:
+        """One element of ``seq``."""
+        s = seq if isinstance(seq, list | tuple) else list(seq)
+        return s[self.rng.randrange(len(s))]
+
+    def f32(self) -> float:
+        """An absurd float32 half the time, else an ordinary one."""
+        r = self.rng
+        return self.pick(F_ABSURD) if r.random() < 0.5 else r.uniform(-1e4, 1e4)
+
+    def i32(self) -> int:
+        """An int32 extreme half the time, else a random int32."""
+        r = self.rng
+        return self.pick(I32_EXTREMES) if r.random() < 0.5 else r.randint(I32_MIN, I32_MAX)
+
+    def uint(self, bits: int) -> int:
+        """0, the maximum or a random value of an unsigned field of ``bits`` bits."""
+        r, top = self.rng, (1 << bits) - 1
+        return self.pick((0, top, top - 1, 1)) if r.random() < 0.4 else r.randint(0, top)
+
+    def random_bytes(self, max_len: int = 300) -> bytes:
+        """Noise, often starting with (or sprinkled with) a MAVLink start marker."""
+        r = self.rng
+        data = bytearray(r.randbytes(r.randint(1, max_len)))
+        if r.random() < 0.6:
+            data[0] = self.pick((0xFD, 0xFE))
+        for _ in range(r.randint(0, 3)):
+            data[r.randrange(len(data))] = self.pick((0xFD, 0xFE))
+        return bytes(data)
+
+    # -- mutations of one valid frame (MAVLink 2 unless it starts with 0xFE)
+    def truncated(self, frame: bytes) -> bytes:
+        """The frame cut short."""
+        return frame[:self.rng.randrange(1, len(frame))]
+
+    def bit_flipped(self, frame: bytes) -> bytes:
+        """One to four bits flipped anywhere."""
+        b = bytearray(frame)
+        for _ in range(self.rng.randint(1, 4)):
+            b[self.rng.randrange(len(b))] ^= 1 << self.rng.randrange(8)
+        return bytes(b)
+
+    def wrong_crc(self, frame: bytes) -> bytes:
+        """Header and payload intact, checksum wrong."""
+        crc = struct.unpack("<H", frame[-2:])[0]
+        bad = (crc + self.rng.randint(1, 0xFFFF)) & 0xFFFF
+        return frame[:-2] + struct.pack("<H", bad)
+
+    def length_lie(self, frame: bytes) -> bytes:
+        """The length byte claims more than the frame holds: the parser waits and swallows."""
+        b = bytearray(frame)
+        b[1] = self.rng.randint(min(b[1] + 1, 255), 255)
+        return bytes(b)
+
+    def oversize(self, frame: bytes) -> bytes:
+        """MAVLink 2 with a payload padded to up to 255 bytes, CRC right: only the size is odd."""
+        got = split_v2(frame)
+        if got is None:
+            return self.length_lie(frame)
+        msgid, payload = got
+        extra = self.rng.randbytes(self.rng.randint(1, 255 - len(payload))) \
+            if len(payload) < 255 else b""
+        return frame_v2(msgid, payload + extra, frame[5], frame[6], frame[4])
+
+    def flags(self, frame: bytes) -> bytes:
+        """Random incompat flags (unknown bits, or 'signed' with a garbage signature)."""
+        got = split_v2(frame)
+        if got is None:
+            return self.bit_flipped(frame)
+        msgid, payload = got
+        if self.rng.random() < 0.5:
+            return frame_v2(msgid, payload, frame[5], frame[6], frame[4], incompat=1) + \
+                self.rng.randbytes(13)
+        return frame_v2(msgid, payload, frame[5], frame[6], frame[4],
+                        incompat=self.rng.randint(2, 255))
+
+    def unknown_id(self, frame: bytes) -> bytes:
+        """The same payload under a message id the dialect does not define."""
+        got = split_v2(frame)
+        payload = got[1] if got else frame[6:-2]
+        return frame_v2(self.pick(UNKNOWN_IDS), payload, frame[5], frame[6])
+
+    def random_fields(self, msgid: int, sysid: int, compid: int) -> bytes:
+        """A frame of ``msgid`` whose payload bytes are random, under a correct CRC."""
+        size = M.mavlink_map[msgid].unpacker.size
+        return frame_v2(msgid, self.rng.randbytes(self.rng.randint(1, size)), sysid, compid,
+                        self.rng.randrange(256))
+
+    def mutate(self, frame: bytes) -> tuple[str, bytes]:
+        """One random mutation of a valid frame, with its kind."""
+        kind = self.pick(MUTATIONS)
+        return kind, getattr(self, kind)(frame)
+
+    def fragments(self, data: bytes) -> list[bytes]:
+        """Valid bytes split at random points, as a serial port delivers them."""
+        cuts = sorted(self.rng.sample(range(1, len(data)), min(len(data) - 1,
+                                                               self.rng.randint(1, 4))))
+        return [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
+
+    # -- our TUNNEL payloads (onboard.protocol), bypassing the constructors' checks
+    def tunnel(self, ours: bool = True) -> Any:
+        """A TUNNEL message with an absurd payload of one of our types, or of another type."""
+        r = self.rng
+        ptype = self.pick(list(proto.PAYLOADS)) if ours and r.random() < 0.85 else \
+            self.pick((0, 1, 32767, 32768, 0x8D00, 0x8D06, 0xFFFF, r.randrange(65536)))
+        body = self._payload_body(ptype)
+        length = len(body)
+        roll = r.random()
+        if roll < 0.15:
+            length = r.randint(0, 255)             # the length field lies (up to 255 > 128)
+        elif roll < 0.25:
+            body, length = r.randbytes(r.randint(0, 128)), r.randint(0, 128)
+        return M.MAVLink_tunnel_message(r.randrange(256), r.randrange(256), ptype,
+                                        length & 0xFF, list(body[:128].ljust(128, b"\0")))
+
+    def _payload_body(self, ptype: int) -> bytes:
+        r, f, u = self.rng, self.f32, self.uint
+        if ptype == proto.Floodmin.TYPE:
+            return struct.pack(proto.Floodmin.FMT, u(32), u(8), u(8), u(8),
+                               self.pick((-1.0, -1e-30, 0.0, 3.0e38, math.nan, math.inf, f())))
+        if ptype == proto.Event.TYPE:
+            return struct.pack(proto.Event.FMT, u(32), f(), f())
+        if ptype == proto.XHat.TYPE:
+            return struct.pack(proto.XHat.FMT, u(32), u(8), f(), f(), f(), f())
+        if ptype == proto.Plan.TYPE:
+            n = r.randint(0, 30)
+            links = b"".join(struct.pack(proto.Plan.LINK, u(8),
+                                         self.pick((-100.0, -1.0, math.nan, -math.inf, f())))
+                             for _ in range(n))
+            claimed = n if r.random() < 0.6 else u(8)   # the count may lie
+            return struct.pack(proto.Plan.HEAD, u(32), u(8), u(8), f(), f(), claimed) + links
+        if ptype == proto.PlanAck.TYPE:
+            return struct.pack(proto.PlanAck.FMT, u(32), u(8), u(8))
+        return r.randbytes(r.randint(0, 128))
+
+
+MUTATIONS = ("truncated", "bit_flipped", "wrong_crc", "length_lie", "oversize", "flags",
+             "unknown_id")
+
+
+# ---------------------------------------------------------------------------------------------
+# Logging and reports
+class LogCounter(logging.Handler):
+    """Counts WARNING-and-above records per logger name, and prints nothing."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.counts: Counter[str] = Counter()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        """Count one record."""
+        self.counts[record.name] += 1
+
+    def install(self) -> Callable[[], None]:
+        """Capture the project's loggers (not propagated while the run lasts); returns undo."""
+        saved = []
+        for name in PROJECT_LOGGERS:
+            lg = logging.getLogger(name)
+            saved.append((lg, lg.propagate))
+            lg.addHandler(self)
+            lg.propagate = False
+
+        def undo() -> None:
+            for lg, prop in saved:
+                lg.removeHandler(self)
+                lg.propagate = prop
+        return undo
+
+
+@dataclass
+class Failure:
+    """An exception that escaped a target, with the input that raised it."""
+
+    kind: str
+    port: str
+    error: str
+    data_hex: str
+    where: str = ""
+
+
+@dataclass
+class Report:
+    """What one fuzz run fed and found."""
+
+    target: str
+    seed: int
+    inputs: int = 0
+    kinds: dict[str, int] = field(default_factory=dict)
+    exceptions: int = 0
+    failures: list[Failure] = field(default_factory=list)
+    rejected: dict[str, int] = field(default_factory=dict)
+    rejected_total: int = 0
+    logged_warnings: int = 0
+    probes: int = 0
+    probe_failures: int = 0
+    max_probe_frames: int = 0
+    max_sizes: dict[str, int] = field(default_factory=dict)
+    caps: dict[str, int] = field(default_factory=dict)
+    over_cap: dict[str, int] = field(default_factory=dict)
+    health: dict[str, Any] = field(default_factory=dict)
+    seconds: float = 0.0
+    rss_growth_bytes: int | None = None
+    memory_growth_bytes: int | None = None
+    memory_peak_growth_bytes: int | None = None
+
+    @property
+    def ok(self) -> bool:
+        """No exception, every probe answered, every size under its cap."""
+        return not self.exceptions and not self.probe_failures and not self.over_cap
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        d = asdict(self)
+        d["failures"] = d["failures"][:5]
+        d["ok"] = self.ok
+        d["inputs_per_s"] = self.inputs / self.seconds if self.seconds > 0 else None
+        return d
+
+
+@dataclass
+class Input:
+    """One hostile input: its kind, where it goes, and what (byte chunks, or a document)."""
+
+    kind: str
+    port: str
+    chunks: list[Any]
+
+
+class ProbeError(AssertionError):
+    """Valid traffic was not reflected within :data:`PROBE_LIMIT` frames."""
+
+
+class Rig(Protocol):
+    """A target with its valid traffic (see the module docstring)."""
+
+    name: str
+
+    def next_input(self, h: Hostile) -> Input:
+        """The next hostile input."""
+
+    def feed(self, inp: Input) -> None:
+        """Hand the input to the target."""
+
+    def tick(self) -> None:
+        """One step of valid traffic (and of time)."""
+
+    def probe(self) -> int:
+        """Valid frames needed until one was reflected; raises :class:`ProbeError`."""
+
+    def rejected(self) -> dict[str, int]:
+        """The target's counters of rejected input."""
+
+    def sizes(self) -> dict[str, int]:
+        """Current lengths of everything that could grow."""
+
+    def caps(self) -> dict[str, int]:
+        """Upper bounds for :meth:`sizes`."""
+
+    def health(self) -> dict[str, Any]:
+        """A few numbers that show the target still works (periods run, vehicle answers)."""
+
+
+def run(rig: Rig, n: int, seed: int = 0, batch: int = 1000, warmup_ticks: int = 0,
+        trace_memory: bool = False, keep_failures: int = 20) -> Report:
+    """Feed ``n`` hostile inputs into ``rig``, checking after every ``batch`` (module docstring)."""
+    h = Hostile(seed)
+    rep = Report(rig.name, seed)
+    counter = LogCounter()
+    undo = counter.install()
+    kinds: Counter[str] = Counter()
+    try:
+        for _ in range(warmup_ticks):
+            rig.tick()
+        baseline = None
+        if trace_memory:
+            tracemalloc.start()
+            baseline = tracemalloc.get_traced_memory()[0]
+        rss0 = rss_peak = _rss()
+        t0 = time.perf_counter()
+        for i in range(n):
+            inp = rig.next_input(h)
+            kinds[inp.kind] += 1
+            for stage in (lambda inp=inp: rig.feed(inp), rig.tick):
+                try:
+                    stage()
+                except Exception as e:   # the whole point: keep going and keep the input
+                    rep.exceptions += 1
+                    if len(rep.failures) < keep_failures:
+                        rep.failures.append(_failure(inp, e))
+            if (i + 1) % batch == 0 or i + 1 == n:
+                _check(rig, rep)
+                rss_peak = max(rss_peak, _rss()) if rss0 is not None else None
+        rep.seconds = time.perf_counter() - t0
+        if rss0 is not None:
+            rep.rss_growth_bytes = rss_peak - rss0
+        rep.inputs = n
+        if trace_memory and baseline is not None:
+            cur, peak = tracemalloc.get_traced_memory()
+            rep.memory_growth_bytes = cur - baseline
+            rep.memory_peak_growth_bytes = peak - baseline
+    finally:
+        if trace_memory and tracemalloc.is_tracing():
+            tracemalloc.stop()
+        undo()
+    rep.kinds = dict(sorted(kinds.items()))
+    rep.rejected = rig.rejected()
+    rep.rejected_total = sum(rep.rejected.values())
+    rep.logged_warnings = sum(counter.counts.values())
+    rep.caps = rig.caps()
+    rep.health = rig.health()
+    return rep
+
+
+def _rss() -> int | None:
+    """Resident set size of this process in bytes (Linux), None elsewhere."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _failure(inp: Input, e: BaseException) -> Failure:
+    data = b"".join(c for c in inp.chunks if isinstance(c, bytes | bytearray))
+    text = data.hex() if data else repr(inp.chunks)[:2000]
+    return Failure(inp.kind, inp.port, f"{type(e).__name__}: {e}", text, _where(e))
+
+
+def _where(e: BaseException) -> str:
+    """Innermost frame of the project's own code in the traceback."""
+    root = str(Path(__file__).resolve().parents[1])
+    last = ""
+    for fs in traceback.extract_tb(e.__traceback__):
+        if fs.filename.startswith(root) and not fs.filename.endswith("fuzz.py"):
+            last = f"{Path(fs.filename).relative_to(root)}:{fs.lineno} {fs.name}"
+    return last
+
+
+def _check(rig: Rig, rep: Report) -> None:
+    for k, v in rig.sizes().items():
+        rep.max_sizes[k] = max(rep.max_sizes.get(k, 0), v)
+    for k, cap in rig.caps().items():
+        if rep.max_sizes.get(k, 0) > cap:
+            rep.over_cap[k] = rep.max_sizes[k]
+    rep.probes += 1
+    try:
+        rep.max_probe_frames = max(rep.max_probe_frames, rig.probe())
+    except ProbeError as e:
+        rep.probe_failures += 1
+        if len(rep.failures) < 20:
+            rep.failures.append(Failure("probe", "", str(e), ""))
+    except Exception as e:
+        rep.exceptions += 1
+        rep.probe_failures += 1
+        if len(rep.failures) < 20:
+            rep.failures.append(Failure("probe", "", f"{type(e).__name__}: {e}", ""))
+
+
+def _parser_len(mav: Any, port: Any = None) -> int:
+    """Bytes a parser holds: pymavlink's buffer, and a MavPort's own framing buffer."""
+    return len(mav.buf) + len(getattr(port, "_in", b""))
+
+
+def _parse(rx: Any, data: bytes) -> list[Any]:
+    return rx.parse_buffer(data) or []
+
+
+# ---------------------------------------------------------------------------------------------
+# Agent
+class _Neighbour:
+    """A scripted neighbour behind a SiK radio: reports, its position, Floodmin replies."""
+
+    def __init__(self, nid: int, east_north: tuple[float, float], seed: int) -> None:
+        self.id = nid
+        self.enc = Encoder()
+        self.rx = M.MAVLink(None)
+        self.rx.robust_parsing = True
+        self.rng = random.Random(seed)
+        g = _geo(east_north)
+        self.lat, self.lon = round(g[0] * 1e7), round(g[1] * 1e7)
+        self.next_report = 0.0
+        self.next_pos = 0.5
+        self.bad_from_agent = 0
+        self.floodmin_heard = 0
+
+    def hear(self, data: bytes) -> bytes:
+        """The agent's bytes on this link; the replies."""
+        out = b""
+        for m in _parse(self.rx, data):
+            if m.get_type() == "BAD_DATA":
+                self.bad_from_agent += 1
+            elif m.get_type() == "TUNNEL":
+                p = proto.decode_tunnel(m)
+                if isinstance(p, proto.Floodmin):
+                    self.floodmin_heard += 1
+                    reply = proto.Floodmin(p.period, p.round, self.id, self.id, 1.0e6)
+                    out += self.enc(reply.to_tunnel(), self.id, proto.AGENT_COMPID)
+        return out
+
+    def tick(self, now: float) -> bytes:
+        """What this neighbour's side sends by ``now``."""
+        out = b""
+        if now >= self.next_report:
+            self.next_report = now + 1.0
+            r = self.rng
+            out += self.enc(M.MAVLink_radio_status_message(
+                r.randint(110, 130), r.randint(90, 110), 100, r.randint(18, 24),
+                r.randint(18, 24), 0, 0), SIK_SYSID, SIK_COMPID)
+        if now >= self.next_pos:
+            self.next_pos = now + 1.0
+            out += self.enc(M.MAVLink_global_position_int_message(
+                int(now * 1000) & 0xFFFFFFFF, self.lat, self.lon, 0, 20000, 0, 0, 0, 65535),
+                self.id, proto.AGENT_COMPID)
+        return out
+
+
+def _geo(east_north: tuple[float, float]) -> tuple[float, float]:
+    g = ned_to_geodetic(HOME, east_north[1], east_north[0], 0.0)
+    return g.lat, g.lon
+
+
+class AgentRig:
+    """The onboard agent flying a simulated vehicle, with two neighbours and an event source."""
+
+    name = "agent"
+    RADIOS: ClassVar[dict[str, int]] = {"link1-2": 2, "link1-3": 3}
+
+    def __init__(self, seed: int = 0, dt: float = 0.02, state_spoofs: bool = True,
+                 foreign_events: bool = True) -> None:
+        """``state_spoofs``: also send what a (broken) autopilot could say about its state:
+        heartbeats in other modes, absurd ``SYSTEM_TIME`` clocks.  A mode change is obeyed as a
+        pilot taking over, which ends the period; one clock far in the future stops the agent's
+        periods for good.  ``foreign_events``: also messages other than TUNNEL on the events
+        port (a ground station's heartbeat), which the agent does not survive.  Both are open
+        issues of ``onboard/agent.py`` (strict xfails in ``tests/test_fuzz.py``)."""
+        self.dt = dt
+        self.now = 0.0
+        self.state_spoofs = state_spoofs
+        self.foreign_events = foreign_events
+        self.vehicle = SimVehicle(VehicleConfig(sysid=1, home=HOME, seed=seed, ports=3,
+                                                epoch_unix=EPOCH))
+        self.cfg = AgentConfig(id=1, sysid=1, origin=HOME, radios=dict(self.RADIOS),
+                               start=(0.0, 0.0), mission_start_unix=EPOCH + 20.0, seed=seed,
+                               altitude_m=10.0)
+        self.agent = Agent(self.cfg)
+        self.neighbours = {"link1-2": _Neighbour(2, (40.0, 0.0), seed + 2),
+                           "link1-3": _Neighbour(3, (0.0, 40.0), seed + 3)}
+        self.enc = Encoder()
+        self.tap = M.MAVLink(None)           # checks what the agent sends its autopilot
+        self.tap.robust_parsing = True
+        self.bad_to_vehicle = 0
+        self._last_k: int | None = None
+        self._probe_no = 0
+        self.valid_events = 0
+
+    # -- valid traffic
+    def tick(self) -> None:
+        """Advance by ``dt``: vehicle, neighbours, event source, agent."""
+        self.now += self.dt
+        now, a = self.now, self.agent
+        data = self.vehicle.poll(now).get(2)
+        if data:
+            a.deliver(AUTOPILOT, data, now)
+        for port, nb in self.neighbours.items():
+            d = nb.tick(now)
+            if d:
+                a.deliver(port, d, now)
+        self._announce(now)
+        for port, d in a.run(now).items():
+            if port == AUTOPILOT:
+                self.bad_to_vehicle += sum(m.get_type() == "BAD_DATA"
+                                           for m in _parse(self.tap, d))
+                self.vehicle.receive_bytes(2, d, now)
+            elif port in self.neighbours:
+                reply = self.neighbours[port].hear(d)
+                if reply:
+                    a.deliver(port, reply, now)
+
+    def _announce(self, now: float) -> None:
+        unix = self.agent.shared_time(now)
+        if unix is None:
+            return
+        p = self.cfg.timing.period_s
+        k = math.floor((unix - self.cfg.mission_start_unix) / p)
+        if k != self._last_k:
+            self._last_k = k
+            ev = proto.Event((k + 1) % 2 ** 32, 30.0, 20.0).to_tunnel()
+            self.agent.deliver(EVENTS, self.enc(ev, 200, 1), now)
+            self.valid_events += 1
+
+    # -- hostile input
+    def next_input(self, h: Hostile) -> Input:
+        """A hostile input for one of the agent's ports."""
+        r = h.rng
+        x = r.random()
+        port = AUTOPILOT if x < 0.35 else EVENTS if x < 0.55 else h.pick(list(self.RADIOS))
+        roll = r.random()
+        if roll < 0.15:
+            return Input("random", port, [h.random_bytes()])
+        frame, v1 = self._valid_frame(h, port)
+        if roll < 0.55:
+            kind, data = h.mutate(frame)
+            return Input(kind, port, [data])
+        if roll < 0.65:
+            return Input("fragmented", port, h.fragments(frame + self._valid_frame(h, port)[0]))
+        if roll < 0.72:
+            sys_, comp = self._identity(port, h)
+            msgid = h.pick(self._msgids(port))
+            return Input("random_fields", port, [h.random_fields(msgid, sys_, comp)])
+        return Input("absurd_v1" if v1 else "absurd", port, [frame])
+
+    def _identity(self, port: str, h: Hostile) -> tuple[int, int]:
+        if port == AUTOPILOT:
+            return 1, 1
+        if port == EVENTS:
+            return 200, 1
+        return (SIK_SYSID, SIK_COMPID) if h.rng.random() < 0.5 else \
+            (self.RADIOS[port], proto.AGENT_COMPID)
+
+    def _msgids(self, port: str) -> tuple[int, ...]:
+        if port == AUTOPILOT:
+            state = (M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_SYSTEM_TIME) \
+                if self.state_spoofs else ()
+            return (*state, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_COMMAND_ACK,
+                    M.MAVLINK_MSG_ID_STATUSTEXT)
+        if port == EVENTS:
+            return (M.MAVLINK_MSG_ID_TUNNEL, *((M.MAVLINK_MSG_ID_HEARTBEAT,)
+                                              if self.foreign_events else ()))
+        return (M.MAVLINK_MSG_ID_RADIO_STATUS, M.MAVLINK_MSG_ID_RADIO,
+                M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_TUNNEL)
+
+    def _valid_frame(self, h: Hostile, port: str) -> tuple[bytes, bool]:
+        """A valid frame with absurd content, as its port's peer would send it."""
+        msg, sysid, compid = self._absurd_message(h, port)
+        v1 = msg.id < 256 and h.rng.random() < 0.15
+        return self.enc(msg, sysid, compid, v1=v1), v1
+
+    def _absurd_message(self, h: Hostile, port: str) -> tuple[Any, int, int]:
+        r, u = h.rng, h.uint
+        if port == AUTOPILOT:
+            c = r.random()
+            if c < 0.02:   # absurd heartbeat fields; the mode only with state spoofs
+                mode = h.pick((0, 4, 5, 2 ** 32 - 1, u(32))) if self.state_spoofs else 4
+                base = u(8) if self.state_spoofs else 0x80 | u(7)
+                return M.MAVLink_heartbeat_message(u(8), u(8), base, mode, u(8), 3), 1, 1
+            if c < 0.45 or (c < 0.48 and not self.state_spoofs):
+                return M.MAVLink_global_position_int_message(
+                    u(32), h.i32(), h.i32(), h.i32(), h.i32(), r.randint(-32768, 32767),
+                    r.randint(-32768, 32767), r.randint(-32768, 32767), u(16)), 1, 1
+            if c < 0.48:   # a clock jump cuts the period short: rare too
+                return M.MAVLink_system_time_message(h.pick(
+                    (0, 1, 2 ** 64 - 1, 2 ** 63, int(EPOCH * 1e6) + r.randint(-10**15, 10**15),
+                     u(64))), u(32)), 1, 1
+            if c < 0.8:
+                return M.MAVLink_command_ack_message(h.pick(
+                    (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_DO_SET_MODE,
+                     M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF, u(16))),
+                    h.pick((M.MAV_RESULT_FAILED, M.MAV_RESULT_DENIED, M.MAV_RESULT_IN_PROGRESS,
+                            u(8))), u(8), h.i32(), 1, 191), 1, 1
+            if c < 0.9:
+                return M.MAVLink_statustext_message(u(8), r.randbytes(50)), 1, 1
+            return M.MAVLink_local_position_ned_message(u(32), *(h.f32() for _ in range(6))), 1, 1
+        if port == EVENTS:
+            if self.foreign_events and r.random() < 0.1:
+                return M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), 255, 190
+            if self._last_k is not None and r.random() < 0.3:
+                # this period's or the next one's event, absurdly far (finite: accepted)
+                body = struct.pack(proto.Event.FMT, (self._last_k + r.randint(0, 1)) % 2 ** 32,
+                                   h.pick((3.4e38, -3.4e38, 1e7, 1e-45)), h.f32())
+                return M.MAVLink_tunnel_message(0, 0, proto.Event.TYPE, len(body),
+                                                list(body.ljust(128, b"\0"))), 200, 1
+            return h.tunnel(), 200, 1
+        nb = self.RADIOS[port]
+        c = r.random()
+        if c < 0.45:
+            style = r.random()
+            if style < 0.35:
+                vals = [255] * 5                               # a 255 storm
+            elif style < 0.6:
+                vals = [r.randint(0, 254), 0, r.randint(0, 100), r.randint(0, 254), 0]  # 0/0
+            else:
+                vals = [h.pick((0, 255, r.randint(0, 255))) for _ in range(5)]
+            rssi, remrssi, txbuf, noise, remnoise = vals
+            cls = M.MAVLink_radio_status_message if r.random() < 0.7 else M.MAVLink_radio_message
+            sysid, compid = (SIK_SYSID, SIK_COMPID) if r.random() < 0.9 else (u(8), u(8))
+            return cls(rssi, remrssi, txbuf, noise, remnoise, u(16), u(16)), sysid, compid
+        if c < 0.65:
+            return M.MAVLink_global_position_int_message(
+                u(32), h.i32(), h.i32(), h.i32(), h.i32(), 0, 0, 0, u(16)), \
+                nb if r.random() < 0.8 else u(8), proto.AGENT_COMPID
+        return h.tunnel(), nb, proto.AGENT_COMPID
+
+    def feed(self, inp: Input) -> None:
+        """Deliver the input's chunks on its port."""
+        for c in inp.chunks:
+            self.agent.deliver(inp.port, c, self.now)
+
+    # -- checks
+    def probe(self) -> int:
+        """A heartbeat and a position on the autopilot port, a report per radio, an event."""
+        a, v = self.agent, self.vehicle
+        worst = 0
+        armed = 128 if v.armed else 0
+        hb = M.MAVLink_heartbeat_message(2, 3, 89 | armed, v.mode, 4, 3)
+        worst = max(worst, self._until(AUTOPILOT, lambda: self.enc(hb, 1, 1),
+                                       lambda t: a.last_hb == t, "autopilot heartbeat"))
+        pos = v.position
+        lat, lon = round(pos.lat * 1e7), round(pos.lon * 1e7)
+        gpi = M.MAVLink_global_position_int_message(
+            int(self.now * 1000) & 0xFFFFFFFF, lat, lon, round(pos.alt * 1000),
+            round((pos.alt - v.home.alt) * 1000), 0, 0, 0, 65535)
+        n, e, _ = geodetic_to_ned(HOME, lat * 1e-7, lon * 1e-7, 0.0)
+        worst = max(worst, self._until(
+            AUTOPILOT, lambda: self.enc(gpi, 1, 1),
+            lambda t: a.position is not None and abs(a.position[0] - e) < 1e-6
+            and abs(a.position[1] - n) < 1e-6, "autopilot position"))
+        for port in self.RADIOS:
+            self._probe_no += 1
+            rssi = 60 + self._probe_no % 100   # differs from the last one: never a twin
+            rs = M.MAVLink_radio_status_message(rssi, 100, 100, 20, 20, 0, 0)
+            worst = max(worst, self._until(
+                port, lambda rs=rs: self.enc(rs, SIK_SYSID, SIK_COMPID),
+                lambda t, port=port, rssi=rssi: (lr := a.links[port].last_report) is not None
+                and lr.t == t and lr.rssi == rssi, f"{port} report"))
+        # The farthest period the agent keeps events for: the probe's event is taken back
+        # before that period comes, so it has no effect on the flight.
+        k = (max(a._k, 0) + EVENT_HORIZON) % 2**32
+        saved = a.event_z.get(k)
+        ev = proto.Event(k, 12.5, -7.25).to_tunnel()
+        worst = max(worst, self._until(
+            EVENTS, lambda: self.enc(ev, 200, 1),
+            lambda t: (z := a.event_z.get(k)) is not None and list(z) == [12.5, -7.25],
+            "event"))
+        a.event_z.pop(k, None)
+        if saved is not None:
+            a.event_z[k] = saved
+        return worst
+
+    def _until(self, port: str, frame: Callable[[], bytes], seen: Callable[[float], bool],
+               what: str) -> int:
+        for k in range(1, PROBE_LIMIT + 1):
+            t = self.now + 1e-4 * k
+            self.agent.deliver(port, frame(), t)
+            if seen(t):
+                return k
+        raise ProbeError(f"agent: {what} not reflected after {PROBE_LIMIT} valid frames")
+
+    def rejected(self) -> dict[str, int]:
+        """Bad frames per port, bad TUNNEL payloads, rejected radio reports."""
+        a = self.agent
+        out = {f"bad_frames.{n}": p.bad for n, p in a.ports.items()}
+        out["bad_tunnel"] = a.counters["bad_tunnel"]
+        # and whatever else the agent counts as refused input (not its own actions)
+        out.update({f"agent.{k}": v for k, v in a.counters.items()
+                    if k not in ("bad_tunnel", "setpoints", "floodmin_sent", "refused")})
+        for n, lk in a.links.items():
+            c = lk.decoder.counters
+            out[f"radio_invalid.{n}"] = c.invalid
+            out[f"radio_wrong_source.{n}"] = c.wrong_source
+            out[f"radio_remote_unheard.{n}"] = c.remote_unheard
+            out[f"gain_gated.{n}"] = lk.h_in.rejected + lk.h_out.rejected
+        return out
+
+    def sizes(self) -> dict[str, int]:
+        """Parser buffers, send queues, the agent's dicts and logs."""
+        a = self.agent
+        out = {f"parser_buf.{n}": _parser_len(p.mav, p) for n, p in a.ports.items()}
+        out.update({f"out_queue.{n}": len(p._out) for n, p in a.ports.items()})
+        out["event_z"] = len(a.event_z)
+        out["flood_rounds"] = sum(len(v) for v in a._flood.values())
+        out["neighbour_pos"] = len(a.neighbour_pos)
+        out["last_good_pos"] = len(a.last_good_pos)
+        ap = a.autopilot
+        out["autopilot_texts"] = len(ap.texts)
+        out["command_queue"] = len(ap.commands._queue)
+        out["commands_refused"] = len(ap.commands.refused)
+        out["agent_events"] = len(a.events)
+        out["records"] = len(a.records)
+        return out
+
+    def caps(self) -> dict[str, int]:
+        """Bounds that hold whatever the input (logs: a generous rate per virtual minute)."""
+        minutes = max(self.now / 60.0, 1.0)
+        out = {f"parser_buf.{n}": 4 * MAX_FRAME + 4096 for n in self.agent.ports}
+        out.update({f"out_queue.{n}": 0 for n in self.agent.ports})   # after run(): drained
+        out.update({"event_z": 64, "flood_rounds": 256 * len(self.RADIOS),
+                    "neighbour_pos": len(self.RADIOS), "last_good_pos": len(self.RADIOS),
+                    "autopilot_texts": 100, "command_queue": 16, "commands_refused": 1000,
+                    "agent_events": int(200 * minutes), "records": int(3 * minutes) + 2})
+        return out
+
+    def health(self) -> dict[str, Any]:
+        """Periods run, floodmin completeness, state, the vehicle's view of the agent's output."""
+        a = self.agent
+        return {"virtual_s": round(self.now, 1), "state": a.state, "periods": len(a.records),
+                "floodmin_complete": sum(r.floodmin_complete for r in a.records),
+                "setpoints": a.counters["setpoints"], "vehicle_mode": self.vehicle.mode_name,
+                "bad_frames_from_agent": self.bad_to_vehicle + sum(
+                    nb.bad_from_agent for nb in self.neighbours.values()),
+                "valid_events_sent": self.valid_events}
+
+
+# ---------------------------------------------------------------------------------------------
+# Simulated vehicle
+class VehicleRig:
+    """A simulated ArduCopter with a ground station on SERIAL0 and a companion on SERIAL2."""
+
+    name = "vehicle"
+    GCS, COMPANION = (255, 190), (1, 191)
+
+    def __init__(self, seed: int = 0, dt: float = 0.02) -> None:
+        self.dt = dt
+        self.now = 0.0
+        self.v = SimVehicle(VehicleConfig(sysid=1, home=HOME, seed=seed, ports=3))
+        self.enc = Encoder()
+        self.rx = [M.MAVLink(None) for _ in range(self.v.ports)]
+        for r in self.rx:
+            r.robust_parsing = True
+        self.bad_out = 0
+        self.acks: list[tuple[int, Any]] = []
+        self.next_hb = 0.0
+        self.next_bringup = 4.0
+        self.next_setpoint = 20.0
+        self.takeoffs = 0
+        self.setpoints = 0
+        self.param_names = self.v.param_names()
+
+    # -- valid traffic
+    def _send(self, port: int, msg: Any, who: tuple[int, int] | None = None) -> None:
+        self.v.receive_bytes(port, self.enc(msg, *(who or self.GCS)), self.now)
+
+    def _collect(self, out: dict[int, bytes]) -> None:
+        for port, data in out.items():
+            for m in _parse(self.rx[port], data):
+                t = m.get_type()
+                if t == "BAD_DATA":
+                    self.bad_out += 1
+                elif t == "COMMAND_ACK":
+                    self.acks.append((port, m))
+        if len(self.acks) > 256:
+            del self.acks[:-64]
+
+    def tick(self) -> None:
+        """Heartbeats, streams, bring-up when on the ground, setpoints when flying."""
+        self.now += self.dt
+        now, v = self.now, self.v
+        if now >= self.next_hb:
+            self.next_hb = now + 1.0
+            self._send(0, M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+            self._send(2, M.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3), self.COMPANION)
+        if now >= self.next_bringup:
+            self.next_bringup = now + 10.0
+            sysid = v.sysid
+            self._send(2, M.MAVLink_command_long_message(
+                sysid, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 250000, 0, 0, 0, 0, 0), self.COMPANION)
+            if v.landed or not v.armed:
+                for cmd, p in ((M.MAV_CMD_DO_SET_MODE, (1, vp.GUIDED)),
+                               (M.MAV_CMD_COMPONENT_ARM_DISARM, (1,)),
+                               (M.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 20.0))):
+                    pp = [*p, *([0.0] * (7 - len(p)))]
+                    self._send(0, M.MAVLink_command_long_message(sysid, 1, cmd, 0, *pp))
+                self.takeoffs += 1
+        if now >= self.next_setpoint and v.mode == vp.GUIDED and not v.landed:
+            self.next_setpoint = now + 10.0
+            g = v.home
+            self._send(2, M.MAVLink_set_position_target_global_int_message(
+                0, v.sysid, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b0000_1101_1111_1000,
+                round(g.lat * 1e7) + (int(now) % 7 - 3) * 100,
+                round(g.lon * 1e7), 20.0, 0, 0, 0, 0, 0, 0, 0, 0), self.COMPANION)
+            self.setpoints += 1
+        self._collect(v.poll(now))
+
+    # -- hostile input
+    def next_input(self, h: Hostile) -> Input:
+        """A hostile input for one of the vehicle's serial ports."""
+        r = h.rng
+        port = r.randrange(self.v.ports)
+        roll = r.random()
+        if roll < 0.15:
+            return Input("random", str(port), [h.random_bytes()])
+        msg, who = self._absurd_message(h)
+        v1 = msg.id < 256 and r.random() < 0.15
+        frame = self.enc(msg, *who, v1=v1)
+        if roll < 0.55:
+            kind, data = h.mutate(frame)
+            return Input(kind, str(port), [data])
+        if roll < 0.62:
+            m2, w2 = self._absurd_message(h)
+            return Input("fragmented", str(port), h.fragments(frame + self.enc(m2, *w2)))
+        if roll < 0.72:
+            msgid = h.pick(list(self.v._handlers))
+            return Input("random_fields", str(port), [h.random_fields(msgid, *who)])
+        return Input("absurd_v1" if v1 else "absurd", str(port), [frame])
+
+    def _absurd_message(self, h: Hostile) -> tuple[Any, tuple[int, int]]:
+        r, f, u, v = h.rng, h.f32, h.uint, self.v
+        who = self.GCS if r.random() < 0.8 else (u(8), u(8))
+        tgt = v.sysid if r.random() < 0.85 else h.pick((0, u(8)))
+        tc = h.pick((1, 1, 1, 0, u(8)))
+        c = r.random()
+        if c < 0.3:
+            cmd = h.pick(list(v._commands)) if r.random() < 0.8 else u(16)
+            params = [f() for _ in range(7)]
+            if r.random() < 0.5:   # mostly plausible, one parameter absurd
+                params = [0.0] * 7
+                params[r.randrange(7)] = h.pick(F_ABSURD)
+            if r.random() < 0.5:
+                return M.MAVLink_command_long_message(tgt, tc, cmd, u(8), *params), who
+            return M.MAVLink_command_int_message(tgt, tc, u(8), cmd, u(8), u(8), *params[:4],
+                                                 h.i32(), h.i32(), params[6]), who
+        if c < 0.5:
+            g = v.home
+            style = r.random()
+            if style < 0.3:     # 10 km away: valid, ArduCopter flies there
+                lat, lon = round((g.lat + h.pick((0.09, -0.09))) * 1e7), round(g.lon * 1e7)
+            elif style < 0.5:   # 10,000 km away
+                lat, lon = round(h.pick((89.9, -89.9, 0.0)) * 1e7), round(g.lon * 1e7)
+            else:
+                lat, lon = h.i32(), h.i32()
+            return M.MAVLink_set_position_target_global_int_message(
+                u(32), tgt, tc, h.pick((5, 6, 11, 0, u(8))),
+                h.pick((0b0000_1101_1111_1000, 0b0000_1101_1100_0111, 0, u(16))),
+                lat, lon, f(), f(), f(), f(), f(), f(), f(), f(), f()), who
+        if c < 0.6:
+            return M.MAVLink_set_position_target_local_ned_message(
+                u(32), tgt, tc, h.pick((1, 7, 8, 9, u(8))),
+                h.pick((0b0000_1101_1111_1000, 0b0000_1101_1100_0111, 0, u(16))),
+                *(f() for _ in range(11))), who
+        if c < 0.7:
+            return M.MAVLink_set_mode_message(tgt, h.pick((1, 0, u(8))),
+                                              h.pick((4, 6, 9, 3, 99, u(32)))), who
+        if c < 0.85:
+            name = h.pick(self.param_names).encode() if r.random() < 0.8 else r.randbytes(16)
+            return M.MAVLink_param_set_message(tgt, tc, name, h.pick(
+                (*F_ABSURD, 255.0, 256.0, -1.0, 65535.0, 1e6, 0.0)), u(8)), who
+        if c < 0.92:
+            if r.random() < 0.5:
+                return M.MAVLink_param_request_read_message(
+                    tgt, tc, r.randbytes(16), r.randint(-32768, 32767)), who
+            return M.MAVLink_param_request_list_message(tgt, tc), who
+        return M.MAVLink_request_data_stream_message(tgt, tc, u(8), u(16), u(8)), who
+
+    def feed(self, inp: Input) -> None:
+        """Bytes on the input's serial port; whatever the vehicle answers is collected."""
+        port = int(inp.port)
+        for c in inp.chunks:
+            self.v.receive_bytes(port, c, self.now)
+        self._collect(self.v.poll(self.now))
+
+    # -- checks
+    def probe(self) -> int:
+        """Every port must answer a COMMAND_LONG (GET_MESSAGE_INTERVAL) with its COMMAND_ACK."""
+        worst = 0
+        for port in range(self.v.ports):
+            for k in range(1, PROBE_LIMIT + 1):
+                self.acks.clear()
+                self._send(port, M.MAVLink_command_long_message(
+                    self.v.sysid, 1, M.MAV_CMD_GET_MESSAGE_INTERVAL, 0,
+                    M.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0))
+                self._collect(self.v.poll(self.now))
+                if any(p == port and m.command == M.MAV_CMD_GET_MESSAGE_INTERVAL
+                       and m.result == M.MAV_RESULT_ACCEPTED and m.target_system == 255
+                       for p, m in self.acks):
+                    worst = max(worst, k)
+                    break
+            else:
+                raise ProbeError(f"vehicle: port {port} gave no COMMAND_ACK after "
+                                  f"{PROBE_LIMIT} valid commands")
+        n, e, d = self.v.position_ned
+        vn, ve, vd = self.v.velocity_ned
+        if not all(math.isfinite(x) for x in (n, e, d, vn, ve, vd)):
+            raise ProbeError(f"vehicle: state not finite: {(n, e, d, vn, ve, vd)}")
+        return worst
+
+    def rejected(self) -> dict[str, int]:
+        """The vehicle's own counters."""
+        s = self.v.stats
+        return {k: s.get(k, 0) for k in ("bad_data", "not_for_us", "ignored", "invalid",
+                                         "refused", "before_boot")}
+
+    def sizes(self) -> dict[str, int]:
+        """Parser buffers, output queues, schedules and tables of every port."""
+        v = self.v
+        out: dict[str, int] = {}
+        for i, p in enumerate(v._ports):
+            out[f"parser_buf.{i}"] = _parser_len(p.mav)
+            out[f"out_queue.{i}"] = len(p.out)
+            out[f"intervals.{i}"] = len(p.intervals) + len(p.due)
+        out["params"] = len(v._params)
+        out["timers"] = len(v._events) + len(v._after_ack)
+        out["guided_speeds"] = len(v._guided_speeds)
+        return out
+
+    def caps(self) -> dict[str, int]:
+        """Bounds that hold whatever the input."""
+        from sitl.vehicle_telemetry import SUPPORTED_MESSAGES
+        out: dict[str, int] = {}
+        for i in range(self.v.ports):
+            out[f"parser_buf.{i}"] = 4 * MAX_FRAME + 4096
+            out[f"out_queue.{i}"] = 0          # drained by every poll
+            out[f"intervals.{i}"] = 2 * len(SUPPORTED_MESSAGES)
+        out.update({"params": len(self.param_names), "timers": 8, "guided_speeds": 3})
+        return out
+
+    def health(self) -> dict[str, Any]:
+        """Mode, armed, position, the valid bring-ups and setpoints it was sent."""
+        v = self.v
+        n, e, d = v.position_ned
+        return {"virtual_s": round(self.now, 1), "mode": v.mode_name, "armed": v.armed,
+                "distance_from_home_m": round(math.hypot(n, e), 1), "alt_m": round(-d, 1),
+                "bringups_sent": self.takeoffs, "setpoints_sent": self.setpoints,
+                "bad_frames_from_vehicle": self.bad_out}
+
+
+# ---------------------------------------------------------------------------------------------
+# Ground station: MAVLink decoders, planner configurations, plan files
+EXAMPLE_CONFIG = Path(__file__).resolve().parents[1] / "groundstation" / "examples" / "fig3.toml"
+
+
+def sample_plan() -> Plan:
+    """A small plan with every field of the plan file (no solve needed)."""
+    ch = Channel((Band(-40.0, 0.2, 1e-10),), 5.0, "paper")
+    nodes = (Node(0, (0.0, 0.0), (0.0, 0.0), True, 2e-5),
+             Node(1, (40.0, 10.0), (120.0, 30.0), False, 2e-5))
+    return Plan(nodes, ch, (LinkPlan(1, 0, 0, 1e-5, 1.5),),
+                (FlowPlan(0, {1: 1.0}, {(1, 0): 1.0}),), 123.0, True, 7, 0.25, "CLARABEL")
+
+
+class GroundRig:
+    """The ground station's input side (a stand-in: no service object exists yet).
+
+    ``counters``: frames and payloads rejected, configurations and plan files rejected, and what
+    was accepted.  Only :class:`onboard.protocol.ProtocolError` and
+    :class:`groundstation.plan_io.ConfigError` (and TOML/JSON syntax errors, which
+    ``load_config`` turns into ``ConfigError``) are rejections; anything else escaping is a crash.
+    """
+
+    name = "ground"
+    AGENTS = 20
+
+    def __init__(self, seed: int = 0, tmp_dir: str | Path | None = None) -> None:
+        self.port = MavPort(255, 190)
+        self.enc = Encoder()
+        self.now = 0.0
+        self.xhat: dict[int, proto.XHat] = {}
+        self.acks: dict[int, proto.PlanAck] = {}
+        self.plans: dict[int, proto.Plan] = {}
+        self.counters: Counter[str] = Counter()
+        self.config_text = EXAMPLE_CONFIG.read_text()
+        self.config_doc = tomllib.loads(self.config_text)
+        self.config_ref = plan_io.parse_config(copy.deepcopy(self.config_doc))
+        self.plan_ref = sample_plan()
+        self.plan_doc = plan_io.plan_to_dict(self.plan_ref)
+        self.plan_text = json.dumps(self.plan_doc)
+        self._tmp = tempfile.TemporaryDirectory(prefix="mavswarm-fuzz-") \
+            if tmp_dir is None else None
+        self.tmp = Path(tmp_dir if tmp_dir is not None else self._tmp.name)
+        self._k = 0
+        self._period = 0
+
+    # -- valid traffic: every agent's x_hat and plan ack, one agent per tick
+    def _valid_payloads(self, h: Hostile | None = None) -> list[Any]:
+        i = self._k % self.AGENTS
+        k = self._period
+        return [proto.XHat(k, i, 1.0 * i, -2.0, 3.5 * i, 4.0),
+                proto.PlanAck(k, i, 0),
+                proto.Plan(k, i, True, 10.0, -5.0, ((1, 17.0), (3, 20.0)))]
+
+    def tick(self) -> None:
+        """One agent's x_hat, plan ack and plan."""
+        self._k += 1
+        if self._k % self.AGENTS == 0:
+            self._period += 1
+        self.now += 0.01
+        data = b"".join(self.enc(p.to_tunnel(), 1 + self._k % self.AGENTS, proto.AGENT_COMPID)
+                        for p in self._valid_payloads())
+        self._bytes(data)
+
+    def _bytes(self, data: bytes) -> None:
+        for m in self.port.feed(data, self.now):
+            if m.get_type() != "TUNNEL":
+                self.counters["other_messages"] += 1
+                continue
+            try:
+                p = proto.decode_tunnel(m)
+            except proto.ProtocolError:
+                self.counters["bad_tunnel"] += 1
+                continue
+            if isinstance(p, proto.XHat):
+                self.xhat[p.id] = p
+            elif isinstance(p, proto.PlanAck):
+                self.acks[p.id] = p
+            elif isinstance(p, proto.Plan):
+                self.plans[p.id] = p
+            elif p is None:
+                self.counters["foreign_tunnel"] += 1
+            else:
+                self.counters["unexpected_payload"] += 1
+
+    # -- hostile input
+    def next_input(self, h: Hostile) -> Input:
+        """Frames (55%), configuration documents (30%), plan documents (15%)."""
+        r = h.rng
+        roll = r.random()
+        if roll < 0.55:
+            sub = r.random()
+            if sub < 0.15:
+                return Input("random", "mavlink", [h.random_bytes()])
+            frame = self.enc(h.tunnel(), r.randrange(1, 255), proto.AGENT_COMPID)
+            if sub < 0.55:
+                kind, data = h.mutate(frame)
+                return Input(kind, "mavlink", [data])
+            if sub < 0.65:
+                return Input("fragmented", "mavlink", h.fragments(
+                    frame + self.enc(self._valid_payloads()[0].to_tunnel(), 7, 191)))
+            if sub < 0.75:
+                return Input("random_fields", "mavlink", [h.random_fields(
+                    M.MAVLINK_MSG_ID_TUNNEL, 9, proto.AGENT_COMPID)])
+            return Input("absurd", "mavlink", [frame])
+        if roll < 0.85:
+            if r.random() < 0.8:
+                return Input("config_absurd", "config", [absurd_doc(h, self.config_doc)])
+            text = self.config_text.encode()
+            kind, data = h.pick(("truncated", "bit_flipped")), b""
+            data = h.truncated(text) if kind == "truncated" else h.bit_flipped(text)
+            return Input(f"config_text_{kind}", "config_text", [data])
+        if r.random() < 0.8:
+            return Input("plan_absurd", "plan", [absurd_doc(h, self.plan_doc)])
+        text = self.plan_text.encode()
+        kind = h.pick(("truncated", "bit_flipped", "nan"))
+        if kind == "nan":
+            data = text.replace(b"123.0", h.pick((b"NaN", b"Infinity", b"-Infinity", b"1e999")))
+        else:
+            data = h.truncated(text) if kind == "truncated" else h.bit_flipped(text)
+        return Input(f"plan_text_{kind}", "plan_text", [data])
+
+    def feed(self, inp: Input) -> None:
+        """Decode the input the way the ground station would."""
+        doc = inp.chunks[0]
+        if inp.port == "mavlink":
+            for c in inp.chunks:
+                self._bytes(c)
+        elif inp.port == "config":
+            try:
+                plan_io.parse_config(doc, "<fuzz>")
+                self.counters["config_accepted"] += 1
+            except plan_io.ConfigError:
+                self.counters["config_rejected"] += 1
+        elif inp.port == "config_text":
+            path = self.tmp / "config.toml"
+            path.write_bytes(doc)
+            try:
+                plan_io.load_config(path)
+                self.counters["config_accepted"] += 1
+            except plan_io.ConfigError:
+                self.counters["config_rejected"] += 1
+        elif inp.port == "plan":
+            try:
+                plan_io.plan_from_dict(doc)
+                self.counters["plan_accepted"] += 1
+            except plan_io.ConfigError:
+                self.counters["plan_rejected"] += 1
+        elif inp.port == "plan_text":
+            path = self.tmp / "plan.json"
+            path.write_bytes(doc)
+            try:
+                plan_io.read_plan(path)
+                self.counters["plan_accepted"] += 1
+            except plan_io.ConfigError:
+                self.counters["plan_rejected"] += 1
+
+    # -- checks
+    def probe(self) -> int:
+        """A valid XHAT frame is decoded; the example config and the sample plan load."""
+        self._period += 1
+        want = proto.XHat(self._period, 3, 1.5, -2.5, 3.5, -4.5)
+        frame = self.enc(want.to_tunnel(), 4, proto.AGENT_COMPID)
+        frames = 0
+        while self.xhat.get(3) != want:
+            frames += 1
+            if frames > PROBE_LIMIT:
+                raise ProbeError(f"ground: XHAT not decoded after {PROBE_LIMIT} valid frames")
+            self.now += 1e-4
+            self._bytes(frame)
+        if plan_io.parse_config(copy.deepcopy(self.config_doc)) != self.config_ref:
+            raise ProbeError("ground: the example configuration no longer parses the same")
+        if plan_io.plan_from_dict(copy.deepcopy(self.plan_doc)) != self.plan_ref:
+            raise ProbeError("ground: the sample plan no longer loads the same")
+        return frames
+
+    def rejected(self) -> dict[str, int]:
+        """Bad frames, bad TUNNEL payloads, rejected configurations and plan files."""
+        c = self.counters
+        return {"bad_frames": self.port.bad, "bad_tunnel": c["bad_tunnel"],
+                "foreign_tunnel": c["foreign_tunnel"], "config_rejected": c["config_rejected"],
+                "plan_rejected": c["plan_rejected"]}
+
+    def sizes(self) -> dict[str, int]:
+        """Parser buffer, send queue, decoded tables."""
+        return {"parser_buf": _parser_len(self.port.mav, self.port),
+                "out_queue": len(self.port._out),
+                "xhat": len(self.xhat), "acks": len(self.acks), "plans": len(self.plans)}
+
+    def caps(self) -> dict[str, int]:
+        """Bounds that hold whatever the input (ids are one byte)."""
+        return {"parser_buf": 4 * MAX_FRAME + 4096, "out_queue": 0, "xhat": 256, "acks": 256,
+                "plans": 256}
+
+    def health(self) -> dict[str, Any]:
+        """What was accepted."""
+        c = self.counters
+        return {"config_accepted": c["config_accepted"], "plan_accepted": c["plan_accepted"],
+                "xhat_agents": len(self.xhat), "acks": len(self.acks),
+                "unexpected_payload": c["unexpected_payload"]}
+
+    def close(self) -> None:
+        """Remove the temporary folder."""
+        if self._tmp is not None:
+            self._tmp.cleanup()
+
+
+#: Values that a document's leaves are replaced with.
+ABSURD_VALUES: tuple[Any, ...] = (
+    math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, 10 ** 400, -10 ** 400, 2 ** 63, -1,
+    0, 0.0, -0.0, True, False, "", "x" * 1000, "1", "nan", [], {}, [1.0], [math.nan, 0.0],
+    [1e308, 1e308, 1e308], {"": 1}, None)
+
+
+def absurd_doc(h: Hostile, doc: Any) -> Any:
+    """A deep copy of ``doc`` with one to three mutations: a leaf replaced by an absurd value, a
+    key dropped or added, a list emptied, shortened, repeated or swapped for a scalar."""
+    out = copy.deepcopy(doc)
+    for _ in range(h.rng.randint(1, 3)):
+        out = _mutate_doc(h, out)
+    return out
+
+
+def _paths(doc: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
+    out = [prefix]
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            out += _paths(v, (*prefix, k))
+    elif isinstance(doc, list):
+        for k, v in enumerate(doc):
+            out += _paths(v, (*prefix, k))
+    return out
+
+
+def _mutate_doc(h: Hostile, doc: Any) -> Any:
+    r = h.rng
+    path = h.pick(_paths(doc))
+    if not path:
+        return h.pick(ABSURD_VALUES) if r.random() < 0.05 else doc
+    parent = doc
+    for k in path[:-1]:
+        parent = parent[k]
+    key = path[-1]
+    node = parent[key]
+    roll = r.random()
+    if roll < 0.6:
+        parent[key] = copy.deepcopy(h.pick(ABSURD_VALUES))
+    elif roll < 0.7 and isinstance(parent, dict):
+        del parent[key]
+    elif roll < 0.78 and isinstance(parent, dict):
+        parent[h.pick(("bogus", "id", "1", "-1", "bands", "demand"))] = h.pick(ABSURD_VALUES)
+    elif roll < 0.9 and isinstance(node, list):
+        parent[key] = h.pick(([], node[:1], node * h.rng.randint(2, 40), node[::-1]))
+    elif isinstance(node, float):
+        parent[key] = h.pick((-node, node * 1e300, node + 1, -1e-300))
+    else:
+        parent[key] = copy.deepcopy(h.pick(ABSURD_VALUES))
+    return doc
+
+
+# ---------------------------------------------------------------------------------------------
+TARGETS: dict[str, Callable[[int], Rig]] = {"agent": AgentRig, "vehicle": VehicleRig,
+                                            "ground": GroundRig}
+#: Ticks of valid traffic before the first hostile input (bring-up done, periods started).
+WARMUP_TICKS = {"agent": 2500, "vehicle": 500, "ground": 0}
+
+
+def fuzz_target(name: str, n: int, seed: int = 0, batch: int = 1000,
+                trace_memory: bool = False) -> Report:
+    """Build the rig ``name`` (``agent``, ``vehicle``, ``ground``) and :func:`run` it."""
+    rig = TARGETS[name](seed)
+    try:
+        return run(rig, n, seed, batch, WARMUP_TICKS[name], trace_memory)
+    finally:
+        close = getattr(rig, "close", None)
+        if close is not None:
+            close()

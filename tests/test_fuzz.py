@@ -1,0 +1,453 @@
+"""Hostile input into the agent, the ground station's decoders and the simulated vehicle.
+
+The seeded runs of ``sitl.fuzz`` (a few thousand inputs per target here; ``bench/fuzz.py`` runs
+100,000) and hypothesis properties, then one regression test per bug the fuzzing found, and the
+agent's former issues as regression tests.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import random
+import struct
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from groundstation import plan_io
+from onboard import protocol as proto
+from onboard.agent import AUTOPILOT, EVENTS, Agent, AgentConfig
+from onboard.geo import Geodetic
+from onboard.mavio import COMPACT_AT, MavPort, parse_stream
+from onboard.rssi import SIK_COMPID, SIK_SYSID
+from sitl import fuzz
+from sitl.vehicle import SimVehicle, VehicleConfig
+
+M = mavlink2
+N = 3000        # hostile inputs per target in the default run
+SEED = 20261214
+#: Kinds that can never be a valid frame, so each must leave at least one BAD_DATA behind.
+INVALID_KINDS = ("random", "truncated", "bit_flipped", "wrong_crc", "length_lie", "unknown_id")
+
+
+def _invalid_inputs(rep: fuzz.Report) -> int:
+    return sum(rep.kinds.get(k, 0) for k in INVALID_KINDS)
+
+
+def _common(rep: fuzz.Report, known_over_cap: set[str] = frozenset()) -> None:
+    assert rep.inputs == N
+    assert rep.exceptions == 0, [f.__dict__ for f in rep.failures[:3]]
+    assert rep.probes >= N // 500 and rep.probe_failures == 0
+    # a lying length byte may hold back up to 280 bytes; rescanning must win them back
+    assert rep.max_probe_frames <= 16
+    assert set(rep.over_cap) <= known_over_cap, rep.over_cap
+    assert rep.logged_warnings > 0
+    assert all(rep.kinds.get(k, 0) > 0 for k in INVALID_KINDS), rep.kinds
+
+
+# ---------------------------------------------------------------------------------------------
+# The seeded runs
+def test_agent_survives_hostile_input_and_keeps_flying_periods():
+    # Mode spoofs from the autopilot port are left out: a heartbeat in another mode is a pilot
+    # taking over, and the agent rightly stops its periods for it.
+    rig = fuzz.AgentRig(SEED, state_spoofs=False, foreign_events=True)
+    rep = fuzz.run(rig, N, SEED, batch=500, warmup_ticks=fuzz.WARMUP_TICKS["agent"])
+    _common(rep)
+    bad = sum(v for k, v in rep.rejected.items() if k.startswith("bad_frames."))
+    assert bad >= _invalid_inputs(rep)
+    assert rep.rejected["bad_tunnel"] > 0
+    assert sum(v for k, v in rep.rejected.items() if k.startswith("radio_invalid.")) > 0
+    h = rep.health
+    assert h["bad_frames_from_agent"] == 0          # what it sends stays clean
+    # 2500 + 3000 ticks of 20 ms from t = 0, periods of 29 s from t = 20 s: 3 start
+    assert h["periods"] >= 2 and h["floodmin_complete"] >= 1
+    assert h["state"] in ("period", "ready") and h["vehicle_mode"] == "GUIDED"
+    for name in ("autopilot", "events", "link1-2", "link1-3"):
+        assert rep.max_sizes[f"parser_buf.{name}"] <= 4 * fuzz.MAX_FRAME + COMPACT_AT
+
+
+def test_vehicle_survives_hostile_input_and_answers_every_port():
+    rep = fuzz.run(fuzz.VehicleRig(SEED), N, SEED, batch=500,
+                   warmup_ticks=fuzz.WARMUP_TICKS["vehicle"])
+    _common(rep)
+    assert rep.rejected["bad_data"] >= _invalid_inputs(rep)
+    assert rep.rejected["invalid"] > 0 and rep.rejected["refused"] > 0
+    assert rep.rejected["not_for_us"] > 0
+    assert rep.health["bad_frames_from_vehicle"] == 0
+    assert rep.health["bringups_sent"] >= 2
+
+
+def test_ground_station_input_side_survives_hostile_input(tmp_path):
+    rig = fuzz.GroundRig(SEED, tmp_dir=tmp_path)
+    rep = fuzz.run(rig, N, SEED, batch=500)
+    _common(rep)
+    r = rep.rejected
+    assert r["bad_frames"] >= _invalid_inputs(rep)
+    assert r["bad_tunnel"] > 0 and r["config_rejected"] > 0 and r["plan_rejected"] > 0
+    assert rep.health["config_accepted"] > 0 and rep.health["plan_accepted"] > 0
+
+
+def test_runs_are_deterministic():
+    a = fuzz.fuzz_target("vehicle", 400, seed=3, batch=200)
+    b = fuzz.fuzz_target("vehicle", 400, seed=3, batch=200)
+    da, db = a.as_dict(), b.as_dict()
+    for d in (da, db):
+        for k in ("seconds", "inputs_per_s", "rss_growth_bytes"):
+            d.pop(k)
+    assert da == db
+
+
+def test_memory_is_traced_when_asked():
+    rep = fuzz.fuzz_target("ground", 300, seed=1, batch=100, trace_memory=True)
+    assert rep.memory_peak_growth_bytes is not None
+    assert rep.memory_growth_bytes < 5_000_000
+
+
+# ---------------------------------------------------------------------------------------------
+# Generators
+def test_mutations_break_what_they_claim():
+    h = fuzz.Hostile(1)
+    enc = fuzz.Encoder()
+    frame = enc(M.MAVLink_heartbeat_message(2, 3, 0, 4, 4, 3), 1, 1)
+    rx = M.MAVLink(None)
+    rx.robust_parsing = True
+    for _ in range(200):
+        bad = h.wrong_crc(frame)
+        (m,) = rx.parse_buffer(bad)
+        assert m.get_type() == "BAD_DATA" and "CRC" in m.reason
+        big = h.oversize(frame)        # CRC right, payload padded: still the heartbeat
+        (m,) = rx.parse_buffer(big)
+        assert m.get_type() == "HEARTBEAT" and m.custom_mode == 4 and len(big) > len(frame)
+        lie = h.length_lie(frame)
+        assert lie[1] > frame[1] and lie[2:] == frame[2:]
+
+
+# ---------------------------------------------------------------------------------------------
+# Parsing: counts, resynchronisation, bounded buffers (onboard.mavio)
+def _heartbeats(n, sysid=1):
+    enc = fuzz.Encoder()
+    return [enc(M.MAVLink_heartbeat_message(2, 3, 0, 4, 4, 3), sysid, 1) for _ in range(n)]
+
+
+@pytest.mark.parametrize("framed", [False, True])
+def test_every_wrong_crc_is_counted_and_nothing_valid_is_lost(framed):
+    port = MavPort(1, 191, **({"ignore": (M.MAVLINK_MSG_ID_HEARTBEAT,)} if framed else {}))
+    h = fuzz.Hostile(5)
+    enc = fuzz.Encoder()
+    got = 0
+    for k in range(300):
+        rs = enc(M.MAVLink_radio_status_message(100 + k % 50, 90, 100, 20, 20, 0, 0),
+                 SIK_SYSID, SIK_COMPID)
+        got += len(port.feed(rs, k))
+        # a wrong CRC may itself hold a start marker: then what follows comes a frame later
+        got += len(port.feed(h.wrong_crc(rs), k))
+    assert got == 300 and port.bad >= 300
+
+
+def test_a_stream_of_identical_frames_resynchronises():
+    # GET_MESSAGE_INTERVAL (510 = 0x01FE) carries a 0xFE (MAVLink 1 start) byte 6 bytes before
+    # its end: once a parser is out of step, pymavlink alone never catches up on a stream of
+    # these, since each false frame swallows the first bytes of the next real one.
+    enc = fuzz.Encoder()
+    cmd = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_GET_MESSAGE_INTERVAL, 0, 0, 0, 0, 0,
+                                         0, 0, 0)
+    frames = [enc(cmd, 255, 190) for _ in range(50)]
+    plain, repaired = M.MAVLink(None), M.MAVLink(None)
+    plain.robust_parsing = repaired.robust_parsing = True
+    for mav in (plain, repaired):
+        mav.parse_buffer(frames[0][-6:])          # out of step, as after garbage
+    lost = sum(not any(m.get_type() == "COMMAND_LONG" for m in plain.parse_buffer(f) or [])
+               for f in frames)
+    kept = sum(any(m.get_type() == "COMMAND_LONG" for m in parse_stream(repaired, f))
+               for f in frames)
+    assert lost == 50          # pymavlink as it is: nothing gets through
+    assert kept >= 49
+
+
+def test_parser_buffer_stays_bounded_on_a_stream_that_always_ends_mid_frame():
+    mav = M.MAVLink(None)
+    mav.robust_parsing = True
+    hb = _heartbeats(1)[0]
+    got = 0
+    for i in range(5000):
+        data = hb + hb[:5] if i == 0 else hb[5:] + hb + hb[:5]
+        got += sum(m.get_type() == "HEARTBEAT" for m in parse_stream(mav, data))
+    assert got == 2 * 5000 - 1
+    assert len(mav.buf) < COMPACT_AT + 3 * len(hb)   # pymavlink alone: 170 kB here
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=700))
+def test_any_garbage_then_valid_frames_loses_none_of_them(garbage):
+    port = MavPort(1, 191)
+    port.feed(garbage, 0.0)
+    frames = _heartbeats(16, sysid=7)        # 336 bytes: more than any lying length holds
+    got = [m for f in frames for m in port.feed(f, 1.0)]
+    assert sum(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 7 for m in got) == 16
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=700), st.integers(0, 3))
+def test_radio_port_framing_recovers_after_any_garbage(garbage, cut):
+    # The framed path (agent radio ports): heartbeats are delimited by their header and not
+    # decoded, so a false heartbeat header must not swallow what follows (it did: 280 bytes).
+    port = MavPort(1, 191, ignore=(M.MAVLINK_MSG_ID_HEARTBEAT,),
+                   twins={M.MAVLINK_MSG_ID_RADIO: M.MAVLINK_MSG_ID_RADIO_STATUS})
+    port.feed(garbage[:len(garbage) - cut], 0.0)
+    enc = fuzz.Encoder()
+    reports = [enc(M.MAVLink_radio_status_message(100 + k, 90, 100, 20, 20, 0, 0), SIK_SYSID,
+                   SIK_COMPID) for k in range(32)]   # 32 x 27 bytes
+    got = [m for f in reports for m in port.feed(f, 1.0)]
+    assert sum(m.get_type() == "RADIO_STATUS" for m in got) >= 31
+    assert got and got[-1].rssi == 131
+
+
+# ---------------------------------------------------------------------------------------------
+# onboard.protocol decoders (what the ground station and the agent read)
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from([*proto.PAYLOADS, 0, 1, 0xFFFF]), st.integers(0, 255),
+       st.binary(min_size=128, max_size=128))
+def test_decode_tunnel_returns_a_payload_none_or_protocol_error(ptype, length, body):
+    msg = M.MAVLink_tunnel_message(0, 0, ptype, length, list(body))
+    try:
+        p = proto.decode_tunnel(msg)
+    except proto.ProtocolError:
+        return
+    assert p is None or ptype == type(p).TYPE
+
+
+def test_decode_tunnel_of_another_message_is_none():
+    # was AttributeError in decode_tunnel (msg.payload_type)
+    assert proto.decode_tunnel(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)) is None
+
+
+
+def test_agent_survives_a_heartbeat_on_the_events_port():
+    a = Agent(AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0), radios={}))
+    a.deliver(EVENTS, fuzz.Encoder()(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), 255, 190),
+              1.0)
+    assert a.ports[EVENTS].received == 1
+
+
+def test_floodmin_with_a_distance_beyond_float32_still_packs():
+    # was OverflowError in Agent.run: an event at (3.4e38, 3.4e38) is finite float32, its
+    # distance is not
+    d = math.hypot(3.4e38, 3.4e38)
+    got = proto.decode_tunnel(M.MAVLink(None).parse_buffer(
+        proto.Floodmin(1, 0, 2, 2, d).to_tunnel().pack(M.MAVLink(None)))[0])
+    assert got.best_dist == pytest.approx(proto.FLT32_MAX, rel=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# groundstation.plan_io loaders
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=5),
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=6), kids,
+                                                              max_size=4), max_leaves=20)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(["channel", "planner", "nodes", "flows", "x"]),
+                       json_values, max_size=5))
+def test_parse_config_raises_only_config_error(doc):
+    with contextlib.suppress(plan_io.ConfigError):
+        plan_io.parse_config(doc)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_plan_from_dict_raises_only_config_error(data):
+    doc = plan_io.plan_to_dict(fuzz.sample_plan())
+    h = fuzz.Hostile(data.draw(st.integers(0, 2 ** 32)))
+    with contextlib.suppress(plan_io.ConfigError):
+        plan_io.plan_from_dict(fuzz.absurd_doc(h, doc))
+
+
+@pytest.mark.parametrize("text, key", [
+    (b"[channel]\nc1_db = 1" + b"0" * 400 + b"\n", "channel.c1_db"),     # was OverflowError
+    (b"[channel]\nc1_db = inf\n", "channel.c1_db"),                     # was accepted
+    (b"[channel]\nc1_db = -40.0 # \xff\xfe\n", "<file>"),                # was UnicodeDecodeError
+    (b"[channel]\nc1_db = 1" + b"0" * 5000 + b"\n", "<file>"),           # int too long to read
+])
+def test_load_config_rejects_absurd_files_with_config_error(tmp_path, text, key):
+    p = tmp_path / "bad.toml"
+    p.write_bytes(text)
+    with pytest.raises(plan_io.ConfigError) as e:
+        plan_io.load_config(p)
+    assert e.value.key == key
+
+
+def test_a_huge_integer_position_is_a_config_error():
+    doc = json.loads(json.dumps(fuzz.GroundRig(0).config_doc))
+    doc["nodes"][1]["position"] = [10 ** 400, 0.0]                      # was OverflowError
+    with pytest.raises(plan_io.ConfigError) as e:
+        plan_io.parse_config(doc)
+    assert e.value.key == "nodes[1].position"
+
+
+@pytest.mark.parametrize("mutate, key", [
+    (lambda d: d.pop("links"), "links"),                                 # was KeyError
+    (lambda d: d["nodes"][0].update(id=math.nan), "nodes[0].id"),        # was ValueError
+    (lambda d: d["nodes"][1].update(position=[1, 2, 3]), "nodes[1].position"),
+    (lambda d: d["links"][0].update(power_w=-1.0), "links[0].power_w"),
+    (lambda d: d["channel"].update(K=[1.0]), "channel.K"),               # was TypeError
+    (lambda d: d.update(channel=[]), "channel"),                         # was IndexError
+    (lambda d: d["flows"][0]["demand"].update({"x": 1.0}), "flows[0].demand"),
+])
+def test_plan_from_dict_names_the_bad_key(mutate, key):
+    d = plan_io.plan_to_dict(fuzz.sample_plan())
+    mutate(d)
+    with pytest.raises(plan_io.ConfigError) as e:
+        plan_io.plan_from_dict(d)
+    assert e.value.key == key
+
+
+def test_read_plan_rejects_non_json_and_nan_and_round_trips(tmp_path):
+    plan = fuzz.sample_plan()
+    p = tmp_path / "plan.json"
+    plan_io.write_plan(plan, p)
+    assert plan_io.read_plan(p) == plan
+    for text in (p.read_text().replace("123.0", "NaN"), p.read_text()[:50], "[" * 100000):
+        p.write_text(text)
+        with pytest.raises(plan_io.ConfigError):
+            plan_io.read_plan(p)
+    p.write_bytes(b"\xff{}")
+    with pytest.raises(plan_io.ConfigError):
+        plan_io.read_plan(p)
+
+
+# ---------------------------------------------------------------------------------------------
+# The simulated vehicle
+def _ready_vehicle():
+    v = SimVehicle(VehicleConfig(sysid=1))
+    v.poll(5.0)
+    return v
+
+
+def _acks(v, port=0):
+    rx = M.MAVLink(None)
+    return [m for m in rx.parse_buffer(v.poll(v.now).get(port, b"")) or []
+            if m.get_type() == "COMMAND_ACK"]
+
+
+COMMANDS = (M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_CMD_GET_MESSAGE_INTERVAL,
+            M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_NAV_TAKEOFF,
+            M.MAV_CMD_DO_SET_HOME, M.MAV_CMD_DO_CHANGE_SPEED, M.MAV_CMD_DO_REPOSITION,
+            M.MAV_CMD_CONDITION_YAW, M.MAV_CMD_COMPONENT_ARM_DISARM)
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("value", [math.inf, -math.inf, math.nan, 3.4e38])
+def test_vehicle_acks_commands_with_absurd_params(command, value):
+    # was OverflowError (int(inf)) for 9 of these commands, and struct.error for the
+    # MESSAGE_INTERVAL reply to a message id beyond uint16
+    v = _ready_vehicle()
+    enc = fuzz.Encoder()
+    for i in range(7):
+        p = [0.0] * 7
+        p[i] = value
+        v.receive_bytes(0, enc(M.MAVLink_command_long_message(1, 1, command, 0, *p), 255, 190),
+                        v.now)
+        (ack,) = _acks(v)
+        assert ack.command == command
+
+
+@pytest.mark.parametrize("z", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("as_int", [True, False])
+def test_vehicle_refuses_a_home_with_a_non_finite_altitude(z, as_int):
+    # was a NaN home, then ValueError building every HOME_POSITION and GLOBAL_POSITION_INT
+    v = _ready_vehicle()
+    enc = fuzz.Encoder()
+    cmd = M.MAVLink_command_int_message(1, 1, M.MAV_FRAME_GLOBAL, M.MAV_CMD_DO_SET_HOME, 0, 0,
+                                        0, 0, 0, 0, -353632620, 1491652370, z) if as_int else \
+        M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, 0, -35.36,
+                                       149.16, z)
+    v.receive_bytes(0, enc(cmd, 255, 190), v.now)
+    (ack,) = _acks(v)
+    assert ack.result == M.MAV_RESULT_DENIED and math.isfinite(v.home.alt)
+    v.receive_bytes(0, enc(M.MAVLink_command_long_message(
+        1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1e5, 0, 0,
+        0, 0, 0), 255, 190), v.now)
+    v.poll(v.now + 1.0)
+
+
+def test_vehicle_counts_invalid_setpoints_and_params():
+    v = _ready_vehicle()
+    enc = fuzz.Encoder()
+    send = [M.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", math.nan, 9),
+            M.MAVLink_param_set_message(1, 1, b"NO_SUCH_PARAM", 1.0, 9),
+            M.MAVLink_command_long_message(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0)]
+    for m in send:
+        v.receive_bytes(0, enc(m, 255, 190), v.now)
+    assert v.stats["invalid"] == 2 and v.stats["refused"] == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# The agent's bugs the fuzzing found (onboard/agent.py, onboard/rssi.py)
+
+def test_agent_periods_survive_one_absurd_clock():
+    rig = fuzz.AgentRig(SEED, state_spoofs=False)
+    for _ in range(fuzz.WARMUP_TICKS["agent"]):
+        rig.tick()
+    assert rig.agent.state == "period"
+    # the very next tick the autopilot's own SYSTEM_TIME is back to normal
+    rig.agent.deliver(AUTOPILOT, rig.enc(M.MAVLink_system_time_message(2 ** 63, 0), 1, 1),
+                      rig.now)
+    n0 = len(rig.agent.records)
+    for _ in range(round(3 * rig.cfg.timing.period_s / rig.dt)):
+        rig.tick()
+    assert len(rig.agent.records) >= n0 + 2
+
+
+
+def test_agent_event_table_is_bounded():
+    a = Agent(AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0), radios={}))
+    enc = fuzz.Encoder()
+    rng = random.Random(0)
+    for k in range(5000):
+        ev = proto.Event(rng.randrange(2 ** 32), 1.0, 2.0).to_tunnel()
+        a.deliver(EVENTS, enc(ev, 200, 1), k * 0.01)
+    assert len(a.event_z) <= 64
+
+
+
+def test_agent_warnings_are_rate_limited():
+    a = Agent(AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0), radios={"r": 2}))
+    enc = fuzz.Encoder()
+    counter = fuzz.LogCounter()
+    undo = counter.install()
+    try:
+        for k in range(1000):
+            t = k * 0.001   # 1000 in one second
+            a.deliver("r", enc(M.MAVLink_radio_status_message(255, 255, 255, 255, 255, 0, k),
+                               SIK_SYSID, SIK_COMPID), t)
+            body = struct.pack("<Iff", k, math.nan, 0.0)
+            a.deliver(EVENTS, enc(M.MAVLink_tunnel_message(
+                0, 0, proto.Event.TYPE, 12, list(body.ljust(128, b"\0"))), 200, 1), t)
+    finally:
+        undo()
+    assert a.links["r"].decoder.counters.invalid == 1000 and a.counters["bad_tunnel"] == 1000
+    assert sum(counter.counts.values()) <= 20
+
+
+
+def test_agent_rejects_out_of_range_neighbour_positions():
+    a = Agent(AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0), radios={"r": 2}))
+    enc = fuzz.Encoder()
+    a.deliver("r", enc(M.MAVLink_global_position_int_message(
+        0, fuzz.I32_MIN, fuzz.I32_MIN, 0, 0, 0, 0, 0, 65535), 2, proto.AGENT_COMPID), 1.0)
+    assert 2 not in a.neighbour_pos
+
+
+def test_logging_of_bad_frames_is_rate_limited(caplog):
+    port = MavPort(1, 191)
+    with caplog.at_level(logging.WARNING, logger="onboard.mavio"):
+        for k in range(1000):
+            port.feed(b"\x01\x02\x03", k * 0.05)        # 50 s of garbage
+    assert port.bad == 1000
+    assert 3 <= len(caplog.records) <= 6
