@@ -19,42 +19,76 @@ Model (Section V)
   inequalities (11) force it anyway, and the equality keeps conservation exact to the solver's
   tolerance.  A flow never leaves its own destination.
 
+Candidate links: all pairs, or (``gain``) the pairs whose gain (19) clears ``min_gain_db`` at
+the current positions, plus every source's direct link to its destination and a maximum-gain
+spanning tree, so that a threshold never leaves a demand without a route
+(:func:`candidate_pairs`).
+
 Sequential convex approximation (26)-(30)
 -----------------------------------------
 Around ``c~`` the capacity constraint (26) becomes (27)-(28) with ``eta = 1/K``,
 ``beta = eta e^{eta c~} / (e^{eta c~} - 1)``, ``alpha = (e^{eta c~} - 1) e^{-beta c~}``.
 ``ln(e^{eta c} - 1)`` is concave, so its tangent is an upper bound: (28) implies (26), every
-subproblem is an inner approximation and its solutions are feasible for (25).  The relaxed (30)
-is written exponentiated, ``sum_t exp(z_t) <= 1`` per link, with all rows in one vector
-expression ``z`` and a sparse row sum (cvxpy canonicalises ``log_sum_exp(z_row) <= 0`` into
-the same exponential cones); one cvxpy expression per link is 3-7x slower to build.
+subproblem is an inner approximation and its solutions are feasible for (25).  Two ways to
+write the rows (``Settings.formulation``):
 
-* ``paper``: ``z = ln(alpha_ij) + beta_ij c_ij - q~_ij + {ln(sigma) - c1, q~_kl}``.
-* ``physical``: the interferer's term is ``p~_kl - c2 ||x_k - x_j||``, concave in ``x``.  The
-  distance is replaced by its linear minorant ``u_kj . (x_k - x_j) <= ||x_k - x_j||`` with
-  ``u_kj`` the unit vector at the current iterate (Cauchy-Schwarz): interference is
-  over-estimated, the subproblem stays an inner approximation, and it is exact at the
-  linearisation point, so the previous iterate stays feasible and the objective never rises.
-* ``none``: the noise term only.
+* ``pairwise``, (30) as printed: per link, ``sum_t exp(z_t) <= 1`` over the noise term and one
+  term per interferer, ``z = ln(alpha_ij) + beta_ij c_ij - q~_ij + {ln(sigma) - c1, q~_kl}``
+  (paper) or with ``p~_kl - c2 ||x_k - x_j||`` (physical).  That is one exponential cone per
+  pair of links, ``E^2`` of them.
+* ``aggregate`` (default): with ``S`` the link's received power and ``I = sigma + (interference)
+  + S`` the total at its receiver, (26) is the same as ``1 - e^{-eta c} <= S / I``.
+  ``ln(1 - e^{-eta c}) = ln(e^{eta c} - 1) - eta c`` is concave too; its tangent has the same
+  ``alpha`` and slope ``beta - eta``, so the row ``ln(alpha) + (beta - eta) c + ln I - c1 - q~
+  <= 0`` is again an inner approximation, tight at ``c~``.  ``ln I`` is one variable per
+  receiver group, ``t_g >= ln(sigma + sum of the group's terms)``: per band under the printed
+  (22) (``I = sigma + sum of all received powers of the band``), per receiver and band
+  physically (``I_j = sigma + sum_k h_kj P_k`` over transmitter totals ``P_k >= sum_l p_kl``,
+  which also carry the budgets (10)).  That is ``O(E)`` cones (paper) or ``O(n^2)`` (physical)
+  instead of ``E^2``: for the benchmark's 20 robots (104 links, every link on) a solve took
+  0.03-0.05 s instead of 3-4 s.  Both rows are tight, with the exact slope, at ``c~``.
 
-The high-SINR problem (``C ~ K ln SINR``) is the same subproblem with ``alpha = 1``,
-``beta = eta`` (the limit of (27) for large ``c~``); it is an inner approximation too.  It is
-the start where it meets every demand; otherwise (DESIGN.md, "Interference": under the printed
-(22) at most one link can have SINR >= 1) the start is the current configuration with each
-node's ``p_max`` split evenly over its links, whose exact capacities satisfy (28) with
-equality.  Demands are elastic (``a_i - s_i``, ``s_i >= 0`` penalised), so every subproblem is
-feasible; slack left at convergence is unmet demand.  Links whose capacity falls below a
-threshold are fixed to zero for the rest of the projection (the approximation is not valid at
-``c~ = 0``): parameters switch their row off and remove them as interferers, so the problem
-structure never changes.  Stopping rule: relative change of the subproblem objective below
-``tolerance``, or ``max_iterations``.  Then up to two polishing re-solves fix to zero the links
-that carry less than 1% of the largest demand (the interior point leaves such trickles of
-split flow), each kept only if the objective does not get worse.
+``physical``: the gain ``e^{c1 - c2 ||x_k - x_j||}`` of an interferer is not log-concave in ``x``;
+the distance is replaced by its linear minorant ``u_kj . (x_k - x_j) <= ||x_k - x_j||`` with
+``u_kj`` the unit vector at the current iterate (Cauchy-Schwarz): interference is
+over-estimated, the subproblem stays an inner approximation, and it is exact at the
+linearisation point.  ``none``: the noise term only (both forms coincide; ``pairwise`` is used).
+
+The next linearisation point is not the solver's ``c`` but the capacity the solved powers
+support in the model (:meth:`Subproblem.supported_capacity`, >= ``c``): a link that carries
+nothing in one iteration comes back with ``c = 0`` although its power is still there, and
+fixing it to zero then would freeze the routing after one iteration.  The solved point is
+feasible for the next subproblem, so the objective only rises when links are fixed to zero.
+Links whose supported capacity falls below ``zero_capacity`` times the largest demand are
+fixed to zero for the rest of the projection (the approximation is not valid at ``c~ = 0``):
+parameters switch them off (their exponential terms are multiplied by 0, their variables held
+in narrow boxes), so the problem structure never changes.  Stopping rule: change of the
+subproblem objective below ``tolerance`` times max(|objective|, 1e-4), or ``max_iterations``.
+Then up to two polishing re-solves fix to zero the links that carry less than 1% of the largest
+demand (the interior point leaves such trickles of split flow), each kept only if the
+objective does not get worse.
+
+Starts (``Settings.start``).  The high-SINR problem (``C ~ K ln SINR``: ``alpha = 1``,
+``beta = eta``, and ``I - S`` instead of ``I``) is the paper's start, used where it meets every
+demand; with every candidate link on it asks SINR >= 1 of every link, which needs at most one
+link per band under the printed (22) and a matching physically
+(:meth:`Subproblem.high_sinr_possible`), so elsewhere it is not even tried.  ``split``
+(DESIGN.md): the current positions, each node's ``p_max`` split evenly over its links, at their
+exact capacities (a feasible linearisation point).  ``route``: each demand routed evenly over
+three shortest-path routings at the least powers that carry it, a start that meets every demand
+(:func:`route_powers`); links off those paths start switched off, so the routing can only
+shrink.  ``auto``: high-SINR where possible, else in a later projection of the same
+candidate-link structure the last SCA iterate before pruning (warm start, if it lies in the new
+trust region; links only drop out of a warm start, so every ``_WARM_RUN``-th projection starts
+afresh), else ``split``, and ``route`` as well only if ``split`` leaves demand unmet (the
+better result is kept).  Demands are elastic (``a_i - s_i``, ``s_i >= 0`` penalised), so every
+subproblem is feasible from any of these; slack left at convergence is unmet demand.
 
 The subproblem's objective is ``||x - x_hat||^2`` normalised to <= ~1 over the trust region,
-plus ``slack_penalty`` per unit of unmet fraction of each demand, plus tie-breakers of 1e-6
-(total power / p_max) and 1e-4 (total rate / total demand) that make the solution unique and
+plus ``slack_penalty`` per unit of unmet fraction of each demand, plus tie-breakers of 1e-8
+(total power / p_max) and 1e-6 (total rate / total demand) that make the solution unique and
 remove circulations; the plan reports the unnormalised ``sum ||x - x_hat||^2`` in m^2.
+Positions are solved as displacements in units of the trust radius (``x = x0 + R dx``).
 
 After the last subproblem powers are tightened: first (30)'s relaxation (``p = e^{q~ + c2 d}``),
 then, at the planned positions, to the componentwise least powers that give every link exactly
@@ -66,11 +100,15 @@ is unmet.  :class:`Planner` keeps :attr:`Planner.last_feasible`; callers apply t
 infeasible projection.
 
 Solver: Clarabel, an interior-point solver with native exponential and second-order cones,
-accurate to ~1e-8 (needed to re-check (8)-(12) at 1e-7; if it stalls it is retried with
-shorter steps, then without equilibration); SCS is first-order and too inaccurate
-for that, ECOS is not installed and less robust on exponential cones, OSQP cannot express them.
-The subproblem is built once per candidate-link structure as a DPP problem: every later solve
-(SCA iterations, later projections) only maps new parameter values.
+accurate to ~1e-8 (needed to re-check (8)-(12) at 1e-7), run with a step of 0.9 of the way to
+the cone boundary (``_CLARABEL_RETRIES``); SCS is first-order and too inaccurate for that, ECOS
+is not installed and less robust on exponential cones, OSQP cannot express them.  The
+subproblem is built once per candidate-link structure as a DPP problem: every later solve (SCA
+iterations, later projections) only maps new parameter values; exponents are kept
+parameter-free (auxiliary variables) so that multiplying them by on/off parameters stays DPP.
+A structure that covers a later candidate set is reused with its other links switched off
+(:meth:`Planner._structure`).
+:mod:`groundstation.nlp_baseline` solves the same (25) with SLSQP, for comparison.
 """
 
 from __future__ import annotations
@@ -84,28 +122,42 @@ from dataclasses import dataclass, field, replace
 import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse import csgraph
 
 INTERFERENCE_MODELS = ("paper", "physical", "none")
 CANDIDATE_RULES = ("all", "gain")
-STARTS = ("auto", "high_sinr", "split")
+STARTS = ("auto", "high_sinr", "route", "split")
+FORMULATIONS = ("aggregate", "pairwise")
 SOLVER = "CLARABEL"
 #: ln(10)/10: a power ratio in dB times this is its natural log, h = 10^(l/10) = e^(l ln10/10)
 DB_TO_NEPER = math.log(10.0) / 10.0
-#: log-domain offset that removes a link fixed to zero from its row and from others' rows:
-#: e^-80 ~ 2e-35, far below any term that matters, and well inside the solver's range
+#: the floor of a switched-off link's received log-power, in nepers below the noise
 _OFF = 80.0
-#: capacity bound of a link not fixed to zero (never binding: capacities are O(K ln SNR))
-_C_FREE = 1e6
 #: weights, in units of the normalised move cost (<= 1 at the current positions), of the
 #: tie-breakers that make the solution unique: total power relative to p_max, and total rate
-#: relative to the total demand (removes circulations).  Small enough not to move positions.
-_W_POWER = 1e-6
-_W_RATE = 1e-4
+#: relative to the total demand (removes circulations).  Far above the solver's 1e-8 gap, and
+#: small enough not to move positions: the normalised move cost of a projection held back by
+#: the rates can be ~1e-3 (20 robots, 60 m trust region); with 1e-6 and 1e-4 there the SCA
+#: took 14 iterations and ended 0.03 m^2 above the optimum, with 1e-8 and 1e-6 6 iterations.
+_W_POWER = 1e-8
+_W_RATE = 1e-6
 #: after convergence, links carrying less than this fraction of the largest demand are pruned
 #: (a re-solve per round)
 _PRUNE = 1e-2
 _PRUNE_ROUNDS = 2
-_CLARABEL_RETRIES = ({}, {"max_step_fraction": 0.9}, {"equilibrate_enable": False})
+#: the stopping rule's change is relative to max(|objective|, this), in normalised units
+_TOL_FLOOR = 1e-4
+#: a warm start can only drop links (those fixed to zero stay so); every this many warm
+#: projections of a structure the next one starts from the split start again
+_WARM_RUN = 10
+#: Clarabel settings, tried in turn until one ends "optimal".  Its default step, 0.99 of the way
+#: to the cone boundary, leaves these exponential-cone subproblems "almost solved" or stalled:
+#: of 74 subproblems of the benchmark's teams (9 and 19 robots, both interference models, trust
+#: regions of 20 and 200 m, routed and split starts) 7 came back "optimal" more than 1% above
+#: the best value any setting found (one 174x) and 7 failed or ended "almost solved"; with 0.9
+#: all 74 were within 7e-4 of it, in half the solver time.
+_CLARABEL_RETRIES = ({"max_step_fraction": 0.9},
+                     {"max_step_fraction": 0.75, "equilibrate_enable": False}, {})
 
 
 @dataclass(frozen=True)
@@ -181,14 +233,17 @@ class Settings:
     min_gain_db: float = -math.inf   # at the current positions, on the best band
     slack_penalty: float = 1e3       # per unit of fractional unmet demand, vs move cost <= 1
     zero_capacity: float = 1e-3      # c~ below this times the largest demand: fixed to zero
-    start: str = "auto"              # "auto": high-SINR where it meets the demand, else split
+    start: str = "auto"              # STARTS; "auto": see the module docstring
     feas_tol: float = 1e-7           # relative tolerance of the exact re-check
+    formulation: str = "aggregate"   # capacity rows: "aggregate", or "pairwise" (30) as printed
 
     def __post_init__(self) -> None:
         if self.candidates not in CANDIDATE_RULES:
             raise ValueError(f"candidates must be one of {CANDIDATE_RULES}")
         if self.start not in STARTS:
             raise ValueError(f"start must be one of {STARTS}")
+        if self.formulation not in FORMULATIONS:
+            raise ValueError(f"formulation must be one of {FORMULATIONS}")
 
 
 @dataclass(frozen=True)
@@ -236,7 +291,7 @@ class Plan:
     solver: str
     unmet: dict[tuple[int, int], float] = field(default_factory=dict)  # (flow, node) -> a - sent
     violations: tuple[str, ...] = ()
-    start: str = ""                  # "high_sinr" or "split"
+    start: str = ""                  # "high_sinr", "previous", "route" or "split"
     compile_s: float = 0.0           # cvxpy canonicalisation (first solve of a structure)
     solver_s: float = 0.0            # inside Clarabel, summed over the subproblems
     subproblems: int = 0
@@ -380,31 +435,55 @@ def check_plan(plan: Plan, current: Mapping[int, Sequence[float]] | None = None,
 
 def candidate_pairs(nodes: Sequence[Node], flows: Sequence[Flow], channel: Channel,
                     settings: Settings) -> list[tuple[int, int]]:
-    """Directed candidate pairs (node indices): all, or l (19) >= min_gain_db on a band.
+    """Directed candidate pairs (node indices): all, or ``gain`` (below) at the current positions.
 
-    A node that is the destination of every flow and generates nothing never transmits
-    (e.g. the base station of Fig. 3): links out of it are not candidates.
+    ``gain``: pairs with l (19) >= ``min_gain_db`` on their best band, and always every source's
+    direct link to its flow's destination and both directions of a maximum-gain spanning tree.
+    A threshold alone can cut every route of a demand (a node 80.6 m from its nearest
+    neighbour keeps no link at -56 dB, i.e. 80 m), and it can cut the one-hop routes that the
+    printed (22) needs: there every active link interferes with every other, so relays cost
+    capacity everywhere while direct links do not.  A node that is the destination of every
+    flow and generates nothing never transmits (e.g. the base station of Fig. 3): links out of
+    it are not candidates.
     """
     n = len(nodes)
-    pos = np.array([nd.position for nd in nodes], float)
+    pos = np.array([nd.position for nd in nodes], float).reshape(n, 2)
+    idx = {nd.id: k for k, nd in enumerate(nodes)}
     dests = {f.dest for f in flows}
     sources = {i for f in flows for i, a in f.demand.items() if a > 0}
     silent = {nd.id for nd in nodes
               if nd.id in dests and nd.id not in sources and all(f.dest == nd.id for f in flows)}
-    pairs = []
-    for i in range(n):
-        if nodes[i].id in silent:
-            continue
-        for j in range(n):
-            if i == j:
-                continue
-            if settings.candidates == "gain":
-                d = float(np.linalg.norm(pos[i] - pos[j]))
-                best = max(b.c1_db - b.c2_db_per_m * d for b in channel.bands)
-                if best < settings.min_gain_db:
-                    continue
-            pairs.append((i, j))
-    return pairs
+    keep = np.ones((n, n), bool)
+    if settings.candidates == "gain" and n > 1:
+        d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
+        best = np.max([b.c1_db - b.c2_db_per_m * d for b in channel.bands], axis=0)
+        keep = (best >= settings.min_gain_db) | _max_gain_tree(best)
+        for f in flows:
+            for i, a in f.demand.items():
+                if a > 0:
+                    keep[idx[i], idx[f.dest]] = True
+    return [(i, j) for i in range(n) if nodes[i].id not in silent
+            for j in range(n) if i != j and keep[i, j]]
+
+
+def _max_gain_tree(gain_db: np.ndarray) -> np.ndarray:
+    """Both directions of the edges of a maximum-gain spanning tree (Prim, dense), as a mask.
+
+    Of all spanning trees it has the largest weakest link on every path between two nodes, so it
+    is the least a gain threshold must let through to leave every node a route.
+    """
+    n = gain_db.shape[0]
+    mask = np.zeros((n, n), bool)
+    inside = np.zeros(n, bool)
+    inside[0] = True
+    best, parent = gain_db[0].copy(), np.zeros(n, int)
+    for _ in range(n - 1):
+        v = int(np.argmax(np.where(inside, -np.inf, best)))
+        inside[v] = True
+        mask[v, parent[v]] = mask[parent[v], v] = True
+        closer = ~inside & (gain_db[v] > best)
+        best[closer], parent[closer] = gain_db[v][closer], v
+    return mask
 
 
 # ---------------------------------------------------------------------------------------------
@@ -413,16 +492,28 @@ def candidate_pairs(nodes: Sequence[Node], flows: Sequence[Flow], channel: Chann
 class Subproblem:
     """One cvxpy problem for a node set, candidate pairs, bands and flows; DPP-parametrised.
 
-    Parameters (set per solve): current positions ``x0`` and trust radius, scaled targets,
-    ``ln(alpha)``, ``beta``, the zero-link switches, the linearisation directions ``u``
-    (physical), demands and slack weights.  ``vectorised=False`` builds one ``log_sum_exp`` per
-    link instead (same problem; for the benchmark).
+    Parameters (set per solve by :meth:`set_linearisation` and the planner): current positions
+    ``x0`` and trust radius, scaled targets, ``ln(alpha)``, the coefficient of ``c`` in the
+    capacity rows, the zero-link switches, the linearisation directions ``u`` (physical),
+    demands and slack weights.  ``formulation`` picks the capacity rows (module docstring):
+    ``aggregate`` (default) or ``pairwise`` ((28)/(30) as printed; always used without
+    interference, where the two coincide).  ``vectorised=False`` builds one sum of exponentials
+    per row instead of one vector expression (same problem; for the benchmark).
+
+    A link fixed to zero is switched off by multiplying its exponential terms by 0, not by an
+    offset such as -80 in the exponent, against which the tie-breakers push the cone variables
+    (to values around e^-80); its variables are held in narrow boxes, so every variable stays
+    bounded and no cone sits at such extreme values.
     """
 
     def __init__(self, nodes: Sequence[Node], pairs: Sequence[tuple[int, int]],
-                 flows: Sequence[Flow], channel: Channel, vectorised: bool = True) -> None:
+                 flows: Sequence[Flow], channel: Channel, vectorised: bool = True,
+                 formulation: str = "aggregate") -> None:
+        if formulation not in FORMULATIONS:
+            raise ValueError(f"formulation must be one of {FORMULATIONS}")
         t0 = time.perf_counter()
         self.channel = channel
+        self.formulation = "pairwise" if channel.interference == "none" else formulation
         n, P, B, F = len(nodes), len(pairs), len(channel.bands), len(flows)
         self.n, self.P, self.B, self.F = n, P, B, F
         self.pairs = list(pairs)
@@ -440,11 +531,18 @@ class Subproblem:
         self.pair_of = np.tile(np.arange(P), B)
         c1 = np.array([channel.bands[b].c1 for b in self.band])
         c2 = np.array([channel.bands[b].c2 for b in self.band])
-        lsig = np.array([math.log(channel.bands[b].noise_w) for b in self.band])
-        self.c2e = c2
+        self.c1e, self.c2e = c1, c2
+        self.lsig_e = np.array([math.log(channel.bands[b].noise_w) for b in self.band])
+        self.lpmax_e = np.log([nodes[t].p_max for t in self.tx]) if E else np.zeros(0)
+        # ln of the most any receiver can hear on a band, before the distance minorant (gain
+        # <= e^c1); the minorant can overstate a gain by e^(4 c2 R) (set_linearisation)
+        self._t_top = np.array([math.log(bd.noise_w + math.exp(bd.c1)
+                                         * sum(nd.p_max for nd in nodes))
+                                for bd in channel.bands])
 
-        # variables
-        self.x = cp.Variable((n, 2), name="x")
+        # variables; positions as displacements in units of the trust radius, x = x0 + R dx, so
+        # that the move cost's curvature is O(1) (in metres, after normalisation, ~1e-6 per m^2)
+        self.dx = cp.Variable((n, 2), name="dx")
         self.qt = cp.Variable(E, name="q_tilde")
         self.pt = cp.Variable(E, name="p_tilde")
         self.c = cp.Variable(E, nonneg=True, name="c")
@@ -453,22 +551,35 @@ class Subproblem:
         # parameters
         self.x0 = cp.Parameter((n, 2), name="x_current")
         self.radius = cp.Parameter(nonneg=True, name="trust_region")
-        self.scale = cp.Parameter(nonneg=True, name="position_scale")
-        self.xhs = cp.Parameter((len(self.mobile), 2), name="x_hat_scaled")
+        # move cost: scale * (x - x_hat) = xs0 + sR dx with xs0 = scale (x0 - x_hat), sR = scale R
+        self.xs0 = cp.Parameter((len(self.mobile), 2), name="x_current_to_target_scaled")
+        self.sR = cp.Parameter(nonneg=True, name="trust_region_scaled")
         self.la = cp.Parameter(E, name="ln_alpha")
-        self.beta = cp.Parameter(E, nonneg=True, name="beta")
-        self.off = cp.Parameter(E, nonpos=True, name="zero_link_offset")
+        self.bc = cp.Parameter(E, nonneg=True, name="c_coefficient")
+        self.on = cp.Parameter(E, nonneg=True, name="link_on")
         self.cub = cp.Parameter(E, nonneg=True, name="c_bound")
+        # boxes [qlo, qhi] for q~, [., phi] for p~: a switched-off link's pair is held in a box
+        # 1 neper wide (free-floating variables with no cost leave the solver's final point
+        # ill-defined); for a link that is on the boxes never bind
+        self.qlo = cp.Parameter(E, name="q_tilde_floor")
+        self.qhi = cp.Parameter(E, name="q_tilde_cap")
+        self.phi = cp.Parameter(E, name="p_tilde_cap")
         self.a = cp.Parameter((F, n), nonneg=True, name="demand")
         self.ws = cp.Parameter((F, n), nonneg=True, name="slack_weight")
         self.wr = cp.Parameter(nonneg=True, name="rate_weight")
+        self.u: np.ndarray | None = None        # unit vectors of the distance minorants
+        self.uR: cp.Parameter | None = None
+        self.ux0: cp.Parameter | None = None
+        self.m: cp.Parameter | None = None      # multipliers of the capacity rows' terms
+        self.kj: list[tuple[int, int]] = []
+        self.p_rel: cp.Expression | None = None     # powers / p_max in the budgets (10)
 
+        self.x = self.x0 + self.radius * self.dx
         cons = []
         if len(self.fixed):
-            cons.append(self.x[self.fixed] == self.x0[self.fixed])
+            cons.append(self.dx[self.fixed] == 0)
         if len(self.mobile):
-            cons.append(cp.norm(self.x[self.mobile] - self.x0[self.mobile], 2, axis=1)
-                        <= self.radius)
+            cons.append(cp.norm(self.dx[self.mobile], 2, axis=1) <= 1)
         # (29) relaxed: q~ + c2 ||x_i - x_j|| <= p~
         Dp = sp.csr_matrix((np.r_[np.ones(P), -np.ones(P)], (np.r_[np.arange(P), np.arange(P)],
                             np.r_[pi, pj])), shape=(P, n))
@@ -476,19 +587,26 @@ class Subproblem:
         Sel = sp.csr_matrix((np.ones(E), (np.arange(E), self.pair_of)), shape=(E, P))
         if E:
             cons.append(self.qt + cp.multiply(c2, Sel @ dist) <= self.pt)
-            # (10): sum_j sum_f p_ij <= p_max
-            txn = sorted(set(self.tx.tolist()))
-            Out = sp.csr_matrix((np.ones(E), ([txn.index(t) for t in self.tx], np.arange(E))),
-                                shape=(len(txn), E))
-            # in units of p_max (e^(p~ - ln p_max)): budgets of 1e-5 W stay well scaled
-            lpmax = np.log([nodes[t].p_max for t in self.tx])
-            self.p_rel = cp.exp(self.pt - lpmax)
-            cons.append(Out @ self.p_rel <= 1)
+            # bounds that keep switched-off links' variables finite; never binding otherwise
+            cons += [self.pt <= self.phi, self.qt >= self.qlo, self.qt <= self.qhi]
             cons.append(self.c <= self.cub)
             # (9) + (12)
             BandSum = sp.csr_matrix((np.ones(E), (self.pair_of, np.arange(E))), shape=(P, E))
             cons.append(cp.sum(self.r, axis=0) <= BandSum @ self.c)
-            cons += self._capacity_rows(vectorised, c1, c2, lsig)
+            self._aux: list[cp.Constraint] = []
+            if self.formulation == "pairwise":
+                cons += self._rows_pairwise(vectorised)
+            else:
+                cons += self._rows_aggregate(vectorised)
+            cons += self._aux
+            if self.p_rel is None:
+                # (10): sum_j sum_f p_ij <= p_max, in units of p_max (e^(p~ - ln p_max)):
+                # budgets of 1e-5 W stay well scaled
+                txn = sorted(set(self.tx.tolist()))
+                Out = sp.csr_matrix((np.ones(E), ([txn.index(t) for t in self.tx],
+                                                  np.arange(E))), shape=(len(txn), E))
+                self.p_rel = cp.multiply(self.on, cp.exp(self.pt - self.lpmax_e))
+                cons.append(Out @ self.p_rel <= 1)
         # (11) with elastic demands; no flow leaves its own destination
         Inc = sp.csr_matrix((np.r_[np.ones(P), -np.ones(P)], (np.r_[pi, pj],
                              np.r_[np.arange(P), np.arange(P)])), shape=(n, P))
@@ -505,18 +623,41 @@ class Subproblem:
         cons.append(self.s <= self.a)
         obj = cp.sum(cp.multiply(self.ws, self.s)) + self.wr * cp.sum(self.r)
         if len(self.mobile):
-            obj += cp.sum_squares(self.scale * self.x[self.mobile] - self.xhs)
+            obj += cp.sum_squares(self.xs0 + self.sR * self.dx[self.mobile])
         if E:
             obj += _W_POWER * cp.sum(self.p_rel)
         self.problem = cp.Problem(cp.Minimize(obj), cons)
         self.build_s = time.perf_counter() - t0
         self.compiled = False
         self.compile_s = 0.0
+        # capacity bound of a link not fixed to zero: no link needs more than the total demand
+        # (a loose bound such as 1e6 inflates the solver's residual norms)
+        self.c_max = 1.0
 
-    def _capacity_rows(self, vectorised: bool, c1: np.ndarray, c2: np.ndarray,
-                       lsig: np.ndarray) -> list[cp.Constraint]:
-        """(30): per link e, sum over its terms of exp(z) <= 1 (noise term + interferers)."""
-        E, model = self.E, self.channel.interference
+    def _distance_minorants(self, keys: np.ndarray) -> cp.Expression:
+        """``u_kj . (x_k - x_j)`` for the node pairs ``keys = k * n + j`` (sorted, unique).
+
+        As ``u.(x0_k - x0_j) + (R u).(dx_k - dx_j)`` with both factors parameters (DPP).
+        """
+        self.kj = [(int(k) // self.n, int(k) % self.n) for k in keys]
+        M = len(self.kj)
+        self.u = np.zeros((M, 2))
+        self.uR = cp.Parameter((M, 2), name="u_times_radius")
+        self.ux0 = cp.Parameter(M, name="u_dot_x0")
+        Dk = sp.csr_matrix((np.r_[np.ones(M), -np.ones(M)],
+                            (np.r_[np.arange(M), np.arange(M)],
+                             np.r_[[k for k, _ in self.kj], [j for _, j in self.kj]])),
+                           shape=(M, self.n))
+        self._Dk = Dk
+        # a variable equal to the minorant keeps the exponents parameter-free, so that their
+        # on/off multipliers (parameters) stay DPP
+        w = cp.Variable(M, name="distance_minorant")
+        self._aux.append(w == self.ux0 + cp.sum(cp.multiply(self.uR, Dk @ self.dx), axis=1))
+        return w
+
+    def _rows_pairwise(self, vectorised: bool) -> list[cp.Constraint]:
+        """(30) as printed: per link e, sum over its terms of exp(z) <= 1 (noise + interferers)."""
+        E, model, c1, c2 = self.E, self.channel.interference, self.c1e, self.c2e
         # interference terms (row link e, interferer g): same band, g != e; physical: the
         # receiver's own transmissions are not heard
         mask = (self.band[:, None] == self.band[None, :]) & ~np.eye(E, dtype=bool)
@@ -525,53 +666,244 @@ class Subproblem:
         elif model == "physical":
             mask &= self.tx[None, :] != self.rx[:, None]
         rows_a, cols_a = np.nonzero(mask)
-        rows, cols = rows_a.tolist(), cols_a.tolist()
-        A = self.la + cp.multiply(self.beta, self.c) - self.qt
-        noise = lsig - c1
-        self.u = None
-        if model == "physical":
+        self._terms = (rows_a, cols_a)
+        # ln(alpha) + beta c - q~ as a variable: parameter-free exponents (DPP, see above)
+        za = cp.Variable(E, name="row_offset")
+        self._aux.append(za == self.la + cp.multiply(self.bc, self.c) - self.qt)
+        A = za
+        noise = self.lsig_e - c1
+        Tn = len(rows_a)
+        if model == "physical" and Tn:
             # node pairs (k, j) = (transmitter of g, receiver of e) of every interference term
-            keys = self.tx[cols_a] * self.n + self.rx[rows_a]
-            uniq, term_pair = np.unique(keys, return_inverse=True)
-            self.kj = [(int(k) // self.n, int(k) % self.n) for k in uniq]
-            M = len(self.kj)
-            self.u = cp.Parameter((max(M, 1), 2), name="u")
-            if M:
-                Dk = sp.csr_matrix((np.r_[np.ones(M), -np.ones(M)],
-                                    (np.r_[np.arange(M), np.arange(M)],
-                                     np.r_[[k for k, _ in self.kj], [j for _, j in self.kj]])),
-                                   shape=(M, self.n))
-                w = cp.sum(cp.multiply(self.u[:M], Dk @ self.x), axis=1)
+            uniq, term_pair = np.unique(self.tx[cols_a] * self.n + self.rx[rows_a],
+                                        return_inverse=True)
+            w = self._distance_minorants(uniq)
+        RA = sp.csr_matrix((np.ones(E + Tn), (np.arange(E + Tn), np.r_[np.arange(E), rows_a])),
+                           shape=(E + Tn, E))
+        z = RA @ A + np.r_[noise, np.zeros(Tn)]
+        if Tn:
+            RG = sp.csr_matrix((np.ones(Tn), (E + np.arange(Tn), cols_a)), shape=(E + Tn, E))
+            if model == "paper":
+                z = z + RG @ self.qt
+            else:
+                RW = sp.csr_matrix((c2[rows_a], (E + np.arange(Tn), term_pair)),
+                                   shape=(E + Tn, len(self.kj)))
+                z = z + RG @ self.pt - RW @ w
+        # per term: ln((noise or interference) / S) of its row, for supported_capacity():
+        # the exponent without ln(alpha) + beta c
+        self._ratio = (z - RA @ (A + self.qt), RA)
+        # an interferer fixed to zero is switched off by its on/off parameter (indexed, so
+        # there are E parameters, not one per pair); a switched-off row by a very low
+        # ln(alpha) (set_linearisation), its q~ being held in its box
+        ez = cp.exp(z)
+        if Tn:
+            ez = cp.hstack([ez[:E], cp.multiply(self.on[cols_a], ez[E:])])
         if vectorised:
-            Tn = len(rows)
-            RA = sp.csr_matrix((np.ones(E + Tn), (np.arange(E + Tn), np.r_[np.arange(E),
-                                rows_a])), shape=(E + Tn, E))
-            z = RA @ A + np.r_[noise, np.zeros(Tn)]
-            if Tn:
-                RG = sp.csr_matrix((np.ones(Tn), (E + np.arange(Tn), cols_a)),
-                                   shape=(E + Tn, E))
-                if model == "paper":
-                    z = z + RG @ (self.qt + self.off)
-                else:
-                    RW = sp.csr_matrix((c2[rows_a], (E + np.arange(Tn), term_pair)),
-                                       shape=(E + Tn, len(self.kj)))
-                    z = z + RG @ (self.pt + self.off) - RW @ w
-            return [RA.T @ cp.exp(z) <= 1]
+            return [RA.T @ ez <= 1]
         # one expression per link, the same rows
-        out = []
-        by_row: dict[int, list[int]] = {}
-        for t, e in enumerate(rows):
-            by_row.setdefault(e, []).append(t)
-        for e in range(E):
-            terms = [A[e] + noise[e]]
-            for t in by_row.get(e, []):
-                g = cols[t]
-                if model == "paper":
-                    terms.append(A[e] + self.qt[g] + self.off[g])
-                else:
-                    terms.append(A[e] + self.pt[g] + self.off[g] - c2[e] * w[term_pair[t]])
-            out.append(cp.log_sum_exp(cp.hstack(terms)) <= 0)
-        return out
+        return [cp.sum(ez[np.r_[e, E + np.nonzero(rows_a == e)[0]]]) <= 1 for e in range(E)]
+
+    def _rows_aggregate(self, vectorised: bool) -> list[cp.Constraint]:
+        """(26) as ``1 - e^{-eta c} <= S/I`` with one total ``I`` per receiver group.
+
+        ``t_g >= ln(I_g)`` (log-sum-exp rows: noise and every received term of the group), then
+        per link the linear row ``ln(alpha) + b c + t_g - c1 - q~ <= 0``.  Groups: one per band
+        (paper: ``I = sigma + sum of all received powers``) or one per receiver and band
+        (physical: ``I_j = sigma + sum_k h_kj P_k``, ``P_k >= sum_l p_kl`` the transmitter's
+        total on the band, ``h_kj`` with the distance's linear minorant).
+        """
+        E, B, model, c1 = self.E, self.B, self.channel.interference, self.c1e
+        lsig_b = np.array([math.log(bd.noise_w) for bd in self.channel.bands])
+        c1_b = np.array([bd.c1 for bd in self.channel.bands])
+        c2_b = np.array([bd.c2 for bd in self.channel.bands])
+        cons: list[cp.Constraint] = []
+        if model == "paper":
+            G, grp_band, grp_of = B, np.arange(B), self.band
+            self.t = cp.Variable(G, name="ln_total_received")
+            GS = sp.csr_matrix((np.ones(E), (np.arange(E), grp_of)), shape=(E, G))
+            # terms: G noise terms, then one received power per link, switched by m (= on;
+            # 0 for the high-SINR I - S)
+            term_grp = np.r_[np.arange(G), grp_of]
+            z = cp.hstack([lsig_b - self.t, c1 + self.qt - GS @ self.t])
+            self.m = cp.Parameter(E, nonneg=True, name="received_on")
+        else:
+            # receiver groups (j, b) and transmitter totals (k, b)
+            gkeys, grp_of = np.unique(self.rx * B + self.band, return_inverse=True)
+            tkeys, tx_of = np.unique(self.tx * B + self.band, return_inverse=True)
+            G, Tt = len(gkeys), len(tkeys)
+            grp_node, grp_band = gkeys // B, gkeys % B
+            tx_node, tx_band = tkeys // B, tkeys % B
+            self.t = cp.Variable(G, name="ln_total_heard")
+            self.ptot = cp.Variable(Tt, name="ln_total_sent")
+            TS = sp.csr_matrix((np.ones(E), (np.arange(E), tx_of)), shape=(E, Tt))
+            TR = sp.csr_matrix((np.ones(E), (tx_of, np.arange(E))), shape=(Tt, E))
+            cons.append(TR @ cp.multiply(self.on, cp.exp(self.pt - TS @ self.ptot)) <= 1)
+            # a floor far below any power that matters keeps a silent transmitter's total finite;
+            # the cap is the budget, or the floor + 1 for a transmitter with every link off
+            lp_tx = np.array([self.lpmax_e[tx_of == k].max() for k in range(Tt)])
+            self._ptot_floor, self._tx_of = lp_tx - 40.0, tx_of
+            self.ptot_hi = cp.Parameter(Tt, name="ln_total_sent_cap")
+            cons += [self.ptot >= self._ptot_floor, self.ptot <= self.ptot_hi]
+            # (10) on the totals (P_k >= sum_l p_kl): one cone per transmitter and band
+            # instead of one per link
+            nodes_tx = sorted(set(tx_node.tolist()))
+            TB = sp.csr_matrix((np.ones(Tt), ([nodes_tx.index(k) for k in tx_node],
+                                              np.arange(Tt))), shape=(len(nodes_tx), Tt))
+            self.p_rel = cp.exp(self.ptot - lp_tx)
+            cons.append(TB @ self.p_rel <= 1)
+            # heard terms: group g = (j, b) hears every transmitter total (k, b), k != j
+            hg, ht = np.nonzero((grp_band[:, None] == tx_band[None, :])
+                                & (grp_node[:, None] != tx_node[None, :]))
+            Th = len(hg)
+            uniq, term_pair = np.unique(tx_node[ht] * self.n + grp_node[hg],
+                                        return_inverse=True)
+            w = self._distance_minorants(uniq)
+            HG = sp.csr_matrix((np.ones(Th), (np.arange(Th), hg)), shape=(Th, G))
+            HT = sp.csr_matrix((np.ones(Th), (np.arange(Th), ht)), shape=(Th, Tt))
+            HW = sp.csr_matrix((c2_b[grp_band[hg]], (np.arange(Th), term_pair)),
+                               shape=(Th, len(self.kj)))
+            term_grp = np.r_[np.arange(G), hg]
+            z = cp.hstack([lsig_b[grp_band] - self.t,
+                           c1_b[grp_band[hg]] + HT @ self.ptot - HW @ w - HG @ self.t])
+            # (group of link e, transmitter total of link e): the own-transmitter term
+            self._own_term = np.array([np.nonzero((hg == grp_of[e]) & (ht == tx_of[e]))[0][0]
+                                       for e in range(E)], int)
+            # heard terms are switched only for the high-SINR I - S, which is possible only on
+            # a matching; elsewhere a parameter per term would just slow the compilation down
+            if self.high_sinr_possible():
+                self.m = cp.Parameter(Th, nonneg=True, name="heard_on")
+        nt = len(term_grp)
+        self._n_noise, self._grp_of = G, grp_of
+        # t_g in [tlo, tmax]: tmax above anything the group can hear; a group whose links are
+        # all off is held just below it (where its row always holds)
+        self.tlo = cp.Parameter(G, name="ln_total_floor")
+        self.tmax = cp.Parameter(G, name="ln_total_cap")
+        self._lsig_g, self._grp_band = lsig_b[grp_band], grp_band
+        cons += [self.t <= self.tmax, self.t >= self.tlo]
+        # the noise terms (first G) are never switched
+        ez = cp.exp(z)
+        if self.m is not None:
+            ez = cp.hstack([ez[:G], cp.multiply(self.m, ez[G:])])
+        if vectorised:
+            RS = sp.csr_matrix((np.ones(nt), (term_grp, np.arange(nt))), shape=(G, nt))
+            cons.append(RS @ ez <= 1)
+        else:
+            for g in range(G):
+                cons.append(cp.sum(ez[np.nonzero(term_grp == g)[0]]) <= 1)
+        GE = sp.csr_matrix((np.ones(E), (np.arange(E), grp_of)), shape=(E, G))
+        cons.append(self.la + cp.multiply(self.bc, self.c) + cp.multiply(self.on, GE @ self.t)
+                    - c1 - self.qt <= 0)
+        return cons
+
+    def supported_capacity(self) -> np.ndarray:
+        """Per link, the largest ``c`` its row allows at the solved point's powers (model units).
+
+        The solver's own ``c`` is 0 on a link that carries nothing this iteration, although the
+        link's power still supports a capacity; linearising there would fix it to zero for good
+        and freeze the routing after one iteration.  At the supported capacity the solved point
+        is feasible for the next subproblem with its row tight.
+        """
+        K = self.channel.K
+        if self.formulation == "aggregate":
+            # S / I = e^(c1 + q~ - t_g); C = -K ln(1 - S / I)
+            lr = self.c1e + self.qt.value - self.t.value[self._grp_of]
+            return -K * np.log1p(-np.exp(np.minimum(lr, -1e-12)))
+        terms, RA = self._ratio
+        cols_a = self._terms[1]
+        mult = np.r_[np.ones(self.E), self.on.value[cols_a]]
+        # (noise + interference) / S summed per row: 1 / SINR
+        inv = RA.T @ (mult * np.exp(terms.value))
+        return K * np.log1p(1.0 / np.maximum(inv, 1e-300))
+
+    def high_sinr_possible(self) -> bool:
+        """Whether the high-SINR subproblem can be feasible at all with every candidate on.
+
+        It asks SINR >= 1 of every link (C = K ln SINR >= 0).  Under the printed (22) two links
+        of a band cannot both have it; physically neither can two links of one transmitter or
+        into one receiver on a band (each hears the other at its own gain).
+        """
+        model = self.channel.interference
+        if model == "none" or self.P <= 1:
+            return True
+        if model == "paper":
+            return False
+        pi = [i for i, _ in self.pairs]
+        pj = [j for _, j in self.pairs]
+        return len(set(pi)) == self.P and len(set(pj)) == self.P
+
+    def set_linearisation(self, ct: np.ndarray, active: np.ndarray, x_lin: np.ndarray,
+                          high_sinr: bool = False) -> None:
+        """Parameters of (27)-(28) around capacities ``ct`` and positions ``x_lin``.
+
+        ``active`` false fixes a link to zero: its row is switched off and it is removed from
+        every sum of received or sent power.  ``high_sinr``: ``C ~ K ln SINR`` instead.
+        Needs ``x0`` and ``radius`` set.
+        """
+        E, eta = self.E, self.channel.eta
+        if high_sinr:
+            la, b = np.zeros(E), np.full(E, eta)
+        else:
+            y = eta * np.where(active, ct, 1.0)
+            # ln(e^y - 1) and beta = eta e^y / (e^y - 1), stable for large y
+            beta = eta / -np.expm1(-y)
+            la = y + np.log(-np.expm1(-y)) - beta * y / eta
+            # aggregate rows approximate ln(1 - e^{-eta c}) = ln(e^{eta c} - 1) - eta c
+            b = beta if self.formulation == "pairwise" else eta / np.expm1(y)
+        on = active.astype(float)
+        # q~ floor: far below the noise, and low enough that a switched-off link's power stays
+        # within its budget wherever the trust region lets the two ends go
+        x0, R = self.x0.value, float(self.radius.value)
+        d_far = np.linalg.norm(x0[self.tx] - x0[self.rx], axis=1) + 2 * R
+        qlo = np.minimum(self.lsig_e - self.c1e - _OFF, self.lpmax_e - self.c2e * d_far - 3.0)
+        self.qlo.value = qlo
+        if self.formulation == "pairwise":
+            # a switched-off row: every term (noise, interferer at full power and at the
+            # closest the trust region allows) at most e^-OFF
+            pos = x0[:, None, :] - x0[None, :, :]
+            d_all = float(np.max(np.linalg.norm(pos, axis=2))) + 2 * R
+            far = float(np.max(self.lpmax_e)) + float(np.max(self.c2e)) * d_all
+            la_off = qlo + np.minimum(self.c1e - self.lsig_e, -far) - _OFF
+        else:
+            # the aggregate row of a switched-off link is its q~ floor
+            la_off = qlo + self.c1e
+        self.qhi.value = np.where(active, self.lpmax_e, qlo + 1.0)
+        self.phi.value = np.where(active, self.lpmax_e, qlo + self.c2e * d_far + 2.0)
+        if self.formulation == "aggregate":
+            live = np.zeros(len(self._lsig_g), bool)
+            live[self._grp_of[active]] = True
+            c2_b = np.array([bd.c2 for bd in self.channel.bands])
+            tmax = (self._t_top + 4.0 * c2_b * R + 5.0)[self._grp_band]
+            self.tmax.value = tmax
+            self.tlo.value = np.where(live, self._lsig_g, tmax - 1.0)
+            if self.channel.interference == "physical":
+                sending = np.zeros(len(self._ptot_floor), bool)
+                sending[self._tx_of[active]] = True
+                lp_tx = self._ptot_floor + 40.0
+                self.ptot_hi.value = np.where(sending, lp_tx, self._ptot_floor + 1.0)
+        self.la.value = np.where(active, la, la_off)
+        self.bc.value = np.where(active, b, 0.0)
+        self.on.value = on
+        self.cub.value = np.where(active, self.c_max, 0.0)
+        if self.uR is not None:
+            u = np.zeros((len(self.kj), 2))
+            u[:, 0] = 1.0
+            for m, (k, j) in enumerate(self.kj):
+                v = x_lin[k] - x_lin[j]
+                nv = float(np.linalg.norm(v))
+                if nv > 1e-9:
+                    u[m] = v / nv
+            self.u = u
+            self.uR.value = R * u
+            self.ux0.value = np.sum(u * (self._Dk @ x0), axis=1)
+        if self.m is not None and self.channel.interference == "paper":
+            # high-SINR: I - S, with at most one link on a band that is the noise alone
+            self.m.value = np.zeros(E) if high_sinr else on
+        elif self.m is not None:
+            m = np.ones(self.m.shape)
+            if high_sinr:
+                # I - S: receiver j's group without its (only) transmitter
+                m[self._own_term] = 0.0
+            self.m.value = m
 
     def is_dpp(self) -> bool:
         """Whether re-solves only map parameters (no recompilation)."""
@@ -580,20 +912,25 @@ class Subproblem:
     def solve(self) -> tuple[str, float]:
         """Solve with the current parameters: (status, seconds inside the solver).
 
-        Clarabel's defaults first; if it stalls (exponential cones with very unequal scales
-        can end in "insufficient progress"), again with shorter steps, then without
-        equilibration.  Solver options do not touch the compiled DPP problem.
+        Each setting of ``_CLARABEL_RETRIES`` in turn until one ends "optimal"; if none does,
+        the first that ended "optimal_inaccurate" is solved again and its point returned (plans
+        are re-checked exactly either way).  Solver options do not touch the compiled problem.
         """
-        status, spent = "solver_error", 0.0
-        for options in _CLARABEL_RETRIES:
+        status, spent, inaccurate = "solver_error", 0.0, None
+        for options in (*_CLARABEL_RETRIES, None):
+            if options is None:
+                if inaccurate is None:
+                    break
+                options = inaccurate
             t0 = time.perf_counter()
             try:
                 with warnings.catch_warnings():
-                    # "solution may be inaccurate": the status says so; plans are re-checked
+                    # "solution may be inaccurate": the status says so
                     warnings.simplefilter("ignore", UserWarning)
                     self.problem.solve(solver=SOLVER, ignore_dpp=False, **options)
             except cp.SolverError:
                 spent += time.perf_counter() - t0
+                status = "solver_error"
                 continue
             finally:
                 if not self.compiled and self.problem.compilation_time:
@@ -602,8 +939,10 @@ class Subproblem:
             st = self.problem.solver_stats
             spent += float(st.solve_time if st and st.solve_time else 0.0)
             status = self.problem.status
-            if status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+            if status == cp.OPTIMAL or options is inaccurate:
                 break
+            if status == cp.OPTIMAL_INACCURATE and inaccurate is None:
+                inaccurate = options
         return status, spent
 
 
@@ -619,6 +958,114 @@ class _Iterate:
     r: np.ndarray
     s: np.ndarray
     value: float
+    cs: np.ndarray                   # the next linearisation point (supported capacity)
+
+
+@dataclass
+class StartPoint:
+    """Where a projection's SCA started (:attr:`Planner.last_start`), enough to start another
+    solver there: the projection's nodes (current positions, targets x_hat), flows and candidate
+    pairs (node indices); positions (node order), powers (W) and capacities per band-link
+    ``e = b * P + p``, per-flow rates per pair."""
+
+    name: str                        # "high_sinr", "previous", "route" or "split"
+    nodes: tuple[Node, ...]
+    flows: tuple[Flow, ...]
+    pairs: list[tuple[int, int]]
+    x: np.ndarray
+    power: np.ndarray
+    capacity: np.ndarray
+    rates: np.ndarray
+
+
+def band_links(pairs: Sequence[tuple[int, int]], B: int) -> tuple[np.ndarray, np.ndarray,
+                                                                    np.ndarray]:
+    """Transmitter, receiver and band of every band-link ``e = b * P + p``."""
+    pi = np.array([i for i, _ in pairs], int)
+    pj = np.array([j for _, j in pairs], int)
+    return np.tile(pi, B), np.tile(pj, B), np.repeat(np.arange(B), len(pairs))
+
+
+def split_powers(nodes: Sequence[Node], pairs: Sequence[tuple[int, int]], B: int) -> np.ndarray:
+    """DESIGN.md's start: each node's p_max split evenly over its band-links."""
+    tx, _, _ = band_links(pairs, B)
+    p = np.zeros(len(tx))
+    for t in set(tx.tolist()):
+        mine = tx == t
+        p[mine] = nodes[t].p_max / mine.sum()
+    return p
+
+
+def route_powers(nodes: Sequence[Node], pairs: Sequence[tuple[int, int]], flows: Sequence[Flow],
+                 channel: Channel) -> tuple[np.ndarray, np.ndarray] | None:
+    """Powers and rates, at the current positions, of a start that meets every demand.
+
+    Three routings send each demand along one path to its destination (fewest hops, then
+    shortest; shortest; least sum of squared distances); the start routes each demand evenly
+    over its three paths, or, if that does not fit the budgets (10), along the single routing
+    with the most headroom.  Each link's load is split evenly over the bands, and powers are
+    the least that give every used link exactly its load (:func:`_least_powers`); links off
+    the paths get no power.  None if no routing fits.
+    """
+    n, P, B, F = len(nodes), len(pairs), len(channel.bands), len(flows)
+    if not P:
+        return None
+    x0 = np.array([nd.position for nd in nodes], float)
+    idx = {nd.id: k for k, nd in enumerate(nodes)}
+    pi = np.array([i for i, _ in pairs], int)
+    pj = np.array([j for _, j in pairs], int)
+    tx, rx, band = band_links(pairs, B)
+    d = np.linalg.norm(x0[pi] - x0[pj], axis=1)
+    dn = d / max(float(d.max()), 1e-9)
+    routes = []
+    for w in (1.0 + 1e-3 * dn, dn + 1e-6, dn ** 2 + 1e-9):
+        r = np.zeros((F, P))
+        ok = True
+        for phi, f in enumerate(flows):
+            dest = idx[f.dest]
+            nxt = _next_hops(n, pi, pj, w, dest)
+            for i, a in f.demand.items():
+                k, hops = idx[i], 0
+                while a > 0 and k != dest and ok:
+                    p = nxt[k]
+                    ok = p >= 0 and hops < n
+                    if ok:
+                        r[phi, p] += a
+                        k, hops = int(pj[p]), hops + 1
+        if ok:
+            routes.append(r)
+    if not routes:
+        return None
+    # first the even mix of the routings (a flow too, on the union of their links, so the SCA
+    # can shift each demand between paths; on the benchmark's 20-robot team it ends 3x closer to
+    # the targets than one tree), then each routing alone, the one with the most headroom
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    for k, r in enumerate([sum(routes) / len(routes)] + routes):
+        load = np.tile(r.sum(axis=0), B) / B
+        gamma = np.where(load > 0, np.expm1(channel.eta * load), 0.0)
+        p0 = _least_powers(x0, tx, rx, band, gamma, channel)
+        if p0 is None:
+            continue
+        use = max(float(p0[tx == t].sum() / nodes[t].p_max) for t in set(tx.tolist()))
+        if use <= 1.0 - 1e-6:
+            if k == 0:
+                return p0, r
+            if best is None or use < best[0]:
+                best = (use, p0, r)
+    return None if best is None else (best[1], best[2])
+
+
+def _next_hops(n: int, pi: np.ndarray, pj: np.ndarray, w: np.ndarray, dest: int) -> np.ndarray:
+    """Per node, the candidate pair of its first hop on a least-``w`` path to ``dest`` (-1: none).
+
+    Links out of ``dest`` are not used (a flow never leaves its destination).
+    """
+    use = pi != dest
+    rev = sp.csr_matrix((w[use], (pj[use], pi[use])), shape=(n, n))
+    _, pred = csgraph.dijkstra(rev, indices=dest, return_predecessors=True)
+    pair = {(int(i), int(j)): p for p, (i, j) in enumerate(zip(pi, pj, strict=True))}
+    return np.array([pair.get((v, int(pred[v])), -1) if pred[v] >= 0 else -1
+                     for v in range(n)], int)
 
 
 class Planner:
@@ -629,13 +1076,21 @@ class Planner:
     ``unmet``, ``violations``) and :attr:`last_feasible` is left unchanged: that is the plan a
     caller applies.  Subproblems are cached per candidate-link structure and re-solved with new
     parameter values (DPP), so only the first projection of a structure compiles.
+    :attr:`last_start` is the point the last projection's kept SCA run started from,
+    :attr:`last_starts` every start it tried.
     """
 
     def __init__(self, request: PlanRequest, vectorised: bool = True) -> None:
         self.request = request
         self.vectorised = vectorised
         self.last_feasible: Plan | None = None
+        self.last_start: StartPoint | None = None
+        self.last_starts: list[StartPoint] = []
         self.cache: dict[tuple, Subproblem] = {}
+        # per structure: the last projection's final iterate, for the warm start, and how many
+        # projections in a row started from it
+        self._warm: dict[tuple, _Iterate] = {}
+        self._warm_run: dict[tuple, int] = {}
         ids = [nd.id for nd in request.nodes]
         if len(set(ids)) != len(ids):
             raise ValueError("node ids must be unique")
@@ -649,16 +1104,45 @@ class Planner:
             if f.dest in f.demand or any(a < 0 for a in f.demand.values()):
                 raise ValueError(f"flow to {f.dest}: demands are a_i >= 0 of its sources")
 
+    @staticmethod
+    def _key(pairs: Sequence[tuple[int, int]], flows: Sequence[Flow]) -> tuple:
+        return (tuple(pairs), tuple(f.dest for f in flows))
+
     def subproblem(self, pairs: Sequence[tuple[int, int]], nodes: Sequence[Node],
                    flows: Sequence[Flow] | None = None) -> Subproblem:
         """The cached subproblem of a candidate-pair structure (built on first use)."""
         flows = self.request.flows if flows is None else flows
-        key = (tuple(pairs), tuple(f.dest for f in flows))
+        key = self._key(pairs, flows)
         sub = self.cache.get(key)
         if sub is None:
-            sub = Subproblem(nodes, pairs, flows, self.request.channel, self.vectorised)
+            sub = Subproblem(nodes, pairs, flows, self.request.channel, self.vectorised,
+                             self.request.settings.formulation)
             self.cache[key] = sub
         return sub
+
+    def _structure(self, cand: Sequence[tuple[int, int]], nodes: Sequence[Node],
+                   flows: Sequence[Flow]) -> Subproblem:
+        """A compiled subproblem whose links include ``cand``, or a new one.
+
+        Candidate sets move as the nodes do (a link crosses the gain threshold, the spanning
+        tree swaps an edge), and each new set would compile anew and lose the warm start.  A
+        cached structure with every candidate link is reused, its other links switched off
+        (parameters); a new one takes the union with the latest structure of these flows
+        (while that adds at most a quarter and 4 links), so links that come and go stop
+        recompiling.
+        """
+        dests = tuple(f.dest for f in flows)
+        mine = [sub for k, sub in self.cache.items() if k[1] == dests]
+        want = set(cand)
+        for sub in reversed(mine):
+            if want <= set(sub.pairs):
+                return sub
+        pairs = list(cand)
+        if mine:
+            union = sorted(want | set(mine[-1].pairs))
+            if len(union) <= 1.25 * len(pairs) + 4:
+                pairs = union
+        return self.subproblem(pairs, nodes, flows)
 
     def project(self, positions: Mapping[int, Sequence[float]] | None = None,
                 targets: Mapping[int, Sequence[float]] | None = None,
@@ -666,7 +1150,8 @@ class Planner:
         """Project ``targets`` from ``positions`` (current), for ``flows``.
 
         Each defaults to the request's.  New positions, targets and demand values only set
-        parameters of the cached subproblem; a new candidate-link set builds a new one.
+        parameters of the cached subproblem; a candidate-link set that no cached structure
+        covers builds a new one (:meth:`_structure`).
         """
         t_start = time.perf_counter()
         req = self.request
@@ -674,7 +1159,6 @@ class Planner:
             self._check_flows(flows)
             req = replace(req, flows=tuple(flows))
         st = req.settings
-        ch = req.channel
         nodes = tuple(replace(nd,
                               position=tuple(map(float, positions[nd.id])) if positions
                               and nd.id in positions else nd.position,
@@ -683,8 +1167,13 @@ class Planner:
                       for nd in req.nodes)
         nodes = tuple(replace(nd, target=nd.position) if nd.fixed else nd for nd in nodes)
         idx = {nd.id: k for k, nd in enumerate(nodes)}
-        pairs = candidate_pairs(nodes, req.flows, ch, st)
-        sub = self.subproblem(pairs, nodes, req.flows)
+        cand = candidate_pairs(nodes, req.flows, req.channel, st)
+        sub = self._structure(cand, nodes, req.flows)
+        pairs, key = sub.pairs, self._key(sub.pairs, req.flows)
+        # the structure's links that are candidates now; the others stay switched off
+        in_cand = set(cand)
+        allowed_pair = np.array([p in in_cand for p in pairs], bool)
+        allowed = np.tile(allowed_pair, sub.B)
         compiled_before = sub.compiled
         x0 = np.array([nd.position for nd in nodes], float)
         xhat = np.array([nd.target for nd in nodes], float)
@@ -701,36 +1190,14 @@ class Planner:
         scale = 1.0 / math.sqrt(max(1.0, float(np.sum(reach ** 2))))
         sub.x0.value = x0
         sub.radius.value = st.trust_region_m
-        sub.scale.value = scale
-        sub.xhs.value = scale * xhat[mob]
+        sub.xs0.value = scale * (x0[mob] - xhat[mob])
+        sub.sR.value = scale * st.trust_region_m
         sub.a.value = a
         sub.ws.value = np.where(a > 0, st.slack_penalty / np.where(a > 0, a, 1.0), 0.0)
         sub.wr.value = _W_RATE / max(a.sum(), 1e-12)
-        eta = ch.eta
+        sub.c_max = float(max(a.sum(), 1e-12))
         solver_s = 0.0
         nsub = 0
-
-        def set_linearisation(ct: np.ndarray, active: np.ndarray, x_lin: np.ndarray,
-                              high_sinr: bool = False) -> None:
-            if high_sinr:
-                la, beta = np.zeros(E), np.full(E, eta)
-            else:
-                cs = np.where(active, ct, 1.0)
-                beta = eta / -np.expm1(-eta * cs)
-                la = np.log(np.expm1(eta * cs)) - beta * cs
-            sub.la.value = np.where(active, la, -_OFF)
-            sub.beta.value = np.where(active, beta, 0.0)
-            sub.off.value = np.where(active, 0.0, -_OFF)
-            sub.cub.value = np.where(active, _C_FREE, 0.0)
-            if sub.u is not None:
-                u = np.zeros(sub.u.shape)
-                u[:, 0] = 1.0
-                for m, (k, j) in enumerate(sub.kj):
-                    v = x_lin[k] - x_lin[j]
-                    nv = float(np.linalg.norm(v))
-                    if nv > 1e-9:
-                        u[m] = v / nv
-                sub.u.value = u
 
         def run() -> tuple[str, _Iterate | None]:
             nonlocal solver_s, nsub
@@ -739,71 +1206,136 @@ class Planner:
             nsub += 1
             if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
                 return status, None
+            c = sub.c.value.copy()
+            # linearise next at what the powers support (>= the solver's c; see
+            # Subproblem.supported_capacity), capped like c
+            cs = np.clip(np.maximum(c, sub.supported_capacity()), 0.0, sub.c_max)
             return status, _Iterate(sub.x.value.copy(), sub.qt.value.copy(),
-                                    sub.pt.value.copy(), sub.c.value.copy(),
-                                    sub.r.value.copy(), sub.s.value.copy(),
-                                    float(sub.problem.value))
+                                    sub.pt.value.copy(), c, sub.r.value.copy(),
+                                    sub.s.value.copy(), float(sub.problem.value), cs)
 
-        # initial point
+        def sca(it: _Iterate | None, ct: np.ndarray, x_lin: np.ndarray,
+                all_on: bool) -> tuple[_Iterate | None, np.ndarray, int, _Iterate | None]:
+            """(26)-(30) from linearisation point (c~, x_lin), then the pruning re-solves.
+
+            Also returns the last iterate before pruning, with its links' supported capacities
+            (0 where fixed to zero): the warm start of the next projection.  Pruned trickle
+            links are no use to this plan but may be to the next one, and links only ever drop
+            out of a warm start.
+            """
+            active = (ct > c_zero) & allowed
+            # the zero-link set the current iterate was solved with (high-SINR: all allowed on)
+            used_active = allowed.copy() if all_on else active.copy()
+            prev = math.inf if it is None or not all_on else it.value
+            iterations = 0
+            for _ in range(st.max_iterations):
+                sub.set_linearisation(ct, active, x_lin)
+                _, new = run()
+                if new is None:
+                    break
+                iterations += 1
+                it, used_active = new, active.copy()
+                ct, x_lin = it.cs, it.x
+                # fixed to zero for the rest of the projection: (27) is not valid at c~ = 0
+                active &= ct > c_zero
+                if abs(prev - it.value) <= st.tolerance * max(abs(it.value), _TOL_FLOOR):
+                    break
+                prev = it.value
+            unpruned = None if it is None else replace(it, cs=np.where(used_active, it.cs, 0.0))
+            for _ in range(_PRUNE_ROUNDS if it is not None and iterations else 0):
+                # links left carrying a negligible rate are split-off trickles of flow (the
+                # interior point never quite zeroes them): fix them to zero and re-route; kept
+                # only if the objective (with the unmet-demand penalty) does not get worse
+                carried = np.maximum(it.r, 0.0).sum(axis=0)[sub.pair_of]
+                small = used_active & (carried < _PRUNE * a_max)
+                if not small.any():
+                    break
+                trial = used_active & ~small
+                sub.set_linearisation(it.cs, trial, it.x)
+                _, new = run()
+                if new is None or new.value > it.value + st.tolerance * max(abs(it.value),
+                                                                           _TOL_FLOOR):
+                    break
+                it, used_active = new, trial
+                iterations += 1
+            return it, used_active, iterations, unpruned
+
+        # starting points: (name, iterate to start from, c~, x_lin, powers, rates)
         initial: Plan | None = None
-        it: _Iterate | None = None
-        start = "split"
-        ct = np.zeros(E)
-        active = np.ones(E, bool)
-        if E and st.start in ("auto", "high_sinr"):
-            set_linearisation(ct, active, x0, high_sinr=True)
+        starts: list[tuple[str, _Iterate | None, np.ndarray, np.ndarray, np.ndarray,
+                           np.ndarray]] = []
+        if E and st.start in ("auto", "high_sinr") and sub.high_sinr_possible():
+            sub.set_linearisation(np.zeros(E), allowed, x0, high_sinr=True)
             _, hs = run()
             if hs is not None and (st.start == "high_sinr" or float(
                     np.max(hs.s / np.where(a > 0, a, 1.0), initial=0.0)) <= st.feas_tol):
-                it, start = hs, "high_sinr"
                 initial = self._finish(sub, nodes, x0, hs, "high_sinr", 0, t_start, 0.0,
-                                       nsub, None, req.flows, high_sinr=True)
-        if it is None:
-            # DESIGN.md start: current positions, p_max split evenly over each node's links
-            p_split = np.zeros(E)
-            for t in set(sub.tx.tolist()):
-                mine = sub.tx == t
-                p_split[mine] = nodes[t].p_max / mine.sum()
-            ct = exact_capacities(x0, sub.tx, sub.rx, sub.band, p_split, ch) if E else ct
-            x_lin = x0
-        else:
-            ct, x_lin = it.c, it.x
-        active = ct > c_zero
-        # the zero-link set the current iterate was solved with (high-SINR: all links on)
-        used_active = np.ones(E, bool) if it is not None else active.copy()
-        prev = math.inf if it is None else it.value
-        iterations = 0
-        for _ in range(st.max_iterations if E else 0):
-            set_linearisation(ct, active, x_lin)
-            _, new = run()
-            if new is None:
-                break
-            iterations += 1
-            it, used_active = new, active.copy()
-            ct, x_lin = it.c, it.x
-            # fixed to zero for the rest of the projection: (27) is not valid at c~ = 0
-            active &= ct > c_zero
-            if abs(prev - it.value) <= st.tolerance * (1.0 + abs(it.value)):
-                break
-            prev = it.value
-        for _ in range(_PRUNE_ROUNDS if it is not None and E and iterations else 0):
-            # links left carrying a negligible rate are split-off trickles of flow (the
-            # interior point never quite zeroes them): fix them to zero and re-route; kept
-            # only if the objective (with the unmet-demand penalty) does not get worse
-            carried = np.maximum(it.r, 0.0).sum(axis=0)[sub.pair_of]
-            small = used_active & (carried < _PRUNE * a_max)
-            if not small.any():
-                break
-            trial = used_active & ~small
-            set_linearisation(it.c, trial, it.x)
-            _, new = run()
-            if new is None or new.value > it.value + st.tolerance * (1.0 + abs(it.value)):
-                break
-            it, used_active = new, trial
-            iterations += 1
+                                       nsub, allowed, req.flows, high_sinr=True)
+                starts.append(("high_sinr", hs, hs.c, hs.x, np.exp(hs.pt), hs.r))
+        warm = self._warm.get(key)
+        if self._warm_run.get(key, 0) >= _WARM_RUN:
+            warm = None
+        if not starts and E and st.start == "auto" and warm is not None and np.all(
+                np.linalg.norm(warm.x[mob] - x0[mob], axis=1)
+                <= st.trust_region_m * (1 + 1e-6)) and np.allclose(warm.x[sub.fixed],
+                                                                   x0[sub.fixed]):
+            # later periods: linearise around the last projection's solution, feasible for
+            # this subproblem as long as it lies inside the new trust region
+            starts.append(("previous", warm, np.where(allowed, warm.cs, 0.0), warm.x,
+                           np.exp(warm.pt), warm.r))
+
+        def route_start() -> tuple | None:
+            route = route_powers(nodes, cand, req.flows, req.channel)
+            if route is None:
+                return None
+            p0, r0 = np.zeros(E), np.zeros((F, sub.P))
+            p0[allowed], r0[:, allowed_pair] = route
+            return ("route", None, exact_capacities(x0, sub.tx, sub.rx, sub.band, p0,
+                                                    req.channel), x0, p0, r0)
+
+        def split_start() -> tuple:
+            p0 = np.zeros(E)
+            p0[allowed] = split_powers(nodes, cand, sub.B)
+            return ("split", None, exact_capacities(x0, sub.tx, sub.rx, sub.band, p0,
+                                                    req.channel), x0, p0, np.zeros((F, sub.P)))
+
+        if not starts and E:
+            # "auto": DESIGN.md's split start first (every link on, so the SCA chooses the
+            # routing); the routed start, which meets every demand, only if that leaves demand
+            # unmet.  On 48 benchmark teams (8-20 robots, both models, trust regions 20-100 m)
+            # the split start never ended worse, and in 6 closer to the targets (e.g. 342 m^2
+            # to 0, 971 to 500, 66 to 7).
+            first = route_start() if st.start == "route" else split_start()
+            starts.append(first if first is not None else split_start())
+        it: _Iterate | None = None
+        used_active = np.ones(E, bool)
+        iterations, start, tried, warm_next = 0, "split", [], None
+
+        def unmet(x: _Iterate) -> float:
+            return float(np.max(x.s / np.where(a > 0, a, 1.0), initial=0.0))
+
+        while starts:
+            name, it0, ct0, xl0, p0, r0 = starts.pop(0)
+            # in the candidate links' own layout (what another solver would be given)
+            tried.append(StartPoint(name, nodes, req.flows, list(cand), xl0.copy(),
+                                    p0[allowed], ct0[allowed], r0[:, allowed_pair]))
+            res, ua, its, unpruned = sca(it0, ct0, xl0, name == "high_sinr")
+            if res is not None and (it is None or res.value < it.value):
+                it, used_active, iterations, start, warm_next = res, ua, its, name, unpruned
+                self.last_start = tried[-1]
+            if (st.start == "auto" and name in ("split", "previous", "high_sinr")
+                    and (it is None or unmet(it) > st.feas_tol)
+                    and not any(t.name == "route" for t in tried)):
+                fallback = route_start()
+                if fallback is not None:
+                    starts.append(fallback)
+        self.last_starts = tried
         if it is None and E == 0:
             it = _Iterate(x0.copy(), np.zeros(0), np.zeros(0), np.zeros(0),
-                          np.zeros((F, 0)), a.copy(), math.nan)
+                          np.zeros((F, 0)), a.copy(), math.nan, np.zeros(0))
+        if warm_next is not None:
+            self._warm[key] = warm_next
+            self._warm_run[key] = self._warm_run.get(key, 0) + 1 if start == "previous" else 0
         plan = self._finish(sub, nodes, x0, it, start, iterations, t_start,
                             sub.compile_s if not compiled_before else 0.0, nsub,
                             used_active if E else None, req.flows)

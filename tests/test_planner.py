@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from groundstation.nlp_baseline import solve_nlp
 from groundstation.plan_io import (
     CHANNEL_KEYS,
     LINK_KEYS,
@@ -20,6 +22,7 @@ from groundstation.plan_io import (
     read_plan,
 )
 from groundstation.planner import (
+    FORMULATIONS,
     Band,
     Channel,
     Flow,
@@ -27,6 +30,8 @@ from groundstation.planner import (
     Planner,
     PlanRequest,
     Settings,
+    Subproblem,
+    candidate_pairs,
     check_plan,
 )
 from sitl.cli import main
@@ -214,6 +219,235 @@ def test_physical_plan_is_feasible_under_physical_interference():
     # the paper-model plan, re-checked under physical interference, is not feasible
     assert plans["paper"].feasible
     assert independent_check(plan_to_dict(plans["paper"]), "physical") != []
+
+
+# --- the benchmark's teams (bench/planner.py) -----------------------------------------------
+
+def bench_team(n_mobile: int, interference: str, trust: float = 20.0,
+               min_gain_db: float = -56.0) -> PlanRequest:
+    """bench/planner.py's team(): a base station at (0, 0) and robots sending a_i = 1 to it."""
+    n = n_mobile + 1
+    rng = np.random.default_rng(0)
+    radius = 30.0 * np.sqrt(n)
+    nodes = [Node(0, (0.0, 0.0), (0.0, 0.0), True, 1e-4)]
+    for i in range(1, n):
+        r, th = radius * np.sqrt(rng.uniform(0.05, 1.0)), rng.uniform(0, 2 * np.pi)
+        p = np.array([r * np.cos(th), r * np.sin(th)])
+        t = p * 1.5 + rng.normal(0, 10, 2)
+        nodes.append(Node(i, (float(p[0]), float(p[1])), (float(t[0]), float(t[1])), False,
+                          1e-4))
+    ch = Channel((Band(-40.0, 0.2, SIGMA),), K=2.0 * n, interference=interference)
+    st = Settings(trust_region_m=trust, candidates="gain", min_gain_db=min_gain_db)
+    return PlanRequest(tuple(nodes), (Flow(0, dict.fromkeys(range(1, n), 1.0)),), ch, st)
+
+
+def trust_bound(req: PlanRequest) -> float:
+    """sum ||x - x_hat||^2 with every robot moved straight towards its target by <= R."""
+    R = req.settings.trust_region_m
+    return sum(max(0.0, math.dist(nd.position, nd.target) - R) ** 2
+               for nd in req.nodes if not nd.fixed)
+
+
+@pytest.mark.parametrize("model", ["paper", "physical"])
+def test_twenty_node_team_is_feasible(model):
+    # the reported case: 20 nodes (19 robots), candidates l >= -56 dB (80 m) at the current
+    # positions: 84 pairs, none of them at robot 5, 80.6 m from its nearest neighbour
+    req = bench_team(19, model)
+    pos = np.array([nd.position for nd in req.nodes])
+    d = np.linalg.norm(pos[:, None] - pos[None, :], axis=2)
+    threshold = [(i, j) for i in range(1, 20) for j in range(20)
+                 if i != j and -40.0 - 0.2 * d[i, j] >= -56.0]
+    assert len(threshold) == 84 and not any(5 in p for p in threshold)
+    pairs = candidate_pairs(req.nodes, req.flows, req.channel, req.settings)
+    assert set(threshold) < set(pairs) and len(pairs) == 101
+    assert (5, 0) in pairs and any(i == 5 for i, j in pairs if j != 0)
+    plan = Planner(req).project()
+    assert plan.feasible, plan.violations
+    assert plan.unmet == {} and plan.violations == ()
+    dct = plan_to_dict(plan)
+    assert independent_check(dct, model) == []
+    assert check_plan(plan, {nd.id: nd.position for nd in req.nodes}, 20.0) == []
+    bal = balance(dct)
+    assert all(bal[i] == pytest.approx(1.0, abs=1e-6) for i in range(1, 20))
+    assert bal[0] == pytest.approx(-19.0, abs=1e-6)
+    # a 20 m trust region holds every robot back before the rates do: each moves 20 m
+    # straight towards its target
+    assert plan.objective == pytest.approx(trust_bound(req), rel=1e-6)
+    assert trust_bound(req) == pytest.approx(18464.26, abs=0.01)
+
+
+def test_gain_candidates_keep_a_route_for_every_demand():
+    # robot 2 is 85 m from robot 1 and 115 m from the base: no pair of it clears -56 dB (80 m)
+    nodes = (Node(0, (0.0, 0.0), (0.0, 0.0), True, 1e-4),
+             Node(1, (30.0, 0.0), (30.0, 0.0), False, 1e-4),
+             Node(2, (115.0, 0.0), (115.0, 0.0), False, 1e-4))
+    flows = (Flow(0, {1: 1.0, 2: 1.0}),)
+    ch = Channel((Band(-40.0, 0.2, SIGMA),), K=5.0, interference="physical")
+    st = Settings(candidates="gain", min_gain_db=-56.0)
+    pairs = candidate_pairs(nodes, flows, ch, st)
+    # threshold: 1 -> 0 (the base never sends); spanning tree: 1 <-> 2; direct: 2 -> 0
+    assert sorted(pairs) == [(1, 0), (1, 2), (2, 0), (2, 1)]
+    plan = Planner(PlanRequest(nodes, flows, ch, st)).project()
+    assert plan.feasible, plan.violations
+    assert balance(plan_to_dict(plan))[2] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_default_solver_step_regression_reaches_the_targets():
+    # 8 robots, 200 m trust region: every target is reachable (paper model).  Clarabel's
+    # default step (0.99) stalled here (four "almost solved" subproblems, one failure) and the
+    # projection stopped 41.3 m^2 short; every subproblem must end "optimal"
+    req = bench_team(8, "paper", trust=200.0)
+    statuses = []
+    planner = Planner(req)
+    solve = Subproblem.solve
+
+    def recording(self):
+        st, spent = solve(self)
+        statuses.append(st)
+        return st, spent
+
+    Subproblem.solve = recording
+    try:
+        plan = planner.project()
+    finally:
+        Subproblem.solve = solve
+    assert plan.feasible and statuses and set(statuses) == {"optimal"}
+    assert plan.objective < 1e-3
+
+
+def test_unused_links_stay_alive_so_the_routing_can_change():
+    # 16 robots, 60 m trust region, printed (22): linearising at the solver's c (0 on a link
+    # that carries nothing in one iteration) froze the routing after one iteration and ended
+    # at 30.9 m^2; at the capacity the powers support the SCA reaches the trust-region bound
+    req = bench_team(16, "paper", trust=60.0)
+    plan = Planner(req).project()
+    assert plan.feasible, plan.violations
+    assert trust_bound(req) == pytest.approx(16.32, abs=0.01)
+    assert plan.objective == pytest.approx(trust_bound(req), rel=1e-3)
+    assert independent_check(plan_to_dict(plan), "paper") == []
+
+
+def test_warm_projection_starts_from_the_last_solution():
+    req = bench_team(8, "physical", trust=60.0)
+    planner = Planner(req)
+    cold = planner.project()
+    moved = {nd.id: (nd.target[0] + 2.0, nd.target[1] - 1.0) for nd in req.nodes
+             if not nd.fixed}
+    warm = planner.project(targets=moved)
+    assert cold.feasible and warm.feasible
+    assert cold.start == "split" and warm.start == "previous"
+    assert warm.compile_s == 0.0 and len(planner.cache) == 1
+    assert warm.subproblems < cold.subproblems
+    assert independent_check(plan_to_dict(warm), "physical") == []
+
+
+def test_warm_periods_keep_up_with_fresh_projections():
+    # later periods: robots 5% of the way to the last plan, targets moved by a few metres.  The
+    # warm start used to inherit the link set left after pruning trickle flows, and by the
+    # second period ended 25.4 m^2 from targets it could reach to within 0.6 m^2
+    req = bench_team(12, "physical", trust=60.0)
+    planner = Planner(req)
+    last = planner.project()
+    rng = np.random.default_rng(1)
+    cur = {nd.id: np.array(nd.position) for nd in req.nodes}
+    tgt = {nd.id: np.array(nd.target) for nd in req.nodes}
+    for _ in range(3):
+        planned = {nd.id: np.array(nd.position) for nd in last.nodes}
+        cur = {i: x + 0.05 * (planned[i] - x) for i, x in cur.items()}
+        tgt = {i: x + rng.normal(0.0, 3.0, 2) for i, x in tgt.items()}
+        last = planner.project(positions=cur, targets=tgt)
+        moved = PlanRequest(tuple(replace(nd, position=tuple(cur[nd.id]),
+                                          target=tuple(tgt[nd.id])) for nd in req.nodes),
+                            req.flows, req.channel, req.settings)
+        assert last.feasible and last.start == "previous"
+        assert last.objective <= trust_bound(moved) + 0.05
+
+
+def test_candidate_changes_reuse_compiled_structures():
+    # robots 1 and 2 are 79 m apart (a link at -56 dB, i.e. 80 m), robot 3 far from both
+    nodes = (Node(0, (0.0, 0.0), (0.0, 0.0), True, 1e-4),
+             Node(1, (40.0, 0.0), (45.0, 0.0), False, 1e-4),
+             Node(2, (-39.0, 0.0), (-44.0, 0.0), False, 1e-4),
+             Node(3, (0.0, 100.0), (0.0, 105.0), False, 1e-4))
+    flows = (Flow(0, {1: 1.0, 2: 1.0, 3: 1.0}),)
+    ch = Channel((Band(-40.0, 0.2, SIGMA),), K=6.0, interference="physical")
+    st = Settings(trust_region_m=20.0, candidates="gain", min_gain_db=-56.0)
+    planner = Planner(PlanRequest(nodes, flows, ch, st))
+    first = planner.project()
+    (sub,) = planner.cache.values()
+    assert {(1, 2), (2, 1)} <= set(sub.pairs) and (1, 3) not in sub.pairs
+    # 81 m apart: a subset of the compiled links, reused with 1 <-> 2 switched off, warm
+    far = planner.project(positions={2: (-41.0, 0.0)})
+    assert len(planner.cache) == 1 and far.compile_s == 0.0 and far.start == "previous"
+    assert all({lk.src, lk.dst} != {1, 2} for lk in far.links)
+    # robot 3 within 80 m of robot 1: a new structure, the union with the last one
+    both = planner.project(positions={2: (-41.0, 0.0), 3: (20.0, 75.0)})
+    assert len(planner.cache) == 2 and both.compile_s > 0
+    union = list(planner.cache.values())[-1]
+    assert {(1, 2), (2, 1), (1, 3), (3, 1)} <= set(union.pairs)
+    # and back: covered by the union, no compilation
+    back = planner.project(positions={2: (-39.0, 0.0), 3: (0.0, 100.0)})
+    assert len(planner.cache) == 2 and back.compile_s == 0.0
+    for plan in (first, far, both, back):
+        assert plan.feasible, plan.violations
+        assert independent_check(plan_to_dict(plan), "physical") == []
+
+
+@pytest.mark.parametrize("model", ["paper", "physical", "none"])
+@pytest.mark.parametrize("form", FORMULATIONS)
+def test_every_formulation_is_dpp_and_agrees(model, form):
+    req = fig3_request(model, n_robots=3)
+    req = PlanRequest(req.nodes, req.flows, req.channel, Settings(trust_region_m=200.0,
+                                                                  formulation=form))
+    planner = Planner(req)
+    plan = planner.project()
+    (sub,) = planner.cache.values()
+    assert sub.is_dpp()
+    assert plan.feasible, plan.violations
+    assert independent_check(plan_to_dict(plan), model) == []
+    # three equal links into the base: each robot on the circle where S/(sigma + 2S) (paper,
+    # physical: every link ends at the base) or S/sigma (none) gives a_i = 1
+    g = math.expm1(1 / 5.0)
+    s_min = g * SIGMA / (1 - 2 * g) if model != "none" else g * SIGMA
+    d_max = (-40.0 - 10 * math.log10(s_min / 2e-5)) / 0.2
+    radii = [np.hypot(*nd.position) for nd in plan.nodes[1:]]
+    assert radii == pytest.approx([d_max] * 3, abs=0.05)
+
+
+def test_high_sinr_start_skipped_where_it_cannot_be_feasible():
+    # under the printed (22) two links of a band cannot both have SINR >= 1
+    req = fig3_request("paper", n_robots=2)
+    planner = Planner(req)
+    plan = planner.project()
+    (sub,) = planner.cache.values()
+    assert not sub.high_sinr_possible()
+    assert plan.feasible and plan.start == "split" and plan.initial is None
+    assert plan.subproblems == plan.iterations      # no solve spent on the high-SINR problem
+
+
+# --- the NLP baseline -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("model", ["paper", "physical"])
+def test_nlp_baseline_on_three_nodes_and_sca_no_worse(model):
+    req = fig3_request(model, n_robots=2)
+    planner = Planner(req)
+    plan = planner.project()
+    assert plan.feasible
+    results = [solve_nlp(s, req.channel, 200.0) for s in planner.last_starts]
+    feasible = [r for r in results if r.plan.feasible]
+    assert feasible, [r.plan.violations for r in results]
+    best = min(r.plan.objective for r in feasible)
+    assert all(r.success for r in feasible)
+    assert plan.objective <= best * (1 + 1e-6)
+    # both end where the two links into the base carry a_i = 1 exactly
+    g = math.expm1(1 / 5.0)
+    d_max = (-40.0 - 10 * math.log10(g * SIGMA / (1 - g) / 2e-5)) / 0.2
+    for r in feasible:
+        assert [np.hypot(*nd.position) for nd in r.plan.nodes[1:]] == pytest.approx(
+            [d_max] * 2, abs=0.05)
+        assert r.plan.objective == pytest.approx(plan.objective, rel=1e-3)
+    expected = sum((np.hypot(*nd.target) - d_max) ** 2 for nd in req.nodes[1:])
+    assert plan.objective == pytest.approx(expected, rel=1e-4)
 
 
 # --- CLI and plan file -------------------------------------------------------------------------
