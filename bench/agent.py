@@ -7,9 +7,10 @@
 - ``pooled``: for n = 10 and 20 nodes (fig1-like teams), pooled over ``--seeds`` seeds, the
   SPSA/oracle ratio of the windowed service cost at periods 100, 300 and 500 (those within
   ``--periods``), the minimum link gain and mean link length beside the oracle's, and the
-  simulated flight time.
+  simulated flight time; for one perturbation pair per period (Algorithm 1 as printed) and
+  for several (``--pairs``: estimates averaged, more flight per period).
 
-    python bench/agent.py [--periods 500] [--seeds 20] [--quick]
+    python bench/agent.py [--periods 500] [--seeds 20] [--jobs 2] [--pairs 1 2] [--quick]
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import multiprocessing as mp
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -76,9 +78,10 @@ def bench_core(periods: int) -> dict[str, float]:
             "realtime_factor": info["realtime_factor"]}
 
 
-def _pooled_seed(n: int, s: int, periods: int):
+def _pooled_seed(n: int, s: int, periods: int, pairs: int):
     sc = cn.fig1_like(n, seed=s)
     setup = cn.ConnectivitySetup.from_scenario(sc, periods)
+    setup = replace(setup, timing=replace(setup.timing, pairs=pairs))
     ev = cn.draw_events(sc, periods, s)
     t0 = time.perf_counter()
     traj, _, info = cn.run_spsa(sc, ev, setup)
@@ -87,14 +90,16 @@ def _pooled_seed(n: int, s: int, periods: int):
             cn.metrics(sc, cn.run_oracle(sc, ev, setup), ev, setup), wall, info["flight_s"])
 
 
-def bench_pooled(n: int, seeds: int, periods: int, jobs: int) -> dict[str, object]:
+def bench_pooled(n: int, seeds: int, periods: int, jobs: int, pairs: int = 1
+                 ) -> dict[str, object]:
     ratios = {}
     # Seeds are independent: ``jobs`` processes share them (the summed run time is reported).
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-        res = list(ex.map(_pooled_seed, [n] * seeds, range(seeds), [periods] * seeds))
+        res = list(ex.map(_pooled_seed, [n] * seeds, range(seeds), [periods] * seeds,
+                          [pairs] * seeds))
     rows = [(r[0], r[1]) for r in res]
     wall, flight = sum(r[2] for r in res), res[0][3]
-    out: dict[str, object] = {"nodes": n, "seeds": seeds, "periods": periods,
+    out: dict[str, object] = {"nodes": n, "pairs": pairs, "seeds": seeds, "periods": periods,
                               "flight_min_per_run": flight / 60.0, "run_s_summed": wall,
                               "jobs": jobs}
     for k in (100, 300, 500):
@@ -127,6 +132,8 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                     help="processes for the pooled runs (default: one per CPU)")
     ap.add_argument("--nodes", type=int, nargs="+", default=[10, 20])
+    ap.add_argument("--pairs", type=int, nargs="+", default=[1, 2],
+                    help="perturbation pairs per period to compare (flight time vs ratio)")
     args = ap.parse_args()
     periods, seeds = (30, 2) if args.quick else (args.periods, args.seeds)
     t0 = time.perf_counter()
@@ -137,7 +144,8 @@ def main() -> None:
                      "extrapolated_500_periods_s": core["wall_s"] * 500 / periods,
                      "goal_500_periods_s": GOAL_500_S,
                      "ratio_to_goal": core["wall_s"] * 500 / periods / GOAL_500_S},
-        "pooled": [bench_pooled(n, seeds, periods, args.jobs) for n in args.nodes],
+        "pooled": [bench_pooled(n, seeds, periods, args.jobs, m)
+                   for m in args.pairs for n in args.nodes],
         "wall_s": time.perf_counter() - t0,
     }
     print(json.dumps(out, indent=1))

@@ -19,7 +19,8 @@ A bad configuration fails with :class:`ConfigError` naming the file and the key.
     candidates = "all"          # "all" pairs, or "gain": l (19) >= min_gain_db
     min_gain_db = -70.0
     slack_penalty = 1000.0      # elastic demands: weight of the unmet fraction
-    start = "auto"              # "auto", "high_sinr" or "split"
+    start = "auto"              # "auto", "high_sinr", "split" or "route"
+    formulation = "aggregate"   # capacity rows: "aggregate", or "pairwise" ((30) as printed)
 
     [[nodes]]                   # one table per node; positions in metres (east, north)
     id = 0
@@ -46,6 +47,7 @@ from typing import Any
 
 from .planner import (
     CANDIDATE_RULES,
+    FORMULATIONS,
     INTERFERENCE_MODELS,
     STARTS,
     Band,
@@ -69,7 +71,7 @@ PLAN_KEYS = {"nodes", "channel", "links", "flows", "objective", "feasible", "ite
 _BAND_KEYS = {"c1_db", "c2_db_per_m", "noise_w"}
 _TOP = {"channel", "planner", "nodes", "flows"}
 _PLANNER_KEYS = {"trust_region_m", "max_iterations", "tolerance", "candidates", "min_gain_db",
-                 "slack_penalty", "start", "zero_capacity", "feas_tol"}
+                 "slack_penalty", "start", "zero_capacity", "feas_tol", "formulation"}
 
 
 class ConfigError(ValueError):
@@ -196,6 +198,8 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
         zero_capacity=r.number(pl, "zero_capacity", "planner.zero_capacity", d.zero_capacity,
                                positive=True),
         start=r.choice(pl, "start", "planner.start", STARTS, d.start),
+        formulation=r.choice(pl, "formulation", "planner.formulation", FORMULATIONS,
+                             d.formulation),
         feas_tol=r.number(pl, "feas_tol", "planner.feas_tol", d.feas_tol, positive=True))
     if settings.candidates == "gain" and "min_gain_db" not in pl:
         raise r.err("planner.min_gain_db", "required with candidates = \"gain\"")

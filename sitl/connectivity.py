@@ -349,7 +349,12 @@ def _write(out: Path, sc: Scenario, setup: ConnectivitySetup, mean: dict[str, An
     write_metrics(out, rows)
     agents = first["agents"]
     (out / "agents.json").write_text(json.dumps(
-        {vid: {"events": a.events, "records": [asdict(r) for r in a.records]}
+        {vid: {"events": a.events, "records": [asdict(r) for r in a.records],
+               "counters": dict(a.counters),
+               "ports": {n: {"frames_in": p.received, "frames_out": p.sent, "bad": p.bad,
+                             "ignored": p.ignored, "twins_dropped": p.twins_dropped,
+                             "signing": asdict(p.sig) if p.signing is not None else None}
+                         for n, p in a.ports.items()}}
          for vid, a in agents.items()}, default=float))
     files = ["metrics.json", "metrics.csv", "agents.json", "report.json", "tlogs/"]
     files += _plots(out, sc, setup, mean, first)

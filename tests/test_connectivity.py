@@ -70,9 +70,49 @@ def test_spsa_agents_run_the_experiment(fig1, tmp_path):
     assert len(rows) == 12 and "oracle_min_gain_db" in rows[0]
     for name in ("fig1.png", "fig2.png", "agents.json", "report.json"):
         assert (tmp_path / name).stat().st_size > 0
+    # every agent link is signed, and nothing was refused in a clean run
+    import json
+    ag = json.loads((tmp_path / "agents.json").read_text())
+    radio = [p for a in ag.values() for n, p in a["ports"].items() if n.startswith("link")]
+    assert radio and all(p["signing"]["signed_ok"] > 0 or p["signing"]["unsigned_ok"] > 0
+                         for p in radio)
+    assert sum(p["signing"]["unsigned_rejected"] + p["signing"]["bad_signature"]
+               for p in radio) == 0
     logs = [p for p in (tmp_path / "tlogs").glob("agent*-autopilot.tlog") if p.stat().st_size]
     assert len(logs) == 6   # the base station has no autopilot
     assert d["flight_s"] == pytest.approx(12 * d["period_s"])
+
+
+def _check_pooled(d, fall, cost_tol, link_tol, gain_margin_db, transient):
+    s, o = d["spsa"], d["oracle"]
+    w = np.asarray(s["windowed_cost"])
+    # The team moved to the events: the windowed cost falls well below its first value.
+    assert w[-1] < fall * w[0]
+    # Against the oracle, both ways: cost, and link length (breaking links is cheaper).
+    assert w[-1] <= (1 + cost_tol) * o["windowed_cost"][-1]
+    assert abs(s["mean_link_m"][-1] / o["mean_link_m"][-1] - 1) <= link_tol
+    # The links hold: after the transient the weakest true link gain stays within a margin of
+    # the oracle's. The oracle steers the mean path loss; SPSA measures the shadowed gain
+    # (sigma 4 dB) through SiK's RSSI, so a few dB either way is the measurement, not a fault.
+    gs = np.mean(s["min_gain_db"][transient:])
+    go = np.mean(o["min_gain_db"][transient:])
+    assert gs >= go - gain_margin_db, (gs, go)
+
+
+def test_pooled_runs_track_the_oracle_early(fig1, tmp_path):
+    rep = run_connectivity(fig1, tmp_path, periods=40, seeds=2, jobs=2)
+    assert rep.data["seeds"] == 2 and len(rep.data["spsa"]["windowed_cost"]) == 40
+    _check_pooled(rep.data, fall=0.7, cost_tol=0.5, link_tol=0.3, gain_margin_db=4.0,
+                  transient=20)
+
+
+@pytest.mark.campaign
+def test_pooled_500_periods_within_30_percent_of_the_oracle(fig1, tmp_path):
+    # The full experiment: 500 periods (4 h of flight per run), pooled over 10 seeds on both
+    # CPUs: ~25 min here, beyond CI's budget (`pytest -m campaign`).
+    rep = run_connectivity(fig1, tmp_path, periods=500, seeds=10, jobs=2)
+    _check_pooled(rep.data, fall=0.2, cost_tol=0.3, link_tol=0.3, gain_margin_db=3.0,
+                  transient=100)
 
 
 def test_cli_runs_and_rejects_bad_scenarios(tmp_path, capsys):
