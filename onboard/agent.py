@@ -198,6 +198,10 @@ class AgentConfig:
     #: the swarm's MAVLink 2 signing key (onboard.signing); None: links unsigned
     signing_key: bytes | None = field(default=None, repr=False)
     sign_autopilot: bool = False   # the autopilot link too (the autopilot must hold the key)
+    #: a fixed node (a base station's radio mast): no autopilot, at ``start``, on the runtime's
+    #: own clock (``epoch_s``: GPS/NTP-disciplined at a base station); it runs the periods to
+    #: relay Floodmin and measure its links, never serves an event and never moves
+    fixed: bool = False
 
 
 @dataclass
@@ -280,6 +284,13 @@ class Agent:
         self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0, "refused": 0,
                          "foreign_source": 0, "not_for_us": 0, "bad_position": 0,
                          "event_out_of_range": 0, "clock_jumps": 0}
+        if cfg.fixed:
+            if cfg.start is None:
+                raise ValueError(f"agent {cfg.id}: a fixed node needs its position (start)")
+            self.x = np.asarray(cfg.start, dtype=float)
+            self.position = self.x.copy()
+            self.unix_offset = epoch_s
+            self.state = "ready"
 
     # -- helpers ------------------------------------------------------------------------------
     def _event(self, now: float, kind: str, detail: str = "") -> None:
@@ -318,6 +329,8 @@ class Agent:
 
     def _setpoint_to(self, now: float, en: np.ndarray) -> None:
         """Command a position (east, north) at the deployment altitude, re-sent every second."""
+        if self.cfg.fixed:
+            return   # nothing to command: a fixed node stays where it is
         self._setpoint = np.asarray(en, dtype=float)
         self.autopilot.goto(now, float(en[0]), float(en[1]), self.cfg.altitude_m)
         self.counters["setpoints"] += 1
@@ -516,7 +529,8 @@ class Agent:
         if self.state == "to_start":
             self._to_start(now)
         elif self.state in ("ready", "period"):
-            self._check_links(now)
+            if not self.cfg.fixed:   # a fixed node cannot retreat
+                self._check_links(now)
             if self.state in ("ready", "period"):
                 self._periods(now)
         elif self.state == "link_lost":
@@ -634,7 +648,9 @@ class Agent:
         self._flood = {}
         self._round_sent = -1
         z = self.event_z.get(k)
-        d = float(np.linalg.norm(z - self.x)) if z is not None else math.inf
+        # A fixed node relays Floodmin but is never a candidate for i*.
+        d = float(np.linalg.norm(z - self.x)) if z is not None and not self.cfg.fixed \
+            else math.inf
         self._best = (d, self.cfg.id)
         self._flood_complete = z is not None
 
@@ -727,8 +743,10 @@ class Agent:
         z = self.event_z.get(k)
         i_star = self._best[1] if self._flood_complete else None
         u1 = np.zeros(2)
-        if z is not None and i_star == self.cfg.id:
+        if z is not None and i_star == self.cfg.id and not self.cfg.fixed:
             u1 = spsa.coverage_step(z, x, gamma, alg.cost)
+        if self.cfg.fixed:
+            u2 = np.zeros(2)   # measured and recorded; a mast does not move
         desired = x + u1 + u2
         nb = list(self.neighbour_pos.values())
         res = self.safety.filter(desired, x, nb)

@@ -174,10 +174,8 @@ def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
                           min_separation_m=setup.min_separation_m, timing=setup.timing,
                           algorithm=setup.algorithm, mission_start_unix=epoch + MISSION_START_S,
                           takeoff=not spec.fixed, seed=sc.seed * 1000 + spec.id,
-                          signing_key=key)
+                          signing_key=key, fixed=spec.fixed)
         agent = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
-        if spec.fixed:
-            agent.x = np.asarray(spec.position, dtype=float)
         agents[spec.id] = agent
         return agent
 

@@ -16,7 +16,7 @@ M = mavlink2
 START = 40.0   # virtual seconds after which periods begin
 
 
-def _team(sc, alg=None, timing=None, **kw):
+def _team(sc, alg=None, timing=None, fixed_ids=(), **kw):
     agents = {}
 
     def factory(spec, radios, tlog_dir, epoch):
@@ -24,8 +24,8 @@ def _team(sc, alg=None, timing=None, **kw):
                           start=spec.position, workspace=sc.workspace,
                           mission_start_unix=epoch + START, seed=spec.id,
                           algorithm=alg or AlgorithmParams(), timing=timing or PeriodTiming(),
-                          takeoff=not spec.fixed, **kw)
-        agents[spec.id] = Agent(cfg)
+                          takeoff=not spec.fixed, fixed=spec.id in fixed_ids, **kw)
+        agents[spec.id] = Agent(cfg, epoch_s=epoch)
         return agents[spec.id]
 
     sim = FastSim(sc, companion=factory)
@@ -121,6 +121,27 @@ def test_two_perturbation_pairs_average_their_estimates():
             assert np.all((u == 0) | (np.sign(u) == np.sign(u[0] / d[0]) * np.sign(1 / d)))
     # the pair still closes in
     assert float(np.linalg.norm(agents[1].x - agents[2].x)) < 150.0 - 10.0
+
+
+def test_a_fixed_base_station_relays_floodmin_and_never_moves():
+    # A base station's agent (no autopilot, on its own clock) runs the periods: its
+    # neighbours' Floodmin completes, it is never i*, and it sends no setpoints.
+    sc = parse_scenario({"seed": 5, "vehicles": [
+        {"position": [0, 0], "fixed": True, "altitude": 3.0}, {"position": [40, 0]},
+        {"position": [80, 0]}]})
+    sim, agents = _team(sc, fixed_ids={1})
+    events = [np.array([200.0, 0.0])] * 4
+    P = _announce(sim, agents, events)
+    sim.run_until(START + 4 * P + 1.0)
+    base = agents[1]
+    assert base.state == "period" and len(base.records) == 4
+    assert base.counters["setpoints"] == 0 and base.counters["floodmin_sent"] >= 12
+    assert all(r.new_x == [0.0, 0.0] and r.i_star == 3 for r in base.records)
+    for vid in (2, 3):
+        assert all(r.floodmin_complete and r.i_star == 3 for r in agents[vid].records)
+    assert all(np.linalg.norm(r.u1) > 0 for r in agents[3].records)
+    with pytest.raises(ValueError, match="start"):
+        Agent(AgentConfig(id=9, sysid=9, origin=sc.origin, radios={}, fixed=True))
 
 
 def test_pilot_taking_over_stops_setpoints_until_guided_again():
