@@ -21,7 +21,8 @@ Only ``id`` and ``[origin]`` are required::
     [flight]
     altitude_m = 20.0            # deployment altitude above home
     start = [30.0, 0.0]          # where to fly after takeoff (default: where it took off)
-    takeoff = true               # false: the vehicle is already flying (or is a base)
+    takeoff = true               # false: the vehicle is already flying
+    fixed = false                # true: a base station (no autopilot; at start; own clock)
 
     [workspace]                  # convex polygon (east, north); default: unbounded
     polygon = [[-50, -50], [250, -50], [250, 150], [-50, 150]]
@@ -202,12 +203,17 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
                       r.number(o, "lon", "origin.lon", lo=-180, hi=180),
                       r.number(o, "alt", "origin.alt", 0.0))
 
-    f = r.table(data, "flight", {"altitude_m", "start", "takeoff"})
+    f = r.table(data, "flight", {"altitude_m", "start", "takeoff", "fixed"})
     altitude = r.number(f, "altitude_m", "flight.altitude_m", 20.0, lo=1.0, hi=1000.0)
     start = r.point(f["start"], "flight.start") if "start" in f else None
     takeoff = f.get("takeoff", True)
     if not isinstance(takeoff, bool):
         raise r.err("flight.takeoff", f"expected true or false, got {takeoff!r}")
+    fixed = f.get("fixed", False)
+    if not isinstance(fixed, bool):
+        raise r.err("flight.fixed", f"expected true or false, got {fixed!r}")
+    if fixed and start is None:
+        raise r.err("flight.start", "a fixed node (flight.fixed) needs its position here")
 
     w = r.table(data, "workspace", {"polygon"})
     workspace = None
@@ -323,7 +329,8 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
         timing=timing, algorithm=algorithm, filter=filt, mission_start_unix=mission_start,
         radio_heartbeat_hz=hb_hz, radio_idle_heartbeat_hz=idle_hz, heartbeat_timeout_s=hb_to,
         link_timeout_s=link_to,
-        takeoff=takeoff, seed=seed, signing_key=key, sign_autopilot=sign_ap)
+        takeoff=takeoff and not fixed, seed=seed, signing_key=key, sign_autopilot=sign_ap,
+        fixed=fixed)
     return AgentFile(cfg, backend, ports, source)
 
 

@@ -196,8 +196,13 @@ def _metrics_csv(records: list[Any]) -> str:
 class AgentRuntime:
     """One agent on real connections; ``await run(stop)`` until ``stop`` is set."""
 
-    def __init__(self, af: AgentFile, autopilot: str, radios: list[str],
+    def __init__(self, af: AgentFile, autopilot: str | None, radios: list[str],
                  events: str | None = None, out: str | Path | None = None) -> None:
+        if (autopilot is None) != af.config.fixed:
+            raise AgentStartError(
+                f"{af.source}: a fixed node (flight.fixed) has no autopilot; any other agent "
+                f"needs --autopilot" if af.config.fixed else
+                f"{af.source}: --autopilot is required (or flight.fixed = true)")
         if len(radios) != len(af.radio_ports):
             raise AgentStartError(
                 f"{af.source}: radios.neighbours lists {len(af.radio_ports)} neighbour(s) but "
@@ -214,7 +219,7 @@ class AgentRuntime:
                            autopilot=self.mavsdk)
         self.autopilot_conn = autopilot
         self.ports: dict[str, Port] = {}
-        if self.mavsdk is None:
+        if self.mavsdk is None and autopilot is not None:
             self.ports[AUTOPILOT] = Port(AUTOPILOT, autopilot, self.cfg.sysid)
         for name, conn in zip(af.radio_ports, radios, strict=True):
             self.ports[name] = Port(name, conn, self.cfg.sysid)
@@ -420,7 +425,7 @@ class AgentRuntime:
         self.agent.close()
 
 
-async def serve(af: AgentFile, autopilot: str, radios: list[str], events: str | None,
+async def serve(af: AgentFile, autopilot: str | None, radios: list[str], events: str | None,
                 out: Path | None, handle_signals: bool = True) -> AgentRuntime:
     """Run an agent until SIGINT/SIGTERM; returns the stopped runtime."""
     rt = AgentRuntime(af, autopilot, radios, events, out)
@@ -437,7 +442,9 @@ async def serve(af: AgentFile, autopilot: str, radios: list[str], events: str | 
                 installed.append(sig)
     try:
         await rt.open()
-        print(f"mavswarm agent {af.config.id}: {af.backend} autopilot {autopilot}, "
+        where = "fixed node (no autopilot)" if autopilot is None else \
+            f"{af.backend} autopilot {autopilot}"
+        print(f"mavswarm agent {af.config.id}: {where}, "
               f"{len(radios)} radio(s); run directory {out}", flush=True)
         await rt.run(stop)
     finally:

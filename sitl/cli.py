@@ -156,7 +156,8 @@ def _add_agent_parser(sub: argparse._SubParsersAction) -> None:
         description="CONN is a pymavlink connection string: udpout:HOST:PORT, udpin:HOST:PORT, "
                     "tcp:HOST:PORT, or a serial device /dev/ttyUSB0:57600. Stops cleanly on "
                     "Ctrl-C/SIGTERM (no more commands; the vehicle is not disarmed).")
-    a.add_argument("--autopilot", required=True, metavar="CONN", help="the flight controller")
+    a.add_argument("--autopilot", metavar="CONN",
+                   help="the flight controller (required unless the config's flight.fixed)")
     a.add_argument("--radio", action="append", metavar="CONN",
                    help="one SiK radio port per neighbour, in the order of the config's "
                         "radios.neighbours (repeatable)")

@@ -239,3 +239,22 @@ def test_agent_over_udp_flies_to_start_and_stops_cleanly_on_sigterm(tmp_path):
     pos = json.loads((tmp_path / "sitl" / "harness.json").read_text())["positions_enu"]["1"]
     # after the stop the vehicle was neither disarmed nor sent elsewhere: it holds at start
     assert math.dist(pos[:2], (8.0, -6.0)) < 0.3 and abs(pos[2] - 6.0) < 0.3
+
+
+def test_a_fixed_node_runs_without_an_autopilot(tmp_path):
+    from onboard.runtime import AgentRuntime, AgentStartError
+
+    doc = {"id": 1, "origin": ORIGIN, "flight": {"fixed": True, "start": [0.0, 0.0]},
+           "radios": {"neighbours": [2]}}
+    af = parse_agent_config(doc, "base.toml")
+    assert af.config.fixed and not af.config.takeoff
+    rt = AgentRuntime(af, None, ["udpout:127.0.0.1:9"])
+    assert set(rt.ports) == {"radio2"} and rt.agent.state == "ready"
+    assert rt.agent.x.tolist() == [0.0, 0.0]
+    with pytest.raises(AgentStartError, match="no autopilot"):
+        AgentRuntime(af, "tcp:127.0.0.1:9", ["udpout:127.0.0.1:9"])
+    with pytest.raises(AgentStartError, match="--autopilot is required"):
+        AgentRuntime(parse_agent_config({"id": 1, "origin": ORIGIN}, "a.toml"), None, [])
+    with pytest.raises(ConfigError) as e:
+        parse_agent_config({"id": 1, "origin": ORIGIN, "flight": {"fixed": True}}, "b.toml")
+    assert e.value.key == "flight.start"
