@@ -1,0 +1,126 @@
+"""The planner's powers as SiK radios take them, and the re-check of the snapped plan.
+
+A SiK radio sets its transmit power with ``ATS4=<dBm>`` from its board's table (SiK
+``radio.c``): 1, 2, 5, 8, 11, 14, 17, 20 dBm on HM-TRP/RF50/3DR boards; 17, 20, 27, 29, 30 on
+the RFD900; even steps 0-30 dBm on the RFD900A/X (their power is calibrated). A request between
+levels gets the next level up (capped at the board's maximum; the RFD900A/X round down to an
+even value). Each neighbour link has its own
+radio pair here, so a link's power is its transmitting radio's ATS4.
+
+The planner's powers are continuous. Before a plan goes out, :func:`snap_plan` replaces each
+link's power by the level its radio will really use, rounding up (a link keeps at least the
+signal it was planned with); a link planned at zero power is set to the board's lowest level,
+because the radio stays on for control traffic and so keeps interfering. Rounding up can break
+a power budget (10) or, through interference, another link's capacity (8): where a node's
+budget breaks, its links are lowered to the level below, largest first, until the budget
+holds. The snapped plan is then re-checked with :func:`groundstation.planner.check_plan` from
+positions and powers alone; it is feasible only if the original was and nothing is violated.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+
+from .planner import Plan, check_plan
+
+#: SiK radio.c power tables per board, dBm (the same table as the radio emulation's).
+SIK_TX_POWER_LEVELS_DBM: dict[str, tuple[int, ...]] = {
+    "hm-trp": (1, 2, 5, 8, 11, 14, 17, 20),
+    "rf50": (1, 2, 5, 8, 11, 14, 17, 20),
+    "3dr": (1, 2, 5, 8, 11, 14, 17, 20),
+    "rfd900": (17, 20, 27, 29, 30),
+    "rfd900a": tuple(range(0, 31, 2)),
+    "rfd900x": tuple(range(0, 31, 2)),
+}
+
+
+def dbm_to_w(dbm: float) -> float:
+    """dBm -> W."""
+    return 10.0 ** (dbm / 10.0) / 1000.0
+
+
+def w_to_dbm(w: float) -> float:
+    """W -> dBm (-inf for zero)."""
+    return 10.0 * math.log10(w * 1000.0) if w > 0 else -math.inf
+
+
+def _levels(board: str) -> tuple[int, ...]:
+    try:
+        return SIK_TX_POWER_LEVELS_DBM[board]
+    except KeyError:
+        raise ValueError(f"unknown SiK board {board!r}; expected one of "
+                         f"{sorted(SIK_TX_POWER_LEVELS_DBM)}") from None
+
+
+def radio_level(board: str, requested_dbm: float) -> int:
+    """The level a SiK radio on ``board`` sets for ``ATS4=requested_dbm``: the next level up
+    from its table (capped); the calibrated RFD900A/X take even values, rounding down."""
+    levels = _levels(board)
+    if levels == tuple(range(0, 31, 2)):
+        return int(min(max(int(requested_dbm), 0), 30) // 2 * 2)
+    return next((lv for lv in levels if requested_dbm <= lv), levels[-1])
+
+
+def level_up(board: str, dbm: float) -> int:
+    """The lowest level of ``board`` at or above ``dbm`` (its maximum if none): sent as ATS4,
+    a radio keeps a level exactly."""
+    levels = _levels(board)
+    return next((lv for lv in levels if dbm <= lv + 1e-9), levels[-1])
+
+
+def level_below(board: str, level: int) -> int | None:
+    """The next lower level, or None at the lowest."""
+    lower = [lv for lv in _levels(board) if lv < level]
+    return lower[-1] if lower else None
+
+
+@dataclass(frozen=True)
+class SnappedPlan:
+    """A plan with SiK power levels: what to send, and what the re-check found."""
+
+    plan: Plan                                   # powers = the levels, in W
+    levels_dbm: dict[tuple[int, int, int], int]  # (src, dst, band) -> ATS4 value
+    lowered: tuple[tuple[int, int, int], ...]    # links set below their planned power
+    violations: tuple[str, ...]
+
+    @property
+    def feasible(self) -> bool:
+        """The snapped plan may be sent."""
+        return self.plan.feasible
+
+
+def snap_plan(plan: Plan, board: str | Mapping[int, str] = "hm-trp",
+              tol: float = 1e-7) -> SnappedPlan:
+    """``plan`` with every link at its SiK level, re-checked (see the module docstring).
+
+    ``board``: one board for every node, or per transmitting node id.
+    """
+    def board_of(node: int) -> str:
+        return board if isinstance(board, str) else board[node]
+
+    p_max = {nd.id: nd.p_max for nd in plan.nodes}
+    key = [(lk.src, lk.dst, lk.band) for lk in plan.links]
+    lv = {k: level_up(board_of(k[0]), w_to_dbm(lk.power_w))
+          for k, lk in zip(key, plan.links, strict=True)}
+    lowered: list[tuple[int, int, int]] = []
+    for node, budget in p_max.items():
+        mine = sorted((k for k in key if k[0] == node), key=lambda k: -lv[k])
+        while sum(dbm_to_w(lv[k]) for k in mine) > budget * (1 + tol):
+            # lower the strongest link that can still go down; give up when none can
+            down = next(((k, b) for k in mine
+                         if (b := level_below(board_of(node), lv[k])) is not None), None)
+            if down is None:
+                break
+            lv[down[0]] = down[1]
+            if down[0] not in lowered:
+                lowered.append(down[0])
+            mine.sort(key=lambda k: -lv[k])
+    links = tuple(replace(lk, power_w=dbm_to_w(lv[k]))
+                  for k, lk in zip(key, plan.links, strict=True))
+    snapped = replace(plan, links=links)
+    violations = check_plan(snapped, tol=tol)
+    snapped = replace(snapped, feasible=plan.feasible and not violations,
+                      violations=tuple(violations) or plan.violations)
+    return SnappedPlan(snapped, lv, tuple(lowered), tuple(violations))
