@@ -224,6 +224,13 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         print(f"mavswarm plan: {e}", file=sys.stderr)
         return 2
     plan = Planner(request).project()
+    snapped = None
+    if args.sik_board:
+        from groundstation.radio_power import snap_plan
+
+        # the powers the radios will really use, and the plan re-checked with them
+        snapped = snap_plan(plan, args.sik_board)
+        plan = snapped.plan
     write_plan(plan, args.out)
     if args.plot:
         from groundstation.plot import plot_plan
@@ -235,7 +242,11 @@ def _cmd_plan(args: argparse.Namespace) -> int:
                       "solver": plan.solver, "total_power_w": plan.total_power(),
                       "unmet": [{"flow": phi, "node": i, "rate": s}
                                 for (phi, i), s in plan.unmet.items()],
-                      "violations": list(plan.violations)}, indent=1))
+                      "violations": list(plan.violations),
+                      **({"sik_board": args.sik_board,
+                          "ats4_dbm": {f"{a}->{b}/{band}": lv
+                                       for (a, b, band), lv in snapped.levels_dbm.items()}}
+                         if snapped is not None else {})}, indent=1))
     # 1: the file is written but says feasible: false (keep flying the last feasible plan)
     return 0 if plan.feasible else 1
 
@@ -251,6 +262,9 @@ def _add_plan_parser(sub: argparse._SubParsersAction) -> None:
     pl.add_argument("config", help="planner configuration (TOML)")
     pl.add_argument("--out", required=True, help="plan file to write (JSON)")
     pl.add_argument("--plot", help="also draw the plan as in the paper's Fig. 3 (PNG)")
+    pl.add_argument("--sik-board", choices=("hm-trp", "rf50", "3dr", "rfd900", "rfd900a",
+                                            "rfd900x"),
+                    help="snap the powers to this SiK board's ATS4 levels and re-check")
     pl.set_defaults(func=_cmd_plan)
 
 

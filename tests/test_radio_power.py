@@ -74,3 +74,23 @@ def test_budget_repair_lowers_the_strongest_link_and_rechecks():
     assert sp.levels_dbm[(lk.src, lk.dst, lk.band)] == rp.level_below("hm-trp", lv)
     assert not sp.feasible and any(v.startswith("(8)") for v in sp.violations)
     assert not math.isnan(sp.plan.total_power())
+
+
+def test_plan_cli_snaps_to_a_board(tmp_path, capsys):
+    import json
+
+    from sitl.cli import main
+    from tests.conftest import REPO
+
+    out = tmp_path / "plan.json"
+    rc = main(["plan", str(REPO / "groundstation" / "examples" / "fig3.toml"), "--out",
+               str(out), "--sik-board", "rfd900x"])
+    rep = json.loads(capsys.readouterr().out)
+    plan = json.loads(out.read_text())
+    assert rep["sik_board"] == "rfd900x" and rep["ats4_dbm"]
+    levels = set(rp.SIK_TX_POWER_LEVELS_DBM["rfd900x"])
+    assert all(round(rp.w_to_dbm(lk["power_w"]), 6) in levels for lk in plan["links"])
+    assert set(rep["ats4_dbm"].values()) <= levels
+    # the example's budgets are abstract (microwatts): below any SiK level, so reported
+    assert rc == 1 and plan["feasible"] is False
+    assert any(v.startswith("(10)") for v in rep["violations"])
