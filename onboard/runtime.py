@@ -178,18 +178,21 @@ def _json_default(x: Any) -> Any:
     return str(x)
 
 
-def _metrics_csv(records: list[Any]) -> str:
+def _metrics_csv(records: list[dict[str, Any]]) -> str:
+    """One CSV row per period record (as in metrics.json)."""
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["k", "x_east", "x_north", "event_east", "event_north", "i_star",
                 "floodmin_complete", "u1_east", "u1_north", "u2_east", "u2_north",
                 "new_east", "new_north", "safety", "min_h_out_db", "mean_h_out_db"])
     for r in records:
-        h = [v for lk in r.links.values() for v in (lk.get("h1_out"), lk.get("h2_out"))
-             if v is not None]
-        ev = r.event or [None, None]
-        w.writerow([r.k, *r.x, *ev, r.i_star, int(r.floodmin_complete), *r.u1, *r.u2,
-                    *r.new_x, r.safety, min(h) if h else "", sum(h) / len(h) if h else ""])
+        h = [v for lk in (r.get("links") or {}).values()
+             for v in (lk.get("h1_out"), lk.get("h2_out")) if v is not None]
+        ev = r.get("event") or [None, None]
+        w.writerow([r.get("k"), *r.get("x", [None, None]), *ev, r.get("i_star"),
+                    int(bool(r.get("floodmin_complete"))), *r.get("u1", [None, None]),
+                    *r.get("u2", [None, None]), *r.get("new_x", [None, None]),
+                    r.get("safety"), min(h) if h else "", sum(h) / len(h) if h else ""])
     return buf.getvalue()
 
 
@@ -213,8 +216,14 @@ class AgentRuntime:
         # tlog stamps and outputs in Unix time; the agent itself runs on monotonic time
         self.epoch = time.time() - time.monotonic()
         self.mavsdk = MavsdkAutopilot() if af.backend == "mavsdk" else None
+        # What an earlier run in the same directory wrote (a restart after a crash or a kill):
+        # kept in front of this run's rows, so a restart never loses them.
+        self._prev_events: list[Any] = []
+        self._prev_records: list[Any] = []
         if self.out is not None:
             self.out.mkdir(parents=True, exist_ok=True)
+            self._prev_events = self._load_previous("events.json")
+            self._prev_records = self._load_previous("metrics.json")
         self.agent = Agent(self.cfg, tlog_dir=self.out, epoch_s=self.epoch,
                            autopilot=self.mavsdk)
         self.autopilot_conn = autopilot
@@ -336,6 +345,24 @@ class AgentRuntime:
             st["refused"] = [list(r) for r in ap.commands.refused]
         return st
 
+    def _load_previous(self, name: str) -> list[Any]:
+        assert self.out is not None
+        path = self.out / name
+        if not path.exists():
+            return []
+        try:
+            data = json.loads(path.read_text())
+            if not isinstance(data, list):
+                raise ValueError("not a list")
+        except (OSError, ValueError) as e:
+            # never overwrite what cannot be read: move it aside, keep it for a human
+            aside = path.with_name(f"{name}.unreadable-{int(time.time())}")
+            os.replace(path, aside)
+            log.warning("%s: unreadable (%s): kept as %s", path, e, aside.name)
+            return []
+        log.info("%s: %d rows of an earlier run kept", path, len(data))
+        return data
+
     def write_outputs(self, force: bool = False) -> None:
         """Rewrite the run directory's JSON/CSV files if something changed; flush tlogs."""
         if self.out is None:
@@ -344,12 +371,13 @@ class AgentRuntime:
         key = (len(a.events), len(a.records))
         if force or key != self._written:
             self._written = key
-            write_json_atomic(self.out / "events.json",
+            write_json_atomic(self.out / "events.json", self._prev_events +
                               [{"t_unix": round(t + self.epoch, 3), "t": t, "kind": k,
                                 "detail": d} for t, k, d in a.events])
-            write_json_atomic(self.out / "metrics.json", [asdict(r) for r in a.records])
+            rows = self._prev_records + [asdict(r) for r in a.records]
+            write_json_atomic(self.out / "metrics.json", rows)
             tmp = self.out / ".metrics.csv.tmp"
-            tmp.write_text(_metrics_csv(a.records))
+            tmp.write_text(_metrics_csv(rows))
             os.replace(tmp, self.out / "metrics.csv")
         write_json_atomic(self.out / "status.json", self.status())
         a.flush()

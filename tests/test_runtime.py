@@ -258,3 +258,70 @@ def test_a_fixed_node_runs_without_an_autopilot(tmp_path):
     with pytest.raises(ConfigError) as e:
         parse_agent_config({"id": 1, "origin": ORIGIN, "flight": {"fixed": True}}, "b.toml")
     assert e.value.key == "flight.start"
+
+
+def _tlog_count(path: Path) -> int:
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+    n = 0
+    try:
+        while mlog.recv_match() is not None:
+            n += 1
+    finally:
+        mlog.close()
+    return n
+
+
+def test_a_killed_agent_leaves_a_readable_run_and_a_restart_keeps_it(tmp_path):
+    h = HarnessProcess(tmp_path / "sitl", "--vehicles", "1", "--tcp-base", "0", "--udp-base",
+                       "0", "--link-base", "0", "--stream-rate", "0")
+    out = tmp_path / "agent"
+    try:
+        ep = h.endpoints
+        cfg = write_toml(tmp_path / "a.toml", agent_config(
+            1, ep["origin"], flight={"altitude_m": 5.0, "start": [4.0, 3.0]},
+            mission_start=time.time() + 3600.0))
+        a = AgentProcess(out, cfg, ep["vehicles"][0]["udp"])
+        try:
+            a.wait_for(lambda: "state bringup -> to_start" in a.kinds(), 40, "takeoff")
+            time.sleep(1.5)   # a tlog flush at least
+            assert a.stop(signal.SIGKILL) == -signal.SIGKILL
+        finally:
+            a.stop()
+        # killed: every file still parses (JSON written atomically, tlogs to the last frame)
+        first = a.json("events.json")
+        assert [e["kind"] for e in first][:2] == ["autopilot heartbeat", "armed"]
+        assert a.json("status.json")["state"] in ("to_start", "ready")
+        n1 = _tlog_count(out / "agent1-autopilot.tlog")
+        assert n1 > 20
+        b = AgentProcess(out, cfg, ep["vehicles"][0]["udp"])
+        try:
+            b.wait_for(lambda: b.kinds().count("autopilot heartbeat") >= 2, 30, "restart")
+            assert b.stop(signal.SIGTERM) == 0
+        finally:
+            b.stop()
+    finally:
+        h.stop()
+    ev = json.loads((out / "events.json").read_text())
+    assert ev[:len(first)] == first                  # the killed run's events kept, in front
+    assert ev[-1]["kind"] == "stopped" and ev[-1]["t_unix"] > first[-1]["t_unix"]
+    assert _tlog_count(out / "agent1-autopilot.tlog") > n1   # appended, still one valid log
+
+
+def test_an_unreadable_earlier_output_is_kept_aside(tmp_path):
+    from onboard.runtime import AgentRuntime
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "events.json").write_text('[{"kind": "arm')          # cut by a power loss
+    (out / "metrics.json").write_text('[{"k": 0}]')
+    af = parse_agent_config({"id": 1, "origin": ORIGIN, "flight": {"fixed": True,
+                                                                   "start": [0.0, 0.0]}},
+                            "base.toml")
+    rt = AgentRuntime(af, None, [], out=out)
+    aside = list(out.glob("events.json.unreadable-*"))
+    assert len(aside) == 1 and aside[0].read_text() == '[{"kind": "arm'
+    rt.write_outputs(force=True)
+    assert json.loads((out / "metrics.json").read_text())[0] == {"k": 0}
+    assert (out / "metrics.csv").read_text().splitlines()[1].startswith("0,")
