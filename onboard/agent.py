@@ -71,7 +71,7 @@ from onboard.autopilot import (
     valid_latlon_e7,
 )
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
-from onboard.mavio import MavPort
+from onboard.mavio import MavPort, worth_logging
 from onboard.protocol import (
     AGENT_COMPID,
     Event,
@@ -446,7 +446,7 @@ class Agent:
     def _refuse(self, now: float, counter: str, port: str, m: Any) -> None:
         self.counters[counter] += 1
         n = self.counters[counter]
-        if n <= 3 or n % 1000 == 0:   # logged, but a flood of them must not flood the log
+        if worth_logging(n):
             log.warning("agent %d: %s from %d/%d on %s refused (%s, %d so far)", self.cfg.id,
                         m.get_type(), m.get_srcSystem(), m.get_srcComponent(), port, counter, n)
 
@@ -459,7 +459,7 @@ class Agent:
         except ProtocolError as e:
             self.counters["bad_tunnel"] += 1
             n = self.counters["bad_tunnel"]
-            if n <= 3 or n % 1000 == 0:
+            if worth_logging(n):
                 log.warning("agent %d: bad TUNNEL on %s: %s (%d so far)", self.cfg.id, port, e,
                             n)
             return

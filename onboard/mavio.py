@@ -34,6 +34,12 @@ COMPACT_AT = 4096
 BAD_LOG_INTERVAL_S = 10.0
 
 
+def worth_logging(n: int) -> bool:
+    """Whether the ``n``-th input of one kind of bad input is logged: the first few, then every
+    thousandth, so a storm of them cannot flood the log (the counters keep exact numbers)."""
+    return n <= 3 or n % 1000 == 0
+
+
 def _wire_size(msgid: int) -> int:
     """Largest payload of ``msgid`` (all extension fields), 255 for ids the dialect lacks."""
     cls = M.mavlink_map.get(msgid)

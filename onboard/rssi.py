@@ -40,6 +40,8 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
+from onboard.mavio import worth_logging
+
 log = logging.getLogger(__name__)
 
 #: SiK's own MAVLink identity (Firmware/radio/mavlink.c): system '3', component 'D'.
@@ -90,12 +92,6 @@ class DecoderCounters:
     remote_unheard: int = 0   # remrssi = remnoise = 0: the remote direction is not usable
 
 
-def _loggable(n: int) -> bool:
-    """Log the first few of a kind of bad input, then every thousandth: a storm of bad reports
-    must not flood the log (the counters keep the exact numbers)."""
-    return n <= 3 or n % 1000 == 0
-
-
 class ReportDecoder:
     """Turns one radio port's ``RADIO_STATUS``/``RADIO`` messages into :class:`RadioReport`."""
 
@@ -112,7 +108,7 @@ class ReportDecoder:
         c = self.counters
         if (msg.get_srcSystem(), msg.get_srcComponent()) != (SIK_SYSID, SIK_COMPID):
             c.wrong_source += 1
-            if _loggable(c.wrong_source):
+            if worth_logging(c.wrong_source):
                 log.warning("%s: radio report from %d/%d, not the radio (51/68): ignored "
                             "(%d so far)", self.name, msg.get_srcSystem(),
                             msg.get_srcComponent(), c.wrong_source)
@@ -125,7 +121,7 @@ class ReportDecoder:
         if any(not 0 <= v <= SIK_RAW_MAX for v in (rssi, remrssi, noise, remnoise)) \
                 or not 0 <= txbuf <= 100:
             c.invalid += 1
-            if _loggable(c.invalid):
+            if worth_logging(c.invalid):
                 log.warning("%s: invalid radio report %s at %.2f s: dropped (%d so far)",
                             self.name, dict(zip(_FIELDS, values, strict=True)), t, c.invalid)
             return None
