@@ -51,18 +51,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._common import machine
 from groundstation.nlp_baseline import solve_nlp
 from groundstation.planner import (
-    Band,
     Channel,
-    Flow,
     Node,
     Plan,
     Planner,
-    PlanRequest,
-    Settings,
     StartPoint,
     Subproblem,
     candidate_pairs,
 )
+from groundstation.teams import random_team
 
 SIZES = (4, 8, 10, 12, 16, 20)
 QUICK_SIZES = (4, 8, 10)
@@ -70,22 +67,6 @@ QUICK_SIZES = (4, 8, 10)
 GOALS = {"warm_n10_s": 0.25, "warm_n20_s": 0.5, "cold_n20_s": 2.0, "nlp_time_ratio_min": 10.0}
 
 
-def team(n_mobile: int, interference: str = "paper", candidates: str = "gain", seed: int = 0,
-         min_gain_db: float = -56.0, trust_region_m: float = 60.0) -> PlanRequest:
-    """A base station and ``n_mobile`` robots sending a_i = 1 to it (``n_mobile + 1`` nodes)."""
-    n = n_mobile + 1
-    rng = np.random.default_rng(seed)
-    radius = 30.0 * np.sqrt(n)
-    nodes = [Node(0, (0.0, 0.0), (0.0, 0.0), True, 1e-4)]
-    for i in range(1, n):
-        r, th = radius * np.sqrt(rng.uniform(0.05, 1.0)), rng.uniform(0, 2 * np.pi)
-        p = np.array([r * np.cos(th), r * np.sin(th)])
-        t = p * 1.5 + rng.normal(0, 10, 2)
-        nodes.append(Node(i, (float(p[0]), float(p[1])), (float(t[0]), float(t[1])), False,
-                          1e-4))
-    ch = Channel((Band(-40.0, 0.2, 1e-10),), K=2.0 * n, interference=interference)
-    st = Settings(trust_region_m=trust_region_m, candidates=candidates, min_gain_db=min_gain_db)
-    return PlanRequest(tuple(nodes), (Flow(0, dict.fromkeys(range(1, n), 1.0)),), ch, st)
 
 
 def trust_bound(nodes: tuple[Node, ...], trust_region_m: float) -> float:
@@ -128,7 +109,7 @@ def ratios(sca_s: float, sca: Plan, nlp: dict[str, object]) -> dict[str, object]
 def projection_row(n_mobile: int, interference: str, candidates: str, trust: float,
                    max_links: int, warm_periods: int, nlp: bool,
                    nlp_maxiter: int) -> dict[str, object]:
-    req = team(n_mobile, interference, candidates, trust_region_m=trust)
+    req = random_team(n_mobile, interference, candidates, trust_region_m=trust)
     row: dict[str, object] = {"n": n_mobile, "nodes": n_mobile + 1, "interference": interference,
                               "candidates": candidates, "trust_region_m": trust}
     n_links = len(candidate_pairs(req.nodes, req.flows, req.channel, req.settings))
@@ -196,7 +177,7 @@ def compile_vs_resolve(n_mobile: int, candidates: str = "gain") -> dict[str, obj
     Without DPP every solve would pay ``compile_s``; with it a re-solve pays only the parameter
     mapping (``resolve_cvxpy_s``) on top of Clarabel.
     """
-    req = team(n_mobile, "paper", candidates)
+    req = random_team(n_mobile, "paper", candidates)
     planner = Planner(req)
     planner.project()                       # sets every parameter to meaningful values
     (sub,) = planner.cache.values()
@@ -224,7 +205,7 @@ def compile_vs_resolve(n_mobile: int, candidates: str = "gain") -> dict[str, obj
 
 def build_speedup(n_mobile: int) -> dict[str, object]:
     """Vectorised capacity rows against one expression per row: build + canonicalisation."""
-    req = team(n_mobile, "paper", "all")
+    req = random_team(n_mobile, "paper", "all")
     pairs = candidate_pairs(req.nodes, req.flows, req.channel, req.settings)
     out: dict[str, object] = {"n": n_mobile, "links": len(pairs)}
     for vec in (True, False):
@@ -247,7 +228,7 @@ def formulation_speedup(n_mobile: int) -> dict[str, object]:
     for model in ("paper", "physical"):
         res = {}
         for form in ("pairwise", "aggregate"):
-            req = team(n_mobile, model)
+            req = random_team(n_mobile, model)
             req = replace(req, settings=replace(req.settings, formulation=form))
             t0 = time.perf_counter()
             plan = Planner(req).project()

@@ -34,6 +34,7 @@ from groundstation.planner import (
     candidate_pairs,
     check_plan,
 )
+from groundstation.teams import random_team
 from sitl.cli import main
 
 SIGMA = 1e-10
@@ -223,24 +224,6 @@ def test_physical_plan_is_feasible_under_physical_interference():
 
 # --- the benchmark's teams (bench/planner.py) -----------------------------------------------
 
-def bench_team(n_mobile: int, interference: str, trust: float = 20.0,
-               min_gain_db: float = -56.0) -> PlanRequest:
-    """bench/planner.py's team(): a base station at (0, 0) and robots sending a_i = 1 to it."""
-    n = n_mobile + 1
-    rng = np.random.default_rng(0)
-    radius = 30.0 * np.sqrt(n)
-    nodes = [Node(0, (0.0, 0.0), (0.0, 0.0), True, 1e-4)]
-    for i in range(1, n):
-        r, th = radius * np.sqrt(rng.uniform(0.05, 1.0)), rng.uniform(0, 2 * np.pi)
-        p = np.array([r * np.cos(th), r * np.sin(th)])
-        t = p * 1.5 + rng.normal(0, 10, 2)
-        nodes.append(Node(i, (float(p[0]), float(p[1])), (float(t[0]), float(t[1])), False,
-                          1e-4))
-    ch = Channel((Band(-40.0, 0.2, SIGMA),), K=2.0 * n, interference=interference)
-    st = Settings(trust_region_m=trust, candidates="gain", min_gain_db=min_gain_db)
-    return PlanRequest(tuple(nodes), (Flow(0, dict.fromkeys(range(1, n), 1.0)),), ch, st)
-
-
 def trust_bound(req: PlanRequest) -> float:
     """sum ||x - x_hat||^2 with every robot moved straight towards its target by <= R."""
     R = req.settings.trust_region_m
@@ -252,7 +235,7 @@ def trust_bound(req: PlanRequest) -> float:
 def test_twenty_node_team_is_feasible(model):
     # the reported case: 20 nodes (19 robots), candidates l >= -56 dB (80 m) at the current
     # positions: 84 pairs, none of them at robot 5, 80.6 m from its nearest neighbour
-    req = bench_team(19, model)
+    req = random_team(19, model, trust_region_m=20.0)
     pos = np.array([nd.position for nd in req.nodes])
     d = np.linalg.norm(pos[:, None] - pos[None, :], axis=2)
     threshold = [(i, j) for i in range(1, 20) for j in range(20)
@@ -296,7 +279,7 @@ def test_default_solver_step_regression_reaches_the_targets():
     # 8 robots, 200 m trust region: every target is reachable (paper model).  Clarabel's
     # default step (0.99) stalled here (four "almost solved" subproblems, one failure) and the
     # projection stopped 41.3 m^2 short; every subproblem must end "optimal"
-    req = bench_team(8, "paper", trust=200.0)
+    req = random_team(8, "paper", trust_region_m=200.0)
     statuses = []
     planner = Planner(req)
     solve = Subproblem.solve
@@ -319,7 +302,7 @@ def test_unused_links_stay_alive_so_the_routing_can_change():
     # 16 robots, 60 m trust region, printed (22): linearising at the solver's c (0 on a link
     # that carries nothing in one iteration) froze the routing after one iteration and ended
     # at 30.9 m^2; at the capacity the powers support the SCA reaches the trust-region bound
-    req = bench_team(16, "paper", trust=60.0)
+    req = random_team(16, "paper", trust_region_m=60.0)
     plan = Planner(req).project()
     assert plan.feasible, plan.violations
     assert trust_bound(req) == pytest.approx(16.32, abs=0.01)
@@ -328,7 +311,7 @@ def test_unused_links_stay_alive_so_the_routing_can_change():
 
 
 def test_warm_projection_starts_from_the_last_solution():
-    req = bench_team(8, "physical", trust=60.0)
+    req = random_team(8, "physical", trust_region_m=60.0)
     planner = Planner(req)
     cold = planner.project()
     moved = {nd.id: (nd.target[0] + 2.0, nd.target[1] - 1.0) for nd in req.nodes
@@ -345,7 +328,7 @@ def test_warm_periods_keep_up_with_fresh_projections():
     # later periods: robots 5% of the way to the last plan, targets moved by a few metres.  The
     # warm start used to inherit the link set left after pruning trickle flows, and by the
     # second period ended 25.4 m^2 from targets it could reach to within 0.6 m^2
-    req = bench_team(12, "physical", trust=60.0)
+    req = random_team(12, "physical", trust_region_m=60.0)
     planner = Planner(req)
     last = planner.project()
     rng = np.random.default_rng(1)
