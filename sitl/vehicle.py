@@ -362,12 +362,7 @@ class SimVehicle(Telemetry):
             return self._now
         batch = self.config.batch_s
         if batch > 0.0 and self._physics_running():
-            t = min(self._timer(), self._now + batch)
-            if self._events:
-                t = min(t, self._events[0][0])
-            for p in self._ports:
-                if p.due:
-                    t = min(t, min(p.due.values()))
+            t = min(self._next_due(), self._now + batch)
             return self._tick_time(max(self._ceil_tick(t), self._tick + 1))
         k = self._next_tick()
         return math.inf if k is None else self._tick_time(k)
@@ -537,15 +532,20 @@ class SimVehicle(Telemetry):
             t = min(t, self._rtl_until)
         return t
 
-    def _next_tick(self) -> int | None:
-        if self._physics_running():
-            return self._tick + 1
+    def _next_due(self) -> float:
+        """The earliest timer, scheduled event or stream message (inf: none)."""
         t = self._timer()
         if self._events:
             t = min(t, self._events[0][0])
         for p in self._ports:
             if p.due:
                 t = min(t, min(p.due.values()))
+        return t
+
+    def _next_tick(self) -> int | None:
+        if self._physics_running():
+            return self._tick + 1
+        t = self._next_due()
         if t == math.inf:
             return None
         return max(self._ceil_tick(t), self._tick + 1)
