@@ -21,7 +21,26 @@ type   name     direction              layout (after the u32 period)
 0x8D04 PLAN     ground -> agent        id u8, feasible u8, east, north f32, n u8,
                                        n x (neighbour id u8, power dBm f32)
 0x8D05 PLAN_ACK agent -> ground        id u8, result u8 (MAV_RESULT)
+0x8D06 ROUTE    ground -> agent        id u8, flow dest u8, n u8,
+                                       n x (next hop id u8, rate f32)
 ====== ======== ====================== ==================================================
+
+The data plane (payload traffic of the flows, Section V) has no period field:
+
+====== ======== ====================== ==================================================
+type   name     direction              layout
+====== ======== ====================== ==================================================
+0x8D07 DATA     agent -> next hop      flow dest u8, source u8, hop seq u16, seq u32,
+                                       created ms u32, n u8, n bytes of payload
+0x8D08 DATA_ACK next hop -> agent      n u8, n x hop seq u16
+====== ======== ====================== ==================================================
+
+A ROUTE gives, for one flow, the rates ``r^phi_ij`` (rate units of the plan, (11)) on the
+agent's outgoing links; one ROUTE per flow follows each PLAN, and the PLAN_ACK covers them.
+``seq`` numbers a source's packets of one flow (the destination measures delivery and drops
+duplicates by it); ``hop seq`` numbers the packets on one radio link, and the next hop
+acknowledges each with DATA_ACK (SiK does not retransmit, so the data plane does, per hop).
+``created ms`` is the shared clock (Unix ms, modulo 2^32) when the source made the packet.
 
 Positions are metres east/north of the swarm's shared geodetic origin (DESIGN.md, "Frames").
 """
@@ -184,8 +203,104 @@ class PlanAck(_Payload):
     result: int
 
 
+@dataclass(frozen=True)
+class Route(_Payload):
+    """One flow's planned rates on the agent's outgoing links: ``hops`` = (next hop, rate)."""
+
+    TYPE: ClassVar[int] = 0x8D06
+    HEAD: ClassVar[str] = "<IBBB"
+    HOP: ClassVar[str] = "<Bf"
+    period: int
+    id: int
+    dest: int
+    hops: tuple[tuple[int, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        _finite(*(r for _, r in self.hops))
+        if any(r < 0 for _, r in self.hops):
+            raise ProtocolError("negative routing rate")
+        if struct.calcsize(self.HEAD) + len(self.hops) * struct.calcsize(self.HOP) > TUNNEL_MAX:
+            raise ProtocolError("too many hops for one ROUTE message")
+
+    def pack(self) -> bytes:
+        out = struct.pack(self.HEAD, self.period, self.id, self.dest, len(self.hops))
+        return out + b"".join(struct.pack(self.HOP, j, r) for j, r in self.hops)
+
+    @classmethod
+    def unpack(cls, data: bytes) -> Route:
+        h = struct.calcsize(cls.HEAD)
+        if len(data) < h:
+            raise ProtocolError("ROUTE: truncated header")
+        period, vid, dest, n = struct.unpack(cls.HEAD, data[:h])
+        size = struct.calcsize(cls.HOP)
+        if len(data) != h + n * size:
+            raise ProtocolError(f"ROUTE: {len(data)} bytes for {n} hops")
+        hops = tuple(struct.unpack(cls.HOP, data[h + k * size:h + (k + 1) * size])
+                     for k in range(n))
+        return cls(period, vid, dest, hops)
+
+
+@dataclass(frozen=True)
+class Data(_Payload):
+    """One packet of a flow's payload traffic on its way to ``dest``."""
+
+    TYPE: ClassVar[int] = 0x8D07
+    HEAD: ClassVar[str] = "<BBHIIB"
+    dest: int
+    source: int
+    hop_seq: int
+    seq: int
+    created_ms: int
+    body: bytes = b""
+
+    #: the most payload bytes one DATA carries
+    MAX_BODY: ClassVar[int] = TUNNEL_MAX - struct.calcsize("<BBHIIB")
+
+    def __post_init__(self) -> None:
+        if len(self.body) > self.MAX_BODY:
+            raise ProtocolError(f"DATA body of {len(self.body)} bytes (at most {self.MAX_BODY})")
+
+    def pack(self) -> bytes:
+        return struct.pack(self.HEAD, self.dest, self.source, self.hop_seq, self.seq,
+                           self.created_ms, len(self.body)) + self.body
+
+    @classmethod
+    def unpack(cls, data: bytes) -> Data:
+        h = struct.calcsize(cls.HEAD)
+        if len(data) < h:
+            raise ProtocolError("DATA: truncated header")
+        dest, source, hop_seq, seq, created, n = struct.unpack(cls.HEAD, data[:h])
+        if len(data) != h + n:
+            raise ProtocolError(f"DATA: {len(data)} bytes for a body of {n}")
+        return cls(dest, source, hop_seq, seq, created, bytes(data[h:]))
+
+
+@dataclass(frozen=True)
+class DataAck(_Payload):
+    """The hop seqs of DATA packets received on this link since the last DATA_ACK."""
+
+    TYPE: ClassVar[int] = 0x8D08
+    seqs: tuple[int, ...] = ()
+
+    #: the most seqs one DATA_ACK carries
+    MAX_SEQS: ClassVar[int] = (TUNNEL_MAX - 1) // 2
+
+    def __post_init__(self) -> None:
+        if len(self.seqs) > self.MAX_SEQS or any(not 0 <= s < 2**16 for s in self.seqs):
+            raise ProtocolError("DATA_ACK: too many seqs or a seq out of range")
+
+    def pack(self) -> bytes:
+        return struct.pack(f"<B{len(self.seqs)}H", len(self.seqs), *self.seqs)
+
+    @classmethod
+    def unpack(cls, data: bytes) -> DataAck:
+        if not data or len(data) != 1 + 2 * data[0]:
+            raise ProtocolError(f"DATA_ACK: {len(data)} bytes")
+        return cls(tuple(struct.unpack(f"<{data[0]}H", data[1:])))
+
+
 PAYLOADS: dict[int, type[_Payload]] = {c.TYPE: c for c in (Floodmin, Event, XHat, Plan,
-                                                           PlanAck)}
+                                                           PlanAck, Route, Data, DataAck)}
 
 
 def decode_tunnel(msg: Any) -> _Payload | None:

@@ -10,11 +10,14 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.protocol import (
+    Data,
+    DataAck,
     Event,
     Floodmin,
     Plan,
     PlanAck,
     ProtocolError,
+    Route,
     XHat,
     decode_tunnel,
 )
@@ -39,6 +42,12 @@ def _through_frame(payload):
          powers_dbm=((1, 17.0), (3, 20.0))),
     Plan(period=10, id=5, feasible=False, east=0.0, north=0.0),
     PlanAck(period=9, id=2, result=0),
+    Route(period=9, id=2, dest=0, hops=((1, 0.5), (3, 1.25))),
+    Route(period=9, id=2, dest=0),
+    Data(dest=0, source=4, hop_seq=65535, seq=2**32 - 1, created_ms=77, body=b"\x00\xff" * 50),
+    Data(dest=0, source=4, hop_seq=0, seq=0, created_ms=0),
+    DataAck(seqs=(0, 17, 65535)),
+    DataAck(),
 ])
 def test_payloads_round_trip(payload):
     assert _through_frame(payload) == payload
@@ -69,3 +78,23 @@ def test_bad_payloads_are_rejected():
         decode_tunnel(bad)
     other = M.MAVLink_tunnel_message(0, 0, 200, 3, [1, 2, 3] + [0] * 125)
     assert decode_tunnel(other) is None
+
+
+def test_data_plane_payloads_reject_what_does_not_fit():
+    with pytest.raises(ProtocolError):
+        Data(0, 1, 0, 0, 0, b"x" * (Data.MAX_BODY + 1))
+    with pytest.raises(ProtocolError):
+        DataAck(tuple(range(DataAck.MAX_SEQS + 1)))
+    with pytest.raises(ProtocolError):
+        DataAck((2**16,))
+    with pytest.raises(ProtocolError):
+        Route(1, 1, 0, ((2, -1.0),))
+    with pytest.raises(ProtocolError):
+        Route(1, 1, 0, ((2, math.inf),))
+    with pytest.raises(ProtocolError):
+        Route(1, 1, 0, tuple((k, 1.0) for k in range(30)))
+    # a DATA whose length byte disagrees with the payload, a DATA_ACK cut short
+    with pytest.raises(ProtocolError):
+        Data.unpack(Data(0, 1, 2, 3, 4, b"abc").pack()[:-1])
+    with pytest.raises(ProtocolError):
+        DataAck.unpack(DataAck((1, 2)).pack()[:-1])
