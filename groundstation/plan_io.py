@@ -21,6 +21,8 @@ A bad configuration fails with :class:`ConfigError` naming the file and the key.
     slack_penalty = 1000.0      # elastic demands: weight of the unmet fraction
     start = "auto"              # "auto", "high_sinr", "split" or "route"
     formulation = "aggregate"   # capacity rows: "aggregate", or "pairwise" ((30) as printed)
+    links = [[0, 1], [1, 2]]    # the radio links that exist (node id pairs, both directions);
+                                # default: every pair.  Not part of the plan file.
 
     [[nodes]]                   # one table per node; positions in metres (east, north)
     id = 0
@@ -42,6 +44,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +74,7 @@ PLAN_KEYS = {"nodes", "channel", "links", "flows", "objective", "feasible", "ite
 _BAND_KEYS = {"c1_db", "c2_db_per_m", "noise_w"}
 _TOP = {"channel", "planner", "nodes", "flows"}
 _PLANNER_KEYS = {"trust_region_m", "max_iterations", "tolerance", "candidates", "min_gain_db",
-                 "slack_penalty", "start", "zero_capacity", "feas_tol", "formulation"}
+                 "slack_penalty", "start", "zero_capacity", "feas_tol", "formulation", "links"}
 
 
 class ConfigError(ValueError):
@@ -225,6 +228,8 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
     for k, nid in enumerate(ids):
         if nid in ids[:k]:
             raise r.err(f"nodes[{k}].id", f"duplicate node id {nid}")
+    if "links" in pl:
+        settings = replace(settings, links=_links(r, pl["links"], ids))
 
     raw_flows = data.get("flows")
     if not isinstance(raw_flows, list) or not raw_flows:
@@ -253,6 +258,25 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
             demand[src] = r.number(dem, key, kname, positive=True)
         flows.append(Flow(dest, demand))
     return PlanRequest(tuple(nodes), tuple(flows), channel, settings)
+
+
+def _links(r: _Reader, v: Any, ids: list[int]) -> tuple[tuple[int, int], ...]:
+    """``[planner] links``: an array of [id, id] pairs of existing, different nodes."""
+    if not isinstance(v, list):
+        raise r.err("planner.links", f"expected an array of [id, id] pairs, got {_short(v)}")
+    out = []
+    for k, pair in enumerate(v):
+        name = f"planner.links[{k}]"
+        if not (isinstance(pair, list) and len(pair) == 2
+                and all(isinstance(x, int) and not isinstance(x, bool) for x in pair)):
+            raise r.err(name, f"expected [id, id], got {_short(pair)}")
+        for x in pair:
+            if x not in ids:
+                raise r.err(name, f"no node with id {x}")
+        if pair[0] == pair[1]:
+            raise r.err(name, f"a link joins two different nodes, got {pair}")
+        out.append((pair[0], pair[1]))
+    return tuple(out)
 
 
 def load_config(path: str | Path) -> PlanRequest:

@@ -22,7 +22,9 @@ Model (Section V)
 Candidate links: all pairs, or (``gain``) the pairs whose gain (19) clears ``min_gain_db`` at
 the current positions, plus every source's direct link to its destination and a maximum-gain
 spanning tree, so that a threshold never leaves a demand without a route
-(:func:`candidate_pairs`).
+(:func:`candidate_pairs`).  ``Settings.links`` restricts both rules to the radio links that
+exist (each is one SiK radio pair, usable both ways); the spanning tree and the direct links
+stay inside it.
 
 Sequential convex approximation (26)-(30)
 -----------------------------------------
@@ -236,8 +238,20 @@ class Settings:
     start: str = "auto"              # STARTS; "auto": see the module docstring
     feas_tol: float = 1e-7           # relative tolerance of the exact re-check
     formulation: str = "aggregate"   # capacity rows: "aggregate", or "pairwise" (30) as printed
+    #: undirected node-id pairs that have a radio link (one SiK pair each); None: every pair
+    links: tuple[tuple[int, int], ...] | None = None
 
     def __post_init__(self) -> None:
+        if self.links is not None:
+            try:
+                links = tuple((int(a), int(b)) for a, b in self.links)
+            except (TypeError, ValueError):
+                raise ValueError(f"links must be pairs of node ids, got {self.links!r}") from None
+            for a, b in links:
+                if a == b:
+                    raise ValueError(f"link ({a}, {b}): a link joins two different nodes")
+            # normalised to a tuple, so that Settings stays hashable whatever was passed
+            object.__setattr__(self, "links", links)
         if self.candidates not in CANDIDATE_RULES:
             raise ValueError(f"candidates must be one of {CANDIDATE_RULES}")
         if self.start not in STARTS:
@@ -444,7 +458,9 @@ def candidate_pairs(nodes: Sequence[Node], flows: Sequence[Flow], channel: Chann
     printed (22) needs: there every active link interferes with every other, so relays cost
     capacity everywhere while direct links do not.  A node that is the destination of every
     flow and generates nothing never transmits (e.g. the base station of Fig. 3): links out of
-    it are not candidates.
+    it are not candidates.  With ``settings.links`` only the pairs of those radio links (either
+    direction) are candidates under both rules, the tree and the direct links included; where
+    they leave a source without a path to its destination, its demand stays unmet.
     """
     n = len(nodes)
     pos = np.array([nd.position for nd in nodes], float).reshape(n, 2)
@@ -453,17 +469,38 @@ def candidate_pairs(nodes: Sequence[Node], flows: Sequence[Flow], channel: Chann
     sources = {i for f in flows for i, a in f.demand.items() if a > 0}
     silent = {nd.id for nd in nodes
               if nd.id in dests and nd.id not in sources and all(f.dest == nd.id for f in flows)}
-    keep = np.ones((n, n), bool)
+    allowed = link_mask(nodes, settings.links)
+    keep = allowed.copy()
     if settings.candidates == "gain" and n > 1:
         d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
         best = np.max([b.c1_db - b.c2_db_per_m * d for b in channel.bands], axis=0)
+        # the tree of the radio links that exist (a disconnected one is a forest)
+        best = np.where(allowed, best, -np.inf)
         keep = (best >= settings.min_gain_db) | _max_gain_tree(best)
         for f in flows:
             for i, a in f.demand.items():
                 if a > 0:
                     keep[idx[i], idx[f.dest]] = True
+        keep &= allowed
     return [(i, j) for i in range(n) if nodes[i].id not in silent
             for j in range(n) if i != j and keep[i, j]]
+
+
+def link_mask(nodes: Sequence[Node], links: Sequence[tuple[int, int]] | None) -> np.ndarray:
+    """Node-index mask of the directed pairs allowed by ``Settings.links`` (both directions).
+
+    ``None`` allows every pair.  :class:`ValueError` names a pair with an unknown node id.
+    """
+    n = len(nodes)
+    if links is None:
+        return np.ones((n, n), bool)
+    idx = {nd.id: k for k, nd in enumerate(nodes)}
+    mask = np.zeros((n, n), bool)
+    for a, b in links:
+        if a not in idx or b not in idx:
+            raise ValueError(f"link ({a}, {b}): no node with id {a if a not in idx else b}")
+        mask[idx[a], idx[b]] = mask[idx[b], idx[a]] = True
+    return mask
 
 
 def _max_gain_tree(gain_db: np.ndarray) -> np.ndarray:
@@ -480,7 +517,8 @@ def _max_gain_tree(gain_db: np.ndarray) -> np.ndarray:
     for _ in range(n - 1):
         v = int(np.argmax(np.where(inside, -np.inf, best)))
         inside[v] = True
-        mask[v, parent[v]] = mask[parent[v], v] = True
+        if best[v] > -np.inf:     # -inf: no allowed edge reaches v (a new tree of the forest)
+            mask[v, parent[v]] = mask[parent[v], v] = True
         closer = ~inside & (gain_db[v] > best)
         best[closer], parent[closer] = gain_db[v][closer], v
     return mask
@@ -1094,6 +1132,7 @@ class Planner:
         ids = [nd.id for nd in request.nodes]
         if len(set(ids)) != len(ids):
             raise ValueError("node ids must be unique")
+        link_mask(request.nodes, request.settings.links)
         self._check_flows(request.flows)
 
     def _check_flows(self, flows: Sequence[Flow]) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -502,3 +503,60 @@ def test_bad_config_names_file_and_key(tmp_path, capsys):
     assert main(["plan", str(cfg), "--out", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err
     assert str(cfg) in err and "channel.interference" in err
+
+
+# --- radio links that exist (Settings.links) ------------------------------------------------
+
+def chain_request(links: tuple[tuple[int, int], ...] | None,
+                  **settings: object) -> PlanRequest:
+    """0 (base) - 1 - 2 on a line, 60 m apart, node 2 sending 1 unit to the base."""
+    ch = Channel((Band(-60.0, 0.1, 1e-13),), K=5.0, interference="paper")
+    nodes = (Node(0, (0.0, 0.0), (0.0, 0.0), True, 0.1),
+             Node(1, (60.0, 0.0), (80.0, 0.0), False, 0.1),
+             Node(2, (120.0, 0.0), (150.0, 0.0), False, 0.1))
+    return PlanRequest(nodes, (Flow(0, {2: 1.0}),), ch, Settings(links=links, **settings))
+
+
+def test_links_restrict_the_plan_to_existing_radio_links():
+    free = Planner(chain_request(None)).project()
+    # without the restriction the strong direct link 2 -> 0 carries most of the flow
+    assert free.feasible and free.flows[0].rates[(2, 0)] > 0.5
+    plan = Planner(chain_request(((0, 1), (1, 2)))).project()
+    assert plan.feasible, plan.violations
+    pairs = {(lk.src, lk.dst) for lk in plan.links}
+    assert (2, 0) not in pairs and (0, 2) not in pairs
+    assert plan.flows[0].rates == pytest.approx({(2, 1): 1.0, (1, 0): 1.0}, abs=1e-6)
+    assert check_plan(plan, {0: (0, 0), 1: (60, 0), 2: (120, 0)}, 20.0) == []
+
+
+def test_links_keep_the_gain_rule_and_its_tree_inside_the_radio_graph():
+    req = chain_request(((1, 0), (2, 1)), candidates="gain", min_gain_db=-61.0)
+    # no pair clears -61 dB (10 m); the tree is 0-1-2 and the direct 2 -> 0 is not a radio link
+    assert sorted(candidate_pairs(req.nodes, req.flows, req.channel, req.settings)) == \
+        [(1, 0), (1, 2), (2, 1)]
+    # a disconnected radio graph: node 2 has no route, its demand is unmet, nothing crashes
+    cut = chain_request(((0, 1),), candidates="gain", min_gain_db=-61.0)
+    assert candidate_pairs(cut.nodes, cut.flows, cut.channel, cut.settings) == [(1, 0)]
+    plan = Planner(cut).project()
+    assert not plan.feasible and set(plan.unmet) == {(0, 2)}
+
+
+def test_links_are_validated(tmp_path):
+    with pytest.raises(ValueError, match=r"link \(1, 7\)"):
+        Planner(chain_request(((0, 1), (1, 7))))
+    with pytest.raises(ValueError, match="two different nodes"):
+        Settings(links=((1, 1),))
+    base = ('[channel]\nc1_db = -60.0\nc2_db_per_m = 0.1\nnoise_w = 1e-13\nK = 5.0\n'
+            '[[nodes]]\nid = 0\nposition = [0.0, 0.0]\nfixed = true\np_max = 0.1\n'
+            '[[nodes]]\nid = 1\nposition = [60.0, 0.0]\np_max = 0.1\n'
+            '[[flows]]\ndest = 0\ndemand = {1 = 1.0}\n')
+    cfg = tmp_path / "links.toml"
+    cfg.write_text(base.replace("[[nodes]]", "[planner]\nlinks = [[0, 1]]\n[[nodes]]", 1))
+    assert load_config(cfg).settings.links == ((0, 1),)
+    assert load_config(cfg).settings == replace(Settings(), links=((0, 1),))
+    for bad, why in (("[[0, 5]]", "no node with id 5"), ("[[0]]", "expected [id, id]"),
+                     ("[[1, 1]]", "two different nodes"), ("3", "expected an array")):
+        cfg.write_text(base.replace("[[nodes]]", f"[planner]\nlinks = {bad}\n[[nodes]]", 1))
+        with pytest.raises(ConfigError, match=re.escape(why)) as e:
+            load_config(cfg)
+        assert e.value.key.startswith("planner.links")
