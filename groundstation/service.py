@@ -1,0 +1,708 @@
+"""The ground-station service's sans-IO core: the planner loop of Section V on MAVLink.
+
+:class:`GroundStation` is handed bytes per port and the time (:meth:`GroundStation.deliver`)
+and returns bytes per port (:meth:`GroundStation.run`), like h11's ``Connection``; a runtime
+(UDP in real time, in-memory pipes on a virtual clock) moves them and calls ``run`` again at
+:meth:`GroundStation.deadline`.  One port per agent (``AgentEntry.port``), each a
+:class:`groundstation.link.GcsLink` (MAVLink 2, optionally signed, tlogged), and an optional
+output port that gets a copy of every frame accepted from an agent (QGroundControl, MAVProxy).
+
+The pieces, each narrow:
+
+* vehicle tracking (:class:`AgentTrack`): per agent its last ``HEARTBEAT`` (time,
+  ``custom_mode`` = the agent's state index, ``system_status``), ``GLOBAL_POSITION_INT``,
+  ``XHAT`` and ``PLAN_ACK``.  Frames from another system id than the port's agent, ``XHAT``/
+  ``PLAN_ACK`` naming another agent, and malformed ``TUNNEL`` payloads are refused and counted
+  (:attr:`GroundStation.counters`), never raised.  An agent with no ``HEARTBEAT`` for
+  ``heartbeat_timeout_s`` is lost.
+* the planner loop: the ``XHAT`` s of period ``k`` (the agent's iterate ``x_i^k`` and its
+  unconstrained next position ``x_hat_i`` (24)) are collected per period (a few periods at
+  most; an ``XHAT`` of a period already projected is late, one far beyond the period clock
+  the station has seen is refused).  Period ``k`` is projected (25) when every alive mobile
+  agent has reported, or ``wait_s`` after its first ``XHAT``: reported agents from their
+  positions to their targets, alive ones that did not report held (position = target = the
+  last reported or planned position, whichever is newer), fixed nodes at the request's
+  positions.  Lost agents are left out and their demands removed (a flow to a lost
+  destination is dropped); one :class:`groundstation.planner.Planner` per set of included
+  nodes keeps its compiled subproblems (DPP) for the next time that set comes back.  The plan
+  is snapped to the SiK levels (:func:`groundstation.radio_power.snap_plan`).
+* plan distribution (:class:`Delivery`): a feasible snapped plan becomes the plan in force;
+  each agent gets its ``PLAN`` (waypoint, ATS4 level per outgoing planned link) and one
+  ``ROUTE`` per flow (its outgoing planned rates; empty when it carries nothing of the flow).
+  An infeasible projection (or a solver error) sends nothing of itself: each agent gets
+  ``PLAN(feasible=False)`` at its current position (hold) with the plan in force's powers and
+  routes.  Each agent's messages are re-sent every ``retry_s`` until it answers with a
+  ``PLAN_ACK`` for the period (any result: it has them) or the next period's messages replace
+  them.  With ``charge_solve_time`` the messages of a projection go out the measured wall
+  time of the solve after the request, so a virtual-clock simulation sees the latency.
+* records and outputs: one record per projection (:attr:`GroundStation.records`, keys in
+  :data:`RECORD_KEYS`); with a run directory ``plan-<k>.json`` of every snapped plan,
+  :data:`METRICS_FILE` (the records, replaced atomically at each new record and at
+  :meth:`GroundStation.flush`) and ``gcs-<port>.tlog`` per agent port.
+* status view: :meth:`GroundStation.status`.
+
+The projection runs inside :meth:`GroundStation.run` (tens of ms for a few robots; the first
+projection of a node set also compiles its subproblem).  Frames from the forward port are
+counted and dropped: commands from QGroundControl are not relayed to the agents.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from onboard.protocol import AGENT_COMPID, Plan, PlanAck, ProtocolError, Route, XHat, decode_tunnel
+
+from .link import GcsLink
+from .plan_io import write_plan
+from .planner import Flow, Node, Planner, PlanRequest
+from .radio_power import SnappedPlan, radio_level, snap_plan
+
+log = logging.getLogger(__name__)
+
+M = mavlink2
+#: HEARTBEAT rate on every agent port (MAVLink's 1 Hz convention).
+HEARTBEAT_HZ = 1.0
+#: periods whose XHATs are kept at once: the one being collected, agents a period or two ahead
+MAX_PENDING_PERIODS = 4
+#: an XHAT more periods ahead of the station's period clock than this is refused (a corrupt or
+#: confused agent must not make every later period look late)
+PERIODS_AHEAD = 3
+#: planners kept (one per set of included nodes), least recently used dropped first
+MAX_PLANNERS = 8
+#: distributions kept for late PLAN_ACKs (only the newest is re-sent)
+KEPT_DELIVERIES = 4
+#: the forward port's queue, bytes; beyond it frames are dropped (nobody is reading)
+FORWARD_MAX = 1 << 20
+#: seconds between two log lines of one kind of refused input
+LOG_EVERY_S = 10.0
+METRICS_FILE = "gcs-metrics.json"
+RECORD_KEYS = ("period", "requested_t", "sent_t", "agents_reported", "agents_lost", "feasible",
+               "snapped_feasible", "objective", "iterations", "solve_s", "solver_s",
+               "compile_s", "start", "unmet", "acks", "retries", "ack_latency_s", "flows")
+
+
+@dataclass(frozen=True)
+class AgentEntry:
+    """A node that runs an agent: its node id, MAVLink system id and the station's port to it."""
+
+    id: int
+    sysid: int
+    port: str
+
+
+@dataclass
+class GcsConfig:
+    """The ground station's configuration."""
+
+    request: PlanRequest              # nodes (ids, fixed, p_max, start positions), flows,
+    #                                   channel, settings (incl. links)
+    agents: tuple[AgentEntry, ...]    # every node that runs an agent (mobile and fixed)
+    period_s: float                   # the agents' period length (the station's period
+    #                                   clock, against which XHATs far ahead are refused)
+    board: str = "hm-trp"             # SiK board for snap_plan
+    retry_s: float = 0.5              # resend an unacknowledged PLAN (+ its ROUTEs)
+    wait_s: float = 2.0               # after the first XHAT of period k, wait at most this
+    heartbeat_timeout_s: float = 5.0  # an agent with no HEARTBEAT for this long is lost
+    signing_key: bytes | None = None
+    sysid: int = 255
+    compid: int = 190
+    charge_solve_time: bool = False   # release a period's plans solve_s (wall) after the request
+    forward_port: str | None = None   # gets a copy of every frame received from agents
+
+
+@dataclass
+class AgentTrack:
+    """What the station knows of one agent."""
+
+    entry: AgentEntry
+    fixed: bool
+    hb_t: float | None = None
+    custom_mode: int | None = None
+    system_status: int | None = None
+    position: dict[str, float] | None = None    # last GLOBAL_POSITION_INT
+    xhat: XHat | None = None
+    xhat_t: float | None = None
+    ack: tuple[int, int, float] | None = None   # period, MAV_RESULT, time
+    estimate: tuple[float, float] | None = None  # east, north: last reported or planned
+    estimate_t: float = -math.inf
+
+    def alive(self, now: float, timeout: float) -> bool:
+        return self.hb_t is not None and now - self.hb_t < timeout
+
+    def set_estimate(self, xy: tuple[float, float], now: float) -> None:
+        if now >= self.estimate_t:
+            self.estimate, self.estimate_t = (float(xy[0]), float(xy[1])), now
+
+
+@dataclass
+class Delivery:
+    """The messages of one period, per agent id, and their acknowledgements."""
+
+    period: int
+    msgs: dict[int, list[Any]]
+    record: dict[str, Any]
+    sent_t: float = math.nan
+    last_sent: dict[int, float] = field(default_factory=dict)
+    acks: dict[int, tuple[int, float]] = field(default_factory=dict)   # id -> result, time
+    retries: int = 0
+
+
+@dataclass
+class _Release:
+    t: float
+    delivery: Delivery
+
+
+class GroundStation:
+    """The ground station's core; see the module docstring."""
+
+    def __init__(self, cfg: GcsConfig, run_dir: Path | None = None, epoch_s: float = 0.0) -> None:
+        self.cfg = cfg
+        self.run_dir = None if run_dir is None else Path(run_dir)
+        req = cfg.request
+        self._check(cfg)
+        if self.run_dir is not None:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._nodes = {nd.id: nd for nd in req.nodes}
+        self._agents = {a.id: a for a in cfg.agents}
+        self._port_agent = {a.port: a for a in cfg.agents}
+        self.tracks = {a.id: AgentTrack(a, self._nodes[a.id].fixed) for a in cfg.agents}
+        for a in cfg.agents:
+            self.tracks[a.id].set_estimate(self._nodes[a.id].position, -math.inf)
+        self._mobile = [a.id for a in cfg.agents if not self._nodes[a.id].fixed]
+        self.links = {a.port: GcsLink(
+            a.port, cfg.sysid, cfg.compid, cfg.signing_key, k,
+            None if self.run_dir is None else self.run_dir / f"gcs-{a.port}.tlog", epoch_s)
+            for k, a in enumerate(cfg.agents)}
+        self._flows: tuple[Flow, ...] = tuple(req.flows)
+        self._dests: list[int] = [f.dest for f in req.flows]
+        full = Planner(req)      # validates flows and links against the nodes
+        self._planners: OrderedDict[frozenset[int], Planner] = OrderedDict(
+            [(frozenset(self._nodes), full)])
+        self._xhats: dict[int, dict[int, XHat]] = {}
+        self._first_t: dict[int, float] = {}
+        self._last_k: int | None = None
+        self._last_req_t = -math.inf
+        self._releases: list[_Release] = []
+        self._deliveries: OrderedDict[int, Delivery] = OrderedDict()
+        self._current: Delivery | None = None
+        self.in_force: SnappedPlan | None = None
+        self.in_force_period: int | None = None
+        self.records: list[dict[str, Any]] = []
+        self._next_hb = -math.inf
+        self._now = -math.inf
+        self._fwd = bytearray()
+        self._logged: dict[str, float] = {}
+        self.counters: dict[str, int] = dict.fromkeys(
+            ("unknown_port", "wrong_sysid", "bad_payload", "tunnel_not_for_us", "tunnel_other",
+             "tunnel_ignored", "xhat", "xhat_wrong_id", "xhat_late", "xhat_repeat",
+             "xhat_implausible", "xhat_overflow", "xhat_fixed", "ack", "ack_wrong_id",
+             "ack_unknown", "projections", "infeasible", "solver_errors", "plans_sent",
+             "resends", "forward_in_bytes", "forward_dropped", "handler_errors",
+             "write_errors"), 0)
+
+    @staticmethod
+    def _check(cfg: GcsConfig) -> None:
+        req = cfg.request
+        ids = [nd.id for nd in req.nodes]
+        if any(not 0 <= i <= 255 for i in ids):
+            raise ValueError("node ids must be 0..255 (they travel as u8 in PLAN and ROUTE)")
+        for name in ("period_s", "retry_s", "wait_s", "heartbeat_timeout_s"):
+            v = getattr(cfg, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        radio_level(cfg.board, 0.0)     # an unknown board raises here, not at the first plan
+        seen_ids, seen_ports, seen_sys = set(), set(), set()
+        for a in cfg.agents:
+            if a.id not in ids:
+                raise ValueError(f"agent {a.id}: no such node in the request")
+            if not 1 <= a.sysid <= 255 or a.sysid == cfg.sysid:
+                raise ValueError(f"agent {a.id}: system id {a.sysid} (1..255, not the "
+                                 f"station's {cfg.sysid})")
+            for v, seen, what in ((a.id, seen_ids, "id"), (a.port, seen_ports, "port"),
+                                  (a.sysid, seen_sys, "system id")):
+                if v in seen:
+                    raise ValueError(f"agent {a.id}: {what} {v!r} used twice")
+                seen.add(v)
+        if len(cfg.agents) > 256:
+            raise ValueError("at most 256 agent ports (one signing link id each)")
+        for nd in req.nodes:
+            if not nd.fixed and nd.id not in seen_ids:
+                raise ValueError(f"mobile node {nd.id} has no agent")
+        if cfg.forward_port is not None and cfg.forward_port in seen_ports:
+            raise ValueError(f"forward port {cfg.forward_port!r} is an agent port")
+        GroundStation._check_flows(req.flows, ids)
+
+    @staticmethod
+    def _check_flows(flows: Sequence[Flow], ids: Sequence[int]) -> None:
+        dests = [f.dest for f in flows]
+        if len(set(dests)) != len(dests):
+            raise ValueError("one flow per destination (ROUTE messages are per destination)")
+        for f in flows:
+            if f.dest not in ids or any(i not in ids for i in f.demand):
+                raise ValueError(f"flow to {f.dest}: unknown node")
+            if any(not (math.isfinite(a) and a >= 0) for a in f.demand.values()):
+                raise ValueError(f"flow to {f.dest}: demands must be finite and >= 0")
+
+    def set_flows(self, flows: Sequence[Flow]) -> None:
+        """New demands (the operator's), used from the next projection on."""
+        self._check_flows(flows, list(self._nodes))
+        self._flows = tuple(flows)
+        self._dests += [f.dest for f in flows if f.dest not in self._dests]
+
+    # -- input --------------------------------------------------------------------------------
+    def deliver(self, port: str, data: bytes, now: float) -> None:
+        """Bytes received on ``port`` at ``now``."""
+        self._now = max(self._now, now)
+        if port == self.cfg.forward_port:
+            self.counters["forward_in_bytes"] += len(data)
+            return
+        entry = self._port_agent.get(port)
+        if entry is None:
+            self.counters["unknown_port"] += 1
+            self._warn(f"port:{port}", now, "data on unknown port %r dropped", port)
+            return
+        try:
+            msgs = self.links[port].feed(data, now)
+        except Exception:   # never expected; the station must outlive any input
+            self.counters["handler_errors"] += 1
+            log.exception("port %s: parsing failed", port)
+            return
+        for m in msgs:
+            try:
+                self._handle(entry, m, now)
+            except Exception:
+                self.counters["handler_errors"] += 1
+                log.exception("port %s: handling %s failed", port, m.get_type())
+
+    def _handle(self, entry: AgentEntry, m: Any, now: float) -> None:
+        if m.get_srcSystem() != entry.sysid:
+            self.counters["wrong_sysid"] += 1
+            self._warn(f"sysid:{entry.port}", now, "port %s: %s from system %d refused "
+                       "(agent %d is system %d)", entry.port, m.get_type(), m.get_srcSystem(),
+                       entry.id, entry.sysid)
+            return
+        self._forward(m)
+        track = self.tracks[entry.id]
+        kind = m.get_type()
+        if kind == "HEARTBEAT":
+            track.hb_t = now
+            track.custom_mode, track.system_status = int(m.custom_mode), int(m.system_status)
+        elif kind == "GLOBAL_POSITION_INT":
+            track.position = {"lat": m.lat * 1e-7, "lon": m.lon * 1e-7, "alt_m": m.alt * 1e-3,
+                              "relative_alt_m": m.relative_alt * 1e-3, "t": now}
+        elif kind == "TUNNEL":
+            if m.target_system not in (0, self.cfg.sysid):
+                self.counters["tunnel_not_for_us"] += 1
+                return
+            try:
+                p = decode_tunnel(m)
+            except ProtocolError as e:
+                self.counters["bad_payload"] += 1
+                self._warn(f"payload:{entry.port}", now, "port %s: bad TUNNEL payload: %s",
+                           entry.port, e)
+                return
+            if p is None:
+                self.counters["tunnel_other"] += 1
+            elif isinstance(p, XHat):
+                self._on_xhat(entry, p, now)
+            elif isinstance(p, PlanAck):
+                self._on_ack(entry, p, now)
+            else:
+                self.counters["tunnel_ignored"] += 1
+
+    def _on_xhat(self, entry: AgentEntry, p: XHat, now: float) -> None:
+        if p.id != entry.id:
+            self.counters["xhat_wrong_id"] += 1
+            self._warn(f"xid:{entry.port}", now, "port %s: XHAT of node %d refused (agent %d)",
+                       entry.port, p.id, entry.id)
+            return
+        track = self.tracks[entry.id]
+        if track.fixed:
+            self.counters["xhat_fixed"] += 1
+            return
+        k = p.period
+        if self._last_k is not None:
+            if k <= self._last_k:
+                self.counters["xhat_late"] += 1    # mostly re-sends before our PLAN arrived
+                return
+            clock = self._last_k + (now - self._last_req_t) / self.cfg.period_s
+            if k > clock + PERIODS_AHEAD:
+                self.counters["xhat_implausible"] += 1
+                self._warn(f"xk:{entry.port}", now, "port %s: XHAT of period %d refused "
+                           "(station at period ~%.0f)", entry.port, k, clock)
+                return
+        table = self._xhats.get(k)
+        if table is None:
+            if len(self._xhats) >= MAX_PENDING_PERIODS:
+                top = max(self._xhats)
+                if k > top:
+                    self.counters["xhat_overflow"] += 1
+                    return
+                del self._xhats[top], self._first_t[top]
+            table = self._xhats[k] = {}
+            self._first_t[k] = now
+        if entry.id in table:
+            self.counters["xhat_repeat"] += 1
+            return
+        self.counters["xhat"] += 1
+        table[entry.id] = p
+        track.xhat, track.xhat_t = p, now
+        track.set_estimate((p.east, p.north), now)
+
+    def _on_ack(self, entry: AgentEntry, p: PlanAck, now: float) -> None:
+        if p.id != entry.id:
+            self.counters["ack_wrong_id"] += 1
+            return
+        self.tracks[entry.id].ack = (p.period, p.result, now)
+        d = self._deliveries.get(p.period)
+        if d is None or entry.id not in d.msgs:
+            self.counters["ack_unknown"] += 1
+            return
+        if entry.id in d.acks:
+            return
+        self.counters["ack"] += 1
+        d.acks[entry.id] = (p.result, now)
+        d.record["acks"][str(entry.id)] = p.result
+        if len(d.acks) == len(d.msgs):
+            d.record["ack_latency_s"] = max(t - d.sent_t for _, t in d.acks.values())
+
+    def _forward(self, m: Any) -> None:
+        if self.cfg.forward_port is None:
+            return
+        frame = m.get_msgbuf()
+        if len(self._fwd) + len(frame) > FORWARD_MAX:
+            self.counters["forward_dropped"] += 1
+            return
+        self._fwd += frame
+
+    # -- output -------------------------------------------------------------------------------
+    def run(self, now: float) -> dict[str, bytes]:
+        """Do what is due at ``now``; the bytes to send, per port."""
+        self._now = max(self._now, now)
+        if now >= self._next_hb:
+            hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                             M.MAV_STATE_ACTIVE, 3)
+            for link in self.links.values():
+                link.send(hb, now)
+            # a steady 1 Hz; after a stall (or at the start) counted from now
+            nxt = self._next_hb + 1.0 / HEARTBEAT_HZ
+            self._next_hb = nxt if nxt > now else now + 1.0 / HEARTBEAT_HZ
+        for k in sorted(self._xhats):
+            if k in self._xhats and self._ready(k, now):
+                self._project(k, now)
+        while self._releases and self._releases[0].t <= now:
+            self._release(self._releases.pop(0).delivery, now)
+        self._resend(now)
+        out = {port: link.take() for port, link in self.links.items() if link.pending}
+        if self._fwd and self.cfg.forward_port is not None:
+            out[self.cfg.forward_port] = bytes(self._fwd)
+            self._fwd.clear()
+        return out
+
+    def deadline(self) -> float:
+        """The next time :meth:`run` has something to do."""
+        if self._fwd or any(link.pending for link in self.links.values()):
+            return self._now
+        t = self._next_hb
+        for k, first in self._first_t.items():
+            if self._ready(k, self._now):
+                return self._now
+            t = min(t, first + self.cfg.wait_s)
+            # an agent that is lost before it reports completes the period
+            for i in self._mobile:
+                tr = self.tracks[i]
+                if i not in self._xhats[k] and tr.alive(self._now, self.cfg.heartbeat_timeout_s):
+                    t = min(t, tr.hb_t + self.cfg.heartbeat_timeout_s)
+        if self._releases:
+            t = min(t, self._releases[0].t)
+        d = self._current
+        if d is not None:
+            for i, sent in d.last_sent.items():
+                if i not in d.acks:
+                    t = min(t, sent + self.cfg.retry_s)
+        return t
+
+    def _alive(self, i: int, now: float) -> bool:
+        return self.tracks[i].alive(now, self.cfg.heartbeat_timeout_s)
+
+    def _ready(self, k: int, now: float) -> bool:
+        if now >= self._first_t[k] + self.cfg.wait_s:
+            return True
+        table = self._xhats[k]
+        return all(i in table for i in self._mobile if self._alive(i, now))
+
+    # -- the planner loop ---------------------------------------------------------------------
+    def _planner(self, nodes: tuple[Node, ...], flows: tuple[Flow, ...]) -> Planner:
+        key = frozenset(nd.id for nd in nodes)
+        planner = self._planners.get(key)
+        if planner is None:
+            req = self.cfg.request
+            st = req.settings
+            if st.links is not None:
+                st = replace(st, links=tuple((a, b) for a, b in st.links
+                                             if a in key and b in key))
+            planner = Planner(PlanRequest(nodes, flows, req.channel, st))
+            self._planners[key] = planner
+            while len(self._planners) > MAX_PLANNERS:
+                self._planners.popitem(last=False)
+        self._planners.move_to_end(key)
+        return planner
+
+    def _project(self, k: int, now: float) -> None:
+        table = self._xhats[k]
+        for j in [j for j in self._xhats if j <= k]:
+            del self._xhats[j], self._first_t[j]
+        self._last_k, self._last_req_t = k, now
+        self.counters["projections"] += 1
+        alive = {i for i in self._agents if self._alive(i, now)}
+        nodes = tuple(nd for nd in self.cfg.request.nodes
+                      if nd.id not in self._agents or nd.id in alive)
+        included = {nd.id for nd in nodes}
+        positions: dict[int, tuple[float, float]] = {}
+        targets: dict[int, tuple[float, float]] = {}
+        for nd in nodes:
+            if nd.fixed:
+                positions[nd.id] = targets[nd.id] = nd.position
+            elif nd.id in table:
+                x = table[nd.id]
+                positions[nd.id], targets[nd.id] = (x.east, x.north), (x.east_hat, x.north_hat)
+            else:
+                est = self.tracks[nd.id].estimate
+                positions[nd.id] = targets[nd.id] = est if est is not None else nd.position
+        flows = []
+        for f in self._flows:
+            demand = {i: a for i, a in f.demand.items() if i in included}
+            if f.dest in included and demand:
+                flows.append(Flow(f.dest, demand))
+        record: dict[str, Any] = {
+            "period": k, "requested_t": now, "sent_t": None,
+            "agents_reported": sorted(i for i in table if i in included),
+            "agents_lost": sorted(i for i in self._agents if i not in alive),
+            "feasible": False, "snapped_feasible": False, "objective": None, "iterations": 0,
+            "solve_s": 0.0, "solver_s": 0.0, "compile_s": 0.0, "start": "", "unmet": [],
+            "acks": {}, "retries": 0, "ack_latency_s": None,
+            "flows": [{"dest": f.dest, "demand": float(sum(f.demand.values())),
+                       "planned_in": 0.0} for f in flows]}
+        t0 = time.perf_counter()
+        snapped: SnappedPlan | None = None
+        msgs: dict[int, list[Any]] | None = None
+        try:
+            plan = self._planner(nodes, tuple(flows)).project(positions, targets, flows)
+            snapped = snap_plan(plan, self.cfg.board)
+        except Exception:
+            self.counters["solver_errors"] += 1
+            log.exception("period %d: projection failed", k)
+            plan = None
+        solve_s = time.perf_counter() - t0
+        if snapped is not None and snapped.feasible:
+            try:
+                msgs = self._plan_msgs(k, snapped)
+            except ProtocolError as e:   # e.g. more planned links than one PLAN carries
+                log.error("period %d: plan not sendable: %s", k, e)
+        record["solve_s"] = solve_s
+        if plan is not None and snapped is not None:
+            rates = {f.dest: f.rates for f in snapped.plan.flows}
+            record.update(
+                feasible=bool(plan.feasible), snapped_feasible=bool(snapped.feasible),
+                objective=_finite_or_none(plan.objective), iterations=int(plan.iterations),
+                solver_s=float(plan.solver_s), compile_s=float(plan.compile_s),
+                start=plan.start,
+                unmet=[{"dest": flows[phi].dest, "node": i, "rate": float(s)}
+                       for (phi, i), s in sorted(plan.unmet.items())])
+            for fr in record["flows"]:
+                fr["planned_in"] = float(sum(r for (_, j), r in rates.get(fr["dest"],
+                                                                          {}).items()
+                                             if j == fr["dest"]))
+            self._write_plan(k, snapped)
+        if msgs is not None and snapped is not None:
+            self.in_force, self.in_force_period = snapped, k
+            for nd in snapped.plan.nodes:
+                if nd.id in self.tracks and not nd.fixed:
+                    self.tracks[nd.id].set_estimate(nd.position, now)
+        else:
+            self.counters["infeasible"] += 1
+            why = _why(plan, snapped)
+            log.warning("period %d: projection infeasible (%s): agents hold, the plan of "
+                        "period %s stays in force", k, why, self.in_force_period)
+            msgs = self._hold_msgs(k, nodes, positions)
+        record["acks"] = {str(i): None for i in msgs}
+        self.records.append(record)
+        self._write_metrics()
+        release = now + solve_s if self.cfg.charge_solve_time else now
+        self._releases.append(_Release(release, Delivery(k, msgs, record)))
+        self._releases.sort(key=lambda r: r.t)
+
+    def _powers(self, snapped: SnappedPlan | None, i: int) -> tuple[tuple[int, float], ...]:
+        if snapped is None:
+            return ()
+        # one radio pair per link: with several bands, a link's radio takes the highest level
+        lv: dict[int, int] = {}
+        for (src, dst, _band), level in snapped.levels_dbm.items():
+            if src == i:
+                lv[dst] = max(level, lv.get(dst, level))
+        return tuple((j, float(v)) for j, v in sorted(lv.items()))
+
+    def _routes(self, k: int, snapped: SnappedPlan | None, i: int) -> list[Route]:
+        rates = {} if snapped is None else {f.dest: f.rates for f in snapped.plan.flows}
+        return [Route(k, i, dest, tuple((j, float(r)) for (s, j), r in
+                                        sorted(rates.get(dest, {}).items())
+                                        if s == i and r > 0))
+                for dest in self._dests]
+
+    def _plan_msgs(self, k: int, snapped: SnappedPlan) -> dict[int, list[Any]]:
+        msgs: dict[int, list[Any]] = {}
+        for nd in snapped.plan.nodes:
+            if nd.id in self._agents:
+                msgs[nd.id] = [Plan(k, nd.id, True, nd.position[0], nd.position[1],
+                                    self._powers(snapped, nd.id)),
+                               *self._routes(k, snapped, nd.id)]
+        return msgs
+
+    def _hold_msgs(self, k: int, nodes: Sequence[Node],
+                   positions: dict[int, tuple[float, float]]) -> dict[int, list[Any]]:
+        msgs: dict[int, list[Any]] = {}
+        for nd in nodes:
+            if nd.id in self._agents:
+                x = positions[nd.id]
+                msgs[nd.id] = [Plan(k, nd.id, False, x[0], x[1],
+                                    self._powers(self.in_force, nd.id)),
+                               *self._routes(k, self.in_force, nd.id)]
+        return msgs
+
+    # -- plan distribution --------------------------------------------------------------------
+    def _release(self, d: Delivery, now: float) -> None:
+        d.sent_t = now
+        d.record["sent_t"] = now
+        self._deliveries[d.period] = d
+        while len(self._deliveries) > KEPT_DELIVERIES:
+            self._deliveries.popitem(last=False)
+        self._current = d
+        for i in d.msgs:
+            self._send_to(d, i, now)
+            self.counters["plans_sent"] += 1
+
+    def _send_to(self, d: Delivery, i: int, now: float) -> None:
+        a = self._agents[i]
+        link = self.links[a.port]
+        for p in d.msgs[i]:
+            link.send(p.to_tunnel(a.sysid, AGENT_COMPID), now)
+        d.last_sent[i] = now
+
+    def _resend(self, now: float) -> None:
+        d = self._current
+        if d is None:
+            return
+        for i, sent in list(d.last_sent.items()):
+            if i not in d.acks and now >= sent + self.cfg.retry_s:
+                self._send_to(d, i, now)
+                d.retries += 1
+                self.counters["resends"] += 1
+        d.record["retries"] = d.retries
+
+    # -- outputs ------------------------------------------------------------------------------
+    def _write_plan(self, k: int, snapped: SnappedPlan) -> None:
+        if self.run_dir is None:
+            return
+        try:
+            write_plan(snapped.plan, self.run_dir / f"plan-{k}.json")
+        except (OSError, ValueError) as e:
+            self.counters["write_errors"] += 1
+            log.error("period %d: plan file not written: %s", k, e)
+
+    def _write_metrics(self) -> None:
+        if self.run_dir is None:
+            return
+        path = self.run_dir / METRICS_FILE
+        tmp = path.with_suffix(".json.tmp")
+        try:
+            tmp.write_text(json.dumps(_json_safe(self.records), indent=1, allow_nan=False)
+                           + "\n")
+            os.replace(tmp, path)
+        except (OSError, ValueError) as e:
+            self.counters["write_errors"] += 1
+            log.error("%s not written: %s", path, e)
+
+    def status(self) -> dict[str, Any]:
+        """The live view: per agent what was last heard, and the last projection."""
+        now = self._now
+        agents = {}
+        for i, tr in self.tracks.items():
+            x = tr.xhat
+            agents[i] = {
+                "port": tr.entry.port, "sysid": tr.entry.sysid, "fixed": tr.fixed,
+                "alive": tr.alive(now, self.cfg.heartbeat_timeout_s),
+                "last_heartbeat_t": tr.hb_t, "custom_mode": tr.custom_mode,
+                "system_status": tr.system_status, "position": tr.position,
+                "xhat": None if x is None else {
+                    "period": x.period, "east": x.east, "north": x.north,
+                    "east_hat": x.east_hat, "north_hat": x.north_hat, "t": tr.xhat_t},
+                "ack": None if tr.ack is None else dict(zip(("period", "result", "t"), tr.ack,
+                                                            strict=True)),
+                "estimate": tr.estimate}
+        last = self.records[-1] if self.records else None
+        return {"t": now, "agents": agents,
+                "plan": None if last is None else {
+                    key: last[key] for key in ("period", "requested_t", "sent_t", "feasible",
+                                               "snapped_feasible", "objective", "agents_lost",
+                                               "ack_latency_s", "flows")},
+                "in_force_period": self.in_force_period,
+                "counters": dict(self.counters),
+                "links": {port: dict(link.counters) for port, link in self.links.items()}}
+
+    def _warn(self, key: str, now: float, fmt: str, *args: Any) -> None:
+        # refused input is rate-limited in the log: a noisy or hostile link must not flood it
+        if now - self._logged.get(key, -math.inf) >= LOG_EVERY_S:
+            self._logged[key] = now
+            log.warning(fmt, *args)
+
+    def flush(self) -> None:
+        """Write the tlogs' buffered frames and the metrics file."""
+        for link in self.links.values():
+            link.flush()
+        self._write_metrics()
+
+    def close(self) -> None:
+        """Flush and close every file."""
+        self.flush()
+        for link in self.links.values():
+            link.close()
+
+
+def _why(plan: Any, snapped: SnappedPlan | None) -> str:
+    """A short reason for a projection that is not sent."""
+    if plan is None or snapped is None:
+        return "solver error"
+    if plan.unmet:
+        return "unmet demand " + ", ".join(f"flow {phi} node {i}: {s:.3g}"
+                                           for (phi, i), s in sorted(plan.unmet.items()))
+    if snapped.violations or plan.violations:
+        return "; ".join((snapped.violations or plan.violations)[:3])
+    if snapped.feasible:
+        return "not sendable"
+    return "infeasible"
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def _json_safe(v: Any) -> Any:
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_safe(x) for x in v]
+    return v
