@@ -32,8 +32,23 @@ dwell1  filters reset; after their settle time, collect RSSI; snapshot ``h^1`` a
 move2   fly to ``x + eps Delta``
 dwell2  same, snapshot ``h^2``; compute (16)-(18), add (5) if ``i*``, safety filter, set
         the new ``x``
+plan    rate mode only (below): report ``x_hat``, receive the projected waypoint
 move3   fly to the new ``x`` (the next period starts from there)
 ======= ===================================================================================
+
+Rate mode (Section V, ``AgentConfig.rates``): the update of (14) is not flown but reported as
+the unconstrained next position ``x_hat`` (24) to the ground station (``XHAT`` on the
+``"events"`` port, which is the link to the ground station), re-sent every
+``RateMode.xhat_retry_s`` until the station's ``PLAN`` for the period arrives.  The agent
+acknowledges every ``PLAN`` (``PLAN_ACK``), flies to a feasible plan's waypoint through its
+safety filter, and holds its position on an infeasible one or when none comes before the
+plan phase ends (the routes in force stay).  ``ROUTE`` messages give each flow's rates on the
+agent's outgoing links; the data plane (``onboard.dataplane``) generates the agent's own
+demand and forwards the flows' packets over the radio links.  With ``pairs = 0`` there are no
+perturbation moves and ``x_hat = x + u1`` (the coverage step (5) of ``i*``); with pairs the
+SPSA connectivity step is added as well.  On the ground port the agent also sends a 1 Hz
+``HEARTBEAT`` (``custom_mode`` = index of its state in ``STATES``) and its
+``GLOBAL_POSITION_INT``, so the station can track it.
 
 With ``PeriodTiming.pairs = m > 1`` the four phases move1..dwell2 repeat ``m`` times with a
 fresh ``Delta`` each (``move1#2`` ...), and the update uses the mean of the ``m`` estimates.
@@ -70,19 +85,27 @@ from onboard.autopilot import (
     VehicleEvent,
     valid_latlon_e7,
 )
+from onboard.dataplane import DataParams, DataPlane
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import MavPort, worth_logging
 from onboard.protocol import (
     AGENT_COMPID,
+    Data,
+    DataAck,
     Event,
     Floodmin,
+    Plan,
+    PlanAck,
     ProtocolError,
+    Route,
+    XHat,
     decode_tunnel,
 )
 from onboard.rssi import FilterParams, LinkGains
 from onboard.safety import SafetyFilter
 from onboard.signing import Signing
 from onboard.tlog import TlogWriter
+from onboard.txpower import PowerChange, worth_changing
 
 log = logging.getLogger(__name__)
 M = mavlink2
@@ -99,7 +122,7 @@ _TRANSITIONS: dict[str, set[str]] = {
     "link_lost": {"ready", "pilot", "no_autopilot"},
 }
 __all__ = ["AUTOPILOT", "EVENTS", "GUIDED", "STATES", "STREAMS", "Agent", "AgentConfig",
-           "AlgorithmParams", "PeriodRecord", "PeriodTiming"]
+           "AlgorithmParams", "PeriodRecord", "PeriodTiming", "RateMode"]
 
 
 #: Events are kept for at most this many periods ahead, and at most this many in all.
@@ -125,18 +148,24 @@ class PeriodTiming:
     move_s: float = 5.0
     dwell_s: float = 6.0   # includes the filters' settle time
     #: perturbation pairs per period: their gradient estimates are averaged (less noise per
-    #: step, for 2 moves and 2 dwells more flight each)
+    #: step, for 2 moves and 2 dwells more flight each); 0 in rate mode without SPSA
     pairs: int = 1
+    #: rate mode (Section V): time to report x_hat and receive the projected plan
+    plan_s: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.pairs < 1:
-            raise ValueError(f"pairs must be at least 1, got {self.pairs}")
+        if self.pairs < 0:
+            raise ValueError(f"pairs must be at least 0, got {self.pairs}")
+        if self.plan_s < 0:
+            raise ValueError(f"plan_s must be at least 0, got {self.plan_s}")
+        if self.pairs == 0 and self.plan_s == 0:
+            raise ValueError("a period needs perturbation pairs or a plan phase (plan_s > 0)")
 
     @property
     def period_s(self) -> float:
         """Length of one period."""
         m = self.pairs
-        return self.flood_s + (2 * m + 1) * self.move_s + 2 * m * self.dwell_s
+        return self.flood_s + (2 * m + 1) * self.move_s + 2 * m * self.dwell_s + self.plan_s
 
     def phases(self) -> list[tuple[str, float, float]]:
         """(name, start, end) of each phase, relative to the period start.
@@ -149,6 +178,8 @@ class PeriodTiming:
             sfx = f"#{p + 1}" if p else ""
             seq += [(f"move1{sfx}", self.move_s), (f"dwell1{sfx}", self.dwell_s),
                     (f"move2{sfx}", self.move_s), (f"dwell2{sfx}", self.dwell_s)]
+        if self.plan_s > 0:
+            seq.append(("plan", self.plan_s))
         seq.append(("move3", self.move_s))
         out, t = [], 0.0
         for name, d in seq:
@@ -169,6 +200,24 @@ class AlgorithmParams:
     eps: spsa.StepSchedule = field(default_factory=lambda: spsa.StepSchedule("constant", 5.0))
     cost: str = "quadratic"
     floodmin_rounds: int = 3
+
+
+@dataclass(frozen=True)
+class RateMode:
+    """Rate-constrained deployment (Section V): the ground station projects ``x_hat``."""
+
+    #: this node's own rates a_i, flow destination id -> rate units of the plan
+    demand: Mapping[int, float] = field(default_factory=dict)
+    data: DataParams = field(default_factory=DataParams)
+    xhat_retry_s: float = 0.5      # re-send XHAT until the PLAN comes
+    ground_heartbeat_hz: float = 1.0
+
+    def __post_init__(self) -> None:
+        for dest, a in self.demand.items():
+            if not (math.isfinite(a) and a >= 0):
+                raise ValueError(f"demand to {dest}: a_i must be finite and >= 0, got {a}")
+        if not self.xhat_retry_s > 0 or not self.ground_heartbeat_hz > 0:
+            raise ValueError("xhat_retry_s and ground_heartbeat_hz must be positive")
 
 
 @dataclass
@@ -202,6 +251,8 @@ class AgentConfig:
     #: own clock (``epoch_s``: GPS/NTP-disciplined at a base station); it runs the periods to
     #: relay Floodmin and measure its links, never serves an event and never moves
     fixed: bool = False
+    #: rate mode (Section V); needs ``timing.plan_s > 0``
+    rates: RateMode | None = None
 
 
 @dataclass
@@ -218,6 +269,10 @@ class PeriodRecord:
     new_x: list[float]
     safety: str
     links: dict[int, dict[str, float | None]]
+    #: rate mode: the reported x_hat and what became of the plan ("applied", "infeasible",
+    #: "timeout")
+    x_hat: list[float] | None = None
+    plan: str | None = None
 
 
 class Agent:
@@ -284,6 +339,28 @@ class Agent:
         self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0, "refused": 0,
                          "foreign_source": 0, "not_for_us": 0, "bad_position": 0,
                          "event_out_of_range": 0, "clock_jumps": 0}
+        # rate mode (Section V)
+        self.data: DataPlane | None = None
+        self.powers_dbm: dict[int, float] = {}     # planned ATS4 level per neighbour
+        self.tx_power_dbm: dict[str, int] = {}     # level each radio took (ATS4 answered OK)
+        self._at: dict[str, PowerChange] = {}      # AT exchanges holding a radio port
+        self._port_of = {nb: port for port, nb in cfg.radios.items()}
+        self._plan_k = -1                          # period of the last PLAN applied
+        self._route_k: dict[int, int] = {}         # flow dest -> period of its routes
+        self._xhat: np.ndarray | None = None
+        self._plan_outcome: str | None = None
+        self._pending: PeriodRecord | None = None
+        self._next_xhat = math.inf
+        self._next_ground_hb = 0.0 if cfg.rates is not None else math.inf
+        if cfg.rates is not None:
+            if cfg.timing.plan_s <= 0:
+                raise ValueError(f"agent {cfg.id}: rate mode needs a plan phase "
+                                 "(timing.plan_s > 0)")
+            self.data = DataPlane(cfg.id, cfg.radios, cfg.rates.data)
+            self.counters.update({"xhat_sent": 0, "plans": 0, "plans_infeasible": 0,
+                                  "plan_timeouts": 0, "plans_stale": 0, "routes": 0,
+                                  "power_changes": 0, "power_change_failed": 0,
+                                  "at_suppressed_bytes": 0})
         if cfg.fixed:
             if cfg.start is None:
                 raise ValueError(f"agent {cfg.id}: a fixed node needs its position (start)")
@@ -350,6 +427,10 @@ class Agent:
         if port == AUTOPILOT and isinstance(self.autopilot, MavlinkAutopilot):
             for ev in self.autopilot.feed(data, now):
                 self.on_vehicle(ev, now)
+            return
+        at = self._at.get(port)
+        if at is not None and at.holds_port:
+            at.feed(data)   # the radio's AT replies (and air data already under way)
             return
         for m in p.feed(data, now):
             if port == EVENTS:
@@ -476,6 +557,129 @@ class Agent:
         elif isinstance(p, Floodmin) and port in self.cfg.radios \
                 and p.sender == self.cfg.radios[port]:
             self._flood.setdefault(p.round, {})[port] = p
+        elif isinstance(p, (Data, DataAck)) and port in self.cfg.radios:
+            if self.data is not None:
+                self.data.deliver(port, p, now)
+        elif isinstance(p, Plan) and port == EVENTS:
+            self._on_plan(p, now)
+        elif isinstance(p, Route) and port == EVENTS:
+            self._on_route(p, now)
+
+    # -- rate mode ----------------------------------------------------------------------------
+    def _on_plan(self, p: Plan, now: float) -> None:
+        if self.cfg.rates is None or p.id != self.cfg.id:
+            self.counters["not_for_us"] += 1
+            return
+        k = self._k % 2**32
+        # Every PLAN is answered, so the station stops re-sending; only the current period's
+        # first one, while its waypoint can still be flown, is applied.
+        current = p.period == k and self.state == "period" and self._phase == "plan"
+        self.ports[EVENTS].send(PlanAck(p.period, self.cfg.id,
+                                        M.MAV_RESULT_ACCEPTED if current
+                                        else M.MAV_RESULT_DENIED).to_tunnel(), now)
+        if not current:
+            if p.period != k or self._plan_k != self._k:
+                self.counters["plans_stale"] += 1
+            return
+        if self._plan_k == self._k:
+            return   # a re-sent copy
+        self._plan_k = self._k
+        self._next_xhat = math.inf
+        self.counters["plans"] += 1
+        self.powers_dbm = {int(j): float(dbm) for j, dbm in p.powers_dbm}
+        self._apply_powers(now)
+        if not p.feasible:
+            self.counters["plans_infeasible"] += 1
+            self._plan_outcome = "infeasible"
+            return   # hold: x stays, the routes in force stay
+        self._plan_outcome = "applied"
+        if self.cfg.fixed or self.x is None:
+            return
+        res = self.safety.filter(np.array([p.east, p.north]), self.x,
+                                 list(self.neighbour_pos.values()))
+        if res.status not in ("ok", "clamped"):
+            self._event(now, "safety fallback", res.status)
+        if self._pending is not None:
+            self._pending.new_x = res.x.tolist()
+            self._pending.safety = res.status
+        self.x = res.x
+        self._setpoint_to(now, self.x)
+
+    def _apply_powers(self, now: float) -> None:
+        """Start an AT exchange on each radio whose planned level is worth the silence."""
+        for nb, dbm in self.powers_dbm.items():
+            port = self._port_of.get(nb)
+            if port is None or port in self._at or not math.isfinite(dbm):
+                continue
+            level = round(dbm)
+            if worth_changing(self.tx_power_dbm.get(port), level):
+                self._at[port] = PowerChange(int(level), now)
+
+    def _at_exchanges(self, now: float) -> None:
+        for port, pc in list(self._at.items()):
+            p = self.ports[port]
+            # The port is the exchange's: what the agent queued for it meanwhile is dropped
+            # (the data plane retransmits; heartbeats and Floodmin are not worth the delay).
+            self.counters["at_suppressed_bytes"] += len(p.take())
+            out = pc.poll(now)
+            if out:
+                p.write_raw(out)
+            if pc.holds_port:
+                continue
+            del self._at[port]
+            if pc.ok:
+                self.tx_power_dbm[port] = pc.level_dbm
+                self.counters["power_changes"] += 1
+                self._event(now, "tx power", f"{port}: {pc.level_dbm} dBm")
+            else:
+                self.counters["power_change_failed"] += 1
+                self._event(now, "tx power failed", f"{port}: {pc.error}")
+
+    def _on_route(self, p: Route, now: float) -> None:
+        if self.cfg.rates is None or self.data is None or p.id != self.cfg.id:
+            self.counters["not_for_us"] += 1
+            return
+        if p.dest == self.cfg.id and not p.hops:
+            return   # the flow ends here: nothing to forward
+        # Routes of an older period than those in force are late copies.
+        age = (self._route_k.get(p.dest, p.period) - p.period) % 2**32
+        if 0 < age < 2**31:
+            return
+        self._route_k[p.dest] = p.period
+        self.data.set_routes(p.dest, dict(p.hops))
+        self.counters["routes"] += 1
+
+    def _send_xhat(self, now: float) -> None:
+        x, xh = self.x, self._xhat
+        if x is None or xh is None:
+            return
+        self.ports[EVENTS].send(XHat(self._k % 2**32, self.cfg.id, float(x[0]), float(x[1]),
+                                     float(xh[0]), float(xh[1])).to_tunnel(), now)
+        self.counters["xhat_sent"] += 1
+        self._next_xhat = now + self.cfg.rates.xhat_retry_s
+
+    def _ground_chatter(self, now: float) -> None:
+        """Heartbeat and position to the ground station (rate mode)."""
+        if now < self._next_ground_hb:
+            return
+        self._next_ground_hb = now + 1.0 / self.cfg.rates.ground_heartbeat_hz
+        port = self.ports[EVENTS]
+        port.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER,
+                                              M.MAV_AUTOPILOT_INVALID, 0,
+                                              STATES.index(self.state), M.MAV_STATE_ACTIVE,
+                                              3), now)
+        if self.position is not None:
+            g = ned_to_geodetic(self.cfg.origin, float(self.position[1]),
+                                float(self.position[0]), 0.0)
+            port.send(M.MAVLink_global_position_int_message(
+                int(now * 1000) & 0xFFFFFFFF, round(g.lat * 1e7), round(g.lon * 1e7), 0,
+                round((self.rel_alt or 0.0) * 1000), 0, 0, 0, 65535), now)
+
+    def _data_plane(self, now: float) -> None:
+        for port, msg in self.data.poll(now, self.shared_time(now)):
+            nb = self.cfg.radios[port]
+            self.ports[port].send(msg.to_tunnel(self.cfg.neighbour_sysids.get(nb, nb),
+                                                AGENT_COMPID), now)
 
     def set_event(self, k: int, z: Sequence[float]) -> None:
         """Announce ``Z^k`` directly (an event source wired to the agent)."""
@@ -487,7 +691,11 @@ class Agent:
         if any(p.pending for p in self.ports.values()):
             return self._now   # a reply queued while handling input (e.g. the next command)
         t = min(self._next_radio_hb, self.autopilot.deadline(), self._next_setpoint,
-                self._phase_deadline)
+                self._phase_deadline, self._next_xhat, self._next_ground_hb)
+        if self.data is not None:
+            t = min(t, self.data.deadline())
+        for pc in self._at.values():
+            t = min(t, pc.deadline())
         return min(t, self.last_hb + self.cfg.heartbeat_timeout_s
                    if self.last_hb > -math.inf else math.inf)
 
@@ -526,6 +734,10 @@ class Agent:
             self._next_setpoint = math.inf
         self.autopilot.poll(now)
         self._radio_chatter(now)
+        if self.cfg.rates is not None:
+            self._ground_chatter(now)
+            if now >= self._next_xhat:
+                self._send_xhat(now)
         if self.state == "to_start":
             self._to_start(now)
         elif self.state in ("ready", "period"):
@@ -539,6 +751,10 @@ class Agent:
             self._setpoint_to(now, self._setpoint)
         elif not self._commanding():
             self._next_setpoint = math.inf
+        if self.data is not None:
+            self._data_plane(now)
+        if self._at:
+            self._at_exchanges(now)
         self._phase_deadline = self._next_phase_time()
         return {n: d for n, p in self.ports.items() if (d := p.take())}
 
@@ -636,12 +852,17 @@ class Agent:
             self._flood_round(now, into)
 
     def _begin_period(self, now: float, k: int) -> None:
+        if self.data is not None and not self._sending:
+            # The flows start with the mission: before it there is no route to carry them.
+            self._sending = True
+            for dest, a in self.cfg.rates.demand.items():
+                self.data.set_demand(dest, a)
         self._k = k
         self._phase = ""
         alg = self.cfg.algorithm
         # One Delta per perturbation pair (the first drawn as with a single pair).
         self._deltas = [spsa.perturbation(self.rng) for _ in range(self.cfg.timing.pairs)]
-        self._delta = self._deltas[0]
+        self._delta = self._deltas[0] if self._deltas else np.zeros(2)
         self._u2s: list[np.ndarray] = []
         self._link_log: dict[int, dict[str, float | None]] = {}
         self._eps = alg.eps(k)
@@ -655,6 +876,7 @@ class Agent:
         self._flood_complete = z is not None
 
     _round_sent = -1
+    _sending = False
 
     def _flood_round(self, now: float, into: float) -> None:
         rounds = self.cfg.algorithm.floodmin_rounds
@@ -700,6 +922,12 @@ class Agent:
             for link in self.links.values():
                 link.reset(now)
             self._next_radio_hb = min(self._next_radio_hb, now)   # fast reports from now
+        elif kind == "plan":
+            if self.cfg.timing.pairs == 0:
+                self._update(now)
+            self._plan_outcome = None
+            if not self.cfg.fixed:   # a fixed node's position is the station's to know
+                self._send_xhat(now)
 
     def _leave_phase(self, now: float, phase: str) -> None:
         kind, pair = self._split(phase)
@@ -712,6 +940,16 @@ class Agent:
                                 pair == 0)
             if pair == self.cfg.timing.pairs - 1:
                 self._update(now)
+        elif kind == "plan":
+            self._next_xhat = math.inf
+            if self._plan_k != self._k:
+                self.counters["plan_timeouts"] += 1
+                self._plan_outcome = "timeout"
+                if worth_logging(self.counters["plan_timeouts"]):
+                    self._event(now, "plan timeout", f"period {self._k}: holding position")
+            if self._pending is not None:
+                self._pending.plan = self._plan_outcome
+                self._pending = None
 
     @staticmethod
     def _snapshot(link: LinkGains) -> tuple[float | None, float | None]:
@@ -748,15 +986,24 @@ class Agent:
         if self.cfg.fixed:
             u2 = np.zeros(2)   # measured and recorded; a mast does not move
         desired = x + u1 + u2
-        nb = list(self.neighbour_pos.values())
-        res = self.safety.filter(desired, x, nb)
-        if res.status not in ("ok", "clamped"):
-            self._event(now, "safety fallback", res.status)
-        self.records.append(PeriodRecord(
-            k, x.tolist(), None if z is None else z.tolist(), i_star, self._flood_complete,
-            u1.tolist(), u2.tolist(), res.x.tolist(), res.status, link_log))
-        self.x = res.x
-        self._setpoint_to(now, self.x)
+        if self.cfg.rates is not None:
+            # Section V: x_hat (24) goes to the ground station; x moves only by its plan.
+            self._xhat = desired
+            self._pending = PeriodRecord(
+                k, x.tolist(), None if z is None else z.tolist(), i_star,
+                self._flood_complete, u1.tolist(), u2.tolist(), x.tolist(), "held", link_log,
+                x_hat=desired.tolist())
+            self.records.append(self._pending)
+        else:
+            nb = list(self.neighbour_pos.values())
+            res = self.safety.filter(desired, x, nb)
+            if res.status not in ("ok", "clamped"):
+                self._event(now, "safety fallback", res.status)
+            self.records.append(PeriodRecord(
+                k, x.tolist(), None if z is None else z.tolist(), i_star, self._flood_complete,
+                u1.tolist(), u2.tolist(), res.x.tolist(), res.status, link_log))
+            self.x = res.x
+            self._setpoint_to(now, self.x)
         self.event_z.pop(k, None)
         for old in [kk for kk in self.event_z if kk < k]:
             del self.event_z[old]

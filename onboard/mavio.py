@@ -135,6 +135,10 @@ class MavPort:
         if self.tlog is not None:
             self.tlog.write_frame(frame, now)
 
+    def write_raw(self, data: bytes) -> None:
+        """Queue bytes that are not MAVLink (AT commands to the radio on this port)."""
+        self._out += data
+
     @property
     def pending(self) -> bool:
         """Frames are queued, waiting for :meth:`take`."""

@@ -104,6 +104,8 @@ class _CompanionNode(_Node):
         self.companion = companion
         self.vehicle: _VehicleNode | None = None
         self.links: dict[str, tuple[_LinkNode, str]] = {}
+        self.wires: dict[str, tuple[_EndpointNode, str]] = {}
+        self.unwired_bytes = 0
 
     def deadline(self) -> float:
         return self.companion.deadline()
@@ -114,10 +116,34 @@ class _CompanionNode(_Node):
                 if self.vehicle is not None:
                     self.vehicle.vehicle.receive_bytes(COMPANION_PORT, data, now)
                     sim.touch(self.vehicle)
-            else:
+            elif port in self.links:
                 link, side = self.links[port]
                 link.link.send(side, data, now)
                 sim.touch(link)
+            elif port in self.wires:
+                ep, ep_port = self.wires[port]
+                ep.endpoint.deliver(ep_port, data, now)
+                sim.touch(ep)
+            else:
+                self.unwired_bytes += len(data)   # a port nothing is plugged into
+
+
+class _EndpointNode(_Node):
+    """Another sans-IO endpoint (e.g. a ground station) wired to companions' ports."""
+
+    def __init__(self, endpoint: Any) -> None:
+        self.endpoint = endpoint
+        self.wires: dict[str, tuple[_CompanionNode, str]] = {}
+
+    def deadline(self) -> float:
+        return self.endpoint.deadline()
+
+    def run(self, sim: FastSim, now: float) -> None:
+        for port, data in self.endpoint.run(now).items():
+            wire = self.wires.get(port)
+            if wire is not None:
+                wire[0].companion.deliver(wire[1], data, now)
+                sim.touch(wire[0])
 
 
 class _ChannelNode(_Node):
@@ -234,8 +260,22 @@ class FastSim:
         self._add(_ChannelNode(channel_step_s))
         self._timers = _TimerNode()
         self._add(self._timers)
+        self._comp_nodes = comp_nodes
+        self.endpoints: list[Any] = []
         self.epoch_s = epoch_s
         self.events = 0
+
+    def add_endpoint(self, endpoint: Any, wires: dict[str, tuple[int, str]]) -> None:
+        """Wire another sans-IO endpoint (``deadline``, ``run``, ``deliver``, ``flush``,
+        ``close``) to companions: its port -> (vehicle id, that companion's port).  Bytes go
+        both ways at the same virtual instant (a wired or local network hop)."""
+        node = _EndpointNode(endpoint)
+        for port, (vid, cport) in wires.items():
+            cnode = self._comp_nodes[vid]
+            node.wires[port] = (cnode, cport)
+            cnode.wires[cport] = (node, port)
+        self.endpoints.append(endpoint)
+        self._add(node)
 
     def at(self, t: float, fn: Callable[[float], None]) -> None:
         """Call ``fn(now)`` at virtual time ``t`` (e.g. an event source announcing ``Z^k``)."""
@@ -309,12 +349,12 @@ class FastSim:
 
     def flush(self) -> None:
         """Flush every tlog (the run directory stays readable if the process dies)."""
-        for c in self.companions.values():
+        for c in [*self.companions.values(), *self.endpoints]:
             c.flush()
 
     def close(self) -> None:
         """Flush and close the outputs."""
-        for c in self.companions.values():
+        for c in [*self.companions.values(), *self.endpoints]:
             c.close()
 
     def summary(self) -> dict[str, Any]:
