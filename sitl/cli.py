@@ -26,7 +26,6 @@ def default_run_dir(command: str, root: str | Path = "runs") -> Path:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from .connectivity import run_connectivity
     from .demo import run_demo
     from .scenario import load_scenario
 
@@ -35,8 +34,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                       duration_s=args.duration)
     print(report.text())
     if args.periods > 0:
-        sc = load_scenario(Path(__file__).parent / "scenarios" / "fig1.toml")
-        swarm = run_connectivity(replace(sc, seed=args.seed), out / "swarm", args.periods)
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+        from .rates import run_rates
+
+        sc = load_scenario(Path(__file__).parent / "scenarios" / "fig3.toml")
+        with Progress("[progress.description]{task.description}", BarColumn(),
+                      MofNCompleteColumn(), TimeElapsedColumn(), transient=True) as bar:
+            task = bar.add_task("swarm mission (periods)", total=args.periods)
+            swarm = run_rates(replace(sc, seed=args.seed), out / "swarm", args.periods,
+                              progress=lambda done, total: bar.update(task, completed=done))
         print(swarm.text())
     return 0
 
@@ -62,6 +69,24 @@ def _cmd_sim_connectivity(args: argparse.Namespace) -> int:
         print("mavswarm sim connectivity: --jobs and --seeds must be at least 1", file=sys.stderr)
         return 2
     report = run_connectivity(sc, out, args.periods, args.seeds, setup, jobs=args.jobs)
+    print(report.text())
+    return 0
+
+
+def _cmd_sim_rates(args: argparse.Namespace) -> int:
+    from .rates import RatesSetup, run_rates
+    from .scenario import ScenarioError, load_scenario
+
+    path = Path(args.scenario) if args.scenario else Path(__file__).parent / "scenarios" / \
+        "fig3.toml"
+    try:
+        sc = load_scenario(path)
+        setup = RatesSetup.from_scenario(sc, args.periods)
+    except (ScenarioError, ValueError) as e:
+        print(f"mavswarm sim rates: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else default_run_dir("rates")
+    report = run_rates(sc, out, args.periods, setup)
     print(report.text())
     return 0
 
@@ -278,9 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     d = sub.add_parser("demo", help="simulated runs with reports: a vehicle flying over an "
-                                    "emulated SiK link (radio/), then a swarm mission of "
-                                    "onboard agents against the oracle (swarm/)")
-    d.add_argument("--periods", type=int, default=20,
+                                    "emulated SiK link (radio/), then the full swarm mission: "
+                                    "coverage with end-to-end rates to a base station (swarm/)")
+    d.add_argument("--periods", type=int, default=40,
                    help="periods of the swarm mission (0: radio flight only)")
     d.add_argument("--out", help="run directory (default runs/demo-<UTC time>)")
     d.add_argument("--seed", type=int, default=1, help="seed of every random process")
@@ -310,6 +335,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--paper-constants", action="store_true",
                    help="kappa_1 = 2, h_1 = 1 as printed (units as in onboard.rssi)")
     c.set_defaults(func=_cmd_sim_connectivity)
+    rt = simsub.add_parser("rates", help="the paper's Fig. 3 experiment: coverage with end-to-end "
+                                         "rates held by the ground station's projection (25)")
+    rt.add_argument("scenario", nargs="?", help="scenario file (default: the packaged fig3)")
+    rt.add_argument("--periods", type=int, default=None, help="periods (default: the file's)")
+    rt.add_argument("--out", help="run directory (default runs/rates-<UTC time>)")
+    rt.set_defaults(func=_cmd_sim_rates)
 
     k = sub.add_parser("keygen", help="write a MAVLink 2 signing key for the swarm (mode 0600) "
                                       "and print how to install it")

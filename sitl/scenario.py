@@ -42,6 +42,7 @@ Example (every table but ``vehicles`` is optional)::
     [channel]           # radio_sim.channel.ChannelModel.from_config
     [radio]             # radio_sim.sik.SikParams fields, or preset = "ubc-2018"
     [algorithm]         # read by the onboard agent (kept as given here)
+    [rates]             # rate-constrained mission (Section V): read by sitl.rates
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ DEFAULT_ALTITUDE_M = 20.0
 TOPOLOGIES = ("delaunay", "all", "explicit")
 EVENT_KINDS = ("gaussian_mixture", "uniform")
 _TOP_KEYS = {"name", "seed", "periods", "origin", "workspace", "vehicles", "topology", "events",
-             "channel", "radio", "algorithm"}
+             "channel", "radio", "algorithm", "rates"}
 
 
 class ScenarioError(ValueError):
@@ -132,6 +133,7 @@ class Scenario:
     channel: dict[str, Any] = field(default_factory=dict)
     radio: dict[str, Any] = field(default_factory=dict)
     algorithm: dict[str, Any] = field(default_factory=dict)
+    rates: dict[str, Any] = field(default_factory=dict)
     topology: str = "delaunay"
     periods: int = 100
     seed: int = 0
@@ -362,6 +364,7 @@ def parse_scenario(raw: dict[str, Any], source: str = "<scenario>") -> Scenario:
                   vehicles=vehicles, links=links, workspace=workspace, events=events,
                   channel=channel, radio=radio, algorithm=_table(raw.get("algorithm", {}),
                                                                  "algorithm", fail),
+                  rates=_table(raw.get("rates", {}), "rates", fail),
                   topology=kind, periods=periods, seed=seed, source=source)
     if "preset" in radio and radio["preset"] not in PRESETS:
         raise fail("radio.preset", f"one of {sorted(PRESETS)}")

@@ -72,11 +72,11 @@ def test_cli_lists_commands_and_runs_demo(tmp_path, capsys):
     help_text = build_parser().format_help()
     assert "demo" in help_text and "radio-stats" in help_text
     assert main(["demo", "--out", str(tmp_path), "--max-distance", "40", "--seed", "2",
-                 "--periods", "2"]) == 0
+                 "--periods", "3"]) == 0
     out = capsys.readouterr().out
     assert "mission: done" in out and str(tmp_path / "radio") in out
-    assert "mavswarm sim connectivity: fig1, 2 periods" in out
-    assert (tmp_path / "swarm" / "fig2.png").stat().st_size > 0
+    assert "mavswarm sim rates: fig3, 3 periods" in out
+    assert (tmp_path / "swarm" / "rates.png").stat().st_size > 0
     assert main(["radio-stats", str(tmp_path / "radio" / "ground.tlog")]) == 0
     stats = json.loads(capsys.readouterr().out)
     assert stats["reports"] > 10

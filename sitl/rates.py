@@ -1,0 +1,377 @@
+"""The paper's rate-constrained experiment (Section V, Fig. 3) in the fast simulator.
+
+Mobile robots do adaptive coverage of random events while each sends ``a_i`` rate units to a
+fixed base station.  Every vehicle runs the onboard ``Agent`` in rate mode (Floodmin picks the
+robot that serves the event, which reports the unconstrained next position ``x_hat`` (24); the
+others report where they are), the ground station (``groundstation.service.GroundStation``)
+projects all ``x_hat`` at once (25) with the sequential convex approximation, snaps the powers
+to SiK levels, re-checks the plan and sends waypoints, powers and per-flow routes; the agents'
+data planes carry the flows as real bytes over the emulated SiK links, and the base station
+measures what arrives.
+
+The planner has its own model of the channel, as in the field: the exponential path loss (19)
+is the tangent of the channel truth's mean log-distance loss at ``fit_distance_m`` (a convex
+function lies above its tangents, so (19) never promises more gain than the mean path loss
+gives), and the noise ``sigma`` of (22) is the radios' noise floor raised by ``gap_db``: the
+SiK modem (uncoded FSK) needs that much more SNR than Shannon's (21) for the same rate (the
+usual SNR-gap approximation), and by ``margin_db`` more for what the model does not know: the
+truth's shadowing and fading (about two standard deviations of the shadowing).  What they
+still cost in lost packets the data plane's per-hop retransmission recovers.
+
+``[rates]`` keys of a scenario file: ``dest`` and ``demand`` (every mobile robot sends
+``demand`` to ``dest``), ``bytes_per_unit`` (payload bytes per second per rate unit), ``K``,
+``gap_db``, ``margin_db``, ``fit_distance_m``, ``interference`` (``none``: every link is its
+own SiK pair on its own channel, as the simulator's links are), ``board`` (SiK power table),
+``p_max_dbm`` (power budget per node, default the board's maximum), ``trust_region_m``,
+``transient`` (periods left out of the delivered-rate score; default a quarter of the run, at
+most 10), and ``timing = {flood_s, plan_s, move_s}``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from groundstation.planner import Band, Channel, Flow, Node, PlanRequest, Settings
+from groundstation.radio_power import SIK_TX_POWER_LEVELS_DBM, dbm_to_w
+from groundstation.service import AgentEntry, GcsConfig, GroundStation
+from onboard import spsa
+from onboard.agent import Agent, AgentConfig, AlgorithmParams, PeriodTiming, RateMode
+from onboard.dataplane import DataParams
+from onboard.signing import passphrase_key
+from radio_sim.pathloss import LogDistancePathLoss
+from sitl.connectivity import EVENT_LEAD_S, MISSION_START_S, draw_events
+from sitl.fastsim import FastSim
+from sitl.outputs import write_metrics
+from sitl.scenario import Scenario, ScenarioError
+
+_KEYS = {"dest", "demand", "bytes_per_unit", "K", "gap_db", "margin_db", "fit_distance_m",
+         "interference",
+         "board", "p_max_dbm", "trust_region_m", "transient", "timing"}
+
+
+@dataclass
+class RatesSetup:
+    """Everything about a rates run that is not the team and the channel truth."""
+
+    periods: int = 150
+    dest: int = 1
+    demand: float = 1.0
+    bytes_per_unit: float = 100.0
+    K: float = 2.0
+    gap_db: float = 15.0
+    margin_db: float = 8.0
+    fit_distance_m: float = 150.0
+    interference: str = "none"
+    board: str = "hm-trp"
+    p_max_dbm: float | None = None
+    trust_region_m: float = 20.0
+    transient: int = 10
+    timing: PeriodTiming = field(default_factory=lambda: PeriodTiming(
+        flood_s=2.0, move_s=8.0, dwell_s=0.0, pairs=0, plan_s=3.0))
+    algorithm: AlgorithmParams = field(default_factory=AlgorithmParams)
+    max_step_m: float = 20.0
+    min_separation_m: float = 5.0
+    window: int = 50
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario, periods: int | None = None) -> RatesSetup:
+        """Read ``[rates]`` and the coverage part of ``[algorithm]``; unknown keys are errors."""
+        r = dict(sc.rates)
+        unknown = sorted(set(r) - _KEYS)
+        if unknown:
+            raise ScenarioError(sc.source, f"rates.{unknown[0]}",
+                                f"not a rates key (expected one of {sorted(_KEYS)})")
+        kw: dict[str, Any] = {}
+        for key in _KEYS - {"timing"}:
+            if key in r:
+                kw[key] = r[key]
+        if "transient" not in r:
+            # short runs: the first quarter, at most 10 periods
+            kw["transient"] = min(10, (periods or sc.periods) // 4)
+        if "timing" in r:
+            t = dict(r["timing"])
+            bad = sorted(set(t) - {"flood_s", "plan_s", "move_s"})
+            if bad:
+                raise ScenarioError(sc.source, f"rates.timing.{bad[0]}",
+                                    "one of flood_s, plan_s, move_s")
+            kw["timing"] = PeriodTiming(dwell_s=0.0, pairs=0, **{
+                "flood_s": 2.0, "plan_s": 3.0, "move_s": 8.0, **t})
+        a = dict(sc.algorithm)
+        alg: dict[str, Any] = {}
+        if "cost" in a:
+            alg["cost"] = a["cost"]
+        if "gamma" in a:
+            alg["gamma"] = spsa.StepSchedule.from_config(a["gamma"])
+        for key in ("max_step_m", "min_separation_m", "window"):
+            if key in a:
+                kw[key] = a[key]
+        setup = cls(periods=periods or sc.periods, algorithm=AlgorithmParams(**alg), **kw)
+        setup.check(sc)
+        return setup
+
+    def check(self, sc: Scenario) -> None:
+        """Fail before anything flies, naming the key."""
+        def fail(key: str, why: str) -> ScenarioError:
+            return ScenarioError(sc.source, f"rates.{key}", why)
+        ids = {v.id for v in sc.vehicles}
+        if self.dest not in ids:
+            raise fail("dest", f"no vehicle with id {self.dest}")
+        for key in ("demand", "bytes_per_unit", "K", "fit_distance_m", "trust_region_m"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise fail(key, f"a positive number, got {v!r}")
+        for key in ("gap_db", "margin_db"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise fail(key, f"a number of dB, got {v!r}")
+        if self.interference not in ("none", "paper", "physical"):
+            raise fail("interference", "one of none, paper, physical")
+        if self.board not in SIK_TX_POWER_LEVELS_DBM:
+            raise fail("board", f"one of {sorted(SIK_TX_POWER_LEVELS_DBM)}")
+        if not isinstance(self.transient, int) or not 0 <= self.transient < self.periods:
+            raise fail("transient", f"an integer in [0, periods), got {self.transient!r}")
+
+
+def planner_channel(sc: Scenario, setup: RatesSetup) -> Channel:
+    """The planner's model: (19) tangent to the truth's mean path loss, noise + SNR gap."""
+    band = sc.channel_model().bands[0]
+    pl = band.pathloss
+    d = setup.fit_distance_m
+    g = float(pl.gain_db(d))
+    if isinstance(pl, LogDistancePathLoss):
+        slope = 10.0 * pl.exponent / (math.log(10.0) * d)
+    else:
+        slope = (float(pl.gain_db(d * 0.99)) - float(pl.gain_db(d * 1.01))) / (0.02 * d)
+    c2 = max(slope, 1e-6)
+    noise_w = dbm_to_w(band.noise_dbm + setup.gap_db + setup.margin_db)
+    return Channel((Band(g + c2 * d, c2, noise_w),), setup.K, setup.interference)
+
+
+def plan_request(sc: Scenario, setup: RatesSetup) -> PlanRequest:
+    """The ground station's view of the mission: nodes, the flow, the radio links."""
+    p_max_dbm = setup.p_max_dbm if setup.p_max_dbm is not None \
+        else max(SIK_TX_POWER_LEVELS_DBM[setup.board])
+    nodes = tuple(Node(v.id, v.position, v.position, v.fixed, dbm_to_w(p_max_dbm))
+                  for v in sc.vehicles)
+    demand = {v.id: float(setup.demand) for v in sc.vehicles
+              if not v.fixed and v.id != setup.dest}
+    settings = Settings(trust_region_m=setup.trust_region_m,
+                        links=tuple((a, b) for a, b in sc.links))
+    return PlanRequest(nodes, (Flow(setup.dest, demand),), planner_channel(sc, setup), settings)
+
+
+@dataclass
+class RatesReport:
+    """What ``mavswarm sim rates`` prints and writes."""
+
+    run_dir: Path
+    data: dict[str, Any]
+
+    def text(self) -> str:
+        """A short human-readable summary."""
+        d = self.data
+        lines = [f"mavswarm sim rates: {d['scenario']}, {d['periods']} periods, "
+                 f"{d['sources']} sources x {d['demand']} to node {d['dest']} "
+                 f"({d['bytes_per_unit']:.0f} B/s per unit), interference {d['interference']!r}"]
+        s = d["delivered"]
+        lines.append(f"  delivered after period {d['transient']}: "
+                     f"{s['total']:.3f} of {s['demanded']:.3f} units "
+                     f"({100 * s['ratio']:.1f}%); per source "
+                     + ", ".join(f"{k}: {v:.3f}" for k, v in s["per_source"].items()))
+        p = d["projections"]
+        lines.append(f"  projections: {p['feasible']}/{p['count']} feasible, solve "
+                     f"{p['mean_solve_s']:.3f} s mean, {p['max_solve_s']:.3f} s max; plan "
+                     f"acknowledged by every agent in {p['all_acked']}/{p['count']} periods")
+        lines.append(f"  coverage cost (windowed): {d['cost_first']:.0f} -> {d['cost_last']:.0f}"
+                     f"; flight time {d['flight_s'] / 60:.1f} min; simulated in "
+                     f"{d['wall_s']:.1f} s")
+        lines.append(f"  outputs in {self.run_dir}/: " + ", ".join(d["files"]))
+        return "\n".join(lines)
+
+
+def run_rates(sc: Scenario, out: Path, periods: int | None = None,
+              setup: RatesSetup | None = None,
+              progress: Callable[[int, int], None] | None = None) -> RatesReport:
+    """Fly the mission; writes metrics, tlogs, plans and plots to ``out``.
+
+    ``progress(done, total)`` is called as each period ends."""
+    setup = setup or RatesSetup.from_scenario(sc, periods)
+    if periods is not None:
+        setup = replace(setup, periods=periods)
+    out.mkdir(parents=True, exist_ok=True)
+    events = draw_events(sc, setup.periods, sc.seed)
+    request = plan_request(sc, setup)
+    key = passphrase_key(f"mavswarm-sim-{sc.seed}")
+    data_params = DataParams(bytes_per_unit=setup.bytes_per_unit)
+    agents: dict[int, Agent] = {}
+    demand = request.flows[0].demand
+
+    def factory(spec: Any, radios: dict[str, int], tlog_dir: Path | None, epoch: float) -> Agent:
+        mine = {setup.dest: demand[spec.id]} if spec.id in demand else {}
+        cfg = AgentConfig(id=spec.id, sysid=spec.sysid, origin=sc.origin, radios=radios,
+                          neighbour_sysids={v.id: v.sysid for v in sc.vehicles},
+                          altitude_m=spec.altitude_m, start=spec.position,
+                          workspace=sc.workspace, max_step_m=setup.max_step_m,
+                          min_separation_m=setup.min_separation_m, timing=setup.timing,
+                          algorithm=setup.algorithm, mission_start_unix=epoch + MISSION_START_S,
+                          takeoff=not spec.fixed, seed=sc.seed * 1000 + spec.id,
+                          signing_key=key, fixed=spec.fixed,
+                          rates=RateMode(demand=mine, data=data_params))
+        agent = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
+        agents[spec.id] = agent
+        return agent
+
+    wall0 = time.perf_counter()
+    sim = FastSim(sc, run_dir=out / "tlogs", companion=factory)
+    gcs = GroundStation(GcsConfig(
+        request=request,
+        agents=tuple(AgentEntry(v.id, v.sysid, f"agent{v.id}") for v in sc.vehicles),
+        period_s=setup.timing.period_s, board=setup.board, signing_key=key,
+        charge_solve_time=True), run_dir=out / "gcs", epoch_s=sim.epoch_s)
+    sim.add_endpoint(gcs, {f"agent{v.id}": (v.id, "events") for v in sc.vehicles})
+    period = setup.timing.period_s
+    samples: list[dict[int, int]] = []
+
+    def sample(now: float) -> None:
+        dp = agents[setup.dest].data
+        samples.append(dict(dp.delivered(setup.dest)) if dp is not None else {})
+        if progress is not None and len(samples) > 1:
+            progress(len(samples) - 1, setup.periods)
+
+    for k, z in enumerate(events):
+        sim.at(MISSION_START_S + k * period - EVENT_LEAD_S,
+               lambda now, k=k, z=z: [a.set_event(k, z) for a in agents.values()])
+        sim.at(MISSION_START_S + k * period, sample)
+    t_end = MISSION_START_S + setup.periods * period
+    sim.at(t_end, sample)
+    sim.run_until(t_end + 0.5)
+    sim.close()
+    wall = time.perf_counter() - wall0
+    return _report(sc, setup, out, events, agents, gcs, samples, wall, t_end)
+
+
+def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
+            agents: dict[int, Agent], gcs: GroundStation, samples: list[dict[int, int]],
+            wall: float, t_end: float) -> RatesReport:
+    K = setup.periods
+    period = setup.timing.period_s
+    unit = setup.bytes_per_unit * period   # bytes per period of one rate unit
+    sources = sorted(i for i, a in plan_request(sc, setup).flows[0].demand.items() if a > 0)
+    per = np.zeros((K, len(sources)))
+    for k in range(K):
+        a, b = samples[k], samples[k + 1]
+        for m, s in enumerate(sources):
+            per[k, m] = (b.get(s, 0) - a.get(s, 0)) / unit
+    # positions x^k of every node (records of period k hold x^k; a missed period keeps it)
+    n = len(sc.vehicles)
+    traj = np.full((K, n, 2), np.nan)
+    for idx, v in enumerate(sc.vehicles):
+        traj[0, idx] = v.position
+        for r in agents[v.id].records:
+            if 0 <= r.k < K:
+                traj[r.k, idx] = r.x
+    for k in range(1, K):
+        bad = np.isnan(traj[k])
+        traj[k][bad] = traj[k - 1][bad]
+    mobile = np.array([not v.fixed for v in sc.vehicles])
+    cost_fn = spsa.COSTS[setup.algorithm.cost][0]
+    cost = np.array([cost_fn(float(np.linalg.norm(traj[k][mobile] - events[k], axis=1).min()))
+                     for k in range(K)])
+    csum = np.cumsum(np.insert(cost, 0, 0.0))
+    idx = np.arange(1, K + 1)
+    lo = np.maximum(0, idx - max(1, setup.window))
+    windowed = (csum[idx] - csum[lo]) / (idx - lo)
+    recs = {r["period"]: r for r in gcs.records}
+    rows = []
+    for k in range(K):
+        r = recs.get(k, {})
+        rows.append({"period": k, "cost": round(float(cost[k]), 3),
+                     "windowed_cost": round(float(windowed[k]), 3),
+                     "demanded": setup.demand * len(sources),
+                     "delivered": round(float(per[k].sum()), 4),
+                     **{f"delivered_{s}": round(float(per[k, m]), 4)
+                        for m, s in enumerate(sources)},
+                     "planned_in": r.get("flows", [{}])[0].get("planned_in")
+                     if r.get("flows") else None,
+                     "feasible": r.get("snapped_feasible"), "solve_s": r.get("solve_s"),
+                     "iterations": r.get("iterations"),
+                     "ack_latency_s": r.get("ack_latency_s")})
+    write_metrics(out, rows)
+    tr = setup.transient
+    after = per[tr:]
+    demanded = setup.demand * len(sources)
+    projections = [r for r in gcs.records]
+    solve = [r["solve_s"] for r in projections if r.get("solve_s") is not None]
+    files = ["metrics.json", "metrics.csv", "report.json", "agents.json", "tlogs/", "gcs/"]
+    (out / "agents.json").write_text(json.dumps(
+        {vid: {"events": a.events, "counters": dict(a.counters),
+               "data": a.data.stats() if a.data is not None else None}
+         for vid, a in agents.items()}, default=float))
+    files += _plots(out, setup, rows, gcs)
+    data = {
+        "scenario": sc.name, "periods": K, "dest": setup.dest, "demand": setup.demand,
+        "sources": len(sources), "bytes_per_unit": setup.bytes_per_unit,
+        "interference": setup.interference, "transient": tr, "period_s": period,
+        "flight_s": K * period, "wall_s": wall, "simulated_s": t_end,
+        "delivered": {"total": float(after.sum(axis=1).mean()), "demanded": demanded,
+                      "ratio": float(after.sum(axis=1).mean() / demanded),
+                      "per_source": {str(s): float(after[:, m].mean())
+                                     for m, s in enumerate(sources)}},
+        "projections": {"count": len(projections),
+                        "feasible": sum(bool(r.get("snapped_feasible")) for r in projections),
+                        "mean_solve_s": float(np.mean(solve)) if solve else math.nan,
+                        "max_solve_s": float(np.max(solve)) if solve else math.nan,
+                        "all_acked": sum(r.get("ack_latency_s") is not None
+                                         for r in projections)},
+        "cost_first": float(windowed[0]), "cost_last": float(windowed[-1]),
+        "files": files,
+    }
+    (out / "report.json").write_text(json.dumps(data))
+    return RatesReport(out, data)
+
+
+def _plots(out: Path, setup: RatesSetup, rows: list[dict[str, Any]], gcs: GroundStation
+           ) -> list[str]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from groundstation.plot import plot_plan
+    except ImportError:
+        return []
+    from groundstation.plan_io import read_plan
+
+    files = []
+    plans = sorted((out / "gcs").glob("plan-*.json"), key=lambda f: int(f.stem.split("-")[1]))
+    first = next((p for f in plans if (p := read_plan(f)).feasible), None)
+    if first is not None and gcs.in_force is not None:
+        plot_plan(first, out / "fig3a.png", "first plan (cf. Fig. 3a)")
+        plot_plan(gcs.in_force.plan, out / "fig3b.png",
+                  f"plan in force after {len(rows)} events (cf. Fig. 3b)")
+        files += ["fig3a.png", "fig3b.png"]
+    k = [r["period"] for r in rows]
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    a1.plot(k, [r["delivered"] for r in rows], label="delivered at the base station")
+    a1.plot(k, [r["demanded"] for r in rows], "--", label="demanded")
+    a1.plot(k, [r["planned_in"] if r["planned_in"] is not None else math.nan for r in rows],
+            ":", label="planned")
+    a1.set_ylabel("flow rate (units)")
+    a1.legend(fontsize=8)
+    a2.plot(k, [r["windowed_cost"] for r in rows])
+    a2.set_ylabel(f"service cost, {setup.window}-event window")
+    a2.set_xlabel("period")
+    fig.suptitle("Adaptive coverage with end-to-end rate constraints")
+    fig.tight_layout()
+    fig.savefig(out / "rates.png", dpi=100)
+    plt.close(fig)
+    return [*files, "rates.png"]
