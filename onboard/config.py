@@ -39,6 +39,8 @@ Only ``id`` and ``[origin]`` are required::
     move_s = 5.0
     dwell_s = 6.0
     pairs = 1                    # perturbation pairs per period, estimates averaged
+                                 # (0: none; rate mode with plan_s only)
+    plan_s = 0.0                 # rate mode: time to report x_hat and receive the plan
 
     [algorithm]                  # onboard.agent.AlgorithmParams; gamma/eps: a number or a table
     kappa_1 = 2.0                # of onboard.spsa.StepSchedule fields
@@ -59,6 +61,15 @@ Only ``id`` and ``[origin]`` are required::
     [autopilot]
     backend = "mavlink"          # "mavlink" (pymavlink, ArduPilot) or "mavsdk" (PX4 style)
 
+    [rates]                      # rate mode (Section V, onboard.agent.RateMode); needs
+                                 # timing.plan_s > 0 and --events (the ground station link)
+    demand = {1 = 1.0}           # this node's a_i per flow destination id (rate units)
+    bytes_per_unit = 100.0       # payload bytes per second per rate unit (onboard.dataplane)
+    body_bytes = 100             # payload per DATA packet
+    rto_s = 1.0                  # per-hop retransmission timeout
+    max_tries = 6                # transmissions per hop before the packet tries another hop
+    xhat_retry_s = 0.5           # XHAT re-sent until the PLAN comes
+
     [signing]                    # MAVLink 2 signing (onboard.signing); absent: unsigned
     key_file = "swarm.key"       # from `mavswarm keygen`; relative to this file; mode 0600
     autopilot = false            # sign the autopilot link too (the autopilot has the key)
@@ -78,15 +89,16 @@ from typing import Any
 import numpy as np
 
 from onboard import spsa
-from onboard.agent import AgentConfig, AlgorithmParams, PeriodTiming
+from onboard.agent import AgentConfig, AlgorithmParams, PeriodTiming, RateMode
 from onboard.autopilot import BACKENDS
+from onboard.dataplane import DataParams
 from onboard.geo import Geodetic
 from onboard.rssi import FilterParams
 from onboard.signing import SigningKeyError, load_key
 
 _TOP = {"signing", "id", "sysid", "seed", "mission_start", "origin", "flight", "workspace",
         "radios",
-        "timing", "algorithm", "filter", "safety", "failsafe", "autopilot"}
+        "timing", "algorithm", "filter", "safety", "failsafe", "autopilot", "rates"}
 
 
 class ConfigError(ValueError):
@@ -250,11 +262,16 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
     ports = tuple(radio_port_name(n) for n in nbs)
 
     t = r.table(data, "timing", {f.name for f in fields(PeriodTiming)})
-    timing = PeriodTiming(**{f.name: (r.integer(t, f.name, f"timing.{f.name}", f.default,
-                                                lo=1, hi=20) if f.name == "pairs" else
-                                      r.number(t, f.name, f"timing.{f.name}", f.default,
-                                               positive=True))
-                             for f in fields(PeriodTiming)})
+    tk = {f.name: (r.integer(t, f.name, f"timing.{f.name}", f.default, lo=0, hi=20)
+                   if f.name == "pairs" else
+                   r.number(t, f.name, f"timing.{f.name}", f.default, lo=0.0, hi=3600.0)
+                   if f.name == "plan_s" else
+                   r.number(t, f.name, f"timing.{f.name}", f.default, positive=True))
+          for f in fields(PeriodTiming)}
+    try:
+        timing = PeriodTiming(**tk)
+    except ValueError as e:
+        raise r.err("timing", str(e)) from None
 
     alg_d = r.table(data, "algorithm", {f.name for f in fields(AlgorithmParams)})
     base = AlgorithmParams()
@@ -317,6 +334,40 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
     if sign_ap and key is None:
         raise r.err("signing.autopilot", "needs signing.key_file")
 
+    rates = None
+    if "rates" in data:
+        rt = r.table(data, "rates", {"demand", "bytes_per_unit", "body_bytes", "rto_s",
+                                     "max_tries", "xhat_retry_s"})
+        dem = rt.get("demand", {})
+        if not isinstance(dem, dict):
+            raise r.err("rates.demand", f"expected a table {{dest id = a_i}}, got {dem!r}")
+        demand: dict[int, float] = {}
+        for k in dem:
+            try:
+                dest = int(k)
+            except ValueError:
+                raise r.err(f"rates.demand.{k}", "expected a node id as key") from None
+            if dest == aid or not 0 <= dest <= 255:
+                raise r.err(f"rates.demand.{k}", "a flow destination other than this agent")
+            demand[dest] = r.number(dem, k, f"rates.demand.{k}", lo=0.0, hi=1e4)
+        dp = DataParams()
+        try:
+            data_params = DataParams(
+                bytes_per_unit=r.number(rt, "bytes_per_unit", "rates.bytes_per_unit",
+                                        dp.bytes_per_unit, positive=True),
+                body_bytes=r.integer(rt, "body_bytes", "rates.body_bytes", dp.body_bytes,
+                                     lo=1, hi=255),
+                rto_s=r.number(rt, "rto_s", "rates.rto_s", dp.rto_s, positive=True),
+                max_tries=r.integer(rt, "max_tries", "rates.max_tries", dp.max_tries, lo=1,
+                                    hi=100))
+        except ValueError as e:
+            raise r.err("rates", str(e)) from None
+        rates = RateMode(demand=demand, data=data_params,
+                         xhat_retry_s=r.number(rt, "xhat_retry_s", "rates.xhat_retry_s", 0.5,
+                                               positive=True))
+        if timing.plan_s <= 0:
+            raise r.err("timing.plan_s", "rate mode ([rates]) needs a plan phase: plan_s > 0")
+
     ap = r.table(data, "autopilot", {"backend"})
     backend = ap.get("backend", "mavlink")
     if backend not in BACKENDS:
@@ -330,7 +381,7 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
         radio_heartbeat_hz=hb_hz, radio_idle_heartbeat_hz=idle_hz, heartbeat_timeout_s=hb_to,
         link_timeout_s=link_to,
         takeoff=takeoff and not fixed, seed=seed, signing_key=key, sign_autopilot=sign_ap,
-        fixed=fixed)
+        fixed=fixed, rates=rates)
     return AgentFile(cfg, backend, ports, source)
 
 

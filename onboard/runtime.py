@@ -234,6 +234,9 @@ class AgentRuntime:
             self.ports[name] = Port(name, conn, self.cfg.sysid)
         if events is not None:
             self.ports[EVENTS] = Port(EVENTS, events, self.cfg.sysid)
+        elif self.cfg.rates is not None:
+            raise AgentStartError(f"{af.source}: rate mode ([rates]) needs --events, the link "
+                                  f"to the ground station")
         self._wake = asyncio.Event()
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -297,7 +300,8 @@ class AgentRuntime:
         self._next_keepalive = now + 1.0
         hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
                                          0, 0, M.MAV_STATE_ACTIVE, 3)
-        for name in (AUTOPILOT, EVENTS):
+        # In rate mode the agent heartbeats on its ground link itself.
+        for name in (AUTOPILOT, EVENTS) if self.cfg.rates is None else (AUTOPILOT,):
             p = self.ports.get(name)
             if p is not None and p.udpout and name in self.agent.ports:
                 self.agent.ports[name].send(hb, now)

@@ -20,7 +20,7 @@ import pytest
 
 from onboard.autopilot import mavsdk_url
 from onboard.config import ConfigError, load_agent_config, parse_agent_config
-from onboard.runtime import split_serial
+from onboard.runtime import AgentRuntime, AgentStartError, split_serial
 from tests.conftest import stop_process
 from tests.test_harness import REPO, HarnessProcess
 
@@ -149,12 +149,34 @@ def test_example_config_loads_with_documented_values():
     ({"id": 1, "origin": ORIGIN, "safety": {"max_stp_m": 3}}, "safety.max_stp_m",
      "unknown key"),
     ({"id": 1, "origin": ORIGIN, "extra": 1}, "extra", "unknown key"),
+    ({"id": 1, "origin": ORIGIN, "rates": {"demand": {"0": 1.0}}}, "timing.plan_s",
+     "plan phase"),
+    ({"id": 1, "origin": ORIGIN, "timing": {"plan_s": 3}, "rates": {"demand": {"1": 1.0}}},
+     "rates.demand.1", "other than this agent"),
+    ({"id": 1, "origin": ORIGIN, "timing": {"plan_s": 3}, "rates": {"demand": {"0": -2}}},
+     "rates.demand.0", "[0, 10000]"),
+    ({"id": 1, "origin": ORIGIN, "timing": {"pairs": 0}}, "timing", "plan phase"),
 ])
 def test_config_errors_name_file_key_and_expectation(doc, key, words):
     with pytest.raises(ConfigError) as e:
         parse_agent_config(doc, "team/agent1.toml")
     assert e.value.key == key and words in e.value.expected
     assert str(e.value).startswith(f"team/agent1.toml: {key}: ")
+
+
+def test_rate_mode_config():
+    af = parse_agent_config({"id": 3, "origin": ORIGIN,
+                             "timing": {"pairs": 0, "plan_s": 3.0, "move_s": 8.0},
+                             "rates": {"demand": {"1": 1.5}, "bytes_per_unit": 250.0,
+                                       "rto_s": 0.5}}, "a3.toml")
+    c = af.config
+    assert c.timing.period_s == pytest.approx(2.0 + 3.0 + 8.0)
+    assert [p[0] for p in c.timing.phases()] == ["flood", "plan", "move3"]
+    assert dict(c.rates.demand) == {1: 1.5}
+    assert (c.rates.data.bytes_per_unit, c.rates.data.rto_s) == (250.0, 0.5)
+    # without --events the agent cannot reach the ground station: refused before connecting
+    with pytest.raises(AgentStartError, match="needs --events"):
+        AgentRuntime(af, "udpout:127.0.0.1:9", [])
 
 
 def test_config_error_before_anything_connects(tmp_path):
