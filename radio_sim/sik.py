@@ -35,6 +35,11 @@ API
     TXPOWER of that radio, snapped to the board's levels (as ``ATS4=n`` does); returns the level.
 ``link.counters(side) -> SikCounters``, ``link.status(side) -> dict``
     metrics, and the fields the next status report would carry.
+``link.airtime_s(side) -> float``
+    seconds the radio on ``side`` has spent transmitting up to ``link.now`` (every packet:
+    data, commands, statistics, yields; each for the firmware's flight-time estimate below, the
+    part of a packet still on the air not yet counted).  Other radios on a shared band see it
+    as interference (``sitl.fastsim``); reading it changes nothing.
 
 Models (and where they come from)
 ---------------------------------
@@ -290,9 +295,13 @@ class _Radio:
     idle_raw: float = 0.0
     #: reception constants for packets from the far radio under the current channel (None: stale)
     rxc: tuple | None = None
-    #: idle (noise) register readings, jittered and clipped, drawn ahead from noise_rng
+    #: idle (noise) register readings at the current idle level, jittered and clipped, from
+    #: normal draws fetched ahead from noise_rng
     noise_rng: np.random.Generator | None = None
     noise_reads: Iterator[int] | None = None
+    #: ticks spent transmitting (packets started so far) and the tick the last one ends
+    air_ticks: int = 0
+    air_end: int = 0
     remote_cmd: bytes | None = None
     injected: bytes = b""
     at_token: int = 0
@@ -664,6 +673,16 @@ class SikLink:
         r.at.values[PARAM_INDEX["TXPOWER"]] = level
         return level
 
+    def airtime_s(self, side: str) -> float:
+        """Seconds the radio on ``side`` has been transmitting, up to ``now``."""
+        r = self._radio(side)
+        ticks = float(r.air_ticks)
+        if ticks:
+            now_tick = (self._now - self._epoch) / TICK_S
+            if r.air_end > now_tick:
+                ticks -= r.air_end - now_tick   # the packet on the air now: its part so far
+        return ticks * TICK_S
+
     def tx_power(self, side: str) -> int:
         """Current TXPOWER of the radio on ``side`` in dBm."""
         return self._radio(side).txpower
@@ -774,21 +793,26 @@ class SikLink:
         r.average_noise = (next(r.noise_reads) + 3 * r.average_noise) // 4
 
     def _set_idle(self, r: _Radio, interference_mw: float) -> None:
-        """Interference at ``r`` changed: new idle level, new noise readings."""
+        """Interference at ``r`` changed: new idle level (and noise readings at that level)."""
         r.interference_mw = interference_mw
         r.idle_raw = _raw(r.noise_mw + interference_mw)
         r.rxc = None
         jitter = r.p.noise_jitter_raw
-        if jitter > 0.0:
+        if jitter <= 0.0:
+            r.noise_reads = repeat(_clip_raw(r.idle_raw))
+        elif r.noise_reads is None:
+            # Each reading uses the idle level when it is read, so a new level (a shared band
+            # changes it at every channel step) keeps the normal draws: no batch is discarded,
+            # and a negligible interferer leaves the readings as they were.
             draw = r.noise_rng.standard_normal
 
-            def batch() -> list[int]:
-                x = np.floor(r.idle_raw + jitter * draw(_BATCH) + 0.5)
-                return np.clip(x, 0, SIK_RAW_MAX).astype(np.int64).tolist()
+            def readings() -> Iterator[int]:
+                while True:
+                    for z in draw(_BATCH).tolist():
+                        v = math.floor(r.idle_raw + jitter * z + 0.5)
+                        yield 0 if v < 0 else (SIK_RAW_MAX if v > SIK_RAW_MAX else v)
 
-            r.noise_reads = chain.from_iterable(iter(batch, None))
-        else:
-            r.noise_reads = repeat(_clip_raw(r.idle_raw))
+            r.noise_reads = readings()
 
     def _report(self, r: _Radio, t: float) -> None:
         """mavlink.c ``MAVLink_report``"""
@@ -850,7 +874,8 @@ class SikLink:
             r, far = (r0, r1) if i == 0 else (r1, r0)
             tick = self._win_tick
             stats = r.send_statistics
-            last = tick + (air_both if stats else air_yield)
+            air = air_both if stats else air_yield
+            last = tick + air
             t_last = epoch + last * TICK_S
             if t_last > limit or tl <= t_last:
                 break
@@ -859,6 +884,8 @@ class SikLink:
             t = epoch + tick * TICK_S
             self._win_idx, self._win_tick, self._win_t = 1 - i, tick, t
             r.average_noise = (next(r.noise_reads) + 3 * r.average_noise) // 4
+            r.air_ticks += air
+            r.air_end = last
             c = r.c
             if stats:
                 r.send_statistics = False
@@ -911,6 +938,8 @@ class SikLink:
                 kind = _PK_YIELD
         arrive = tick + self.packet_latency + (len(payload) + TRAILER_LEN) * self.ticks_per_byte
         ta = self._epoch + arrive * TICK_S
+        r.air_ticks += arrive - tick
+        r.air_end = arrive
         r.c.packets_sent += 1
         if kind == _PK_DATA:
             r.c.data_packets_sent += 1

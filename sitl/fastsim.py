@@ -22,6 +22,23 @@ Wiring for a scenario (node index = vehicle order):
 - fixed nodes (base stations) have a companion with radio ports but no vehicle;
 - every ``channel_step_s`` the true positions go through the channel and each link gets its
   two directions' gains.
+
+Interference (``[channel] shared_band = true``, the paper's Section V / Fig. 3; off by default,
+when every link is its own SiK pair on its own channel): all radios share one band, so at each
+channel step every receiver also gets, as ``SikLink.set_channel``'s interference, the power of
+every radio of every OTHER link, ``sum p_k h_kj d_k`` (physical form, DESIGN.md
+"Interference"): ``p_k`` that radio's current TXPOWER (agents change it by AT command), ``h_kj``
+the channel truth's gain from its node to the receiver's node at this step, ``d_k`` its duty
+cycle over the last step (``SikLink.airtime_s`` increase / step length, in [0, 1]; 0 at the first
+step).  Radios on the receiving node itself are left out, as in the planner's "physical" model:
+a node does not receive on the band while one of its own radios sends on it (half duplex).
+This is the interferers' average power over the last step, applied over the next one: the TDM
+bursts (a packet either collides with a whole interfering packet or with none) are averaged
+into a steady level, an approximation that shifts the SINR by the duty cycle instead of losing
+the colliding packets only.  It is pessimistic for strong interferers seldom on the air: fig1's
+hovering team (each radio on the air about 2.6% of the time) gets an average SINR near 3 dB and
+loses most packets, where whole-packet collisions would hit about 40%.  No listen-before-talk or
+frequency hopping either: SiK's hopping would make collisions rarer still.
 """
 
 from __future__ import annotations
@@ -182,6 +199,29 @@ class _TimerNode(_Node):
 CompanionFactory = Callable[[VehicleSpec, dict[str, int], Path | None, float], Any]
 
 
+def shared_band_interference_mw(gains_db: np.ndarray, ends: np.ndarray, tx_dbm: np.ndarray,
+                                duty: np.ndarray) -> np.ndarray:
+    """Average interference power (mW) at every link's two receivers on one shared band.
+
+    ``gains_db``: n x n channel truth, [k, m] from node k to node m; ``ends``: E x 2 node
+    indices of each link's sides a and b; ``tx_dbm`` and ``duty``: E x 2, each radio's TXPOWER
+    and fraction of time on the air.  Entry [l, s] sums ``p h d`` over the radios of the other
+    links, except those on the receiving node itself (half duplex: a node does not receive on
+    the band while one of its own radios sends on it, as in the planner's "physical" model).
+    """
+    node = np.asarray(ends, dtype=np.intp).reshape(-1)
+    link = np.repeat(np.arange(len(node) // 2), 2)
+    h = 10.0 ** (np.asarray(gains_db, dtype=float) / 10.0)
+    np.fill_diagonal(h, 0.0)
+    # [transmitting radio, receiving radio]; a masked sum, not BLAS: exact zeros, same bits
+    # on every run
+    hit = (link[:, None] != link[None, :]) & (node[:, None] != node[None, :])
+    c = np.where(hit, h[node[:, None], node[None, :]], 0.0)
+    w = 10.0 ** (np.asarray(tx_dbm, dtype=float).reshape(-1) / 10.0) * \
+        np.asarray(duty, dtype=float).reshape(-1)
+    return (w[:, None] * c).sum(axis=0).reshape(-1, 2)
+
+
 class FastSim:
     """A scenario's team on the virtual clock; :meth:`run_until` advances it.
 
@@ -261,6 +301,14 @@ class FastSim:
         self._timers = _TimerNode()
         self._add(self._timers)
         self._comp_nodes = comp_nodes
+        self.shared_band = scenario.shared_band
+        #: interference (mW) at each link's two receivers (columns a, b) from the last channel
+        #: step; None until the first step or without a shared band
+        self.interference_mw: np.ndarray | None = None
+        if self.shared_band:
+            self._ends = np.array([ln.nodes for ln in self._links], dtype=np.intp).reshape(-1, 2)
+            self._air = np.zeros(self._ends.shape)
+            self._air_t: float | None = None
         self.endpoints: list[Any] = []
         self.epoch_s = epoch_s
         self.events = 0
@@ -323,9 +371,33 @@ class FastSim:
             vnode.vehicle.advance(now)   # batched physics: bring the true state up to now
             self.touch(vnode)
         g = self.channel.gains_db(now, self.positions())[0]
+        if self.shared_band:
+            self._update_shared_band(now, g)
+            return
         for lnode in self._links:
             i, j = lnode.nodes
             lnode.link.set_channel(now, float(g[i, j]), float(g[j, i]))  # advances to now
+            self.touch(lnode)
+
+    def _update_shared_band(self, now: float, g: np.ndarray) -> None:
+        """``update_channel`` on one shared band: gains plus every other link's interference."""
+        links = self._links
+        for lnode in links:
+            lnode.link.advance(now)   # every radio's air time up to now, before any is used
+        air = np.array([[ln.link.airtime_s(s) for s in ("a", "b")] for ln in links])
+        dbm = np.array([[ln.link.tx_power(s) for s in ("a", "b")] for ln in links], dtype=float)
+        if self._air_t is None or now <= self._air_t:
+            duty = np.zeros(air.shape)
+        else:
+            duty = np.clip((air - self._air) / (now - self._air_t), 0.0, 1.0)
+        self._air, self._air_t = air, now
+        i_mw = shared_band_interference_mw(g, self._ends, dbm, duty)
+        self.interference_mw = i_mw
+        for lnode, (ia, ib) in zip(links, i_mw.tolist(), strict=True):
+            i, j = lnode.nodes
+            lnode.link.set_channel(now, float(g[i, j]), float(g[j, i]),
+                                   10.0 * math.log10(ia) if ia > 0.0 else None,
+                                   10.0 * math.log10(ib) if ib > 0.0 else None)
             self.touch(lnode)
 
     def run_until(self, t_end: float) -> None:

@@ -39,7 +39,10 @@ Example (every table but ``vehicles`` is optional)::
     stds = [40.0]       # isotropic std per component, m
     weights = [1.0]
 
-    [channel]           # radio_sim.channel.ChannelModel.from_config
+    [channel]           # radio_sim.channel.ChannelModel.from_config, and:
+    shared_band = false # true: every radio on ONE band (the paper's Section V, Fig. 3), so
+                        # every transmitting radio interferes with every other link's receivers
+                        # (sitl.fastsim); false: one band per link, no interference
     [radio]             # radio_sim.sik.SikParams fields, or preset = "ubc-2018"
     [algorithm]         # read by the onboard agent (kept as given here)
     [rates]             # rate-constrained mission (Section V): read by sitl.rates
@@ -64,6 +67,9 @@ DEFAULT_ORIGIN = Geodetic(49.2574, -123.2432, 80.0)
 DEFAULT_ALTITUDE_M = 20.0
 TOPOLOGIES = ("delaunay", "all", "explicit")
 EVENT_KINDS = ("gaussian_mixture", "uniform")
+#: keys of ``[channel]`` read here rather than by ``ChannelModel`` (how radios use the bands,
+#: not the gains between nodes)
+CHANNEL_SCENARIO_KEYS = ("shared_band",)
 _TOP_KEYS = {"name", "seed", "periods", "origin", "workspace", "vehicles", "topology", "events",
              "channel", "radio", "algorithm", "rates"}
 
@@ -157,7 +163,13 @@ class Scenario:
 
     def channel_model(self) -> ChannelModel:
         """The channel truth for the team (node index = vehicle order), seeded from ``seed``."""
-        return ChannelModel.from_config(len(self.vehicles), self.channel, seed=self.seed)
+        return ChannelModel.from_config(len(self.vehicles), _gain_config(self.channel),
+                                        seed=self.seed)
+
+    @property
+    def shared_band(self) -> bool:
+        """Whether every radio shares one band (``[channel] shared_band``, default false)."""
+        return bool(self.channel.get("shared_band", False))
 
     def sik_params(self, side: str = "a") -> SikParams:
         """Radio parameters of every link end (``side`` picks a preset's radio)."""
@@ -355,8 +367,10 @@ def parse_scenario(raw: dict[str, Any], source: str = "<scenario>") -> Scenario:
 
     events = _events(raw.get("events", {}), fail)
     channel = _table(raw.get("channel", {}), "channel", fail)
+    if not isinstance(channel.get("shared_band", False), bool):
+        raise fail("channel.shared_band", "true or false")
     try:
-        ChannelModel.from_config(len(vehicles), channel, seed=seed)
+        ChannelModel.from_config(len(vehicles), _gain_config(channel), seed=seed)
     except (TypeError, ValueError) as e:
         raise fail("channel", str(e)) from None
     radio = _table(raw.get("radio", {}), "radio", fail)
@@ -374,6 +388,11 @@ def parse_scenario(raw: dict[str, Any], source: str = "<scenario>") -> Scenario:
     except (TypeError, ValueError) as e:
         raise fail("radio", str(e)) from None
     return sc
+
+
+def _gain_config(channel: dict[str, Any]) -> dict[str, Any]:
+    """The ``[channel]`` keys that ``ChannelModel.from_config`` reads."""
+    return {k: v for k, v in channel.items() if k not in CHANNEL_SCENARIO_KEYS}
 
 
 def _events(e: Any, fail: Any) -> EventDistribution:
