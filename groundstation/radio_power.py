@@ -15,15 +15,21 @@ a power budget (10) or, through interference, another link's capacity (8): where
 budget breaks, its links are lowered to the level below, largest first, until the budget
 holds. The snapped plan is then re-checked with :func:`groundstation.planner.check_plan` from
 positions and powers alone; it is feasible only if the original was and nothing is violated.
+
+Control traffic (heartbeats, positions, Floodmin, the plans themselves) crosses every radio
+link, whether the plan routes data over it or not, and the lowest level leaves a long link
+deaf. ``floor_dbm`` with ``links`` (the radio links, undirected pairs of node ids) sets every
+direction of every radio link to at least that level, adding the links the plan left out
+(carrying no flow, capacity 0), before budgets are repaired and the plan re-checked.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
-from .planner import Plan, check_plan
+from .planner import LinkPlan, Plan, check_plan
 
 #: SiK radio.c power tables per board, dBm (the same table as the radio emulation's).
 SIK_TX_POWER_LEVELS_DBM: dict[str, tuple[int, ...]] = {
@@ -92,18 +98,31 @@ class SnappedPlan:
 
 
 def snap_plan(plan: Plan, board: str | Mapping[int, str] = "hm-trp",
-              tol: float = 1e-7) -> SnappedPlan:
+              tol: float = 1e-7, floor_dbm: float | None = None,
+              links: Sequence[tuple[int, int]] | None = None) -> SnappedPlan:
     """``plan`` with every link at its SiK level, re-checked (see the module docstring).
 
-    ``board``: one board for every node, or per transmitting node id.
+    ``board``: one board for every node, or per transmitting node id; ``floor_dbm`` and
+    ``links``: the control-traffic floor on every radio link.
     """
     def board_of(node: int) -> str:
         return board if isinstance(board, str) else board[node]
 
     p_max = {nd.id: nd.p_max for nd in plan.nodes}
+    present = {nd.id for nd in plan.nodes}
+    if floor_dbm is not None and links:
+        have = {(lk.src, lk.dst) for lk in plan.links}
+        extra = [LinkPlan(i, j, 0, 0.0, 0.0) for a, b in links for i, j in ((a, b), (b, a))
+                 if i in present and j in present and (i, j) not in have]
+        plan = replace(plan, links=(*plan.links, *extra))
     key = [(lk.src, lk.dst, lk.band) for lk in plan.links]
     lv = {k: level_up(board_of(k[0]), w_to_dbm(lk.power_w))
           for k, lk in zip(key, plan.links, strict=True)}
+    if floor_dbm is not None:
+        on_radio = None if links is None else {frozenset(p) for p in links}
+        for k in key:
+            if on_radio is None or frozenset(k[:2]) in on_radio:
+                lv[k] = max(lv[k], level_up(board_of(k[0]), floor_dbm))
     lowered: list[tuple[int, int, int]] = []
     for node, budget in p_max.items():
         mine = sorted((k for k in key if k[0] == node), key=lambda k: -lv[k])

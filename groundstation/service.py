@@ -111,6 +111,9 @@ class GcsConfig:
     period_s: float                   # the agents' period length (the station's period
     #                                   clock, against which XHATs far ahead are refused)
     board: str = "hm-trp"             # SiK board for snap_plan
+    #: lowest level of every radio link (request.settings.links), for control traffic; a plan
+    #: that does not hold with it is re-snapped without it (counted in ``floor_dropped``)
+    min_level_dbm: float | None = None
     retry_s: float = 0.5              # resend an unacknowledged PLAN (+ its ROUTEs)
     wait_s: float = 2.0               # after the first XHAT of period k, wait at most this
     heartbeat_timeout_s: float = 5.0  # an agent with no HEARTBEAT for this long is lost
@@ -210,7 +213,7 @@ class GroundStation:
              "xhat_implausible", "xhat_overflow", "xhat_fixed", "ack", "ack_wrong_id",
              "ack_unknown", "projections", "infeasible", "solver_errors", "plans_sent",
              "resends", "forward_in_bytes", "forward_dropped", "handler_errors",
-             "write_errors"), 0)
+             "write_errors", "floor_dropped"), 0)
 
     @staticmethod
     def _check(cfg: GcsConfig) -> None:
@@ -500,7 +503,11 @@ class GroundStation:
         msgs: dict[int, list[Any]] | None = None
         try:
             plan = self._planner(nodes, tuple(flows)).project(positions, targets, flows)
-            snapped = snap_plan(plan, self.cfg.board)
+            snapped = snap_plan(plan, self.cfg.board, floor_dbm=self.cfg.min_level_dbm,
+                                links=self.cfg.request.settings.links)
+            if not snapped.feasible and plan.feasible and self.cfg.min_level_dbm is not None:
+                self.counters["floor_dropped"] += 1
+                snapped = snap_plan(plan, self.cfg.board)
         except Exception:
             self.counters["solver_errors"] += 1
             log.exception("period %d: projection failed", k)

@@ -56,6 +56,15 @@ fresh ``Delta`` each (``move1#2`` ...), and the update uses the mean of the ``m`
 If Floodmin does not complete (a neighbour's message missing in some round), the agent does
 not take the coverage step this period, whatever it believes ``i*`` is: two robots moving for
 one event is worse than none.
+
+Clock offsets between vehicles (their ``SYSTEM_TIME``): a neighbour's message for round ``r``
+must arrive before the receiver folds round ``r`` in, at the start of its round ``r + 1``
+(messages that come before the receiver's period has begun are kept).  The tolerance is about
+one round (``flood_s / floodmin_rounds``) less the radio's latency (0.1-0.3 s on SiK) and, with
+copies, less the copies' spacing: about 0.3 s with the defaults of ``sitl.rates``.  Measured
+there (fig3, 25 periods, one vehicle's clock off): Floodmin complete in 99% of agent-periods at
+0.3 s, 81% at 0.6 s and 83% at 1.0 s (``tests/test_faults.py``).  Beyond the tolerance only
+coverage steps are lost; the plan phase (seconds long) and the safety filter are unaffected.
 """
 
 from __future__ import annotations
@@ -128,6 +137,9 @@ __all__ = ["AUTOPILOT", "EVENTS", "GUIDED", "STATES", "STREAMS", "Agent", "Agent
 #: Events are kept for at most this many periods ahead, and at most this many in all.
 EVENT_HORIZON = 8
 MAX_EVENTS = 64
+#: Spacing of a Floodmin round's copies, as a fraction of the round (a copy must still arrive,
+#: after the radio's ~0.1-0.3 s of TDM latency, before the round ends).
+FLOOD_COPY_GAP = 0.3
 #: A change of the autopilot clock's offset larger than this needs a second reading.
 CLOCK_JUMP_S = 5.0
 
@@ -200,6 +212,9 @@ class AlgorithmParams:
     eps: spsa.StepSchedule = field(default_factory=lambda: spsa.StepSchedule("constant", 5.0))
     cost: str = "quadratic"
     floodmin_rounds: int = 3
+    #: copies of each round's message, ``FLOOD_COPY_GAP`` of a round apart: SiK does not
+    #: retransmit, and one lost message makes the whole period's Floodmin incomplete
+    floodmin_copies: int = 1
 
 
 @dataclass(frozen=True)
@@ -713,7 +728,9 @@ class Agent:
         """Phase boundaries and Floodmin round starts within a period, sorted."""
         tm, rounds = self.cfg.timing, self.cfg.algorithm.floodmin_rounds
         edges = {s for _, s, _ in self._phases} | {tm.period_s}
-        edges |= {r * tm.flood_s / rounds for r in range(rounds)}
+        step = tm.flood_s / rounds
+        copies = self.cfg.algorithm.floodmin_copies
+        edges |= {(r + c * FLOOD_COPY_GAP) * step for r in range(rounds) for c in range(copies)}
         return sorted(edges)
 
     @functools.cached_property
@@ -866,8 +883,12 @@ class Agent:
         self._u2s: list[np.ndarray] = []
         self._link_log: dict[int, dict[str, float | None]] = {}
         self._eps = alg.eps(k)
-        self._flood = {}
+        # A neighbour whose clock runs a little ahead sends its round 0 before this period
+        # begins here: keep what already came for period k.
+        self._flood = {r: kept for r, got in self._flood.items()
+                       if (kept := {p: m for p, m in got.items() if m.period == k % 2**32})}
         self._round_sent = -1
+        self._copy_sent = -1
         z = self.event_z.get(k)
         # A fixed node relays Floodmin but is never a candidate for i*.
         d = float(np.linalg.norm(z - self.x)) if z is not None and not self.cfg.fixed \
@@ -876,17 +897,21 @@ class Agent:
         self._flood_complete = z is not None
 
     _round_sent = -1
+    _copy_sent = -1
     _sending = False
 
     def _flood_round(self, now: float, into: float) -> None:
-        rounds = self.cfg.algorithm.floodmin_rounds
-        r = min(int(into / (self.cfg.timing.flood_s / rounds)), rounds - 1)
-        if r <= self._round_sent:
+        alg = self.cfg.algorithm
+        rounds = alg.floodmin_rounds
+        step = self.cfg.timing.flood_s / rounds
+        r = min(int(into / step), rounds - 1)
+        c = min(int((into - r * step) / (FLOOD_COPY_GAP * step) + 1e-9), alg.floodmin_copies - 1)
+        if r < self._round_sent or (r == self._round_sent and c <= self._copy_sent):
             return
         # Before sending round r, fold in what arrived for round r - 1.
-        if r > 0:
+        if r > self._round_sent and r > 0:
             self._fold(r - 1)
-        self._round_sent = r
+        self._round_sent, self._copy_sent = r, c
         d, best_id = self._best
         msg = Floodmin(self._k % 2**32, r, best_id, self.cfg.id,
                        d if math.isfinite(d) else 3.0e38).to_tunnel()

@@ -280,6 +280,8 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
         kw[key] = r.number(alg_d, key, f"algorithm.{key}", getattr(base, key))
     kw["floodmin_rounds"] = r.integer(alg_d, "floodmin_rounds", "algorithm.floodmin_rounds",
                                       base.floodmin_rounds, lo=1, hi=255)
+    kw["floodmin_copies"] = r.integer(alg_d, "floodmin_copies", "algorithm.floodmin_copies",
+                                      base.floodmin_copies, lo=1, hi=3)
     for key, choices in (("penalty", spsa.PENALTIES), ("cost", tuple(spsa.COSTS))):
         v = alg_d.get(key, getattr(base, key))
         if v not in choices:

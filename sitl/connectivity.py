@@ -64,7 +64,8 @@ class ConnectivitySetup:
             if key in a:
                 kw[key] = a.pop(key)
         alg_kw: dict[str, Any] = {}
-        for key in ("kappa_1", "h_1", "penalty", "softness_db", "cost", "floodmin_rounds"):
+        for key in ("kappa_1", "h_1", "penalty", "softness_db", "cost", "floodmin_rounds",
+                    "floodmin_copies"):
             if key in a:
                 alg_kw[key] = a.pop(key)
         for key in ("gamma", "eps"):

@@ -22,7 +22,9 @@ still cost in lost packets the data plane's per-hop retransmission recovers.
 ``demand`` to ``dest``), ``bytes_per_unit`` (payload bytes per second per rate unit), ``K``,
 ``gap_db``, ``margin_db``, ``fit_distance_m``, ``interference`` (``none``: every link is its
 own SiK pair on its own channel, as the simulator's links are), ``board`` (SiK power table),
-``p_max_dbm`` (power budget per node, default the board's maximum), ``trust_region_m``,
+``p_max_dbm`` (power budget per node, default the board's maximum times the node's radios),
+``min_level_dbm`` (every radio link's lowest level, for the control traffic every link
+carries: heartbeats, positions, Floodmin; default 17), ``trust_region_m``,
 ``transient`` (periods left out of the delivered-rate score; default a quarter of the run, at
 most 10), and ``timing = {flood_s, plan_s, move_s}``.
 """
@@ -32,7 +34,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -49,11 +51,19 @@ from onboard.signing import passphrase_key
 from radio_sim.pathloss import LogDistancePathLoss
 from sitl.connectivity import EVENT_LEAD_S, MISSION_START_S, draw_events
 from sitl.fastsim import FastSim
+from sitl.faults import (
+    FailingProjections,
+    Fault,
+    OutageChannel,
+    Switchable,
+    constraint_violations,
+    score,
+)
 from sitl.outputs import write_metrics
 from sitl.scenario import Scenario, ScenarioError
 
 _KEYS = {"dest", "demand", "bytes_per_unit", "K", "gap_db", "margin_db", "fit_distance_m",
-         "interference",
+         "interference", "min_level_dbm",
          "board", "p_max_dbm", "trust_region_m", "transient", "timing"}
 
 
@@ -72,6 +82,7 @@ class RatesSetup:
     interference: str = "none"
     board: str = "hm-trp"
     p_max_dbm: float | None = None
+    min_level_dbm: float | None = 17.0
     trust_region_m: float = 20.0
     transient: int = 10
     timing: PeriodTiming = field(default_factory=lambda: PeriodTiming(
@@ -113,6 +124,7 @@ class RatesSetup:
         for key in ("max_step_m", "min_separation_m", "window"):
             if key in a:
                 kw[key] = a[key]
+        alg["floodmin_copies"] = int(a.get("floodmin_copies", 2))
         setup = cls(periods=periods or sc.periods, algorithm=AlgorithmParams(**alg), **kw)
         setup.check(sc)
         return setup
@@ -157,9 +169,13 @@ def planner_channel(sc: Scenario, setup: RatesSetup) -> Channel:
 
 def plan_request(sc: Scenario, setup: RatesSetup) -> PlanRequest:
     """The ground station's view of the mission: nodes, the flow, the radio links."""
-    p_max_dbm = setup.p_max_dbm if setup.p_max_dbm is not None \
-        else max(SIK_TX_POWER_LEVELS_DBM[setup.board])
-    nodes = tuple(Node(v.id, v.position, v.position, v.fixed, dbm_to_w(p_max_dbm))
+    # Each link end is its own radio, so a node's budget (10) is its radios' maximum summed
+    # (a single link can still not exceed one radio's maximum: snapping caps it there).
+    radio_max = dbm_to_w(max(SIK_TX_POWER_LEVELS_DBM[setup.board]))
+    degree = {v.id: sum(v.id in lk for lk in sc.links) for v in sc.vehicles}
+    nodes = tuple(Node(v.id, v.position, v.position, v.fixed,
+                       dbm_to_w(setup.p_max_dbm) if setup.p_max_dbm is not None
+                       else radio_max * max(1, degree[v.id]))
                   for v in sc.vehicles)
     demand = {v.id: float(setup.demand) for v in sc.vehicles
               if not v.fixed and v.id != setup.dest}
@@ -199,10 +215,12 @@ class RatesReport:
 
 def run_rates(sc: Scenario, out: Path, periods: int | None = None,
               setup: RatesSetup | None = None,
-              progress: Callable[[int, int], None] | None = None) -> RatesReport:
+              progress: Callable[[int, int], None] | None = None,
+              faults: Sequence[Fault] = ()) -> RatesReport:
     """Fly the mission; writes metrics, tlogs, plans and plots to ``out``.
 
-    ``progress(done, total)`` is called as each period ends."""
+    ``progress(done, total)`` is called as each period ends; ``faults`` are injected as
+    ``sitl.faults`` describes, and scored in the report."""
     setup = setup or RatesSetup.from_scenario(sc, periods)
     if periods is not None:
         setup = replace(setup, periods=periods)
@@ -227,17 +245,66 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
                           rates=RateMode(demand=mine, data=data_params))
         agent = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
         agents[spec.id] = agent
+        if any(f.kind == "vehicle_lost" and f.node == spec.id for f in faults):
+            switches[spec.id] = Switchable(agent)
+            return switches[spec.id]
         return agent
 
+    period = setup.timing.period_s
+    switches: dict[int, Switchable] = {}
+    ids = {v.id for v in sc.vehicles}
+    for f in faults:
+        if f.node is not None and f.node not in ids:
+            raise ValueError(f"fault {f.kind}: no vehicle {f.node}")
+        if f.link is not None and tuple(f.link) not in sc.links \
+                and tuple(f.link[::-1]) not in sc.links:
+            raise ValueError(f"fault {f.kind}: no radio link {f.link}")
     wall0 = time.perf_counter()
     sim = FastSim(sc, run_dir=out / "tlogs", companion=factory)
     gcs = GroundStation(GcsConfig(
         request=request,
         agents=tuple(AgentEntry(v.id, v.sysid, f"agent{v.id}") for v in sc.vehicles),
         period_s=setup.timing.period_s, board=setup.board, signing_key=key,
-        charge_solve_time=True), run_dir=out / "gcs", epoch_s=sim.epoch_s)
-    sim.add_endpoint(gcs, {f"agent{v.id}": (v.id, "events") for v in sc.vehicles})
-    period = setup.timing.period_s
+        charge_solve_time=True, min_level_dbm=setup.min_level_dbm), run_dir=out / "gcs",
+        epoch_s=sim.epoch_s)
+    station: Any = gcs
+    if any(f.kind == "gcs_outage" for f in faults):
+        station = Switchable(gcs)
+    sim.add_endpoint(station, {f"agent{v.id}": (v.id, "events") for v in sc.vehicles})
+    cuts = []
+    for f in faults:
+        t0, t1 = f.window(MISSION_START_S, period)
+        if f.kind == "vehicle_lost":
+            sim.at(t0, lambda now, sw=switches[f.node]: setattr(sw, "on", False))
+        elif f.kind == "gcs_outage":
+            sim.at(t0, lambda now: setattr(station, "on", False))
+            sim.at(t1, lambda now: setattr(station, "on", True))
+        elif f.kind == "link_outage":
+            cuts.append((sc.index(f.link[0]), sc.index(f.link[1]), t0, t1))
+        elif f.kind == "clock_offset":
+            if f.node in sim.vehicles:
+                sim.vehicles[f.node].config.epoch_unix += f.offset_s
+            else:   # a fixed node keeps its own clock
+                agents[f.node].unix_offset = (agents[f.node].unix_offset or 0.0) + f.offset_s
+    if cuts:
+        sim.channel = OutageChannel(sim.channel, cuts)
+    failing = [(f.at_period, f.at_period + f.periods) for f in faults
+               if f.kind == "solver_failure"]
+    if failing:
+        FailingProjections(gcs, failing)
+    mobile = np.array([not v.fixed for v in sc.vehicles])
+    checks = {"samples": 0, "outside_fence": 0, "too_close": 0, "min_separation_m": math.inf}
+
+    def check(now: float) -> None:
+        o, c, sep = constraint_violations(sim.positions(), mobile, sc.workspace,
+                                          setup.min_separation_m)
+        checks["samples"] += 1
+        checks["outside_fence"] += o
+        checks["too_close"] += c
+        checks["min_separation_m"] = min(checks["min_separation_m"], sep)
+        sim.at(now + 1.0, check)
+
+    sim.at(MISSION_START_S, check)
     samples: list[dict[int, int]] = []
 
     def sample(now: float) -> None:
@@ -255,12 +322,13 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
     sim.run_until(t_end + 0.5)
     sim.close()
     wall = time.perf_counter() - wall0
-    return _report(sc, setup, out, events, agents, gcs, samples, wall, t_end)
+    return _report(sc, setup, out, events, agents, gcs, samples, wall, t_end, faults, checks)
 
 
 def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
             agents: dict[int, Agent], gcs: GroundStation, samples: list[dict[int, int]],
-            wall: float, t_end: float) -> RatesReport:
+            wall: float, t_end: float, faults: Sequence[Fault] = (),
+            checks: dict[str, Any] | None = None) -> RatesReport:
     K = setup.periods
     period = setup.timing.period_s
     unit = setup.bytes_per_unit * period   # bytes per period of one rate unit
@@ -290,9 +358,14 @@ def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
     lo = np.maximum(0, idx - max(1, setup.window))
     windowed = (csum[idx] - csum[lo]) / (idx - lo)
     recs = {r["period"]: r for r in gcs.records}
+    by_k: dict[int, list[Any]] = {}
+    for a in agents.values():
+        for pr in a.records:
+            by_k.setdefault(pr.k, []).append(pr)
     rows = []
     for k in range(K):
         r = recs.get(k, {})
+        prs = by_k.get(k, [])
         rows.append({"period": k, "cost": round(float(cost[k]), 3),
                      "windowed_cost": round(float(windowed[k]), 3),
                      "demanded": setup.demand * len(sources),
@@ -303,7 +376,11 @@ def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
                      if r.get("flows") else None,
                      "feasible": r.get("snapped_feasible"), "solve_s": r.get("solve_s"),
                      "iterations": r.get("iterations"),
-                     "ack_latency_s": r.get("ack_latency_s")})
+                     "ack_latency_s": r.get("ack_latency_s"),
+                     "agents_in_period": len(prs),
+                     "floodmin_complete": sum(bool(pr.floodmin_complete) for pr in prs),
+                     "plans_applied": sum(pr.plan == "applied" for pr in prs),
+                     "plans_held": sum(pr.plan in ("infeasible", "timeout") for pr in prs)})
     write_metrics(out, rows)
     tr = setup.transient
     after = per[tr:]
@@ -332,8 +409,16 @@ def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
                         "all_acked": sum(r.get("ack_latency_s") is not None
                                          for r in projections)},
         "cost_first": float(windowed[0]), "cost_last": float(windowed[-1]),
+        "constraints": checks or {},
+        "refused": {
+            "agents": {str(vid): {c: a.counters[c] for c in
+                                  ("foreign_source", "not_for_us", "bad_position", "bad_tunnel",
+                                   "plans_stale")}
+                       for vid, a in agents.items()},
+            "ground_station": dict(getattr(gcs, "counters", {}))},
         "files": files,
     }
+    data["faults"] = [score(f, data, rows, gcs.records, period) for f in faults]
     (out / "report.json").write_text(json.dumps(data))
     return RatesReport(out, data)
 

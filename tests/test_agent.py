@@ -144,6 +144,36 @@ def test_a_fixed_base_station_relays_floodmin_and_never_moves():
         Agent(AgentConfig(id=9, sysid=9, origin=sc.origin, radios={}, fixed=True))
 
 
+def test_floodmin_copies_survive_a_lost_message():
+    """Each round's message goes twice; a loss of one copy no longer spoils the period."""
+    from onboard.protocol import Floodmin
+
+    sc = line_scenario(3, spacing_m=40.0, seed=2)
+    sim, agents = _team(sc, alg=AlgorithmParams(floodmin_copies=2))
+    P = _announce(sim, agents, [np.array([150.0, 10.0])] * 5)
+    # the middle agent drops the first copy of every round from vehicle 3
+    mid = agents[2]
+    orig = mid._tunnel
+    seen: set[tuple[int, int]] = set()
+
+    def lossy(m, now, port):
+        if m.get_type() == "TUNNEL" and m.payload_type == Floodmin.TYPE and \
+                m.get_srcSystem() == 3:
+            p = Floodmin.unpack(bytes(m.payload[:m.payload_length]))
+            if (p.period, p.round) not in seen:
+                seen.add((p.period, p.round))
+                return
+        orig(m, now, port)
+
+    mid._tunnel = lossy
+    sim.run_until(START + 4 * P + 1.0)
+    assert len(seen) >= 12
+    for a in agents.values():
+        # 2 copies x 3 rounds per period, and 4 of period 4's 6 in its first second
+        assert a.counters["floodmin_sent"] == 2 * 3 * len(a.records) + 4
+        assert all(r.floodmin_complete and r.i_star == 3 for r in a.records)
+
+
 def test_pilot_taking_over_stops_setpoints_until_guided_again():
     sc = line_scenario(2, spacing_m=30.0, seed=1)
     sim, agents = _team(sc)

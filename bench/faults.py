@@ -1,0 +1,131 @@
+"""Faults in flight, as JSON: recovery, refused frames, constraints (``sitl.faults``).
+
+Each fault is injected into the Fig. 3 mission (``sitl/scenarios/fig3.toml``: five robots, each
+sending 1 rate unit to the base station, agents in rate mode, the ground station's projection,
+the data plane over emulated SiK links) at period ``--at``, for 3 periods where it ends; a run
+without a fault, same seed, is the baseline.  Per fault:
+
+- ``recovered_after_periods`` / ``_s``: from the fault's end (a lost vehicle: its loss) to the
+  first of 3 periods in a row whose delivered rate of the live sources is within 5% of their
+  demand; ``replanned_without_it_after_periods`` (vehicle lost): until the station's
+  projection left it out; ``plans_resumed_after_periods``: until a feasible plan was
+  acknowledged by every agent again;
+- ``delivered_vs_baseline``: delivered rate over the run after the transient, live sources
+  only, against the baseline's for the same sources;
+- ``held_during``: agents holding their position (no plan or an infeasible one) per period of
+  the fault; ``floodmin_complete_fraction`` (clock offsets);
+- ``frames_refused``: what the agents and the station counted as refused (foreign sources,
+  not for them, bad payloads, stale plans) and the station's counters;
+- ``violations``: samples (every second, true positions) outside the workspace or closer than
+  the minimum separation; ``min_separation_m``.  Must be 0 everywhere: ``all_safe``.
+
+    python bench/faults.py [--periods 30] [--at 10] [--jobs 2] [--seed 1]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from multiprocessing import get_context
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from _common import machine
+
+FIG3 = Path(__file__).resolve().parent.parent / "sitl" / "scenarios" / "fig3.toml"
+
+
+def faults(at: int) -> dict[str, object]:
+    from sitl.faults import Fault
+
+    return {
+        "none": None,
+        "vehicle_lost": Fault("vehicle_lost", at, node=6),
+        "link_outage": Fault("link_outage", at, 3, link=(1, 2)),
+        "gcs_outage": Fault("gcs_outage", at, 3),
+        "solver_failure": Fault("solver_failure", at, 3),
+        "clock_offset_0.3s": Fault("clock_offset", node=3, offset_s=0.3),
+        "clock_offset_1.0s": Fault("clock_offset", node=3, offset_s=1.0),
+    }
+
+
+def one(name: str, periods: int, at: int, seed: int) -> dict[str, object]:
+    import logging
+
+    logging.disable(logging.WARNING)
+    from sitl.rates import RatesSetup, run_rates
+    from sitl.scenario import load_scenario
+
+    sc = replace(load_scenario(FIG3), seed=seed)
+    setup = replace(RatesSetup.from_scenario(sc, periods), transient=min(4, at))
+    f = faults(at)[name]
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as out:
+        rep = run_rates(sc, Path(out), periods, setup, faults=[f] if f is not None else [])
+    d = rep.data
+    refused = {"agents": sum(sum(v.values()) for v in d["refused"]["agents"].values()),
+               "ground_station": {k: v for k, v in d["refused"]["ground_station"].items()
+                                  if v and k in ("unknown_port", "wrong_sysid", "bad_payload",
+                                                 "tunnel_not_for_us", "xhat_wrong_id",
+                                                 "xhat_late", "ack_wrong_id", "ack_unknown",
+                                                 "solver_errors", "infeasible",
+                                                 "floor_dropped")}}
+    c = d["constraints"]
+    return {"name": name, "wall_s": round(time.perf_counter() - t0, 2),
+            "score": d["faults"][0] if d["faults"] else None,
+            "per_source": d["delivered"]["per_source"],
+            "frames_refused": refused,
+            "violations": c["outside_fence"] + c["too_close"],
+            "min_separation_m": round(c["min_separation_m"], 2), "samples": c["samples"],
+            "period_s": d["period_s"]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--periods", type=int, default=30)
+    ap.add_argument("--at", type=int, default=10)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=1)
+    a = ap.parse_args()
+    names = list(faults(a.at))
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=a.jobs, mp_context=get_context("spawn")) as pool:
+        results = list(pool.map(one, names, [a.periods] * len(names), [a.at] * len(names),
+                                [a.seed] * len(names)))
+    base = results[0]
+    out = {}
+    for r in results[1:]:
+        s = dict(r["score"])
+        live = [k for k in base["per_source"]
+                if not (s["kind"] == "vehicle_lost" and k == "6")]
+        mine = sum(r["per_source"][k] for k in live)
+        ref = sum(base["per_source"][k] for k in live)
+        s["delivered_vs_baseline"] = round(mine / ref, 4) if ref else None
+        s.update(frames_refused=r["frames_refused"], violations=r["violations"],
+                 min_separation_m=r["min_separation_m"], samples=r["samples"],
+                 wall_s=r["wall_s"])
+        out[r["name"]] = s
+    print(json.dumps({
+        "benchmark": "faults", "scenario": "fig3", "periods": a.periods, "fault_at": a.at,
+        "seed": a.seed, "baseline": {"per_source": base["per_source"],
+                                     "violations": base["violations"],
+                                     "wall_s": base["wall_s"]},
+        "faults": out,
+        "all_safe": base["violations"] == 0 and all(v["violations"] == 0
+                                                    for v in out.values()),
+        "wall_s": round(time.perf_counter() - t0, 1), "machine": machine()}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
