@@ -94,3 +94,40 @@ def test_plan_cli_snaps_to_a_board(tmp_path, capsys):
     # the example's budgets are abstract (microwatts): below any SiK level, so reported
     assert rc == 1 and plan["feasible"] is False
     assert any(v.startswith("(10)") for v in rep["violations"])
+
+
+def test_control_floor_covers_every_radio_link_both_ways():
+    # 0 <- 1 <- 2 chain plus a radio link 0-2 that carries nothing: with a floor every
+    # direction of every radio link is at least that level, the idle ones with capacity 0
+    ch = Channel((Band(-60.0, 0.1, 1e-13),), K=5.0, interference="none")
+    nodes = (Node(0, (0.0, 0.0), (0.0, 0.0), True, 0.3),
+             Node(1, (60.0, 0.0), (60.0, 0.0), False, 0.3),
+             Node(2, (120.0, 0.0), (120.0, 0.0), False, 0.3))
+    plan = Planner(PlanRequest(nodes, (Flow(0, {1: 1.0, 2: 1.0}),), ch)).project()
+    assert plan.feasible
+    radio = [(0, 1), (1, 2), (0, 2)]
+    sp = rp.snap_plan(plan, "hm-trp", floor_dbm=11.0, links=radio)
+    assert sp.feasible and sp.violations == ()
+    got = {(k[0], k[1]): lv for k, lv in sp.levels_dbm.items()}
+    want = {(a, b) for x, y in radio for a, b in ((x, y), (y, x))}
+    assert set(got) == want and all(lv >= 11 for lv in got.values())
+    planned = {(lk.src, lk.dst) for lk in plan.links}
+    for lk in sp.plan.links:
+        if (lk.src, lk.dst) not in planned:
+            assert lk.capacity == 0.0
+    # without the floor the plan's own links only, at their planned levels
+    plain = rp.snap_plan(plan, "hm-trp")
+    assert {(k[0], k[1]) for k in plain.levels_dbm} == planned
+    # a floor the budget (10) cannot pay (2 radios x 20 dBm > 0.15 W) yields to it: the
+    # budget repair lowers those links again, and says so
+    tight = Planner(PlanRequest(tuple(replace_pmax(n, 0.15) for n in nodes),
+                                (Flow(0, {1: 1.0, 2: 1.0}),), ch)).project()
+    sp = rp.snap_plan(tight, "hm-trp", floor_dbm=20.0, links=radio)
+    assert sp.feasible and set(sp.lowered) == {(a, b, 0) for a, b in want}
+    assert set(sp.levels_dbm.values()) == {17}
+
+
+def replace_pmax(nd: Node, p: float) -> Node:
+    from dataclasses import replace
+
+    return replace(nd, p_max=p)
