@@ -293,6 +293,35 @@ def _add_plan_parser(sub: argparse._SubParsersAction) -> None:
     pl.set_defaults(func=_cmd_plan)
 
 
+def _cmd_gcs(args: argparse.Namespace) -> int:
+    # Ground-station code only: the station never loads the simulator.
+    from groundstation.runtime import run_cli
+
+    args.out = args.out or str(default_run_dir("gcs"))
+    return run_cli(args)
+
+
+def _add_gcs_parser(sub: argparse._SubParsersAction) -> None:
+    g = sub.add_parser(
+        "gcs", help="the ground-station service in real time: collects the agents' x_hat, "
+                    "projects them (25), sends each agent its PLAN and ROUTEs",
+        description="Reads CONFIG (TOML: the planner's channel, planner, nodes and flows, plus "
+                    "[gcs] and one [[agents]] table per agent with its pymavlink connection "
+                    "string; see groundstation/examples/gcs.toml). Exit status 0 when stopped "
+                    "(Ctrl-C, SIGTERM, --duration), 2 for a bad configuration.")
+    g.add_argument("--config", required=True, metavar="FILE",
+                   help="ground-station configuration (TOML)")
+    g.add_argument("--out", metavar="DIR", help="run directory (default runs/gcs-<UTC time>)")
+    view = g.add_mutually_exclusive_group()
+    view.add_argument("--status", dest="status", action="store_true", default=None,
+                      help="the live status view even when stdout is not a terminal "
+                           "(rich then prints the last view at exit)")
+    view.add_argument("--no-status", dest="status", action="store_false",
+                      help="no live view: one line per projection on stdout")
+    g.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    g.set_defaults(func=_cmd_gcs)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     p = argparse.ArgumentParser(
@@ -355,6 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sitl_parser(sub)
     _add_agent_parser(sub)
     _add_plan_parser(sub)
+    _add_gcs_parser(sub)
     return p
 
 
