@@ -23,6 +23,8 @@ A bad configuration fails with :class:`ConfigError` naming the file and the key.
     formulation = "aggregate"   # capacity rows: "aggregate", or "pairwise" ((30) as printed)
     links = [[0, 1], [1, 2]]    # the radio links that exist (node id pairs, both directions);
                                 # default: every pair.  Not part of the plan file.
+    link_p_max_w = 0.1          # most power one link may use (its radio's maximum), W;
+                                # default: only the node budgets p_max
 
     [[nodes]]                   # one table per node; positions in metres (east, north)
     id = 0
@@ -74,7 +76,8 @@ PLAN_KEYS = {"nodes", "channel", "links", "flows", "objective", "feasible", "ite
 _BAND_KEYS = {"c1_db", "c2_db_per_m", "noise_w"}
 _TOP = {"channel", "planner", "nodes", "flows"}
 _PLANNER_KEYS = {"trust_region_m", "max_iterations", "tolerance", "candidates", "min_gain_db",
-                 "slack_penalty", "start", "zero_capacity", "feas_tol", "formulation", "links"}
+                 "slack_penalty", "start", "zero_capacity", "feas_tol", "formulation", "links",
+                 "link_p_max_w"}
 
 
 class ConfigError(ValueError):
@@ -203,7 +206,9 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
         start=r.choice(pl, "start", "planner.start", STARTS, d.start),
         formulation=r.choice(pl, "formulation", "planner.formulation", FORMULATIONS,
                              d.formulation),
-        feas_tol=r.number(pl, "feas_tol", "planner.feas_tol", d.feas_tol, positive=True))
+        feas_tol=r.number(pl, "feas_tol", "planner.feas_tol", d.feas_tol, positive=True),
+        link_p_max_w=r.number(pl, "link_p_max_w", "planner.link_p_max_w", positive=True)
+        if "link_p_max_w" in pl else None)
     if settings.candidates == "gain" and "min_gain_db" not in pl:
         raise r.err("planner.min_gain_db", "required with candidates = \"gain\"")
 

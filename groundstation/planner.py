@@ -240,6 +240,9 @@ class Settings:
     formulation: str = "aggregate"   # capacity rows: "aggregate", or "pairwise" (30) as printed
     #: undirected node-id pairs that have a radio link (one SiK pair each); None: every pair
     links: tuple[tuple[int, int], ...] | None = None
+    #: most power one link may use, W (each link is its own radio, whose maximum this is);
+    #: None: only the node budgets (10)
+    link_p_max_w: float | None = None
 
     def __post_init__(self) -> None:
         if self.links is not None:
@@ -252,6 +255,9 @@ class Settings:
                     raise ValueError(f"link ({a}, {b}): a link joins two different nodes")
             # normalised to a tuple, so that Settings stays hashable whatever was passed
             object.__setattr__(self, "links", links)
+        if self.link_p_max_w is not None and not (math.isfinite(self.link_p_max_w)
+                                                  and self.link_p_max_w > 0):
+            raise ValueError(f"link_p_max_w must be positive, got {self.link_p_max_w!r}")
         if self.candidates not in CANDIDATE_RULES:
             raise ValueError(f"candidates must be one of {CANDIDATE_RULES}")
         if self.start not in STARTS:
@@ -546,7 +552,7 @@ class Subproblem:
 
     def __init__(self, nodes: Sequence[Node], pairs: Sequence[tuple[int, int]],
                  flows: Sequence[Flow], channel: Channel, vectorised: bool = True,
-                 formulation: str = "aggregate") -> None:
+                 formulation: str = "aggregate", link_p_max: float | None = None) -> None:
         if formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}")
         t0 = time.perf_counter()
@@ -572,6 +578,9 @@ class Subproblem:
         self.c1e, self.c2e = c1, c2
         self.lsig_e = np.array([math.log(channel.bands[b].noise_w) for b in self.band])
         self.lpmax_e = np.log([nodes[t].p_max for t in self.tx]) if E else np.zeros(0)
+        # a link's own cap: its node's budget, or its radio's maximum if that is lower
+        self.lcap_e = self.lpmax_e if link_p_max is None else \
+            np.minimum(self.lpmax_e, math.log(link_p_max))
         # ln of the most any receiver can hear on a band, before the distance minorant (gain
         # <= e^c1); the minorant can overstate a gain by e^(4 c2 R) (set_linearisation)
         self._t_top = np.array([math.log(bd.noise_w + math.exp(bd.c1)
@@ -904,8 +913,8 @@ class Subproblem:
         else:
             # the aggregate row of a switched-off link is its q~ floor
             la_off = qlo + self.c1e
-        self.qhi.value = np.where(active, self.lpmax_e, qlo + 1.0)
-        self.phi.value = np.where(active, self.lpmax_e, qlo + self.c2e * d_far + 2.0)
+        self.qhi.value = np.where(active, self.lcap_e, qlo + 1.0)
+        self.phi.value = np.where(active, self.lcap_e, qlo + self.c2e * d_far + 2.0)
         if self.formulation == "aggregate":
             live = np.zeros(len(self._lsig_g), bool)
             live[self._grp_of[active]] = True
@@ -1155,7 +1164,8 @@ class Planner:
         sub = self.cache.get(key)
         if sub is None:
             sub = Subproblem(nodes, pairs, flows, self.request.channel, self.vectorised,
-                             self.request.settings.formulation)
+                             self.request.settings.formulation,
+                             self.request.settings.link_p_max_w)
             self.cache[key] = sub
         return sub
 
@@ -1329,12 +1339,14 @@ class Planner:
                 return None
             p0, r0 = np.zeros(E), np.zeros((F, sub.P))
             p0[allowed], r0[:, allowed_pair] = route
+            p0 = np.minimum(p0, np.exp(sub.lcap_e))   # a radio gives no more than its maximum
             return ("route", None, exact_capacities(x0, sub.tx, sub.rx, sub.band, p0,
                                                     req.channel), x0, p0, r0)
 
         def split_start() -> tuple:
             p0 = np.zeros(E)
             p0[allowed] = split_powers(nodes, cand, sub.B)
+            p0 = np.minimum(p0, np.exp(sub.lcap_e))
             return ("split", None, exact_capacities(x0, sub.tx, sub.rx, sub.band, p0,
                                                     req.channel), x0, p0, np.zeros((F, sub.P)))
 

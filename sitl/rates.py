@@ -180,7 +180,7 @@ def plan_request(sc: Scenario, setup: RatesSetup) -> PlanRequest:
     demand = {v.id: float(setup.demand) for v in sc.vehicles
               if not v.fixed and v.id != setup.dest}
     settings = Settings(trust_region_m=setup.trust_region_m,
-                        links=tuple((a, b) for a, b in sc.links))
+                        links=tuple((a, b) for a, b in sc.links), link_p_max_w=radio_max)
     return PlanRequest(nodes, (Flow(setup.dest, demand),), planner_channel(sc, setup), settings)
 
 

@@ -560,3 +560,20 @@ def test_links_are_validated(tmp_path):
         with pytest.raises(ConfigError, match=re.escape(why)) as e:
             load_config(cfg)
         assert e.value.key.startswith("planner.links")
+
+
+def test_link_power_cap_holds_where_the_budget_alone_would_not():
+    """Each link is its own radio: with a node budget of three radios, one link still gets no
+    more than one radio's maximum."""
+    ch = Channel((Band(-60.0, 0.1, 1e-13),), K=2.0, interference="none")
+    nodes = (Node(0, (0.0, 0.0), (0.0, 0.0), True, 0.3),
+             Node(1, (300.0, 0.0), (300.0, 0.0), False, 0.3))
+    flows = (Flow(0, {1: 15.0}),)   # e^7.5 - 1 = 1807: 0.18 W at 300 m
+    free = Planner(PlanRequest(nodes, flows, ch)).project()
+    assert free.feasible and max(lk.power_w for lk in free.links) > 0.1
+    capped = Planner(PlanRequest(nodes, flows, ch, Settings(link_p_max_w=0.1))).project()
+    assert all(lk.power_w <= 0.1 * (1 + 1e-6) for lk in capped.links)
+    # the demand needs more than 0.1 W at that distance: reported unmet, not sent as feasible
+    assert not capped.feasible and capped.unmet
+    with pytest.raises(ValueError, match="link_p_max_w"):
+        Settings(link_p_max_w=0.0)
