@@ -42,9 +42,13 @@ the unconstrained next position ``x_hat`` (24) to the ground station (``XHAT`` o
 ``RateMode.xhat_retry_s`` until the station's ``PLAN`` for the period arrives.  The agent
 acknowledges every ``PLAN`` (``PLAN_ACK``), flies to a feasible plan's waypoint through its
 safety filter, and holds its position on an infeasible one or when none comes before the
-plan phase ends (the routes in force stay).  ``ROUTE`` messages give each flow's rates on the
-agent's outgoing links; the data plane (``onboard.dataplane``) generates the agent's own
-demand and forwards the flows' packets over the radio links.  With ``pairs = 0`` there are no
+plan phase ends (the routes in force stay).  After ``RateMode.ground_loss_periods`` periods
+in a row without a plan it either keeps holding (``on_ground_loss = "hold"``) or flies its own
+update through the safety filter (``"connectivity"``: Algorithm 1 with its SPSA connectivity
+step, so it needs perturbation pairs), until the station's plans come again.  ``ROUTE``
+messages give each flow's rates on the agent's outgoing links; the data plane
+(``onboard.dataplane``) generates the agent's own demand and forwards the flows' packets over
+the radio links.  With ``pairs = 0`` there are no
 perturbation moves and ``x_hat = x + u1`` (the coverage step (5) of ``i*``); with pairs the
 SPSA connectivity step is added as well.  On the ground port the agent also sends a 1 Hz
 ``HEARTBEAT`` (``custom_mode`` = index of its state in ``STATES``) and its
@@ -134,6 +138,8 @@ __all__ = ["AUTOPILOT", "EVENTS", "GUIDED", "STATES", "STREAMS", "Agent", "Agent
            "AlgorithmParams", "PeriodRecord", "PeriodTiming", "RateMode"]
 
 
+#: What a rate-mode agent does while the ground station is silent (RateMode.on_ground_loss).
+GROUND_LOSS_MODES = ("hold", "connectivity")
 #: Events are kept for at most this many periods ahead, and at most this many in all.
 EVENT_HORIZON = 8
 MAX_EVENTS = 64
@@ -226,8 +232,18 @@ class RateMode:
     data: DataParams = field(default_factory=DataParams)
     xhat_retry_s: float = 0.5      # re-send XHAT until the PLAN comes
     ground_heartbeat_hz: float = 1.0
+    #: without a plan for ``ground_loss_periods`` periods in a row: "hold" where it is, or
+    #: "connectivity": fly Algorithm 1's own update (needs perturbation pairs: the SPSA
+    #: connectivity step of Section IV keeps the links while the station is away)
+    on_ground_loss: str = "hold"
+    ground_loss_periods: int = 2
 
     def __post_init__(self) -> None:
+        if self.on_ground_loss not in GROUND_LOSS_MODES:
+            raise ValueError(f"on_ground_loss must be one of {GROUND_LOSS_MODES}, got "
+                             f"{self.on_ground_loss!r}")
+        if self.ground_loss_periods < 1:
+            raise ValueError("ground_loss_periods must be at least 1")
         for dest, a in self.demand.items():
             if not (math.isfinite(a) and a >= 0):
                 raise ValueError(f"demand to {dest}: a_i must be finite and >= 0, got {a}")
@@ -285,7 +301,7 @@ class PeriodRecord:
     safety: str
     links: dict[int, dict[str, float | None]]
     #: rate mode: the reported x_hat and what became of the plan ("applied", "infeasible",
-    #: "timeout")
+    #: "timeout", "fallback": Algorithm 1's own update while the station is away)
     x_hat: list[float] | None = None
     plan: str | None = None
 
@@ -371,11 +387,14 @@ class Agent:
             if cfg.timing.plan_s <= 0:
                 raise ValueError(f"agent {cfg.id}: rate mode needs a plan phase "
                                  "(timing.plan_s > 0)")
+            if cfg.rates.on_ground_loss == "connectivity" and cfg.timing.pairs < 1:
+                raise ValueError(f"agent {cfg.id}: on_ground_loss = \"connectivity\" needs "
+                                 "perturbation pairs (timing.pairs >= 1)")
             self.data = DataPlane(cfg.id, cfg.radios, cfg.rates.data)
             self.counters.update({"xhat_sent": 0, "plans": 0, "plans_infeasible": 0,
                                   "plan_timeouts": 0, "plans_stale": 0, "routes": 0,
                                   "power_changes": 0, "power_change_failed": 0,
-                                  "at_suppressed_bytes": 0})
+                                  "at_suppressed_bytes": 0, "ground_loss_moves": 0})
         if cfg.fixed:
             if cfg.start is None:
                 raise ValueError(f"agent {cfg.id}: a fixed node needs its position (start)")
@@ -601,6 +620,8 @@ class Agent:
         self._plan_k = self._k
         self._next_xhat = math.inf
         self.counters["plans"] += 1
+        if self._plans_missed >= self.cfg.rates.ground_loss_periods:
+            self._event(now, "ground station back", f"period {self._k}")
         self.powers_dbm = {int(j): float(dbm) for j, dbm in p.powers_dbm}
         self._apply_powers(now)
         if not p.feasible:
@@ -619,6 +640,25 @@ class Agent:
             self._pending.safety = res.status
         self.x = res.x
         self._setpoint_to(now, self.x)
+
+    _plans_missed = 0
+
+    def _ground_loss_move(self, now: float) -> None:
+        """No station for a while: Algorithm 1's own update (its x_hat) through the safety
+        filter, as in connectivity mode; the routes and powers in force stay."""
+        if self.cfg.fixed or self.x is None or self._xhat is None:
+            return
+        if self._plans_missed == self.cfg.rates.ground_loss_periods:
+            self._event(now, "ground station lost", f"period {self._k}: flying Algorithm 1 "
+                                                    "on its own until a plan comes")
+        res = self.safety.filter(self._xhat, self.x, list(self.neighbour_pos.values()))
+        self._plan_outcome = "fallback"
+        if self._pending is not None:
+            self._pending.new_x = res.x.tolist()
+            self._pending.safety = res.status
+        self.x = res.x
+        self._setpoint_to(now, self.x)
+        self.counters["ground_loss_moves"] += 1
 
     def _apply_powers(self, now: float) -> None:
         """Start an AT exchange on each radio whose planned level is worth the silence."""
@@ -967,10 +1007,17 @@ class Agent:
                 self._update(now)
         elif kind == "plan":
             self._next_xhat = math.inf
-            if self._plan_k != self._k:
+            if self._plan_k == self._k:
+                self._plans_missed = 0
+            else:
+                self._plans_missed += 1
                 self.counters["plan_timeouts"] += 1
                 self._plan_outcome = "timeout"
-                if worth_logging(self.counters["plan_timeouts"]):
+                rm = self.cfg.rates
+                if rm.on_ground_loss == "connectivity" and \
+                        self._plans_missed >= rm.ground_loss_periods:
+                    self._ground_loss_move(now)
+                elif worth_logging(self.counters["plan_timeouts"]):
                     self._event(now, "plan timeout", f"period {self._k}: holding position")
             if self._pending is not None:
                 self._pending.plan = self._plan_outcome

@@ -69,6 +69,8 @@ Only ``id`` and ``[origin]`` are required::
     rto_s = 1.0                  # per-hop retransmission timeout
     max_tries = 6                # transmissions per hop before the packet tries another hop
     xhat_retry_s = 0.5           # XHAT re-sent until the PLAN comes
+    on_ground_loss = "hold"      # no plan for ground_loss_periods periods: "hold", or
+    ground_loss_periods = 2      # "connectivity" (Algorithm 1 on its own; needs pairs >= 1)
 
     [signing]                    # MAVLink 2 signing (onboard.signing); absent: unsigned
     key_file = "swarm.key"       # from `mavswarm keygen`; relative to this file; mode 0600
@@ -89,7 +91,13 @@ from typing import Any
 import numpy as np
 
 from onboard import spsa
-from onboard.agent import AgentConfig, AlgorithmParams, PeriodTiming, RateMode
+from onboard.agent import (
+    GROUND_LOSS_MODES,
+    AgentConfig,
+    AlgorithmParams,
+    PeriodTiming,
+    RateMode,
+)
 from onboard.autopilot import BACKENDS
 from onboard.dataplane import DataParams
 from onboard.geo import Geodetic
@@ -339,7 +347,8 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
     rates = None
     if "rates" in data:
         rt = r.table(data, "rates", {"demand", "bytes_per_unit", "body_bytes", "rto_s",
-                                     "max_tries", "xhat_retry_s"})
+                                     "max_tries", "xhat_retry_s", "on_ground_loss",
+                                     "ground_loss_periods"})
         dem = rt.get("demand", {})
         if not isinstance(dem, dict):
             raise r.err("rates.demand", f"expected a table {{dest id = a_i}}, got {dem!r}")
@@ -364,11 +373,22 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
                                     hi=100))
         except ValueError as e:
             raise r.err("rates", str(e)) from None
+        mode = rt.get("on_ground_loss", "hold")
+        if mode not in GROUND_LOSS_MODES:
+            raise r.err("rates.on_ground_loss", f"expected one of {list(GROUND_LOSS_MODES)}, "
+                                                f"got {mode!r}")
         rates = RateMode(demand=demand, data=data_params,
                          xhat_retry_s=r.number(rt, "xhat_retry_s", "rates.xhat_retry_s", 0.5,
-                                               positive=True))
+                                               positive=True),
+                         on_ground_loss=mode,
+                         ground_loss_periods=r.integer(rt, "ground_loss_periods",
+                                                       "rates.ground_loss_periods", 2, lo=1,
+                                                       hi=1000))
         if timing.plan_s <= 0:
             raise r.err("timing.plan_s", "rate mode ([rates]) needs a plan phase: plan_s > 0")
+        if mode == "connectivity" and timing.pairs < 1:
+            raise r.err("rates.on_ground_loss", "\"connectivity\" needs perturbation pairs "
+                                                "(timing.pairs >= 1)")
 
     ap = r.table(data, "autopilot", {"backend"})
     backend = ap.get("backend", "mavlink")

@@ -73,6 +73,20 @@ def _finite(*xs: float) -> None:
             raise ProtocolError(f"non-finite value {x!r}")
 
 
+def _head_and_items(name: str, data: bytes, head: str, item: str
+                    ) -> tuple[tuple[Any, ...], tuple[tuple[Any, ...], ...]]:
+    """A header whose last field is a count ``n``, then ``n`` items of one layout."""
+    h = struct.calcsize(head)
+    if len(data) < h:
+        raise ProtocolError(f"{name}: truncated header")
+    fields_ = struct.unpack(head, data[:h])
+    n, size = fields_[-1], struct.calcsize(item)
+    if len(data) != h + n * size:
+        raise ProtocolError(f"{name}: {len(data)} bytes for {n} entries")
+    return fields_, tuple(struct.unpack(item, data[h + k * size:h + (k + 1) * size])
+                          for k in range(n))
+
+
 @dataclass(frozen=True)
 class _Payload:
     TYPE: ClassVar[int] = 0
@@ -180,15 +194,8 @@ class Plan(_Payload):
 
     @classmethod
     def unpack(cls, data: bytes) -> Plan:
-        h = struct.calcsize(cls.HEAD)
-        if len(data) < h:
-            raise ProtocolError("PLAN: truncated header")
-        period, vid, feasible, east, north, n = struct.unpack(cls.HEAD, data[:h])
-        size = struct.calcsize(cls.LINK)
-        if len(data) != h + n * size:
-            raise ProtocolError(f"PLAN: {len(data)} bytes for {n} links")
-        links = tuple(struct.unpack(cls.LINK, data[h + k * size:h + (k + 1) * size])
-                      for k in range(n))
+        (period, vid, feasible, east, north, _), links = _head_and_items(
+            "PLAN", data, cls.HEAD, cls.LINK)
         return cls(period, vid, bool(feasible), east, north, links)
 
 
@@ -228,15 +235,7 @@ class Route(_Payload):
 
     @classmethod
     def unpack(cls, data: bytes) -> Route:
-        h = struct.calcsize(cls.HEAD)
-        if len(data) < h:
-            raise ProtocolError("ROUTE: truncated header")
-        period, vid, dest, n = struct.unpack(cls.HEAD, data[:h])
-        size = struct.calcsize(cls.HOP)
-        if len(data) != h + n * size:
-            raise ProtocolError(f"ROUTE: {len(data)} bytes for {n} hops")
-        hops = tuple(struct.unpack(cls.HOP, data[h + k * size:h + (k + 1) * size])
-                     for k in range(n))
+        (period, vid, dest, _), hops = _head_and_items("ROUTE", data, cls.HEAD, cls.HOP)
         return cls(period, vid, dest, hops)
 
 

@@ -13,6 +13,7 @@ import sys
 from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger("mavswarm")
 
@@ -24,12 +25,27 @@ def default_run_dir(command: str, root: str | Path = "runs") -> Path:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    out = Path(args.out) if args.out else default_run_dir("demo")
+    # The simulated links' rate-limited warnings (bad chunks from AT-mode bytes, refused
+    # frames) are counted in the run directory; on the demo's terminal they are noise.
+    quiet = {} if args.verbose else {
+        name: logging.getLogger(name).level
+        for name in ("onboard", "groundstation", "radio_sim", "sitl")}
+    for name in quiet:
+        logging.getLogger(name).setLevel(logging.ERROR)
+    try:
+        return _demo(args, out)
+    finally:
+        for name, level in quiet.items():
+            logging.getLogger(name).setLevel(level)
+
+
+def _demo(args: argparse.Namespace, out: Path) -> int:
     from dataclasses import replace
 
     from .demo import run_demo
     from .scenario import load_scenario
 
-    out = Path(args.out) if args.out else default_run_dir("demo")
     report = run_demo(out / "radio", seed=args.seed, max_distance_m=args.max_distance,
                       duration_s=args.duration)
     print(report.text())
@@ -48,20 +64,31 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sim_scenario(args: argparse.Namespace, name: str, default: str, setup_cls: Any
+                  ) -> tuple[Any, Any] | None:
+    """The scenario (given, or the packaged ``default``) and its setup; None after printing
+    why it cannot run."""
+    from .scenario import ScenarioError, load_scenario
+
+    path = Path(args.scenario) if args.scenario else Path(__file__).parent / "scenarios" / \
+        default
+    try:
+        sc = load_scenario(path)
+        return sc, setup_cls.from_scenario(sc, args.periods)
+    except (ScenarioError, ValueError) as e:
+        print(f"mavswarm sim {name}: {e}", file=sys.stderr)
+        return None
+
+
 def _cmd_sim_connectivity(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from .connectivity import ConnectivitySetup, run_connectivity
-    from .scenario import ScenarioError, load_scenario
 
-    path = Path(args.scenario) if args.scenario else Path(__file__).parent / "scenarios" / \
-        "fig1.toml"
-    try:
-        sc = load_scenario(path)
-        setup = ConnectivitySetup.from_scenario(sc, args.periods)
-    except (ScenarioError, ValueError) as e:
-        print(f"mavswarm sim connectivity: {e}", file=sys.stderr)
+    got = _sim_scenario(args, "connectivity", "fig1.toml", ConnectivitySetup)
+    if got is None:
         return 2
+    sc, setup = got
     if args.paper_constants:
         setup = replace(setup, algorithm=replace(setup.algorithm, kappa_1=2.0, h_1=1.0))
     out = Path(args.out) if args.out else default_run_dir("connectivity")
@@ -75,16 +102,11 @@ def _cmd_sim_connectivity(args: argparse.Namespace) -> int:
 
 def _cmd_sim_rates(args: argparse.Namespace) -> int:
     from .rates import RatesSetup, run_rates
-    from .scenario import ScenarioError, load_scenario
 
-    path = Path(args.scenario) if args.scenario else Path(__file__).parent / "scenarios" / \
-        "fig3.toml"
-    try:
-        sc = load_scenario(path)
-        setup = RatesSetup.from_scenario(sc, args.periods)
-    except (ScenarioError, ValueError) as e:
-        print(f"mavswarm sim rates: {e}", file=sys.stderr)
+    got = _sim_scenario(args, "rates", "fig3.toml", RatesSetup)
+    if got is None:
         return 2
+    sc, setup = got
     out = Path(args.out) if args.out else default_run_dir("rates")
     report = run_rates(sc, out, args.periods, setup)
     print(report.text())

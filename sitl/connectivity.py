@@ -160,6 +160,20 @@ def _grad_l(pl: Any, dvec: np.ndarray, d: float) -> np.ndarray:
     return g
 
 
+def sim_agent_config(sc: Scenario, spec: Any, radios: dict[str, int], epoch: float, setup: Any,
+                     key: bytes | None, **extra: Any) -> AgentConfig:
+    """The configuration of one simulated vehicle's agent: the scenario's team, frame and
+    workspace, the setup's limits, timing and algorithm (``extra``: e.g. rate mode)."""
+    return AgentConfig(id=spec.id, sysid=spec.sysid, origin=sc.origin, radios=radios,
+                       neighbour_sysids={v.id: v.sysid for v in sc.vehicles},
+                       altitude_m=spec.altitude_m, start=spec.position,
+                       workspace=sc.workspace, max_step_m=setup.max_step_m,
+                       min_separation_m=setup.min_separation_m, timing=setup.timing,
+                       algorithm=setup.algorithm, mission_start_unix=epoch + MISSION_START_S,
+                       takeoff=not spec.fixed, seed=sc.seed * 1000 + spec.id,
+                       signing_key=key, fixed=spec.fixed, **extra)
+
+
 def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
              run_dir: Path | None = None) -> tuple[np.ndarray, dict[int, Agent], dict[str, Any]]:
     """Fly Algorithm 1 in the fast simulator; returns ``x^k`` (K+1, n, 2), agents, timings."""
@@ -168,14 +182,7 @@ def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
     key = passphrase_key(f"mavswarm-sim-{sc.seed}")
 
     def factory(spec: Any, radios: dict[str, int], tlog_dir: Path | None, epoch: float) -> Agent:
-        cfg = AgentConfig(id=spec.id, sysid=spec.sysid, origin=sc.origin, radios=radios,
-                          neighbour_sysids={v.id: v.sysid for v in sc.vehicles},
-                          altitude_m=spec.altitude_m, start=spec.position,
-                          workspace=sc.workspace, max_step_m=setup.max_step_m,
-                          min_separation_m=setup.min_separation_m, timing=setup.timing,
-                          algorithm=setup.algorithm, mission_start_unix=epoch + MISSION_START_S,
-                          takeoff=not spec.fixed, seed=sc.seed * 1000 + spec.id,
-                          signing_key=key, fixed=spec.fixed)
+        cfg = sim_agent_config(sc, spec, radios, epoch, setup, key)
         agent = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
         agents[spec.id] = agent
         return agent

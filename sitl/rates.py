@@ -26,7 +26,9 @@ own SiK pair on its own channel, as the simulator's links are), ``board`` (SiK p
 ``min_level_dbm`` (every radio link's lowest level, for the control traffic every link
 carries: heartbeats, positions, Floodmin; default 17), ``trust_region_m``,
 ``transient`` (periods left out of the delivered-rate score; default a quarter of the run, at
-most 10), and ``timing = {flood_s, plan_s, move_s}``.
+most 10), ``on_ground_loss`` (``hold`` or ``connectivity``, see ``onboard.agent``), and
+``timing = {flood_s, plan_s, move_s, dwell_s, pairs}`` (``pairs`` > 0: SPSA perturbations as
+in Section IV, their connectivity step added to ``x_hat``).
 """
 
 from __future__ import annotations
@@ -45,11 +47,11 @@ from groundstation.planner import Band, Channel, Flow, Node, PlanRequest, Settin
 from groundstation.radio_power import SIK_TX_POWER_LEVELS_DBM, dbm_to_w
 from groundstation.service import AgentEntry, GcsConfig, GroundStation
 from onboard import spsa
-from onboard.agent import Agent, AgentConfig, AlgorithmParams, PeriodTiming, RateMode
+from onboard.agent import Agent, AlgorithmParams, PeriodTiming, RateMode
 from onboard.dataplane import DataParams
 from onboard.signing import passphrase_key
 from radio_sim.pathloss import LogDistancePathLoss
-from sitl.connectivity import EVENT_LEAD_S, MISSION_START_S, draw_events
+from sitl.connectivity import EVENT_LEAD_S, MISSION_START_S, draw_events, sim_agent_config
 from sitl.fastsim import FastSim
 from sitl.faults import (
     FailingProjections,
@@ -63,7 +65,7 @@ from sitl.outputs import write_metrics
 from sitl.scenario import Scenario, ScenarioError
 
 _KEYS = {"dest", "demand", "bytes_per_unit", "K", "gap_db", "margin_db", "fit_distance_m",
-         "interference", "min_level_dbm",
+         "interference", "min_level_dbm", "on_ground_loss",
          "board", "p_max_dbm", "trust_region_m", "transient", "timing"}
 
 
@@ -83,6 +85,7 @@ class RatesSetup:
     board: str = "hm-trp"
     p_max_dbm: float | None = None
     min_level_dbm: float | None = 17.0
+    on_ground_loss: str = "hold"
     trust_region_m: float = 20.0
     transient: int = 10
     timing: PeriodTiming = field(default_factory=lambda: PeriodTiming(
@@ -109,18 +112,26 @@ class RatesSetup:
             kw["transient"] = min(10, (periods or sc.periods) // 4)
         if "timing" in r:
             t = dict(r["timing"])
-            bad = sorted(set(t) - {"flood_s", "plan_s", "move_s"})
+            bad = sorted(set(t) - {"flood_s", "plan_s", "move_s", "dwell_s", "pairs"})
             if bad:
                 raise ScenarioError(sc.source, f"rates.timing.{bad[0]}",
-                                    "one of flood_s, plan_s, move_s")
-            kw["timing"] = PeriodTiming(dwell_s=0.0, pairs=0, **{
-                "flood_s": 2.0, "plan_s": 3.0, "move_s": 8.0, **t})
+                                    "one of flood_s, plan_s, move_s, dwell_s, pairs")
+            try:
+                kw["timing"] = PeriodTiming(**{"flood_s": 2.0, "plan_s": 3.0, "move_s": 8.0,
+                                               "dwell_s": 6.0 if t.get("pairs") else 0.0,
+                                               "pairs": 0, **t})
+            except (TypeError, ValueError) as e:
+                raise ScenarioError(sc.source, "rates.timing", str(e)) from None
         a = dict(sc.algorithm)
         alg: dict[str, Any] = {}
         if "cost" in a:
             alg["cost"] = a["cost"]
-        if "gamma" in a:
-            alg["gamma"] = spsa.StepSchedule.from_config(a["gamma"])
+        for key in ("gamma", "eps"):
+            if key in a:
+                alg[key] = spsa.StepSchedule.from_config(a[key])
+        for key in ("kappa_1", "h_1", "penalty", "softness_db"):   # SPSA, with timing.pairs
+            if key in a:
+                alg[key] = a[key]
         for key in ("max_step_m", "min_separation_m", "window"):
             if key in a:
                 kw[key] = a[key]
@@ -146,6 +157,10 @@ class RatesSetup:
                 raise fail(key, f"a number of dB, got {v!r}")
         if self.interference not in ("none", "paper", "physical"):
             raise fail("interference", "one of none, paper, physical")
+        if self.on_ground_loss not in ("hold", "connectivity"):
+            raise fail("on_ground_loss", "one of hold, connectivity")
+        if self.on_ground_loss == "connectivity" and self.timing.pairs < 1:
+            raise fail("on_ground_loss", "\"connectivity\" needs timing.pairs >= 1")
         if self.board not in SIK_TX_POWER_LEVELS_DBM:
             raise fail("board", f"one of {sorted(SIK_TX_POWER_LEVELS_DBM)}")
         if not isinstance(self.transient, int) or not 0 <= self.transient < self.periods:
@@ -234,15 +249,9 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
 
     def factory(spec: Any, radios: dict[str, int], tlog_dir: Path | None, epoch: float) -> Agent:
         mine = {setup.dest: demand[spec.id]} if spec.id in demand else {}
-        cfg = AgentConfig(id=spec.id, sysid=spec.sysid, origin=sc.origin, radios=radios,
-                          neighbour_sysids={v.id: v.sysid for v in sc.vehicles},
-                          altitude_m=spec.altitude_m, start=spec.position,
-                          workspace=sc.workspace, max_step_m=setup.max_step_m,
-                          min_separation_m=setup.min_separation_m, timing=setup.timing,
-                          algorithm=setup.algorithm, mission_start_unix=epoch + MISSION_START_S,
-                          takeoff=not spec.fixed, seed=sc.seed * 1000 + spec.id,
-                          signing_key=key, fixed=spec.fixed,
-                          rates=RateMode(demand=mine, data=data_params))
+        cfg = sim_agent_config(sc, spec, radios, epoch, setup, key,
+                               rates=RateMode(demand=mine, data=data_params,
+                                              on_ground_loss=setup.on_ground_loss))
         agent = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
         agents[spec.id] = agent
         if any(f.kind == "vehicle_lost" and f.node == spec.id for f in faults):

@@ -102,3 +102,32 @@ def test_bad_faults_fail_before_flight(tmp_path):
         run_rates(sc, tmp_path, 3, faults=[Fault("link_outage", 1, link=(2, 6))])
     with pytest.raises(ValueError, match="fault kind"):
         Fault("meteor")
+
+
+def test_ground_station_loss_falls_back_to_algorithm_1_when_configured(tmp_path):
+    """With perturbation pairs, a silent station makes the agents fly Section IV's update on
+    their own (after 2 periods without a plan) and take the plans again when it is back."""
+    from onboard.agent import AlgorithmParams, PeriodTiming
+    from onboard.spsa import StepSchedule
+
+    sc = load_scenario(FIG3)
+    setup = replace(RatesSetup.from_scenario(sc, 14), transient=3, on_ground_loss="connectivity",
+                    timing=PeriodTiming(flood_s=2.0, move_s=6.0, dwell_s=5.0, pairs=1,
+                                        plan_s=3.0),
+                    algorithm=AlgorithmParams(kappa_1=200.0, h_1=20.0,
+                                              eps=StepSchedule("constant", 5.0),
+                                              floodmin_copies=2))
+    rep = run_rates(sc, tmp_path, 14, setup, faults=[Fault("gcs_outage", 5, 5)])
+    d = rep.data
+    assert d["constraints"]["outside_fence"] == 0 and d["constraints"]["too_close"] == 0
+    agents = json.loads((tmp_path / "agents.json").read_text())
+    mobile = [a for vid, a in agents.items() if vid != "1"]
+    # periods 5-9 without a station: held in 5; from 6, the second in a row without a plan,
+    # to 9, Algorithm 1 on its own
+    assert all(a["counters"]["ground_loss_moves"] == 4 for a in mobile)
+    assert agents["1"]["counters"]["ground_loss_moves"] == 0   # the base never moves
+    kinds = [e[1] for e in mobile[0]["events"]]
+    assert "ground station lost" in kinds and "ground station back" in kinds
+    (s,) = d["faults"]
+    assert s["plans_resumed_after_periods"] == 0
+    assert abs(d["delivered"]["ratio"] - 1.0) <= 0.05
