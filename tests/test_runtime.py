@@ -156,6 +156,10 @@ def test_example_config_loads_with_documented_values():
     ({"id": 1, "origin": ORIGIN, "timing": {"plan_s": 3}, "rates": {"demand": {"0": -2}}},
      "rates.demand.0", "[0, 10000]"),
     ({"id": 1, "origin": ORIGIN, "timing": {"pairs": 0}}, "timing", "plan phase"),
+    ({"id": 1, "origin": ORIGIN, "timing": {"plan_s": 3, "pairs": 0},
+      "rates": {"on_ground_loss": "connectivity"}}, "rates.on_ground_loss", "pairs"),
+    ({"id": 1, "origin": ORIGIN, "timing": {"plan_s": 3},
+      "rates": {"on_ground_loss": "panic"}}, "rates.on_ground_loss", "hold"),
 ])
 def test_config_errors_name_file_key_and_expectation(doc, key, words):
     with pytest.raises(ConfigError) as e:
@@ -174,6 +178,7 @@ def test_rate_mode_config():
     assert [p[0] for p in c.timing.phases()] == ["flood", "plan", "move3"]
     assert dict(c.rates.demand) == {1: 1.5}
     assert (c.rates.data.bytes_per_unit, c.rates.data.rto_s) == (250.0, 0.5)
+    assert (c.rates.on_ground_loss, c.rates.ground_loss_periods) == ("hold", 2)
     # without --events the agent cannot reach the ground station: refused before connecting
     with pytest.raises(AgentStartError, match="needs --events"):
         AgentRuntime(af, "udpout:127.0.0.1:9", [])
