@@ -13,7 +13,9 @@ without a fault, same seed, is the baseline.  Per fault:
 - ``delivered_vs_baseline``: delivered rate over the run after the transient, live sources
   only, against the baseline's for the same sources;
 - ``held_during``: agents holding their position (no plan or an infeasible one) per period of
-  the fault; ``floodmin_complete_fraction`` (clock offsets);
+  the fault (``gcs_outage_connectivity``: agents with SPSA perturbations that fly Algorithm 1
+  on their own from the second period without a plan); ``floodmin_complete_fraction`` (clock
+  offsets);
 - ``frames_refused``: what the agents and the station counted as refused (foreign sources,
   not for them, bad payloads, stale plans) and the station's counters;
 - ``violations``: samples (every second, true positions) outside the workspace or closer than
@@ -54,6 +56,7 @@ def faults(at: int) -> dict[str, object]:
         "vehicle_lost": Fault("vehicle_lost", at, node=6),
         "link_outage": Fault("link_outage", at, 3, link=(1, 2)),
         "gcs_outage": Fault("gcs_outage", at, 3),
+        "gcs_outage_connectivity": Fault("gcs_outage", at, 3),
         "solver_failure": Fault("solver_failure", at, 3),
         "clock_offset_0.3s": Fault("clock_offset", node=3, offset_s=0.3),
         "clock_offset_1.0s": Fault("clock_offset", node=3, offset_s=1.0),
@@ -69,6 +72,16 @@ def one(name: str, periods: int, at: int, seed: int) -> dict[str, object]:
 
     sc = replace(load_scenario(FIG3), seed=seed)
     setup = replace(RatesSetup.from_scenario(sc, periods), transient=min(4, at))
+    if name == "gcs_outage_connectivity":
+        # agents with SPSA perturbations fly Algorithm 1 on their own while the station is away
+        from onboard.agent import PeriodTiming
+        from onboard.spsa import StepSchedule
+
+        setup = replace(setup, on_ground_loss="connectivity",
+                        timing=PeriodTiming(flood_s=2.0, move_s=6.0, dwell_s=5.0, pairs=1,
+                                            plan_s=3.0),
+                        algorithm=replace(setup.algorithm, kappa_1=200.0, h_1=20.0,
+                                          eps=StepSchedule("constant", 5.0)))
     f = faults(at)[name]
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as out:
