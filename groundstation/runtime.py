@@ -38,9 +38,19 @@ Run directory (``--out``):
 
 Outputs are rewritten atomically and tlogs flushed every :data:`OUTPUT_S`, so a killed process
 leaves them readable; SIGINT/SIGTERM (or ``--duration``) stop the loop, flush and close
-everything, exit status 0.  With a terminal (or ``--status``) a ``rich`` live view shows the
-agents, flows and the last projection (:func:`render_status`, a pure function of the status
-dict); with ``--no-status`` one line per projection goes to stdout instead.
+everything, exit status 0.
+
+A station started on the run directory of an earlier one (killed, crashed or stopped) goes on
+from it: the earlier events and projection records stay in front of the new ones (an
+unreadable ``events.json`` or ``gcs-metrics.json`` is moved aside as
+``<name>.unreadable-<n>``, never overwritten), tlogs are appended to (an incomplete last
+record cut off first), and :meth:`groundstation.service.GroundStation.resume` restores the
+plan in force, the agents' planned positions and the period clock; the event ``resumed``
+and ``status.json``'s ``resumed`` say from which period.
+
+With a terminal (or ``--status``) a ``rich`` live view shows the agents, flows and the last
+projection (:func:`render_status`, a pure function of the status dict); with ``--no-status``
+one line per projection goes to stdout instead.
 """
 
 from __future__ import annotations
@@ -73,7 +83,15 @@ from rich.text import Text
 from .link import KEY_LEN
 from .plan_io import ConfigError, _Reader, parse_config
 from .radio_power import SIK_TX_POWER_LEVELS_DBM
-from .service import METRICS_FILE, AgentEntry, GcsConfig, GroundStation, _json_safe
+from .service import (
+    METRICS_FILE,
+    PLAN_FILE,
+    AgentEntry,
+    GcsConfig,
+    GroundStation,
+    _json_safe,
+    read_rows,
+)
 
 log = logging.getLogger("mavswarm.gcs")
 
@@ -94,6 +112,7 @@ MAX_DATAGRAMS = 64
 OPEN_TIMEOUT_S = 2.0
 #: Events kept in status.json and shown in the live view.
 EVENTS_SHOWN = 8
+EVENTS_FILE = "events.json"
 FORWARD = "forward"
 #: The agent's top-level states, the index being HEARTBEAT.custom_mode: a copy of
 #: ``onboard.agent.STATES`` (the ground station may import only ``onboard.protocol``).
@@ -421,6 +440,16 @@ class GcsRuntime:
         self.ports = {name: Endpoint(name, conn, cfg.sysid, cfg.compid)
                       for name, conn in gf.conns.items()}
         self.events: list[dict[str, Any]] = []
+        # an earlier run in this directory (a restart after a kill or a crash): its events
+        # stay in front of this run's, and the core takes up its records, plan and clock
+        self.previous_events: list[Any] = []
+        self.resumed: dict[str, Any] | None = None
+        self._aside: list[str] = []
+        if _has_earlier_outputs(self.out):
+            self.previous_events, aside = read_rows(self.out / EVENTS_FILE)
+            if aside is not None:
+                self._aside.append(aside.name)
+            self.resumed = self.gs.resume()
         self.stop_reason: str | None = None
         self._events_written = -1
         self._alive: dict[int, bool | None] = dict.fromkeys(self.gs.tracks)
@@ -444,7 +473,7 @@ class GcsRuntime:
         st.update(t_unix=time.time(), uptime_s=time.monotonic() - self.t0,
                   config=self.gf.source, pid=os.getpid(),
                   ports={n: p.describe() for n, p in self.ports.items()},
-                  events=self.events[-EVENTS_SHOWN:])
+                  events=self.events[-EVENTS_SHOWN:], resumed=self.resumed)
         return st
 
     def describe(self) -> dict[str, Any]:
@@ -462,13 +491,32 @@ class GcsRuntime:
         try:
             write_json_atomic(self.out / "status.json", self.status())
             if len(self.events) != self._events_written:
-                write_json_atomic(self.out / "events.json", self.events)
+                write_json_atomic(self.out / EVENTS_FILE, self.previous_events + self.events)
                 self._events_written = len(self.events)
             self._write_failed = False
         except (OSError, ValueError) as e:
             if not self._write_failed:     # once per streak: a full disk must not flood
                 log.error("run directory %s: %s", self.out, e)
             self._write_failed = True
+
+    def _note_resumed(self, now: float) -> str | None:
+        """Events (and a log line) for what was taken up from an earlier run; the
+        ``resumed`` event's text, None if there was nothing to take up."""
+        r = self.resumed
+        names = self._aside + ([] if r is None else r["moved_aside"])
+        for name in names:
+            self.event(now, "unreadable", f"kept aside as {name}")
+        if r is None or (r["period"] is None and not r["records"] and not self.previous_events):
+            return None
+        skipped = "".join(f"; plan of period {s['period']} not taken: {s['reason']}"
+                          for s in r["plans_skipped"][:3])
+        since = "no period projected yet" if r["period"] is None else \
+            f"plan of period {r['in_force_period']} in force"
+        detail = (f"resumed from period {r['period']}: {since}, {r['records']} record(s) and "
+                  f"{len(self.previous_events)} event(s) of the earlier run kept{skipped}")
+        self.event(now, "resumed", detail)
+        log.info("%s", detail)
+        return detail
 
     def _watch(self, now: float) -> None:
         """Agents heard, lost and back; new projections."""
@@ -611,6 +659,7 @@ class GcsRuntime:
         try:
             now = time.monotonic()
             self.event(now, "started", self.gf.source)
+            resumed = self._note_resumed(now)
             for p in self.ports.values():
                 self._open(p, now)
             with contextlib.suppress(OSError):
@@ -619,6 +668,8 @@ class GcsRuntime:
             signed = "signed" if cfg.signing_key is not None else "unsigned"
             print(f"mavswarm gcs: {len(cfg.agents)} agent port(s), {signed}, forward "
                   f"{self.gf.conns.get(FORWARD, 'off')}; run directory {self.out}", flush=True)
+            if resumed is not None:
+                print(f"mavswarm gcs: {resumed}", flush=True)
             if self.view:
                 self._loop_live()
             else:
@@ -656,6 +707,15 @@ class GcsRuntime:
         self.gs.close()
         if self.stop_reason not in (None, "duration"):
             log.info("stopped by %s", self.stop_reason)
+
+
+def _has_earlier_outputs(out: Path) -> bool:
+    """The run directory holds what a station wrote."""
+    if not out.is_dir():
+        return False
+    return any(f.name in (METRICS_FILE, EVENTS_FILE, "status.json")
+               or PLAN_FILE.fullmatch(f.name) or f.name.endswith(".tlog")
+               for f in out.iterdir())
 
 
 # ---- the live view (pure functions of the status dict) ---------------------------------------
@@ -763,6 +823,10 @@ def render_status(st: Mapping[str, Any]) -> RenderableType:
                        Text(str(p["bytes_out"])),
                        Text(str(p["errors"]), "red" if p["errors"] else ""))
         parts.append(pt)
+    resumed = st.get("resumed") or {}
+    if resumed.get("period") is not None:
+        parts.append(Text(f"resumed from period {resumed['period']} (plan of period "
+                          f"{_dash(resumed.get('in_force_period'))} in force)", "dim"))
     events = st.get("events") or []
     if events:
         parts.append(Text("\n".join(f"{e['t']:9.1f} s  {e['kind']}: {e['detail']}"

@@ -36,9 +36,18 @@ The pieces, each narrow:
   them.  With ``charge_solve_time`` the messages of a projection go out the measured wall
   time of the solve after the request, so a virtual-clock simulation sees the latency.
 * records and outputs: one record per projection (:attr:`GroundStation.records`, keys in
-  :data:`RECORD_KEYS`); with a run directory ``plan-<k>.json`` of every snapped plan,
-  :data:`METRICS_FILE` (the records, replaced atomically at each new record and at
-  :meth:`GroundStation.flush`) and ``gcs-<port>.tlog`` per agent port.
+  :data:`RECORD_KEYS`); with a run directory ``plan-<k>.json`` of every snapped plan (written
+  atomically), :data:`METRICS_FILE` (the records, replaced atomically at each new record and
+  at :meth:`GroundStation.flush`) and ``gcs-<port>.tlog`` per agent port (appended).
+* resuming (:meth:`GroundStation.resume`, before any input): a station started on the run
+  directory of an earlier one (killed, crashed, stopped) keeps that run's records in front of
+  its own in :data:`METRICS_FILE`, takes the last feasible ``plan-<k>.json`` that still checks
+  against the configuration as the plan in force (so an infeasible first projection holds
+  the agents with its powers and routes), the agents' planned positions as their estimates,
+  and the last projected period as its period clock (``XHAT`` s of it and before are late).
+  An unreadable metrics file is moved aside (``<name>.unreadable-<n>``, :func:`read_rows`),
+  never overwritten; a tlog's incomplete last record (a kill mid-write) is cut off
+  (:func:`repair_tlog`), so the frames appended after it parse.
 * status view: :meth:`GroundStation.status`.
 
 The projection runs inside :meth:`GroundStation.run` (tens of ms for a few robots; the first
@@ -48,10 +57,12 @@ counted and dropped: commands from QGroundControl are not relayed to the agents.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
 import os
+import re
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -64,8 +75,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from onboard.protocol import AGENT_COMPID, Plan, PlanAck, ProtocolError, Route, XHat, decode_tunnel
 
 from .link import GcsLink
-from .plan_io import write_plan
-from .planner import Flow, Node, Planner, PlanRequest
+from .plan_io import ConfigError, read_plan, write_plan
+from .planner import Flow, Node, Planner, PlanRequest, check_plan
 from .radio_power import SnappedPlan, radio_level, snap_plan
 
 log = logging.getLogger(__name__)
@@ -90,6 +101,8 @@ METRICS_FILE = "gcs-metrics.json"
 RECORD_KEYS = ("period", "requested_t", "sent_t", "agents_reported", "agents_lost", "feasible",
                "snapped_feasible", "objective", "iterations", "solve_s", "solver_s",
                "compile_s", "start", "unmet", "acks", "retries", "ack_latency_s", "flows")
+#: the plan files of a run directory, by period
+PLAN_FILE = re.compile(r"plan-(\d+)\.json")
 
 
 @dataclass(frozen=True)
@@ -173,6 +186,7 @@ class GroundStation:
     def __init__(self, cfg: GcsConfig, run_dir: Path | None = None, epoch_s: float = 0.0) -> None:
         self.cfg = cfg
         self.run_dir = None if run_dir is None else Path(run_dir)
+        self.epoch_s = epoch_s
         req = cfg.request
         self._check(cfg)
         if self.run_dir is not None:
@@ -203,6 +217,9 @@ class GroundStation:
         self.in_force: SnappedPlan | None = None
         self.in_force_period: int | None = None
         self.records: list[dict[str, Any]] = []
+        #: an earlier run's records (:meth:`resume`), written in front of :attr:`records`
+        self.previous_records: list[Any] = []
+        self.resumed: dict[str, Any] | None = None
         self._next_hb = -math.inf
         self._now = -math.inf
         self._fwd = bytearray()
@@ -340,7 +357,9 @@ class GroundStation:
             if k <= self._last_k:
                 self.counters["xhat_late"] += 1    # mostly re-sends before our PLAN arrived
                 return
-            clock = self._last_k + (now - self._last_req_t) / self.cfg.period_s
+            # (never behind the last projected period: after resume() the last request's
+            # time is a wall-clock estimate that a virtual clock may not have reached)
+            clock = self._last_k + max(0.0, now - self._last_req_t) / self.cfg.period_s
             if k > clock + PERIODS_AHEAD:
                 self.counters["xhat_implausible"] += 1
                 self._warn(f"xk:{entry.port}", now, "port %s: XHAT of period %d refused "
@@ -622,8 +641,11 @@ class GroundStation:
     def _write_plan(self, k: int, snapped: SnappedPlan) -> None:
         if self.run_dir is None:
             return
+        path = self.run_dir / f"plan-{k}.json"
+        tmp = path.with_name(f".{path.name}.tmp")   # a kill mid-write leaves no half plan
         try:
-            write_plan(snapped.plan, self.run_dir / f"plan-{k}.json")
+            write_plan(snapped.plan, tmp)
+            os.replace(tmp, path)
         except (OSError, ValueError) as e:
             self.counters["write_errors"] += 1
             log.error("period %d: plan file not written: %s", k, e)
@@ -634,12 +656,119 @@ class GroundStation:
         path = self.run_dir / METRICS_FILE
         tmp = path.with_suffix(".json.tmp")
         try:
-            tmp.write_text(json.dumps(_json_safe(self.records), indent=1, allow_nan=False)
-                           + "\n")
+            tmp.write_text(json.dumps(_json_safe(self.previous_records + self.records),
+                                      indent=1, allow_nan=False) + "\n")
             os.replace(tmp, path)
         except (OSError, ValueError) as e:
             self.counters["write_errors"] += 1
             log.error("%s not written: %s", path, e)
+
+    # -- resuming ------------------------------------------------------------------------------
+    def resume(self) -> dict[str, Any]:
+        """Take up where an earlier station on this run directory stopped (see the module
+        docstring); call it once, before any :meth:`deliver` or :meth:`run`.
+
+        Returns what was restored: ``period`` (the last projected period, or None),
+        ``in_force_period`` (None if no plan file qualified), ``records`` (the earlier run's
+        rows kept), ``plans_skipped`` (newer plan files not taken, with the reason),
+        ``moved_aside`` (file names of unreadable outputs kept aside) and
+        ``tlog_bytes_dropped`` (per port, the incomplete last record cut off).  Raises
+        ValueError without a run directory, RuntimeError once the station has started;
+        OSError if an unreadable file cannot be moved aside.
+        """
+        if self.run_dir is None:
+            raise ValueError("resume() needs a run directory")
+        if self._now != -math.inf or self.records or self.resumed is not None:
+            raise RuntimeError("resume() is for a station that has not started yet")
+        out: dict[str, Any] = {"period": None, "in_force_period": None, "records": 0,
+                               "plans_skipped": [], "moved_aside": [],
+                               "tlog_bytes_dropped": {}}
+        rows, aside = read_rows(self.run_dir / METRICS_FILE)
+        if aside is not None:
+            out["moved_aside"].append(aside.name)
+        self.previous_records = rows
+        out["records"] = len(rows)
+        plans = {int(m[1]): f for f in self.run_dir.iterdir()
+                 if (m := PLAN_FILE.fullmatch(f.name)) is not None}
+        periods = [r["period"] for r in rows if isinstance(r, dict)
+                   and isinstance(r.get("period"), int) and not isinstance(r["period"], bool)]
+        last = max([*periods, *plans], default=None)
+        if last is not None:
+            # the period clock: XHATs of `last` and before are late; the clock runs on from
+            # the wall time the last plan file was written (unknown: no plausibility check
+            # until the first projection, as for a fresh station)
+            self._last_k = last
+            if last in plans:
+                with contextlib.suppress(OSError):
+                    self._last_req_t = plans[last].stat().st_mtime - self.epoch_s
+            out["period"] = last
+        for k in sorted(plans, reverse=True):
+            try:
+                snapped, why = self._restore_plan(k, plans[k])
+            except Exception as e:   # a damaged plan file (links to no node, ...): not taken
+                snapped, why = None, f"{type(e).__name__}: {e}"
+            if snapped is None:
+                out["plans_skipped"].append({"period": k, "reason": why})
+                continue
+            self.in_force, self.in_force_period = snapped, k
+            for nd in snapped.plan.nodes:
+                if nd.id in self.tracks and not nd.fixed:
+                    # the waypoint it was sent; any XHAT after the restart is newer
+                    self.tracks[nd.id].set_estimate(nd.position, -math.inf)
+            out["in_force_period"] = k
+            break
+        for port, link in self.links.items():
+            if link.tlog_path is not None and link.tlog_path.exists():
+                try:
+                    dropped = repair_tlog(link.tlog_path)
+                except OSError as e:     # appending will fail too: the link logs it
+                    log.warning("%s: not checked: %s", link.tlog_path, e)
+                    continue
+                if dropped:
+                    out["tlog_bytes_dropped"][port] = dropped
+                    log.warning("%s: incomplete last record (%d bytes) cut off",
+                                link.tlog_path, dropped)
+        self.resumed = out
+        if last is not None or rows:
+            log.info("resumed from period %s: plan of period %s in force, %d earlier "
+                     "record(s) kept", last, self.in_force_period, len(rows))
+        return out
+
+    def _restore_plan(self, k: int, path: Path) -> tuple[SnappedPlan | None, str]:
+        """The plan file of period ``k`` as the plan in force, re-checked against the
+        configuration (its channel and power budgets) and re-snapped; or None and why not."""
+        try:
+            plan = read_plan(path)
+        except ConfigError as e:
+            return None, f"unreadable: {e}"
+        if not plan.feasible:
+            return None, "infeasible"
+        for nd in plan.nodes:
+            ref = self._nodes.get(nd.id)
+            if ref is None:
+                return None, f"node {nd.id} is not in the configuration"
+            if ref.fixed != nd.fixed or (nd.fixed and math.dist(nd.position, ref.position)
+                                         > 1e-6):
+                return None, f"node {nd.id}: not the configuration's fixed node"
+        if any(f.dest not in self._dests for f in plan.flows):
+            return None, "a flow the configuration does not have"
+        req = self.cfg.request
+        plan = replace(plan, channel=req.channel, nodes=tuple(
+            replace(nd, p_max=self._nodes[nd.id].p_max) for nd in plan.nodes))
+        violations = check_plan(plan)
+        if violations:
+            return None, "; ".join(violations[:3])
+        snapped = snap_plan(plan, self.cfg.board, floor_dbm=self.cfg.min_level_dbm,
+                            links=req.settings.links)
+        if not snapped.feasible and self.cfg.min_level_dbm is not None:
+            snapped = snap_plan(plan, self.cfg.board)
+        if not snapped.feasible:
+            return None, "; ".join(snapped.violations[:3]) or "infeasible at SiK levels"
+        try:
+            self._plan_msgs(k, snapped)
+        except ProtocolError as e:
+            return None, f"not sendable: {e}"
+        return snapped, ""
 
     def status(self) -> dict[str, Any]:
         """The live view: per agent what was last heard, and the last projection."""
@@ -685,6 +814,54 @@ class GroundStation:
         self.flush()
         for link in self.links.values():
             link.close()
+
+
+def read_rows(path: Path) -> tuple[list[Any], Path | None]:
+    """The JSON array an earlier run left at ``path`` (``[]`` if there is no file), and where
+    the file was moved if it could not be read: ``<name>.unreadable-<n>`` (the first free
+    ``n``), so it is never overwritten.  OSError if it cannot be moved."""
+    if not path.exists():
+        return [], None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(data, list):
+            raise ValueError(f"a JSON {type(data).__name__}, not an array")
+    except (OSError, ValueError, RecursionError) as e:   # UnicodeDecodeError: a ValueError
+        n = 1
+        while (aside := path.with_name(f"{path.name}.unreadable-{n}")).exists():
+            n += 1
+        os.replace(path, aside)
+        log.warning("%s: unreadable (%s): kept as %s", path, e, aside.name)
+        return [], aside
+    return data, None
+
+
+def repair_tlog(path: Path) -> int:
+    """Cut off an incomplete last record of a tlog (8-byte stamp, then a MAVLink 1 or 2
+    frame), the trace of a process killed mid-write; the bytes dropped.  A file that does not
+    parse as records up to its end (not a tlog, damaged inside) is left as it is."""
+    with open(path, "r+b") as f:
+        data = f.read()
+        at = 0
+        while at < len(data):
+            rest = len(data) - at
+            if rest < 8 + 3:
+                break                               # a stamp, or a frame's first bytes
+            stx, n, flags = data[at + 8], data[at + 9], data[at + 10]
+            if stx == mavlink2.PROTOCOL_MARKER_V2:
+                size = 12 + n + (13 if flags & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
+            elif stx == mavlink2.PROTOCOL_MARKER_V1:
+                size = 8 + n
+            else:
+                log.warning("%s: byte %d is not a tlog record; left as it is", path, at)
+                return 0
+            if rest < 8 + size:
+                break
+            at += 8 + size
+        if at == len(data):
+            return 0
+        f.truncate(at)
+        return len(data) - at
 
 
 def _why(plan: Any, snapped: SnappedPlan | None) -> str:
