@@ -43,6 +43,9 @@ KEY_LEN = 32
 #: signing streams (link id, system, component) kept before those never seen valid are
 #: dropped: forged frames with made-up sources must not grow the table without bound
 MAX_STREAMS = 256
+#: pymavlink frees its parse buffer only when it is exactly empty; a stream read in chunks that
+#: always end mid-frame would grow it without bound, so consumed bytes are dropped past this
+COMPACT_AT = 4096
 _STX = (mavlink2.PROTOCOL_MARKER_V1, mavlink2.PROTOCOL_MARKER_V2)
 
 
@@ -97,7 +100,9 @@ class GcsLink:
         # framing only (no signing): is there a valid frame at some offset?
         self._probe = mavlink2.MAVLink(None)
         self._probe.robust_parsing = True
-        self._good_streams: set[tuple[int, int, int]] = set()
+        # streams that carried a valid signature, most recent last (bounded: a key holder can
+        # still make up sources)
+        self._good_streams: dict[tuple[int, int, int], None] = {}
         self._out = bytearray()
         self.counters: dict[str, int] = dict.fromkeys(
             ("frames_in", "frames_out", "bytes_in", "bytes_out", "bad_data", "unknown",
@@ -119,10 +124,19 @@ class GcsLink:
             self._classify(m, now, out)
             m = mav.parse_char(b"")
         self._resync(now, out)
+        if mav.buf_index >= COMPACT_AT:
+            del mav.buf[:mav.buf_index]
+            mav.buf_index = 0
         if self.signed and len(mav.signing.stream_timestamps) > MAX_STREAMS:
             st = mav.signing.stream_timestamps
             for k in [k for k in st if k not in self._good_streams]:
                 del st[k]
+            # then the streams valid longest ago (replay protection for them restarts from
+            # this link's clock, which only moves forward)
+            while len(self._good_streams) > MAX_STREAMS // 2:
+                old = next(iter(self._good_streams))
+                del self._good_streams[old]
+                st.pop(old, None)
         return out
 
     def _classify(self, m: Any, now: float, out: list[Any]) -> None:
@@ -134,6 +148,9 @@ class GcsLink:
                 signed = frame[0] == mavlink2.PROTOCOL_MARKER_V2 and frame[2] & 1
                 self.counters["bad_signature" if signed else "unsigned_rejected"] += 1
                 self._tlog_frame(frame, now)
+                # a frame cut short inside its signature was completed with the start of the
+                # next one: look for that one in the refused bytes
+                self._rescan(frame)
                 return
             self.counters["bad_data"] += 1
             if m.reason != "Bad prefix":
@@ -145,7 +162,9 @@ class GcsLink:
             return
         self.counters["frames_in"] += 1
         if getattr(m, "_signed", False):
-            self._good_streams.add((m._link_id, m.get_srcSystem(), m.get_srcComponent()))
+            key = (m._link_id, m.get_srcSystem(), m.get_srcComponent())
+            self._good_streams.pop(key, None)
+            self._good_streams[key] = None
         self._tlog_frame(bytes(m.get_msgbuf()), now)
         out.append(m)
 

@@ -441,7 +441,8 @@ class GroundStation:
         for k, first in self._first_t.items():
             if self._ready(k, self._now):
                 return self._now
-            t = min(t, first + self.cfg.wait_s)
+            if first + self.cfg.wait_s > self._now:   # past it, only input can make it ready
+                t = min(t, first + self.cfg.wait_s)
             # an agent that is lost before it reports completes the period
             for i in self._mobile:
                 tr = self.tracks[i]
@@ -460,10 +461,15 @@ class GroundStation:
         return self.tracks[i].alive(now, self.cfg.heartbeat_timeout_s)
 
     def _ready(self, k: int, now: float) -> bool:
-        if now >= self._first_t[k] + self.cfg.wait_s:
-            return True
         table = self._xhats[k]
-        return all(i in table for i in self._mobile if self._alive(i, now))
+        alive = [i for i in self._mobile if self._alive(i, now)]
+        if all(i in table for i in alive):
+            return True
+        # After wait_s, a period goes ahead without the agents that did not report, but only
+        # if at least half of the alive ones did: one agent's clock (or one forged XHAT) must
+        # not set the period everybody else's reports are judged late by.
+        return now >= self._first_t[k] + self.cfg.wait_s and \
+            2 * sum(i in table for i in alive) >= len(alive)
 
     # -- the planner loop ---------------------------------------------------------------------
     def _planner(self, nodes: tuple[Node, ...], flows: tuple[Flow, ...]) -> Planner:

@@ -1,4 +1,5 @@
-"""Hostile input into the agent, the ground station's decoders and the simulated vehicle.
+"""Hostile input into the agent, the ground station (its decoders, and the service) and the
+simulated vehicle.
 
 The seeded runs of ``sitl.fuzz`` (a few thousand inputs per target here; ``bench/fuzz.py`` runs
 100,000) and hypothesis properties, then one regression test per bug the fuzzing found, and the
@@ -13,6 +14,7 @@ import logging
 import math
 import random
 import struct
+from itertools import pairwise
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -20,6 +22,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from groundstation import plan_io
+from groundstation.link import MAX_STREAMS, GcsLink
 from onboard import protocol as proto
 from onboard.agent import AUTOPILOT, EVENTS, Agent, AgentConfig
 from onboard.geo import Geodetic
@@ -92,6 +95,62 @@ def test_ground_station_input_side_survives_hostile_input(tmp_path):
     assert rep.health["config_accepted"] > 0 and rep.health["plan_accepted"] > 0
 
 
+def _gcs_run(signed: bool) -> fuzz.Report:
+    rig = fuzz.GcsRig(SEED, signed=signed)
+    try:
+        return fuzz.run(rig, N, SEED, batch=500)
+    finally:
+        rig.close()
+
+
+GCS_KINDS = ("xhat_storm", "xhat_nonfinite", "wrong_sysid", "ack_unknown", "fragmented",
+             "mid_frame_reads", "random_fields", "absurd", "absurd_v1")
+
+
+def _gcs_common(rep: fuzz.Report) -> None:
+    assert rep.inputs == N
+    assert rep.exceptions == 0, [f.__dict__ for f in rep.failures[:3]]
+    assert rep.probes >= N // 500 and rep.probe_failures == 0, rep.failures[:3]
+    assert rep.max_probe_frames <= 4
+    assert all(rep.kinds.get(k, 0) > 0 for k in (*INVALID_KINDS, *GCS_KINDS)), rep.kinds
+    r, h = rep.rejected, rep.health
+    # NaN/inf positions are refused when the XHAT is decoded, and counted
+    assert r["bad_payload"] >= rep.kinds["xhat_nonfinite"]
+    for k in ("wrong_sysid", "xhat_wrong_id", "xhat_late", "xhat_implausible", "xhat_fixed",
+              "ack_unknown", "ack_wrong_id", "unknown_port", "tunnel_not_for_us",
+              "tunnel_other", "tunnel_ignored", "link.bad_data", "link.unknown"):
+        assert r[k] > 0, k
+    # hostile XHATs of the agents' current period are projected too (10 km away: held)
+    assert h["projections"] > h["probe_projections"] and h["infeasible"] > 0
+    assert h["feasible_probes"] == h["probe_projections"]
+    assert h["plans_received"] >= h["plans_sent"] and h["acks"] > 0
+    assert h["bad_frames_from_station"] == 0 and h["forwarded_bytes"] > 0
+    assert h["handler_errors"] == h["solver_errors"] == 0
+    assert rep.max_sizes["planners"] > 1          # silent agents: smaller node sets planned
+    assert rep.logged_warnings > 0 and "log_records" not in rep.over_cap   # rate-limited
+
+
+def test_ground_station_service_survives_hostile_input_and_keeps_planning():
+    rep = _gcs_run(signed=False)
+    _gcs_common(rep)
+    assert rep.over_cap == {}, rep.over_cap
+    assert rep.rejected["link.bad_data"] + rep.rejected["link.unknown"] >= _invalid_inputs(rep)
+    assert rep.health["uncounted"] == {} and rep.health["counted_inputs"] > 0
+
+
+def test_signed_ground_station_survives_hostile_input_and_keeps_planning():
+    rep = _gcs_run(signed=True)
+    _gcs_common(rep)
+    assert rep.over_cap == {}, rep.over_cap
+    r = rep.rejected
+    assert r["link.unsigned_rejected"] >= rep.kinds["unsigned"]
+    assert r["link.bad_signature"] >= rep.kinds["forged"] + rep.kinds["replay"] > 0
+    assert sum(r[f"link.{k}"] for k in fuzz.GCS_LINK_REFUSED) >= _invalid_inputs(rep)
+    # a frame cut short in its signature is rescanned: the next one is not lost
+    h = rep.health
+    assert h["uncounted"] == {} and h["counted_inputs"] > 0, h["uncounted"]
+
+
 def test_runs_are_deterministic():
     a = fuzz.fuzz_target("vehicle", 400, seed=3, batch=200)
     b = fuzz.fuzz_target("vehicle", 400, seed=3, batch=200)
@@ -100,6 +159,14 @@ def test_runs_are_deterministic():
         for k in ("seconds", "inputs_per_s", "rss_growth_bytes"):
             d.pop(k)
     assert da == db
+
+
+def test_gcs_runs_are_deterministic():
+    a, b = (fuzz.fuzz_target("gcs_signed", 400, seed=3, batch=200).as_dict() for _ in range(2))
+    for d in (a, b):
+        for k in ("seconds", "inputs_per_s", "rss_growth_bytes"):
+            d.pop(k)
+    assert a == b and a["probes"] == 2
 
 
 def test_memory_is_traced_when_asked():
@@ -451,3 +518,70 @@ def test_logging_of_bad_frames_is_rate_limited(caplog):
             port.feed(b"\x01\x02\x03", k * 0.05)        # 50 s of garbage
     assert port.bad == 1000
     assert 3 <= len(caplog.records) <= 6
+
+
+# ---------------------------------------------------------------------------------------------
+# What the fuzzing of the ground-station service found (groundstation/link.py,
+# groundstation/service.py), fixed: regression tests
+
+
+def test_gcs_link_buffer_is_bounded_when_every_read_ends_mid_frame():
+    link = GcsLink("agent1")
+    frames = _heartbeats(2001, sysid=11)
+    got = len(link.feed(frames[0][:5], 0.0))
+    for a, b in pairwise(frames):
+        got += len(link.feed(a[5:] + b[:5], 1.0))
+    assert got == 2000
+    assert len(link.mav.buf) < COMPACT_AT + 3 * len(frames[0])     # 42 kB here
+
+
+def test_gcs_signing_streams_stay_bounded_for_key_holders_from_many_sources():
+    link = GcsLink("agent1", key=fuzz.GCS_KEY, epoch_s=fuzz.GCS_EPOCH)
+    enc = fuzz.SigningEncoder(fuzz.GCS_KEY, fuzz.GCS_EPOCH)
+    hb = M.MAVLink_heartbeat_message(18, 8, 0, 3, 4, 3)
+    for n in range(2 * MAX_STREAMS):
+        assert len(link.feed(enc(hb, 1 + n % 250, 191, 2 + n // 250, 1.0), 1.0)) == 1
+    assert len(link.mav.signing.stream_timestamps) <= MAX_STREAMS
+
+
+def test_one_xhat_before_the_first_projection_does_not_stop_the_planner():
+    rig = fuzz.GcsRig(SEED, cold=True)          # no projection yet
+    try:
+        while rig.now < 2.0:
+            rig.tick()
+        a = rig.agents[1]
+        lone = proto.XHat(2 ** 32 - 1, 1, 60.0, 0.0, 60.0, 0.0)
+        rig.feed(fuzz.Input("absurd", a.entry.port, [a.frame(lone.to_tunnel(), rig.now)]))
+        for _ in range(100):                    # 5 s: (as it is) projected after wait_s
+            rig.tick()
+        for _ in range(3):                      # the agents' periods 1, 2, 3
+            rig.probe()
+    finally:
+        rig.close()
+
+
+def test_one_agent_ahead_does_not_take_the_period_clock():
+    """One robot reporting two periods ahead of the others (its clock off, or one forged XHAT
+    from its system id) is not projected alone: the others' periods keep being planned."""
+    rig = fuzz.GcsRig(SEED)
+    try:
+        for _ in range(3):
+            rig.probe()
+        for ag in rig.agents.values():
+            ag.silent = False                   # every robot alive (heartbeats)
+        k = rig.period_clock()
+        first = min(rig.mobile)
+        a = rig.agents[first]
+        ahead = a.xhat(k + 3, rig.now)[1]
+        rig._deliver(a.entry.port, ahead)
+        for _ in range(200):                    # 10 s: well past wait_s
+            rig.tick()
+        assert all(r["period"] < k + 3 for r in rig.gs.records)
+        for _ in range(2):                      # the agents' own next periods are planned
+            rig.probe()
+        last = [r["period"] for r in rig.gs.records[-2:]]
+        assert last[1] == last[0] + 1
+        assert all(r["agents_reported"] == rig.mobile for r in rig.gs.records
+                   if r["period"] == k + 3)
+    finally:
+        rig.close()
