@@ -56,6 +56,12 @@ def test_link_outage_reroutes_and_recovers(tmp_path):
     assert s["recovered_after_periods"] is not None and s["recovered_after_periods"] <= 2
     agents = json.loads((tmp_path / "agents.json").read_text())
     assert agents["2"]["data"]["ports"]["link1-2"]["rerouted"] > 0
+    # robot 2 noticed (no valid report for link_timeout_s), retreated and held, and went on
+    # once the link was back; the base station, fixed, just waited
+    kinds = [e[1] for e in agents["2"]["events"]]
+    assert "state period -> link_lost" in kinds and "state link_lost -> ready" in kinds
+    assert kinds.index("state link_lost -> ready") > kinds.index("state period -> link_lost")
+    assert not any("link_lost" in e[1] for e in agents["1"]["events"])
 
 
 def test_ground_station_loss_agents_hold_and_resume(tmp_path):
