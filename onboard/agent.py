@@ -322,9 +322,11 @@ class Agent:
         self.records: list[PeriodRecord] = []
         self.rng = np.random.default_rng(cfg.seed)
         names = [*([AUTOPILOT] if autopilot is None else []), EVENTS, *cfg.radios]
+        # (a fixed node never talks to an autopilot: no empty tlog for that port)
         self.ports = {n: MavPort(cfg.sysid, AGENT_COMPID,
                                  TlogWriter(Path(tlog_dir) / f"agent{cfg.id}-{n}.tlog", epoch_s)
-                                 if tlog_dir is not None else None,
+                                 if tlog_dir is not None and not (cfg.fixed and n == AUTOPILOT)
+                                 else None,
                                  **(RADIO_PORT_FRAMING if n in cfg.radios else {}),
                                  signing=self._signing(n, link_id), epoch_s=epoch_s)
                       for link_id, n in enumerate(names)}

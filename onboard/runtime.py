@@ -240,7 +240,8 @@ class AgentRuntime:
         self._wake = asyncio.Event()
         self._stop = asyncio.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._written: tuple[int, int] = (-1, -1)
+        self._written: tuple[Any, ...] = (-1, -1)
+        self._described: dict[str, Any] | None = None
         self._next_output = 0.0
         self._next_keepalive = 0.0
         self.stopped_by: str | None = None
@@ -343,6 +344,8 @@ class AgentRuntime:
                                       and a.ports[n].signing is not None else None)}
                       for n, p in self.ports.items()},
         }
+        if a.data is not None:   # rate mode: the data plane (sent, delivered per source, ...)
+            st["data"] = a.data.stats()
         if isinstance(ap, MavsdkAutopilot):
             st["mavsdk"] = {**ap.counters, "offboard_started": ap.offboard_started}
         else:
@@ -372,7 +375,11 @@ class AgentRuntime:
         if self.out is None:
             return
         a = self.agent
-        key = (len(a.events), len(a.records))
+        # The current period's record is completed after it is added (its new position when
+        # a plan comes, what became of the plan): the last record is part of the key.
+        last = a.records[-1] if a.records else None
+        key = (len(a.events), len(a.records),
+               None if last is None else (tuple(last.new_x), last.safety, last.plan))
         if force or key != self._written:
             self._written = key
             write_json_atomic(self.out / "events.json", self._prev_events +
@@ -384,6 +391,10 @@ class AgentRuntime:
             tmp.write_text(_metrics_csv(rows))
             os.replace(tmp, self.out / "metrics.csv")
         write_json_atomic(self.out / "status.json", self.status())
+        desc = self.describe()
+        if desc != self._described:   # a udpout port has its local address after its first send
+            self._described = desc
+            write_json_atomic(self.out / "agent.json", desc)
         a.flush()
 
     # ---- main loop ---------------------------------------------------------------------------
@@ -400,7 +411,8 @@ class AgentRuntime:
         for p in self.ports.values():
             self._watch(p)
         if self.out is not None:
-            write_json_atomic(self.out / "agent.json", self.describe())
+            self._described = self.describe()
+            write_json_atomic(self.out / "agent.json", self._described)
 
     def _sink(self, ev: Any) -> None:
         self.agent.on_vehicle(ev, time.monotonic())
