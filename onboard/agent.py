@@ -726,11 +726,7 @@ class Agent:
                                               STATES.index(self.state), M.MAV_STATE_ACTIVE,
                                               3), now)
         if self.position is not None:
-            g = ned_to_geodetic(self.cfg.origin, float(self.position[1]),
-                                float(self.position[0]), 0.0)
-            port.send(M.MAVLink_global_position_int_message(
-                int(now * 1000) & 0xFFFFFFFF, round(g.lat * 1e7), round(g.lon * 1e7), 0,
-                round((self.rel_alt or 0.0) * 1000), 0, 0, 0, 65535), now)
+            port.send(self._position_msg(now), now)
 
     def _data_plane(self, now: float) -> None:
         for port, msg in self.data.poll(now, self.shared_time(now)):
@@ -830,15 +826,19 @@ class Agent:
         share = now >= self._next_pos_share and self.position is not None
         if share:
             self._next_pos_share = now + 1.0
-            g = ned_to_geodetic(self.cfg.origin, float(self.position[1]),
-                                float(self.position[0]), 0.0)
-            pos = M.MAVLink_global_position_int_message(
-                int(now * 1000) & 0xFFFFFFFF, round(g.lat * 1e7), round(g.lon * 1e7), 0,
-                round((self.rel_alt or 0.0) * 1000), 0, 0, 0, 65535)
+            pos = self._position_msg(now)
         for name in self.cfg.radios:
             self.ports[name].send(hb, now)
             if share:
                 self.ports[name].send(pos, now)
+
+    def _position_msg(self, now: float) -> Any:
+        """GLOBAL_POSITION_INT of where the vehicle is (its neighbours' and the station's view)."""
+        g = ned_to_geodetic(self.cfg.origin, float(self.position[1]), float(self.position[0]),
+                            0.0)
+        return M.MAVLink_global_position_int_message(
+            int(now * 1000) & 0xFFFFFFFF, round(g.lat * 1e7), round(g.lon * 1e7), 0,
+            round((self.rel_alt or 0.0) * 1000), 0, 0, 0, 65535)
 
     def _measuring(self) -> bool:
         return self.state == "period" and self._phase.startswith("dwell")

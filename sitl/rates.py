@@ -394,7 +394,7 @@ def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
     tr = setup.transient
     after = per[tr:]
     demanded = setup.demand * len(sources)
-    projections = [r for r in gcs.records]
+    projections = list(gcs.records)
     solve = [r["solve_s"] for r in projections if r.get("solve_s") is not None]
     files = ["metrics.json", "metrics.csv", "report.json", "agents.json", "tlogs/", "gcs/"]
     (out / "agents.json").write_text(json.dumps(
