@@ -208,13 +208,25 @@ def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
         for r in a.records:
             if 0 <= r.k < len(events):
                 traj[r.k + 1, idx] = r.new_x
-    # A period an agent missed (failsafe) keeps its previous position.
-    for k in range(1, len(traj)):
-        bad = np.isnan(traj[k])
-        traj[k][bad] = traj[k - 1][bad]
+    hold_missing(traj)
     info = {"wall_s": wall, "simulated_s": t_end, "realtime_factor": t_end / wall,
             "period_s": period, "flight_s": len(events) * period}
     return traj, agents, info
+
+
+def hold_missing(traj: np.ndarray) -> None:
+    """In place: a period an agent missed (failsafe, NaN) keeps its previous position."""
+    for k in range(1, len(traj)):
+        bad = np.isnan(traj[k])
+        traj[k][bad] = traj[k - 1][bad]
+
+
+def windowed_mean(cost: np.ndarray, window: int) -> np.ndarray:
+    """Mean of each period's cost and the ``window - 1`` before it (fewer at the start)."""
+    csum = np.cumsum(np.insert(cost, 0, 0.0))
+    idx = np.arange(1, len(cost) + 1)
+    lo = np.maximum(0, idx - max(1, window))
+    return (csum[idx] - csum[lo]) / (idx - lo)
 
 
 def metrics(sc: Scenario, traj: np.ndarray, events: np.ndarray, setup: ConnectivitySetup
@@ -243,12 +255,7 @@ def metrics(sc: Scenario, traj: np.ndarray, events: np.ndarray, setup: Connectiv
             length[k] = float(np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1).mean())
         else:
             gmin[k] = gmean[k] = length[k] = np.nan
-    w = max(1, setup.window)
-    csum = np.cumsum(np.insert(cost, 0, 0.0))
-    idx = np.arange(1, K + 1)
-    lo = np.maximum(0, idx - w)
-    windowed = (csum[idx] - csum[lo]) / (idx - lo)
-    return {"cost": cost, "windowed_cost": windowed, "min_gain_db": gmin,
+    return {"cost": cost, "windowed_cost": windowed_mean(cost, setup.window), "min_gain_db": gmin,
             "mean_gain_db": gmean, "mean_link_m": length}
 
 

@@ -51,7 +51,14 @@ from onboard.agent import Agent, AlgorithmParams, PeriodTiming, RateMode
 from onboard.dataplane import DataParams
 from onboard.signing import passphrase_key
 from radio_sim.pathloss import LogDistancePathLoss
-from sitl.connectivity import EVENT_LEAD_S, MISSION_START_S, draw_events, sim_agent_config
+from sitl.connectivity import (
+    EVENT_LEAD_S,
+    MISSION_START_S,
+    draw_events,
+    hold_missing,
+    sim_agent_config,
+    windowed_mean,
+)
 from sitl.fastsim import FastSim
 from sitl.faults import (
     FailingProjections,
@@ -355,17 +362,12 @@ def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
         for r in agents[v.id].records:
             if 0 <= r.k < K:
                 traj[r.k, idx] = r.x
-    for k in range(1, K):
-        bad = np.isnan(traj[k])
-        traj[k][bad] = traj[k - 1][bad]
+    hold_missing(traj)
     mobile = np.array([not v.fixed for v in sc.vehicles])
     cost_fn = spsa.COSTS[setup.algorithm.cost][0]
     cost = np.array([cost_fn(float(np.linalg.norm(traj[k][mobile] - events[k], axis=1).min()))
                      for k in range(K)])
-    csum = np.cumsum(np.insert(cost, 0, 0.0))
-    idx = np.arange(1, K + 1)
-    lo = np.maximum(0, idx - max(1, setup.window))
-    windowed = (csum[idx] - csum[lo]) / (idx - lo)
+    windowed = windowed_mean(cost, setup.window)
     recs = {r["period"]: r for r in gcs.records}
     by_k: dict[int, list[Any]] = {}
     for a in agents.values():
