@@ -487,10 +487,15 @@ class DataPlane:
                 flow.queue_dropped += 1
             flow.waiting.append(pkt)
             return
-        flow.assigned[best] += size
-        link = self._by_nbr[best]
         if best == pkt.prev:
-            link.c["sent_back"] += 1
+            self._by_nbr[best].c["sent_back"] += 1
+        self._enqueue(flow, best, pkt)
+
+    def _enqueue(self, flow: _Flow, nbr: int, pkt: _Pkt) -> None:
+        """``pkt`` into the queue of the link to ``nbr`` (bounded: the oldest goes), counted
+        against that hop's share of the flow."""
+        flow.assigned[nbr] += len(pkt.body) or 1
+        link = self._by_nbr[nbr]
         if len(link.queue) >= self.p.max_queue:
             link.queue.popleft()
             link.c["queue_dropped"] += 1
@@ -578,12 +583,7 @@ class DataPlane:
         failed.c["rerouted"] += 1
         best = min(others, key=lambda nbr: ((flow.assigned[nbr] + len(pkt.body)) / flow.hops[nbr],
                                             nbr))
-        flow.assigned[best] += len(pkt.body) or 1
-        link = self._by_nbr[best]
-        if len(link.queue) >= self.p.max_queue:
-            link.queue.popleft()
-            link.c["queue_dropped"] += 1
-        link.queue.append(pkt)
+        self._enqueue(flow, best, pkt)
 
     def _flush_acks(self, link: _Link, out: list[tuple[str, Data | DataAck]]) -> None:
         seqs = list(link.pending_acks)
