@@ -633,8 +633,11 @@ class Agent:
         self._plan_outcome = "applied"
         if self.cfg.fixed or self.x is None:
             return
-        res = self.safety.filter(np.array([p.east, p.north]), self.x,
-                                 list(self.neighbour_pos.values()))
+        self._move_to(now, np.array([p.east, p.north]))
+
+    def _move_to(self, now: float, desired: np.ndarray) -> Any:
+        """The new iterate: ``desired`` through the safety filter, recorded and commanded."""
+        res = self.safety.filter(desired, self.x, list(self.neighbour_pos.values()))
         if res.status not in ("ok", "clamped"):
             self._event(now, "safety fallback", res.status)
         if self._pending is not None:
@@ -642,6 +645,7 @@ class Agent:
             self._pending.safety = res.status
         self.x = res.x
         self._setpoint_to(now, self.x)
+        return res
 
     _plans_missed = 0
 
@@ -653,13 +657,8 @@ class Agent:
         if self._plans_missed == self.cfg.rates.ground_loss_periods:
             self._event(now, "ground station lost", f"period {self._k}: flying Algorithm 1 "
                                                     "on its own until a plan comes")
-        res = self.safety.filter(self._xhat, self.x, list(self.neighbour_pos.values()))
         self._plan_outcome = "fallback"
-        if self._pending is not None:
-            self._pending.new_x = res.x.tolist()
-            self._pending.safety = res.status
-        self.x = res.x
-        self._setpoint_to(now, self.x)
+        self._move_to(now, self._xhat)
         self.counters["ground_loss_moves"] += 1
 
     def _apply_powers(self, now: float) -> None:
@@ -1069,15 +1068,10 @@ class Agent:
                 x_hat=desired.tolist())
             self.records.append(self._pending)
         else:
-            nb = list(self.neighbour_pos.values())
-            res = self.safety.filter(desired, x, nb)
-            if res.status not in ("ok", "clamped"):
-                self._event(now, "safety fallback", res.status)
+            res = self._move_to(now, desired)
             self.records.append(PeriodRecord(
                 k, x.tolist(), None if z is None else z.tolist(), i_star, self._flood_complete,
                 u1.tolist(), u2.tolist(), res.x.tolist(), res.status, link_log))
-            self.x = res.x
-            self._setpoint_to(now, self.x)
         self.event_z.pop(k, None)
         for old in [kk for kk in self.event_z if kk < k]:
             del self.event_z[old]
