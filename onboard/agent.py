@@ -381,7 +381,6 @@ class Agent:
         self._plan_k = -1                          # period of the last PLAN applied
         self._route_k: dict[int, int] = {}         # flow dest -> period of its routes
         self._xhat: np.ndarray | None = None
-        self._plan_outcome: str | None = None
         self._pending: PeriodRecord | None = None
         self._next_xhat = math.inf
         self._next_ground_hb = 0.0 if cfg.rates is not None else math.inf
@@ -628,12 +627,18 @@ class Agent:
         self._apply_powers(now)
         if not p.feasible:
             self.counters["plans_infeasible"] += 1
-            self._plan_outcome = "infeasible"
+            self._outcome("infeasible")
             return   # hold: x stays, the routes in force stay
-        self._plan_outcome = "applied"
+        self._outcome("applied")
         if self.cfg.fixed or self.x is None:
             return
         self._move_to(now, np.array([p.east, p.north]))
+
+    def _outcome(self, what: str) -> None:
+        """What became of this period's plan, in its record at once (a runtime writes the
+        record out as it changes, so it must not wait for the plan phase to end)."""
+        if self._pending is not None:
+            self._pending.plan = what
 
     def _move_to(self, now: float, desired: np.ndarray) -> Any:
         """The new iterate: ``desired`` through the safety filter, recorded and commanded."""
@@ -657,7 +662,7 @@ class Agent:
         if self._plans_missed == self.cfg.rates.ground_loss_periods:
             self._event(now, "ground station lost", f"period {self._k}: flying Algorithm 1 "
                                                     "on its own until a plan comes")
-        self._plan_outcome = "fallback"
+        self._outcome("fallback")
         self._move_to(now, self._xhat)
         self.counters["ground_loss_moves"] += 1
 
@@ -991,7 +996,6 @@ class Agent:
         elif kind == "plan":
             if self.cfg.timing.pairs == 0:
                 self._update(now)
-            self._plan_outcome = None
             if not self.cfg.fixed:   # a fixed node's position is the station's to know
                 self._send_xhat(now)
 
@@ -1013,16 +1017,14 @@ class Agent:
             else:
                 self._plans_missed += 1
                 self.counters["plan_timeouts"] += 1
-                self._plan_outcome = "timeout"
+                self._outcome("timeout")
                 rm = self.cfg.rates
                 if rm.on_ground_loss == "connectivity" and \
                         self._plans_missed >= rm.ground_loss_periods:
                     self._ground_loss_move(now)
                 elif worth_logging(self.counters["plan_timeouts"]):
                     self._event(now, "plan timeout", f"period {self._k}: holding position")
-            if self._pending is not None:
-                self._pending.plan = self._plan_outcome
-                self._pending = None
+            self._pending = None
 
     @staticmethod
     def _snapshot(link: LinkGains) -> tuple[float | None, float | None]:
