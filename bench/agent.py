@@ -4,6 +4,10 @@
   per message it handles, measured inside the fig1 scenario on the fast simulator;
 - ``scenario``: wall time of the fig1 connectivity scenario for ``--periods`` periods, and its
   extrapolation to 500 periods against the goal (under 30 s on one core);
+- ``codec_floor``: the frames pymavlink packs and decodes in that run (every wire carries real
+  MAVLink 2 frames), each one's cost timed again on a sample of the run's own frames, and the
+  time the codec alone needs for 500 periods: a lower bound on the scenario's wall time that no
+  scheduling or model speed-up can remove (as a ratio to the goal);
 - ``pooled``: for n = 10 and 20 nodes (fig1-like teams), pooled over ``--seeds`` seeds, the
   SPSA/oracle ratio of the windowed service cost at periods 100, 300 and 500 (those within
   ``--periods``), the minimum link gain and mean link length beside the oracle's, and the
@@ -32,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine
+from _common import best_of, machine
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.agent import Agent
 from sitl import connectivity as cn
@@ -42,10 +47,25 @@ FIG1 = Path(__file__).resolve().parents[1] / "sitl" / "scenarios" / "fig1.toml"
 GOAL_500_S = 30.0
 
 
-def bench_core(periods: int) -> dict[str, float]:
-    """Agent CPU time inside a fig1 run, by wrapping the two entry points."""
+def bench_core(periods: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Agent CPU time inside a fig1 run, by wrapping the two entry points; and the codec's
+    floor (frames packed and decoded in the same run, counted by wrapping pymavlink)."""
     spent = {"t": 0.0, "msgs": 0}
     orig_deliver, orig_run = Agent.deliver, Agent.run
+    orig_pack, orig_decode = mavlink2.MAVLink_message._pack, mavlink2.MAVLink.decode
+    codec = {"packs": 0, "decodes": 0}
+    sample: list[bytes] = []
+
+    def _pack(self, *a, **kw):
+        codec["packs"] += 1
+        out = orig_pack(self, *a, **kw)
+        if codec["packs"] % 37 == 0 and len(sample) < 3000:
+            sample.append(bytes(out))
+        return out
+
+    def _decode(self, msgbuf):
+        codec["decodes"] += 1
+        return orig_decode(self, msgbuf)
 
     def deliver(self, port, data, now):
         t0 = time.perf_counter()
@@ -61,6 +81,7 @@ def bench_core(periods: int) -> dict[str, float]:
         return out
 
     Agent.deliver, Agent.run = deliver, run
+    mavlink2.MAVLink_message._pack, mavlink2.MAVLink.decode = _pack, _decode
     try:
         sc = load_scenario(FIG1)
         setup = cn.ConnectivitySetup.from_scenario(sc, periods)
@@ -70,18 +91,39 @@ def bench_core(periods: int) -> dict[str, float]:
         wall = time.perf_counter() - t0
     finally:
         Agent.deliver, Agent.run = orig_deliver, orig_run
+        mavlink2.MAVLink_message._pack, mavlink2.MAVLink.decode = orig_pack, orig_decode
     n = len(agents)
+    floor = codec_floor(codec["packs"], codec["decodes"], sample, periods)
     return {"agents": n, "periods": periods, "agent_cpu_s": spent["t"],
             "per_agent_period_ms": 1e3 * spent["t"] / (n * periods),
             "messages": spent["msgs"], "per_message_us": 1e6 * spent["t"] / max(spent["msgs"], 1),
             "share_of_wall": spent["t"] / wall, "wall_s": wall,
-            "realtime_factor": info["realtime_factor"]}
+            "realtime_factor": info["realtime_factor"]}, floor
 
 
-def _pooled_seed(n: int, s: int, periods: int, pairs: int):
+def codec_floor(packs: int, decodes: int, sample: list[bytes], periods: int
+                ) -> dict[str, float]:
+    """Time pymavlink needs to pack and decode ``packs``/``decodes`` frames like ``sample``."""
+    rx = mavlink2.MAVLink(None)
+    rx.robust_parsing = True
+    tx = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    msgs = [rx.decode(bytearray(b)) for b in sample]
+    bufs = [bytearray(b) for b in sample]
+    t_dec = best_of(lambda: [rx.decode(b) for b in bufs], repeat=3) / len(bufs)
+    t_pack = best_of(lambda: [m.pack(tx) for m in msgs], repeat=3) / len(msgs)
+    run_s = packs * t_pack + decodes * t_dec
+    at_500 = run_s * 500 / periods
+    return {"frames_packed": packs, "frames_decoded": decodes, "sampled_frames": len(sample),
+            "pack_us": 1e6 * t_pack, "decode_us": 1e6 * t_dec, "codec_s": run_s,
+            "codec_500_periods_s": at_500, "codec_500_share_of_goal": at_500 / GOAL_500_S}
+
+
+def _pooled_seed(n: int, s: int, periods: int, pairs: int, copies: int | None):
     sc = cn.fig1_like(n, seed=s)
     setup = cn.ConnectivitySetup.from_scenario(sc, periods)
     setup = replace(setup, timing=replace(setup.timing, pairs=pairs))
+    if copies is not None:
+        setup = replace(setup, algorithm=replace(setup.algorithm, floodmin_copies=copies))
     ev = cn.draw_events(sc, periods, s)
     t0 = time.perf_counter()
     traj, _, info = cn.run_spsa(sc, ev, setup)
@@ -90,16 +132,18 @@ def _pooled_seed(n: int, s: int, periods: int, pairs: int):
             cn.metrics(sc, cn.run_oracle(sc, ev, setup), ev, setup), wall, info["flight_s"])
 
 
-def bench_pooled(n: int, seeds: int, periods: int, jobs: int, pairs: int = 1
-                 ) -> dict[str, object]:
+def bench_pooled(n: int, seeds: int, periods: int, jobs: int, pairs: int = 1,
+                 copies: int | None = None) -> dict[str, object]:
     ratios = {}
     # Seeds are independent: ``jobs`` processes share them (the summed run time is reported).
     with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
         res = list(ex.map(_pooled_seed, [n] * seeds, range(seeds), [periods] * seeds,
-                          [pairs] * seeds))
+                          [pairs] * seeds, [copies] * seeds))
     rows = [(r[0], r[1]) for r in res]
     wall, flight = sum(r[2] for r in res), res[0][3]
-    out: dict[str, object] = {"nodes": n, "pairs": pairs, "seeds": seeds, "periods": periods,
+    out: dict[str, object] = {"nodes": n, "pairs": pairs, "floodmin_copies": copies or
+                              cn.ConnectivitySetup.from_scenario(cn.fig1_like(n)).algorithm
+                              .floodmin_copies, "seeds": seeds, "periods": periods,
                               "flight_min_per_run": flight / 60.0, "run_s_summed": wall,
                               "jobs": jobs}
     for k in (100, 300, 500):
@@ -134,17 +178,19 @@ def main() -> None:
     ap.add_argument("--nodes", type=int, nargs="+", default=[10, 20])
     ap.add_argument("--pairs", type=int, nargs="+", default=[1, 2],
                     help="perturbation pairs per period to compare (flight time vs ratio)")
+    ap.add_argument("--floodmin-copies", type=int, default=None,
+                    help="copies of each Floodmin round's message (default: the scenario's)")
     args = ap.parse_args()
     periods, seeds = (30, 2) if args.quick else (args.periods, args.seeds)
     t0 = time.perf_counter()
-    core = bench_core(periods)
+    core, floor = bench_core(periods)
     out = {
-        "benchmark": "agent", "machine": machine(), "core": core,
+        "benchmark": "agent", "machine": machine(), "core": core, "codec_floor": floor,
         "scenario": {"periods": periods, "wall_s": core["wall_s"],
                      "extrapolated_500_periods_s": core["wall_s"] * 500 / periods,
                      "goal_500_periods_s": GOAL_500_S,
                      "ratio_to_goal": core["wall_s"] * 500 / periods / GOAL_500_S},
-        "pooled": [bench_pooled(n, seeds, periods, args.jobs, m)
+        "pooled": [bench_pooled(n, seeds, periods, args.jobs, m, args.floodmin_copies)
                    for m in args.pairs for n in args.nodes],
         "wall_s": time.perf_counter() - t0,
     }

@@ -40,6 +40,23 @@ from sitl.scenario import Scenario
 EVENT_LEAD_S = 1.0
 #: Virtual time at which period 0 starts: bring-up (warm-up, takeoff, fly to start) fits in it.
 MISSION_START_S = 45.0
+#: Length of one Floodmin round when the rounds follow the topology (the default timing's
+#: 2 s for 3 rounds): SiK's latency (0.1-0.3 s) and the copies must fit in a round.
+FLOOD_ROUND_S = 2.0 / 3.0
+
+
+def hop_diameter(sc: Scenario) -> int:
+    """Largest hop count between two nodes of the scenario's topology (0 without links)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    n = len(sc.vehicles)
+    if not sc.links:
+        return 0
+    ij = np.array([(sc.index(a), sc.index(b)) for a, b in sc.links])
+    adj = csr_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(n, n))
+    d = shortest_path(adj, directed=False, unweighted=True)
+    return int(d[np.isfinite(d)].max())
 
 
 @dataclass
@@ -58,7 +75,17 @@ class ConnectivitySetup:
     def from_scenario(cls, sc: Scenario, periods: int | None = None) -> ConnectivitySetup:
         """Read the scenario's ``[algorithm]`` table (unknown keys are errors)."""
         a = dict(sc.algorithm)
-        timing = PeriodTiming(**a.pop("timing", {}))
+        timing_kw = dict(a.pop("timing", {}))
+        if "floodmin_rounds" not in a:
+            # Floodmin finds the minimum over the whole team only after as many rounds as the
+            # topology's diameter (Lynch's FloodMin, the paper's [23]); fewer rounds leave two
+            # robots each believing it is i* on a team wider than that (fig1_like(20): 4 hops)
+            diam = hop_diameter(sc)
+            if diam > AlgorithmParams.floodmin_rounds:
+                a["floodmin_rounds"] = diam
+                timing_kw.setdefault("flood_s", max(PeriodTiming.flood_s,
+                                                    diam * FLOOD_ROUND_S))
+        timing = PeriodTiming(**timing_kw)
         kw: dict[str, Any] = {}
         for key in ("max_step_m", "min_separation_m", "window", "tx_power_dbm"):
             if key in a:
