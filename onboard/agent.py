@@ -219,8 +219,10 @@ class AlgorithmParams:
     cost: str = "quadratic"
     floodmin_rounds: int = 3
     #: copies of each round's message, ``FLOOD_COPY_GAP`` of a round apart: SiK does not
-    #: retransmit, and one lost message makes the whole period's Floodmin incomplete
-    floodmin_copies: int = 1
+    #: retransmit, and one lost message makes the whole period's Floodmin incomplete, so no
+    #: coverage step (fig1, 4 seeds, period 100: windowed cost 1.50x the oracle's with one
+    #: copy, 1.10x with two; bench/agent.py)
+    floodmin_copies: int = 2
 
 
 @dataclass(frozen=True)
