@@ -24,7 +24,10 @@ Run directory (``--out``):
 =================== ============================================================================
 ``agent.json``      configuration source, backend, every port's connection string and local
                     address, process id; written once everything is open
-``agent<i>-*.tlog`` both directions of each port (the agent's own tlogs; Unix time stamps)
+``agent<i>-*.tlog`` both directions of each port (the agent's own tlogs; Unix time stamps);
+                    with the MAVSDK backend the autopilot's is written by the runtime's relay
+                    (``onboard.mavsdk_relay``: MAVSDK gets a loopback port, the runtime keeps
+                    the autopilot connection)
 ``events.json``     every logged agent event (state changes, failsafes), Unix time
 ``metrics.json``    one record per period (``onboard.agent.PeriodRecord``); ``metrics.csv`` too
 ``status.json``     state, position, counters, per-radio report counters, bytes per port
@@ -58,6 +61,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from onboard.agent import AUTOPILOT, EVENTS, Agent
 from onboard.autopilot import MavsdkAutopilot, run_mavsdk
 from onboard.config import AgentFile
+from onboard.mavsdk_relay import MavsdkRelay
 from onboard.protocol import AGENT_COMPID
 
 log = logging.getLogger("mavswarm.agent")
@@ -215,7 +219,11 @@ class AgentRuntime:
         self.out = Path(out) if out is not None else None
         # tlog stamps and outputs in Unix time; the agent itself runs on monotonic time
         self.epoch = time.time() - time.monotonic()
-        self.mavsdk = MavsdkAutopilot() if af.backend == "mavsdk" else None
+        # (a fixed node has no autopilot, so no backend to drive)
+        self.mavsdk = MavsdkAutopilot() if af.backend == "mavsdk" and autopilot is not None \
+            else None
+        #: MAVSDK's autopilot link goes through this relay, so it is logged like any other
+        self.relay: MavsdkRelay | None = None
         # What an earlier run in the same directory wrote (a restart after a crash or a kill):
         # kept in front of this run's rows, so a restart never loses them.
         self._prev_events: list[Any] = []
@@ -228,8 +236,12 @@ class AgentRuntime:
                            autopilot=self.mavsdk)
         self.autopilot_conn = autopilot
         self.ports: dict[str, Port] = {}
-        if self.mavsdk is None and autopilot is not None:
+        if autopilot is not None:
             self.ports[AUTOPILOT] = Port(AUTOPILOT, autopilot, self.cfg.sysid)
+            if self.mavsdk is not None:
+                self.relay = MavsdkRelay(
+                    self.out / f"agent{self.cfg.id}-{AUTOPILOT}.tlog"
+                    if self.out is not None else None, self.epoch)
         for name, conn in zip(af.radio_ports, radios, strict=True):
             self.ports[name] = Port(name, conn, self.cfg.sysid)
         if events is not None:
@@ -258,9 +270,23 @@ class AgentRuntime:
         except Exception as e:   # any port failure is logged and retried
             self._port_failed(p, e)
             return
-        if data:
-            self.agent.deliver(p.name, data, time.monotonic())
-            self._wake.set()
+        if not data:
+            return
+        if self.relay is not None and p.name == AUTOPILOT:
+            self.relay.to_mavsdk(data, time.monotonic())
+            return
+        self.agent.deliver(p.name, data, time.monotonic())
+        self._wake.set()
+
+    def _on_relay(self) -> None:
+        assert self.relay is not None
+        data = self.relay.from_mavsdk(time.monotonic())
+        p = self.ports[AUTOPILOT]
+        if data and p.conn is not None:
+            try:
+                p.write(data)
+            except Exception as e:
+                self._port_failed(p, e)
 
     def _port_failed(self, p: Port, e: BaseException) -> None:
         p.errors += 1
@@ -313,6 +339,7 @@ class AgentRuntime:
         return {"id": self.cfg.id, "sysid": self.cfg.sysid, "config": self.af.source,
                 "backend": self.af.backend, "pid": os.getpid(),
                 "autopilot": self.autopilot_conn,
+                "mavsdk_url": None if self.relay is None else self.relay.url,
                 "ports": {n: {"conn": p.conn_str, "local": p.local_address()}
                           for n, p in self.ports.items()},
                 "radios": dict(self.cfg.radios)}
@@ -348,6 +375,8 @@ class AgentRuntime:
             st["data"] = a.data.stats()
         if isinstance(ap, MavsdkAutopilot):
             st["mavsdk"] = {**ap.counters, "offboard_started": ap.offboard_started}
+            if self.relay is not None:
+                st["mavsdk"]["relay"] = self.relay.counters()
         else:
             st["refused"] = [list(r) for r in ap.commands.refused]
         return st
@@ -396,6 +425,8 @@ class AgentRuntime:
             self._described = desc
             write_json_atomic(self.out / "agent.json", desc)
         a.flush()
+        if self.relay is not None:
+            self.relay.flush()
 
     # ---- main loop ---------------------------------------------------------------------------
     async def open(self) -> None:
@@ -410,6 +441,8 @@ class AgentRuntime:
                 raise AgentStartError(f"cannot open {p.name} port {p.conn_str!r}: {e}") from None
         for p in self.ports.values():
             self._watch(p)
+        if self.relay is not None:
+            self._loop.add_reader(self.relay.fileno(), self._on_relay)
         if self.out is not None:
             self._described = self.describe()
             write_json_atomic(self.out / "agent.json", self._described)
@@ -425,7 +458,8 @@ class AgentRuntime:
             await self.open()
         driver = None
         if self.mavsdk is not None:
-            driver = asyncio.create_task(run_mavsdk(self.mavsdk, self.autopilot_conn,
+            assert self.relay is not None
+            driver = asyncio.create_task(run_mavsdk(self.mavsdk, self.relay.url,
                                                     self.cfg.origin, self._sink, stop))
         stopper = asyncio.create_task(stop.wait())
         try:
@@ -466,6 +500,11 @@ class AgentRuntime:
             p.close()
         with contextlib.suppress(OSError):
             self.write_outputs(force=True)
+        if self.relay is not None:
+            if self._loop is not None:
+                with contextlib.suppress(Exception):
+                    self._loop.remove_reader(self.relay.fileno())
+            self.relay.close()
         self.agent.close()
 
 

@@ -154,7 +154,9 @@ def flights(tmp_path_factory):
             agents[vid] = AgentProcess(d / f"agent{vid}", cfg, v["tcp"])
         for a in agents.values():
             a.wait_for(lambda a=a: len(a.json("metrics.json")) >= 1, 50, "one period")
-        time.sleep(TIMING["move_s"])
+        # then the move to the new iterate (a loaded machine stretches it beyond move_s)
+        for a in agents.values():
+            a.wait_for(lambda a=a: _settled(a), 20, "at the new iterate")
         for a in agents.values():
             assert a.stop() == 0
     finally:
@@ -166,6 +168,12 @@ def flights(tmp_path_factory):
         res[vid] = {"status": a.json("status.json"), "kinds": a.kinds(),
                     "records": a.json("metrics.json"), "log": a.output()}
     return res
+
+
+def _settled(a: AgentProcess) -> bool:
+    st, rec = a.json("status.json"), a.json("metrics.json")
+    return bool(rec) and st.get("position") is not None and \
+        math.dist(st["position"], rec[0]["new_x"]) < 0.3
 
 
 def _track(path, sysid, origin) -> np.ndarray:
@@ -216,3 +224,35 @@ def test_backend_brings_up_flies_to_start_and_through_a_period(flights, vid):
     assert rec["new_x"] == pytest.approx(rec["x"], abs=1e-6)
     assert math.dist(st["position"], rec["new_x"]) < 0.5
     assert flights["elapsed"] < 60
+
+
+@pytest.mark.parametrize("vid", [1, 2], ids=["mavlink", "mavsdk"])
+def test_backend_logs_the_autopilot_link(flights, vid):
+    # Both backends leave a replayable tlog of the autopilot link in the agent's run
+    # directory; with MAVSDK it is the runtime's relay that writes it.
+    path = flights["dir"] / f"agent{vid}" / f"agent{vid}-autopilot.tlog"
+    assert path.exists() and path.stat().st_size > 0
+    mlog = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+    seen: dict[tuple[bool, str], int] = {}
+    try:
+        while (m := mlog.recv_match()) is not None:
+            assert m.get_type() != "BAD_DATA"
+            key = ((m.get_srcSystem(), m.get_srcComponent()) == (vid, 1), m.get_type())
+            seen[key] = seen.get(key, 0) + 1
+    finally:
+        mlog.close()
+    # the vehicle's side (its autopilot, component 1): heartbeats and the position stream
+    assert seen.get((True, "HEARTBEAT"), 0) >= 5
+    assert seen.get((True, "GLOBAL_POSITION_INT"), 0) >= 5
+    # the agent's side: its setpoints, in the backend's own form
+    setpoints = sum(n for (vehicle, t), n in seen.items() if not vehicle
+                    and t.startswith("SET_POSITION_TARGET"))
+    assert setpoints >= 4, seen
+    # the agent's own track in its log matches the vehicle's
+    track = _track(path, vid, flights["origin"])
+    assert np.linalg.norm(track[-1, :2] - np.array(flights[vid]["status"]["position"])) < 1.0
+    if BACKEND[vid] == "mavsdk":
+        relay = flights[vid]["status"]["mavsdk"]["relay"]
+        assert relay["frames_logged"]["from_autopilot"] >= seen[(True, "HEARTBEAT")]
+        assert relay["frames_logged"]["to_autopilot"] >= setpoints
+        assert relay["bytes_from_mavsdk"] > 0 and relay["bytes_to_mavsdk"] > 0
