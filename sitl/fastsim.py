@@ -24,21 +24,19 @@ Wiring for a scenario (node index = vehicle order):
   two directions' gains.
 
 Interference (``[channel] shared_band = true``, the paper's Section V / Fig. 3; off by default,
-when every link is its own SiK pair on its own channel): all radios share one band, so at each
-channel step every receiver also gets, as ``SikLink.set_channel``'s interference, the power of
-every radio of every OTHER link, ``sum p_k h_kj d_k`` (physical form, DESIGN.md
-"Interference"): ``p_k`` that radio's current TXPOWER (agents change it by AT command), ``h_kj``
-the channel truth's gain from its node to the receiver's node at this step, ``d_k`` its duty
-cycle over the last step (``SikLink.airtime_s`` increase / step length, in [0, 1]; 0 at the first
-step).  Radios on the receiving node itself are left out, as in the planner's "physical" model:
-a node does not receive on the band while one of its own radios sends on it (half duplex).
-This is the interferers' average power over the last step, applied over the next one: the TDM
-bursts (a packet either collides with a whole interfering packet or with none) are averaged
-into a steady level, an approximation that shifts the SINR by the duty cycle instead of losing
-the colliding packets only.  It is pessimistic for strong interferers seldom on the air: fig1's
-hovering team (each radio on the air about 2.6% of the time) gets an average SINR near 3 dB and
-loses most packets, where whole-packet collisions would hit about 40%.  No listen-before-talk or
-frequency hopping either: SiK's hopping would make collisions rarer still.
+when every link is its own SiK pair on its own channel): all radios share one band and hop over
+its ``num_channels`` channels (``[radio] num_channels``, SiK's S10) as SiK pairs with different
+NETIDs do, so at each channel step every receiver also gets, as ``SikLink.set_channel``'s
+interference, the full power ``p_k h_kj`` of each radio of another link that
+``sitl.shared_band.HoppingBand`` draws as on the air on the receiver's channel for the step
+(probability ``d_k / num_channels``), and nothing from the others: the packets lost are those
+of whole-packet collisions, not a steady SINR shift (``sitl.shared_band`` says why, and what the
+step draws cost).  ``p_k`` is that radio's current TXPOWER (agents change it by AT command),
+``h_kj`` the channel truth's gain from its node to the receiver's node at this step, ``d_k``
+its duty cycle over the last step (``SikLink.airtime_s`` increase / step length, in [0, 1]; 0
+at the first step).  Radios on the receiving node itself are left out, as in the planner's
+"physical" model: a node does not receive on the band while one of its own radios sends on it
+(half duplex).  No listen-before-talk.
 """
 
 from __future__ import annotations
@@ -54,6 +52,7 @@ import numpy as np
 from radio_sim.sik import SikLink
 from sitl.companion import AUTOPILOT, HoverCompanion
 from sitl.scenario import Scenario, VehicleSpec
+from sitl.shared_band import HoppingBand
 from sitl.vehicle import SimVehicle, VehicleConfig, Warmup
 from sitl.vehicle_geo import geodetic_to_ned
 
@@ -199,29 +198,6 @@ class _TimerNode(_Node):
 CompanionFactory = Callable[[VehicleSpec, dict[str, int], Path | None, float], Any]
 
 
-def shared_band_interference_mw(gains_db: np.ndarray, ends: np.ndarray, tx_dbm: np.ndarray,
-                                duty: np.ndarray) -> np.ndarray:
-    """Average interference power (mW) at every link's two receivers on one shared band.
-
-    ``gains_db``: n x n channel truth, [k, m] from node k to node m; ``ends``: E x 2 node
-    indices of each link's sides a and b; ``tx_dbm`` and ``duty``: E x 2, each radio's TXPOWER
-    and fraction of time on the air.  Entry [l, s] sums ``p h d`` over the radios of the other
-    links, except those on the receiving node itself (half duplex: a node does not receive on
-    the band while one of its own radios sends on it, as in the planner's "physical" model).
-    """
-    node = np.asarray(ends, dtype=np.intp).reshape(-1)
-    link = np.repeat(np.arange(len(node) // 2), 2)
-    h = 10.0 ** (np.asarray(gains_db, dtype=float) / 10.0)
-    np.fill_diagonal(h, 0.0)
-    # [transmitting radio, receiving radio]; a masked sum, not BLAS: exact zeros, same bits
-    # on every run
-    hit = (link[:, None] != link[None, :]) & (node[:, None] != node[None, :])
-    c = np.where(hit, h[node[:, None], node[None, :]], 0.0)
-    w = 10.0 ** (np.asarray(tx_dbm, dtype=float).reshape(-1) / 10.0) * \
-        np.asarray(duty, dtype=float).reshape(-1)
-    return (w[:, None] * c).sum(axis=0).reshape(-1, 2)
-
-
 class FastSim:
     """A scenario's team on the virtual clock; :meth:`run_until` advances it.
 
@@ -305,9 +281,12 @@ class FastSim:
         #: interference (mW) at each link's two receivers (columns a, b) from the last channel
         #: step; None until the first step or without a shared band
         self.interference_mw: np.ndarray | None = None
+        #: the hopping draws of the shared band (None without one)
+        self.band: HoppingBand | None = None
         if self.shared_band:
-            self._ends = np.array([ln.nodes for ln in self._links], dtype=np.intp).reshape(-1, 2)
-            self._air = np.zeros(self._ends.shape)
+            ends = np.array([ln.nodes for ln in self._links], dtype=np.intp).reshape(-1, 2)
+            self.band = HoppingBand(ends, params_a.num_channels, scenario.seed)
+            self._air = np.zeros(ends.shape)
             self._air_t: float | None = None
         self.endpoints: list[Any] = []
         self.epoch_s = epoch_s
@@ -380,7 +359,8 @@ class FastSim:
             self.touch(lnode)
 
     def _update_shared_band(self, now: float, g: np.ndarray) -> None:
-        """``update_channel`` on one shared band: gains plus every other link's interference."""
+        """``update_channel`` on one shared band: gains plus the other links' radios that hit
+        each receiver during the next step (``HoppingBand``)."""
         links = self._links
         for lnode in links:
             lnode.link.advance(now)   # every radio's air time up to now, before any is used
@@ -391,7 +371,7 @@ class FastSim:
         else:
             duty = np.clip((air - self._air) / (now - self._air_t), 0.0, 1.0)
         self._air, self._air_t = air, now
-        i_mw = shared_band_interference_mw(g, self._ends, dbm, duty)
+        i_mw = self.band.interference_mw(g, dbm, duty)
         self.interference_mw = i_mw
         for lnode, (ia, ib) in zip(links, i_mw.tolist(), strict=True):
             i, j = lnode.nodes
