@@ -9,6 +9,8 @@ A bad configuration fails with :class:`ConfigError` naming the file and the key.
     noise_w = 1e-10             # receiver noise sigma, W
     K = 5.0                     # C = K ln(1 + SINR), in the demands' rate units per nat
     interference = "paper"      # "paper" (22 as printed), "physical" or "none"
+    interference_scale = 0.02   # times every interference term of (22), in [0, 1]; default 1
+                                # (as printed); 1/NUM_CHANNELS for SiK pairs hopping on one band
     # several bands instead of the three band keys above:
     # bands = [{c1_db = -40.0, c2_db_per_m = 0.2, noise_w = 1e-10}, {...}]
 
@@ -25,6 +27,8 @@ A bad configuration fails with :class:`ConfigError` naming the file and the key.
                                 # default: every pair.  Not part of the plan file.
     link_p_max_w = 0.1          # most power one link may use (its radio's maximum), W;
                                 # default: only the node budgets p_max
+    interference_headroom = 2.0 # solve with interference_scale times this (at most 1), for
+                                # powers the radios round up by up to this factor; default 1
 
     [[nodes]]                   # one table per node; positions in metres (east, north)
     id = 0
@@ -38,7 +42,11 @@ A bad configuration fails with :class:`ConfigError` naming the file and the key.
     demand = {1 = 1.0, 2 = 1.0} # a_i at each source (node id -> rate)
 
 The plan file has exactly the keys of :func:`plan_to_dict`; with several bands, link and
-channel entries carry ``"band"`` and ``"channel"`` is a list of per-band entries.
+channel entries carry ``"band"`` and ``"channel"`` is a list of per-band entries.  A channel
+entry carries ``"interference_scale"`` only when it is not 1 (the plan was made, and must be
+checked, with every interference term of (22) times that factor); a reader that finds no such
+key takes 1, so plans written before it existed, and by tools that do not know it, read as
+(22) as printed.
 """
 
 from __future__ import annotations
@@ -68,6 +76,8 @@ from .planner import (
 
 NODE_KEYS = {"id", "position", "target", "fixed", "p_max"}
 CHANNEL_KEYS = {"c1_db", "c2_db_per_m", "noise_w", "K", "interference"}
+#: written only when not 1 (module docstring)
+CHANNEL_OPTIONAL_KEYS = {"interference_scale"}
 LINK_KEYS = {"from", "to", "power_w", "capacity"}
 FLOW_KEYS = {"dest", "demand", "link_rates"}
 RATE_KEYS = {"from", "to", "rate"}
@@ -77,7 +87,7 @@ _BAND_KEYS = {"c1_db", "c2_db_per_m", "noise_w"}
 _TOP = {"channel", "planner", "nodes", "flows"}
 _PLANNER_KEYS = {"trust_region_m", "max_iterations", "tolerance", "candidates", "min_gain_db",
                  "slack_penalty", "start", "zero_capacity", "feas_tol", "formulation", "links",
-                 "link_p_max_w"}
+                 "link_p_max_w", "interference_headroom"}
 
 
 class ConfigError(ValueError):
@@ -170,7 +180,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
     r.keys(data, "", _TOP)
     if "channel" not in data:
         raise r.err("channel", "required table")
-    ch = r.keys(data["channel"], "channel", CHANNEL_KEYS | {"bands"})
+    ch = r.keys(data["channel"], "channel", CHANNEL_KEYS | CHANNEL_OPTIONAL_KEYS | {"bands"})
     if "bands" in ch:
         if _BAND_KEYS & set(ch):
             raise r.err("channel.bands", "give either bands or c1_db/c2_db_per_m/noise_w")
@@ -186,7 +196,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
                   for b, name in raw_bands)
     channel = Channel(bands, r.number(ch, "K", "channel.K", positive=True),
                       r.choice(ch, "interference", "channel.interference", INTERFERENCE_MODELS,
-                               "paper"))
+                               "paper"), _scale(r, ch, "channel.interference_scale"))
 
     pl = r.keys(data.get("planner", {}), "planner", _PLANNER_KEYS)
     d = Settings()
@@ -208,7 +218,10 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
                              d.formulation),
         feas_tol=r.number(pl, "feas_tol", "planner.feas_tol", d.feas_tol, positive=True),
         link_p_max_w=r.number(pl, "link_p_max_w", "planner.link_p_max_w", positive=True)
-        if "link_p_max_w" in pl else None)
+        if "link_p_max_w" in pl else None,
+        interference_headroom=r.number(pl, "interference_headroom",
+                                       "planner.interference_headroom",
+                                       d.interference_headroom, lo=1.0))
     if settings.candidates == "gain" and "min_gain_db" not in pl:
         raise r.err("planner.min_gain_db", "required with candidates = \"gain\"")
 
@@ -265,6 +278,14 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
     return PlanRequest(tuple(nodes), tuple(flows), channel, settings)
 
 
+def _scale(r: _Reader, d: dict[str, Any], name: str) -> float:
+    """``interference_scale`` of a channel table: a number in [0, 1], default 1."""
+    v = r.number(d, "interference_scale", name, 1.0, lo=0.0)
+    if v > 1.0:
+        raise r.err(name, f"expected a number in [0, 1], got {v!r}")
+    return v
+
+
 def _links(r: _Reader, v: Any, ids: list[int]) -> tuple[tuple[int, int], ...]:
     """``[planner] links``: an array of [id, id] pairs of existing, different nodes."""
     if not isinstance(v, list):
@@ -312,6 +333,8 @@ def plan_to_dict(plan: Plan) -> dict[str, Any]:
         bd = ch.bands[b]
         e: dict[str, Any] = {"c1_db": bd.c1_db, "c2_db_per_m": bd.c2_db_per_m,
                              "noise_w": bd.noise_w, "K": ch.K, "interference": ch.interference}
+        if ch.interference_scale != 1.0:
+            e["interference_scale"] = ch.interference_scale
         if multi:
             e = {"band": b, **e}
         return e
@@ -369,7 +392,7 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
     bands = []
     for k, e in enumerate(chs):
         name = f"channel[{k}]" if multi else "channel"
-        e = table(e, name, CHANNEL_KEYS, {"band"} if multi else set())
+        e = table(e, name, CHANNEL_KEYS, CHANNEL_OPTIONAL_KEYS | ({"band"} if multi else set()))
         bands.append((r.integer(e, "band", f"{name}.band", 0), name, e, Band(
             r.number(e, "c1_db", f"{name}.c1_db"),
             r.number(e, "c2_db_per_m", f"{name}.c2_db_per_m", lo=0.0),
@@ -379,7 +402,8 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
     channel = Channel(tuple(b for *_, b in bands),
                       r.number(first, "K", f"{name}.K", positive=True),
                       r.choice(first, "interference", f"{name}.interference",
-                               INTERFERENCE_MODELS, "paper"))
+                               INTERFERENCE_MODELS, "paper"),
+                      _scale(r, first, f"{name}.interference_scale"))
     nodes = []
     for k, n in enumerate(items(d["nodes"], "nodes")):
         name = f"nodes[{k}]"

@@ -11,7 +11,18 @@ Model (Section V)
   Interference, per band, over every other candidate link ``(k, l)`` of that band:
   ``paper`` sums ``h_kl p_kl`` as printed; ``physical`` sums ``h_kj p_kl`` (what receiver ``j``
   hears), skipping ``j``'s own transmissions (a node does not receive while it sends on a
-  band); ``none`` has no interference.
+  band); ``none`` has no interference.  ``Channel.interference_scale`` s multiplies every
+  interference term, in the subproblems and in the exact re-check alike (default 1: (22) as
+  printed; 1/C for radios hopping independently over C channels, as SiK pairs with their own
+  NETIDs do, each interferer taken as always on the air; 0: ``none``).
+* Headroom for the radios' power levels (``Settings.interference_headroom`` rho >= 1): the
+  plan's powers are the least that give every link its capacity, so when a radio rounds an
+  interferer's power up to its next level and the victim is already at its maximum, the victim
+  falls short.  With rho the largest ratio between two neighbouring levels, the projection is
+  solved (subproblems, least powers, planned capacities) with the interference scale
+  ``min(1, rho s)``, and the plan keeps ``s``: every interferer rounded up by at most rho then
+  takes no planned capacity away (signal >= planned, interference <= rho times planned).  Not
+  covered: powers planned below a board's lowest level, and s = 1 (no room above it).
 * Variables: positions of mobile nodes, per band-link log-power ``p~ = ln p`` and received
   log-power ``q~`` (29), per band-link capacity ``c^f_ij``, per flow per link rate ``r^phi_ij``.
   (9) and (12) are merged into ``sum_phi r_ij <= sum_f c^f_ij``.  Flow balance (11) is written
@@ -187,17 +198,33 @@ class Band:
 
 @dataclass(frozen=True)
 class Channel:
-    """The planner's channel: bands, K of (21), the interference model of (22)."""
+    """The planner's channel: bands, K of (21), the interference model of (22).
+
+    ``interference_scale`` s in [0, 1] multiplies every interference term of (22): 1 is (22)
+    as printed; radios that hop independently over C channels (SiK's FHSS) meet another pair
+    on their channel a fraction 1/C of the time, so s = 1/C is their mean interference with
+    every interferer always on the air.  s = 0 is the ``none`` model.
+    """
 
     bands: tuple[Band, ...]
     K: float
     interference: str = "paper"
+    interference_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.interference not in INTERFERENCE_MODELS:
             raise ValueError(f"interference must be one of {INTERFERENCE_MODELS}")
         if not self.bands or self.K <= 0:
             raise ValueError("a channel needs at least one band and K > 0")
+        s = self.interference_scale
+        if isinstance(s, bool) or not isinstance(s, int | float) or not 0.0 <= s <= 1.0:
+            raise ValueError(f"interference_scale must be a number in [0, 1], got {s!r}")
+        object.__setattr__(self, "interference_scale", float(s))
+
+    @property
+    def heard(self) -> str:
+        """The interference model in effect: ``interference``, or ``none`` at scale 0."""
+        return "none" if self.interference_scale == 0.0 else self.interference
 
     @property
     def eta(self) -> float:
@@ -243,6 +270,11 @@ class Settings:
     #: most power one link may use, W (each link is its own radio, whose maximum this is);
     #: None: only the node budgets (10)
     link_p_max_w: float | None = None
+    #: rho >= 1: the projection counts interference at ``min(1, rho * interference_scale)``
+    #: while the plan keeps the channel's own scale (what it is checked with), so that powers
+    #: rounded up to the radios' next level (at most rho times the planned power) cannot take
+    #: a planned capacity away (module docstring)
+    interference_headroom: float = 1.0
 
     def __post_init__(self) -> None:
         if self.links is not None:
@@ -264,6 +296,9 @@ class Settings:
             raise ValueError(f"start must be one of {STARTS}")
         if self.formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}")
+        h = self.interference_headroom
+        if isinstance(h, bool) or not isinstance(h, int | float) or not 1.0 <= h < math.inf:
+            raise ValueError(f"interference_headroom must be a number >= 1, got {h!r}")
 
 
 @dataclass(frozen=True)
@@ -330,10 +365,10 @@ def _interference_matrix(pos: np.ndarray, tx: np.ndarray, rx: np.ndarray, band: 
     """G with interference (22) at link e = (G p)_e, for band-links (tx, rx, band)."""
     E = len(tx)
     G = np.zeros((E, E))
-    if channel.interference == "none" or E == 0:
+    if channel.heard == "none" or E == 0:
         return G
     same = (band[:, None] == band[None, :]) & ~np.eye(E, dtype=bool)
-    if channel.interference == "paper":
+    if channel.heard == "paper":
         d = np.linalg.norm(pos[tx] - pos[rx], axis=1)
         h_own = np.array([channel.bands[b].gain(d[e]) for e, b in enumerate(band)])
         G = np.where(same, h_own[None, :], 0.0)
@@ -344,6 +379,8 @@ def _interference_matrix(pos: np.ndarray, tx: np.ndarray, rx: np.ndarray, band: 
             rows = band == b
             G[rows] = bd.gain(d[rows])
         G = np.where(same & (tx[None, :] != rx[:, None]), G, 0.0)
+    if channel.interference_scale != 1.0:
+        G = G * channel.interference_scale
     return G
 
 
@@ -355,7 +392,8 @@ def _own_gain(pos: np.ndarray, tx: np.ndarray, rx: np.ndarray, band: np.ndarray,
 
 def exact_capacities(pos: np.ndarray, tx: np.ndarray, rx: np.ndarray, band: np.ndarray,
                      power: np.ndarray, channel: Channel) -> np.ndarray:
-    """C^f_ij (21) with SINR (22) under ``channel.interference``, exact (19) gains."""
+    """C^f_ij (21) with SINR (22) under ``channel.interference`` (its terms times
+    ``channel.interference_scale``), exact (19) gains."""
     h = _own_gain(pos, tx, rx, band, channel)
     G = _interference_matrix(pos, tx, rx, band, channel)
     sigma = np.array([channel.bands[b].noise_w for b in band])
@@ -386,6 +424,26 @@ def _least_powers(pos: np.ndarray, tx: np.ndarray, rx: np.ndarray, band: np.ndar
     return p
 
 
+def exact_link_capacities(plan: Plan) -> np.ndarray:
+    """Exact C^f_ij (21)/(22) of every link of ``plan`` (in its order) at its positions and
+    powers, under its channel (interference scale included)."""
+    if not plan.links:
+        return np.zeros(0)
+    idx = {nd.id: k for k, nd in enumerate(plan.nodes)}
+    pos = np.array([nd.position for nd in plan.nodes], float)
+    links = plan.links
+    return exact_capacities(pos, np.array([idx[lk.src] for lk in links]),
+                            np.array([idx[lk.dst] for lk in links]),
+                            np.array([lk.band for lk in links]),
+                            np.array([lk.power_w for lk in links]), plan.channel)
+
+
+def capacity_reference(plan: Plan) -> float:
+    """The absolute scale of :func:`check_plan`'s tolerances on rates and capacities: the
+    largest demand (at least 1)."""
+    return max([1.0] + [abs(v) for f in plan.flows for v in f.demand.values()])
+
+
 def check_plan(plan: Plan, current: Mapping[int, Sequence[float]] | None = None,
                trust_region_m: float | None = None, tol: float = 1e-7) -> list[str]:
     """Every violated constraint of ``plan``, recomputed from its positions and powers alone.
@@ -398,16 +456,12 @@ def check_plan(plan: Plan, current: Mapping[int, Sequence[float]] | None = None,
     """
     out: list[str] = []
     idx = {nd.id: k for k, nd in enumerate(plan.nodes)}
-    pos = np.array([nd.position for nd in plan.nodes], float)
     links = plan.links
-    a_ref = max([1.0] + [abs(v) for f in plan.flows for v in f.demand.values()])
+    a_ref = capacity_reference(plan)
     if links:
-        tx = np.array([idx[lk.src] for lk in links])
-        rx = np.array([idx[lk.dst] for lk in links])
-        band = np.array([lk.band for lk in links])
         p = np.array([lk.power_w for lk in links])
         cap = np.array([lk.capacity for lk in links])
-        C = exact_capacities(pos, tx, rx, band, p, plan.channel)
+        C = exact_link_capacities(plan)
         for k, lk in enumerate(links):
             if p[k] < 0 or cap[k] < 0:
                 out.append(f"link {lk.src}->{lk.dst} band {lk.band}: negative power/capacity")
@@ -557,7 +611,9 @@ class Subproblem:
             raise ValueError(f"formulation must be one of {FORMULATIONS}")
         t0 = time.perf_counter()
         self.channel = channel
-        self.formulation = "pairwise" if channel.interference == "none" else formulation
+        self.formulation = "pairwise" if channel.heard == "none" else formulation
+        #: ln of the interference scale (0 at scale 1: the rows as printed)
+        self._lscale = math.log(channel.interference_scale) if channel.heard != "none" else 0.0
         n, P, B, F = len(nodes), len(pairs), len(channel.bands), len(flows)
         self.n, self.P, self.B, self.F = n, P, B, F
         self.pairs = list(pairs)
@@ -618,6 +674,8 @@ class Subproblem:
         self.uR: cp.Parameter | None = None
         self.ux0: cp.Parameter | None = None
         self.m: cp.Parameter | None = None      # multipliers of the capacity rows' terms
+        self.v: cp.Variable | None = None       # per link ln I, scaled aggregate rows
+        self.own: cp.Parameter | None = None    # multiplier of their (1 - s) S term
         self.kj: list[tuple[int, int]] = []
         self.p_rel: cp.Expression | None = None     # powers / p_max in the budgets (10)
 
@@ -704,7 +762,7 @@ class Subproblem:
 
     def _rows_pairwise(self, vectorised: bool) -> list[cp.Constraint]:
         """(30) as printed: per link e, sum over its terms of exp(z) <= 1 (noise + interferers)."""
-        E, model, c1, c2 = self.E, self.channel.interference, self.c1e, self.c2e
+        E, model, c1, c2 = self.E, self.channel.heard, self.c1e, self.c2e
         # interference terms (row link e, interferer g): same band, g != e; physical: the
         # receiver's own transmissions are not heard
         mask = (self.band[:, None] == self.band[None, :]) & ~np.eye(E, dtype=bool)
@@ -736,6 +794,9 @@ class Subproblem:
                 RW = sp.csr_matrix((c2[rows_a], (E + np.arange(Tn), term_pair)),
                                    shape=(E + Tn, len(self.kj)))
                 z = z + RG @ self.pt - RW @ w
+            if self._lscale:
+                # every interference term times the scale s
+                z = z + np.r_[np.zeros(E), np.full(Tn, self._lscale)]
         # per term: ln((noise or interference) / S) of its row, for supported_capacity():
         # the exponent without ln(alpha) + beta c
         self._ratio = (z - RA @ (A + self.qt), RA)
@@ -758,8 +819,16 @@ class Subproblem:
         (paper: ``I = sigma + sum of all received powers``) or one per receiver and band
         (physical: ``I_j = sigma + sum_k h_kj P_k``, ``P_k >= sum_l p_kl`` the transmitter's
         total on the band, ``h_kj`` with the distance's linear minorant).
+
+        With an interference scale s < 1 every heard term is scaled, the link's own signal too,
+        so ``e^t_g = sigma + s (sum of the group's terms)``; the link's own received power
+        counts in full in ``I = sigma + s (T - S) + S``, and a variable per link
+        ``v_e >= ln(e^t_g + (1 - s) S)`` takes the place of ``t_g`` in its row (one more cone
+        per link; in the high-SINR start the ``(1 - s) S`` term is off, which over-states
+        ``I - S`` by ``s S``: still an inner approximation).
         """
-        E, B, model, c1 = self.E, self.B, self.channel.interference, self.c1e
+        E, B, model, c1 = self.E, self.B, self.channel.heard, self.c1e
+        ls = self._lscale
         lsig_b = np.array([math.log(bd.noise_w) for bd in self.channel.bands])
         c1_b = np.array([bd.c1 for bd in self.channel.bands])
         c2_b = np.array([bd.c2 for bd in self.channel.bands])
@@ -771,7 +840,7 @@ class Subproblem:
             # terms: G noise terms, then one received power per link, switched by m (= on;
             # 0 for the high-SINR I - S)
             term_grp = np.r_[np.arange(G), grp_of]
-            z = cp.hstack([lsig_b - self.t, c1 + self.qt - GS @ self.t])
+            z = cp.hstack([lsig_b - self.t, c1 + ls + self.qt - GS @ self.t])
             self.m = cp.Parameter(E, nonneg=True, name="received_on")
         else:
             # receiver groups (j, b) and transmitter totals (k, b)
@@ -811,13 +880,14 @@ class Subproblem:
                                shape=(Th, len(self.kj)))
             term_grp = np.r_[np.arange(G), hg]
             z = cp.hstack([lsig_b[grp_band] - self.t,
-                           c1_b[grp_band[hg]] + HT @ self.ptot - HW @ w - HG @ self.t])
+                           c1_b[grp_band[hg]] + ls + HT @ self.ptot - HW @ w - HG @ self.t])
             # (group of link e, transmitter total of link e): the own-transmitter term
             self._own_term = np.array([np.nonzero((hg == grp_of[e]) & (ht == tx_of[e]))[0][0]
                                        for e in range(E)], int)
             # heard terms are switched only for the high-SINR I - S, which is possible only on
             # a matching; elsewhere a parameter per term would just slow the compilation down
-            if self.high_sinr_possible():
+            # (scaled, the high-SINR start keeps them all: see above)
+            if not ls and self.high_sinr_possible():
                 self.m = cp.Parameter(Th, nonneg=True, name="heard_on")
         nt = len(term_grp)
         self._n_noise, self._grp_of = G, grp_of
@@ -838,7 +908,17 @@ class Subproblem:
             for g in range(G):
                 cons.append(cp.sum(ez[np.nonzero(term_grp == g)[0]]) <= 1)
         GE = sp.csr_matrix((np.ones(E), (np.arange(E), grp_of)), shape=(E, G))
-        cons.append(self.la + cp.multiply(self.bc, self.c) + cp.multiply(self.on, GE @ self.t)
+        lt = GE @ self.t
+        if ls:
+            self.v = cp.Variable(E, name="ln_total_link")
+            self.own = cp.Parameter(E, nonneg=True, name="own_signal_on")
+            l1s = math.log1p(-self.channel.interference_scale)
+            cons.append(cp.exp(lt - self.v)
+                        + cp.multiply(self.own, cp.exp(c1 + l1s + self.qt - self.v)) <= 1)
+            # above anything the group hears plus the link's own signal (finite when off)
+            cons.append(self.v <= GE @ self.tmax + 1.0)
+            lt = self.v
+        cons.append(self.la + cp.multiply(self.bc, self.c) + cp.multiply(self.on, lt)
                     - c1 - self.qt <= 0)
         return cons
 
@@ -852,8 +932,9 @@ class Subproblem:
         """
         K = self.channel.K
         if self.formulation == "aggregate":
-            # S / I = e^(c1 + q~ - t_g); C = -K ln(1 - S / I)
-            lr = self.c1e + self.qt.value - self.t.value[self._grp_of]
+            # S / I = e^(c1 + q~ - t_g) (or - v_e, scaled); C = -K ln(1 - S / I)
+            lt = self.t.value[self._grp_of] if self.v is None else self.v.value
+            lr = self.c1e + self.qt.value - lt
             return -K * np.log1p(-np.exp(np.minimum(lr, -1e-12)))
         terms, RA = self._ratio
         cols_a = self._terms[1]
@@ -867,15 +948,23 @@ class Subproblem:
 
         It asks SINR >= 1 of every link (C = K ln SINR >= 0).  Under the printed (22) two links
         of a band cannot both have it; physically neither can two links of one transmitter or
-        into one receiver on a band (each hears the other at its own gain).
+        into one receiver on a band (each hears the other at its own gain).  With an
+        interference scale s < 1 the start counts ``I - S`` as ``sigma + s T`` (the aggregate
+        rows), and summing ``S >= sigma + s T`` over the links of a band (paper), into one
+        receiver or out of one transmitter (physical) needs s times their number below 1.
         """
-        model = self.channel.interference
+        model, s = self.channel.heard, self.channel.interference_scale
         if model == "none" or self.P <= 1:
             return True
-        if model == "paper":
-            return False
         pi = [i for i, _ in self.pairs]
         pj = [j for _, j in self.pairs]
+        if s < 1.0:
+            if model == "paper":
+                return s * self.P < 1.0
+            most = max(max(pi.count(i) for i in set(pi)), max(pj.count(j) for j in set(pj)))
+            return s * most < 1.0
+        if model == "paper":
+            return False
         return len(set(pi)) == self.P and len(set(pj)) == self.P
 
     def set_linearisation(self, ct: np.ndarray, active: np.ndarray, x_lin: np.ndarray,
@@ -922,7 +1011,7 @@ class Subproblem:
             tmax = (self._t_top + 4.0 * c2_b * R + 5.0)[self._grp_band]
             self.tmax.value = tmax
             self.tlo.value = np.where(live, self._lsig_g, tmax - 1.0)
-            if self.channel.interference == "physical":
+            if self.channel.heard == "physical":
                 sending = np.zeros(len(self._ptot_floor), bool)
                 sending[self._tx_of[active]] = True
                 lp_tx = self._ptot_floor + 40.0
@@ -942,9 +1031,13 @@ class Subproblem:
             self.u = u
             self.uR.value = R * u
             self.ux0.value = np.sum(u * (self._Dk @ x0), axis=1)
-        if self.m is not None and self.channel.interference == "paper":
-            # high-SINR: I - S, with at most one link on a band that is the noise alone
-            self.m.value = np.zeros(E) if high_sinr else on
+        if self.own is not None:
+            # scaled rows: the own signal in full, but for the high-SINR I - S (over-stated)
+            self.own.value = np.full(E, 0.0 if high_sinr else 1.0)
+        if self.m is not None and self.channel.heard == "paper":
+            # high-SINR: I - S, with at most one link on a band that is the noise alone (or,
+            # scaled, I - S over-stated as sigma + s T)
+            self.m.value = np.zeros(E) if high_sinr and self.own is None else on
         elif self.m is not None:
             m = np.ones(self.m.shape)
             if high_sinr:
@@ -972,8 +1065,11 @@ class Subproblem:
             t0 = time.perf_counter()
             try:
                 with warnings.catch_warnings():
-                    # "solution may be inaccurate": the status says so
+                    # "solution may be inaccurate", and overflows of cvxpy evaluating the
+                    # objective at a failed solve's (e.g. iteration limit) point: the status
+                    # says so
                     warnings.simplefilter("ignore", UserWarning)
+                    warnings.simplefilter("ignore", RuntimeWarning)
                     self.problem.solve(solver=SOLVER, ignore_dpp=False, **options)
             except cp.SolverError:
                 spent += time.perf_counter() - t0
@@ -1138,6 +1234,11 @@ class Planner:
         # projections in a row started from it
         self._warm: dict[tuple, _Iterate] = {}
         self._warm_run: dict[tuple, int] = {}
+        ch = request.channel
+        #: the channel the projection is solved with: the request's, its interference scale
+        #: times the headroom (Settings.interference_headroom); plans carry the request's
+        self.model = replace(ch, interference_scale=min(
+            1.0, ch.interference_scale * request.settings.interference_headroom))
         ids = [nd.id for nd in request.nodes]
         if len(set(ids)) != len(ids):
             raise ValueError("node ids must be unique")
@@ -1163,7 +1264,7 @@ class Planner:
         key = self._key(pairs, flows)
         sub = self.cache.get(key)
         if sub is None:
-            sub = Subproblem(nodes, pairs, flows, self.request.channel, self.vectorised,
+            sub = Subproblem(nodes, pairs, flows, self.model, self.vectorised,
                              self.request.settings.formulation,
                              self.request.settings.link_p_max_w)
             self.cache[key] = sub
@@ -1334,21 +1435,21 @@ class Planner:
                            np.exp(warm.pt), warm.r))
 
         def route_start() -> tuple | None:
-            route = route_powers(nodes, cand, req.flows, req.channel)
+            route = route_powers(nodes, cand, req.flows, self.model)
             if route is None:
                 return None
             p0, r0 = np.zeros(E), np.zeros((F, sub.P))
             p0[allowed], r0[:, allowed_pair] = route
             p0 = np.minimum(p0, np.exp(sub.lcap_e))   # a radio gives no more than its maximum
             return ("route", None, exact_capacities(x0, sub.tx, sub.rx, sub.band, p0,
-                                                    req.channel), x0, p0, r0)
+                                                    self.model), x0, p0, r0)
 
         def split_start() -> tuple:
             p0 = np.zeros(E)
             p0[allowed] = split_powers(nodes, cand, sub.B)
             p0 = np.minimum(p0, np.exp(sub.lcap_e))
             return ("split", None, exact_capacities(x0, sub.tx, sub.rx, sub.band, p0,
-                                                    req.channel), x0, p0, np.zeros((F, sub.P)))
+                                                    self.model), x0, p0, np.zeros((F, sub.P)))
 
         if not starts and E:
             # "auto": DESIGN.md's split start first (every link on, so the SCA chooses the
@@ -1401,13 +1502,16 @@ class Planner:
                 compile_s: float, nsub: int, active: np.ndarray | None,
                 flows: tuple[Flow, ...], high_sinr: bool = False) -> Plan:
         """Tighten powers, build the plan, re-check it exactly."""
-        ch, st = self.request.channel, self.request.settings
+        # powers and capacities under the planning model; the plan carries the request's
+        # channel, and the re-check uses it
+        ch, st = self.model, self.request.settings
+        true_ch = self.request.channel
         if it is None:
             # nothing solved: stay where we are, send nothing
             mob = [k for k, nd in enumerate(nodes) if not nd.fixed]
             stay = float(sum(np.sum((np.asarray(nodes[k].position) -
                                      np.asarray(nodes[k].target)) ** 2) for k in mob))
-            plan = Plan(nodes, ch, (),
+            plan = Plan(nodes, true_ch, (),
                         tuple(FlowPlan(f.dest, dict(f.demand), {}) for f in flows),
                         stay, False, iterations, time.perf_counter() - t_start, SOLVER,
                         {(phi, i): v for phi, f in enumerate(flows)
@@ -1473,7 +1577,7 @@ class Planner:
         mob = sub.mobile
         xhat = np.array([nd.target for nd in nodes], float)
         objective = float(np.sum((x[mob] - xhat[mob]) ** 2))
-        plan = Plan(planned, ch, links, tuple(fplans), objective, False, iterations,
+        plan = Plan(planned, true_ch, links, tuple(fplans), objective, False, iterations,
                     time.perf_counter() - t_start, SOLVER, unmet, (), start, compile_s, 0.0,
                     nsub)
         if high_sinr:

@@ -13,8 +13,16 @@ signal it was planned with); a link planned at zero power is set to the board's 
 because the radio stays on for control traffic and so keeps interfering. Rounding up can break
 a power budget (10) or, through interference, another link's capacity (8): where a node's
 budget breaks, its links are lowered to the level below, largest first, until the budget
-holds. The snapped plan is then re-checked with :func:`groundstation.planner.check_plan` from
-positions and powers alone; it is feasible only if the original was and nothing is violated.
+holds. Where a capacity then falls short (the planner's powers are the least that give every
+link its capacity, so an interferer rounded up by more than its victim takes some of it), the
+short links are raised one level at a time, each only while its node's budget allows, until
+none is short or none can go up (powers only rise, so this ends; it is the discrete form of
+the least-power fixed point). A link still short (already at its radio's maximum, or its node's
+budget spent) gives its shortfall to other routes: the flows are routed again, as close to the
+plan's rates as possible (least total change, a linear program), within the exact capacities
+(21)-(22) of the snapped powers; the powers and positions stay. The snapped plan is then
+re-checked with :func:`groundstation.planner.check_plan` from positions and powers alone; it
+is feasible only if the original was and nothing is violated.
 
 Control traffic (heartbeats, positions, Floodmin, the plans themselves) crosses every radio
 link, whether the plan routes data over it or not, and the lowest level leaves a long link
@@ -28,8 +36,23 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
+from itertools import pairwise
 
-from .planner import LinkPlan, Plan, check_plan
+import numpy as np
+from scipy.optimize import linprog
+
+from .planner import (
+    FlowPlan,
+    LinkPlan,
+    Plan,
+    capacity_reference,
+    check_plan,
+    exact_link_capacities,
+)
+
+#: rerouted links keep this fraction of their exact capacity unused, so that the linear
+#: program's tolerance (1e-7 absolute) cannot put a rate above it in the exact re-check
+_REROUTE_SHRINK = 1e-6
 
 #: SiK radio.c power tables per board, dBm (the same table as the radio emulation's).
 SIK_TX_POWER_LEVELS_DBM: dict[str, tuple[int, ...]] = {
@@ -82,6 +105,18 @@ def level_below(board: str, level: int) -> int | None:
     return lower[-1] if lower else None
 
 
+def level_above(board: str, level: int) -> int | None:
+    """The next higher level, or None at the highest."""
+    return next((lv for lv in _levels(board) if lv > level), None)
+
+
+def level_step_ratio(board: str) -> float:
+    """The largest power ratio between two neighbouring levels of ``board`` (hm-trp: 2 to
+    5 dBm, 2.0): the most a request at or above the lowest level is raised by rounding up."""
+    lv = _levels(board)
+    return max(dbm_to_w(b) / dbm_to_w(a) for a, b in pairwise(lv))
+
+
 @dataclass(frozen=True)
 class SnappedPlan:
     """A plan with SiK power levels: what to send, and what the re-check found."""
@@ -90,6 +125,10 @@ class SnappedPlan:
     levels_dbm: dict[tuple[int, int, int], int]  # (src, dst, band) -> ATS4 value
     lowered: tuple[tuple[int, int, int], ...]    # links set below their planned power
     violations: tuple[str, ...]
+    #: links raised above their rounded-up level to win back capacity lost to interference
+    raised: tuple[tuple[int, int, int], ...] = ()
+    #: the flows were routed again within the snapped powers' capacities
+    rerouted: bool = False
 
     @property
     def feasible(self) -> bool:
@@ -136,10 +175,105 @@ def snap_plan(plan: Plan, board: str | Mapping[int, str] = "hm-trp",
             if down[0] not in lowered:
                 lowered.append(down[0])
             mine.sort(key=lambda k: -lv[k])
-    links = tuple(replace(lk, power_w=dbm_to_w(lv[k]))
-                  for k, lk in zip(key, plan.links, strict=True))
-    snapped = replace(plan, links=links)
+
+    def at_levels() -> Plan:
+        return replace(plan, links=tuple(replace(lk, power_w=dbm_to_w(lv[k]))
+                                         for k, lk in zip(key, plan.links, strict=True)))
+
+    snapped = at_levels()
+    raised: list[tuple[int, int, int]] = []
+    cap = [lk.capacity for lk in plan.links]
+    slack = tol * capacity_reference(plan)
+    # each round raises at least one link by one level: at most as many rounds as levels
+    for _ in range(sum(len(_levels(board_of(k[0]))) for k in key) + 1):
+        C = exact_link_capacities(snapped)
+        short = [k for k, c, cc in zip(key, cap, C.tolist(), strict=True)
+                 if c > cc * (1 + tol) + slack]
+        up = False
+        for k in short:
+            nxt = level_above(board_of(k[0]), lv[k])
+            if nxt is None:
+                continue
+            used = sum(dbm_to_w(lv[m]) for m in key if m[0] == k[0])
+            if used - dbm_to_w(lv[k]) + dbm_to_w(nxt) <= p_max[k[0]] * (1 + tol):
+                lv[k], up = nxt, True
+                if k not in raised:
+                    raised.append(k)
+        if not up:
+            break
+        snapped = at_levels()
+    rerouted = False
+    if short and plan.feasible:
+        again = reroute(snapped)
+        if again is not None:
+            snapped, rerouted = again, True
     violations = check_plan(snapped, tol=tol)
     snapped = replace(snapped, feasible=plan.feasible and not violations,
                       violations=tuple(violations) or plan.violations)
-    return SnappedPlan(snapped, lv, tuple(lowered), tuple(violations))
+    return SnappedPlan(snapped, lv, tuple(lowered), tuple(violations), tuple(raised), rerouted)
+
+
+def reroute(plan: Plan) -> Plan | None:
+    """``plan`` with its flows routed again within the exact capacities of its powers.
+
+    Over the plan's links (either band), rates ``r^phi_ij >= 0`` with flow balance (11) at
+    every node but each flow's destination (which a flow never leaves) and ``sum_phi r_ij <=
+    sum_b C^b_ij`` (9)+(12) at the exact (21)-(22) capacities of the plan's powers (less
+    ``_REROUTE_SHRINK``), the least sum of ``|r - r_planned|``; each link's capacity becomes
+    what its rates use, split over the bands in proportion to their capacities.  None if the
+    demands do not fit.
+    """
+    C = exact_link_capacities(plan)
+    pairs = sorted({(lk.src, lk.dst) for lk in plan.links})
+    pidx = {pq: k for k, pq in enumerate(pairs)}
+    cap = np.zeros(len(pairs))
+    for lk, c in zip(plan.links, C.tolist(), strict=True):
+        cap[pidx[lk.src, lk.dst]] += c * (1.0 - _REROUTE_SHRINK)
+    F, P = len(plan.flows), len(pairs)
+    ids = [nd.id for nd in plan.nodes]
+    # variables: r (F x P), then u >= |r - r0| (F x P)
+    n = 2 * F * P
+    r0 = np.array([[f.rates.get(pq, 0.0) for pq in pairs] for f in plan.flows]).reshape(-1)
+    eye = np.eye(F * P)
+    a_ub = [np.hstack([eye, -eye]), np.hstack([-eye, -eye])]
+    b_ub = [r0, -r0]
+    share = np.zeros((P, n))
+    for phi in range(F):
+        share[np.arange(P), phi * P + np.arange(P)] = 1.0
+    a_ub.append(share)
+    b_ub.append(cap)
+    a_eq, b_eq = [], []
+    bounds = [(0.0, None)] * n
+    for phi, f in enumerate(plan.flows):
+        for p, (i, _) in enumerate(pairs):
+            if i == f.dest:
+                bounds[phi * P + p] = (0.0, 0.0)
+        for i in ids:
+            if i == f.dest:
+                continue
+            row = np.zeros(n)
+            for p, (a, b) in enumerate(pairs):
+                row[phi * P + p] += (a == i) - (b == i)
+            a_eq.append(row)
+            b_eq.append(f.demand.get(i, 0.0))
+    # least total change; a tiny weight on the total rate removes circulations
+    cost = np.r_[np.full(F * P, 1e-6), np.ones(F * P)]
+    res = linprog(cost, A_ub=np.vstack(a_ub), b_ub=np.concatenate(b_ub),
+                  A_eq=np.array(a_eq) if a_eq else None, b_eq=np.array(b_eq) if b_eq else None,
+                  bounds=bounds, method="highs")
+    if res.status != 0:
+        return None
+    r = np.maximum(res.x[:F * P].reshape(F, P), 0.0)
+    r[r < 1e-12] = 0.0
+    flows = tuple(FlowPlan(f.dest, dict(f.demand),
+                           {pq: float(r[phi, p]) for p, pq in enumerate(pairs) if r[phi, p] > 0})
+                  for phi, f in enumerate(plan.flows))
+    used = r.sum(axis=0)
+    total = np.zeros(P)
+    for lk, c in zip(plan.links, C.tolist(), strict=True):
+        total[pidx[lk.src, lk.dst]] += c
+    links = tuple(replace(lk, capacity=float(used[pidx[lk.src, lk.dst]] * c
+                                             / total[pidx[lk.src, lk.dst]]))
+                  if total[pidx[lk.src, lk.dst]] > 0 else replace(lk, capacity=0.0)
+                  for lk, c in zip(plan.links, C.tolist(), strict=True))
+    return replace(plan, links=links, flows=flows)

@@ -41,11 +41,15 @@ from sitl.cli import main
 SIGMA = 1e-10
 
 
-def independent_check(d: dict, model: str | None = None, tol: float = 1e-7) -> list[str]:
-    """(8)-(12) recomputed from a plan file's positions and powers alone, (19) in dB."""
+def independent_check(d: dict, model: str | None = None, tol: float = 1e-7,
+                      scale: float | None = None) -> list[str]:
+    """(8)-(12) recomputed from a plan file's positions and powers alone, (19) in dB; the
+    interference terms times ``scale`` (default: the file's ``interference_scale``, or 1)."""
     model = model or (d["channel"] if isinstance(d["channel"], dict)
                       else d["channel"][0])["interference"]
     chans = d["channel"] if isinstance(d["channel"], list) else [d["channel"]]
+    if scale is None:
+        scale = chans[0].get("interference_scale", 1.0)
     pos = {n["id"]: np.array(n["position"]) for n in d["nodes"]}
     bad = []
 
@@ -65,7 +69,7 @@ def independent_check(d: dict, model: str | None = None, tol: float = 1e-7) -> l
                 interf += h(b, g["from"], g["to"]) * g["power_w"]
             elif model == "physical" and g["from"] != e["to"]:
                 interf += h(b, g["from"], e["to"]) * g["power_w"]
-        sinr = h(b, e["from"], e["to"]) * e["power_w"] / (chans[b]["noise_w"] + interf)
+        sinr = h(b, e["from"], e["to"]) * e["power_w"] / (chans[b]["noise_w"] + scale * interf)
         C = chans[b]["K"] * math.log1p(sinr)
         if e["capacity"] > C * (1 + tol) + 1e-12:
             bad.append(f"capacity {e} > {C}")
@@ -577,3 +581,175 @@ def test_link_power_cap_holds_where_the_budget_alone_would_not():
     assert not capped.feasible and capped.unmet
     with pytest.raises(ValueError, match="link_p_max_w"):
         Settings(link_p_max_w=0.0)
+
+
+# --- the interference scale (SiK pairs hopping on one band) ----------------------------------
+
+def scaled(req: PlanRequest, scale: float, **settings: object) -> PlanRequest:
+    return replace(req, channel=replace(req.channel, interference_scale=scale),
+                   settings=replace(req.settings, **settings))
+
+
+def circle_radius(scale: float, n_links: int = 3) -> float:
+    """Where n equal links into the base carry a_i = 1 each (fig3_request: K = 5, 2e-5 W):
+    S / (sigma + s (n - 1) S) = e^(1/K) - 1, paper and physical alike (every link ends at the
+    base, so each hears the others at their own gains)."""
+    g = math.expm1(1 / 5.0)
+    s_min = g * SIGMA / (1 - scale * (n_links - 1) * g)
+    return (-40.0 - 10 * math.log10(s_min / 2e-5)) / 0.2
+
+
+@pytest.mark.parametrize("model", ["paper", "physical"])
+@pytest.mark.parametrize("form", FORMULATIONS)
+@pytest.mark.parametrize("scale", [0.02, 0.5])
+def test_scaled_interference_rows_are_exact(model, form, scale):
+    # the robots end on the circle of the scaled (22): every formulation is tight there
+    req = scaled(fig3_request(model, n_robots=3), scale, trust_region_m=200.0, formulation=form)
+    plan = Planner(req).project()
+    assert plan.feasible, plan.violations
+    radii = [np.hypot(*nd.position) for nd in plan.nodes[1:]]
+    assert radii == pytest.approx([circle_radius(scale)] * 3, abs=0.05)
+    # 97.60 m at 1/50 and 92.36 m at 1/2, between (22) as printed (85.09 m) and none (97.79 m)
+    assert circle_radius(1.0) < circle_radius(scale) < circle_radius(0.0)
+    d = plan_to_dict(plan)
+    assert d["channel"]["interference_scale"] == scale
+    assert independent_check(d) == []
+
+
+@pytest.mark.parametrize("model", ["paper", "physical"])
+def test_scale_zero_is_none_and_one_is_as_printed(model):
+    req = fig3_request(model, n_robots=3, trust=40.0)
+    none = Planner(replace(req, channel=replace(req.channel, interference="none"))).project()
+    zero = Planner(scaled(req, 0.0)).project()
+    assert zero.feasible and none.feasible
+    assert zero.channel.heard == "none" and zero.channel.interference == model
+    np.testing.assert_allclose([nd.position for nd in zero.nodes],
+                               [nd.position for nd in none.nodes], atol=1e-6)
+    assert [(lk.src, lk.dst) for lk in zero.links] == [(lk.src, lk.dst) for lk in none.links]
+    assert [lk.power_w for lk in zero.links] == pytest.approx(
+        [lk.power_w for lk in none.links], rel=1e-6)
+    # scale 1 is the default: the same problem, the same plan
+    one, default = Planner(scaled(req, 1.0)).project(), Planner(req).project()
+    assert [nd.position for nd in one.nodes] == [nd.position for nd in default.nodes]
+    assert [lk.power_w for lk in one.links] == [lk.power_w for lk in default.links]
+    assert "interference_scale" not in plan_to_dict(one)["channel"]
+
+
+@pytest.mark.parametrize("model", ["paper", "physical"])
+def test_check_plan_applies_the_scale(model):
+    """A plan feasible at 1/50 passes the re-check at 1/50, and fails it under (22) as printed:
+    on its circle the margin for three full-power interferers is gone."""
+    req = scaled(fig3_request(model, n_robots=3), 0.02, trust_region_m=200.0)
+    plan = Planner(req).project()
+    assert plan.feasible and check_plan(plan) == []
+    printed = replace(plan, channel=replace(plan.channel, interference_scale=1.0))
+    bad = check_plan(printed)
+    assert len(bad) == 3 and all(v.startswith("(8) link") for v in bad)
+    assert independent_check(plan_to_dict(plan)) == []
+    assert len(independent_check(plan_to_dict(plan), scale=1.0)) == 3
+    # the exact capacities at 1/50 are those of the scaled SINR, by hand for link 2 -> 0
+    (lk,) = [lk for lk in plan.links if lk.src == 2]
+    pos = {nd.id: np.array(nd.position) for nd in plan.nodes}
+    h = {i: 10 ** ((-40.0 - 0.2 * np.linalg.norm(pos[i] - pos[0])) / 10) for i in (1, 2, 3)}
+    sinr = h[2] * lk.power_w / (SIGMA + 0.02 * sum(h[o.src] * o.power_w for o in plan.links
+                                                    if o.src != 2))
+    assert lk.capacity == pytest.approx(5.0 * math.log1p(sinr), rel=1e-6)
+
+
+def test_high_sinr_start_with_a_scale():
+    # nine candidate links on the band (three robots to the base and to each other): SINR >= 1
+    # on every one, with I - S counted as sigma + s T, needs s * 9 < 1
+    for scale, possible in ((0.02, True), (0.1, True), (0.12, False), (1.0, False)):
+        planner = Planner(scaled(fig3_request("paper", n_robots=3), scale))
+        plan = planner.project()
+        (sub,) = planner.cache.values()
+        assert sub.P == 9 and sub.high_sinr_possible() is possible, scale
+        assert plan.feasible
+        # tried (one more solve than the SCA's) only where possible
+        assert (plan.subproblems > plan.iterations) is possible, scale
+        if not possible:
+            assert plan.start != "high_sinr" and plan.initial is None
+    req = scaled(fig3_request("physical", n_robots=3), 0.02)
+    plan = Planner(req).project()
+    assert plan.start == "high_sinr" and plan.initial is not None and plan.initial.feasible
+    assert check_plan(plan.initial) == []   # its conservative I - S: still (21)-feasible
+
+
+def test_plan_file_scale_key_round_trip_and_default(tmp_path):
+    req = scaled(fig3_request("physical", n_robots=2), 0.02)
+    plan = Planner(req).project()
+    d = plan_to_dict(plan)
+    assert set(d["channel"]) == CHANNEL_KEYS | {"interference_scale"}
+    out = tmp_path / "p.json"
+    out.write_text(json.dumps(d))
+    back = read_plan(out)
+    assert back.channel == plan.channel and check_plan(back) == []
+    # a reader that finds no key takes 1: the same plan read as (22) as printed fails
+    del d["channel"]["interference_scale"]
+    out.write_text(json.dumps(d))
+    assert read_plan(out).channel.interference_scale == 1.0
+    assert check_plan(read_plan(out)) != []
+    for bad in (1.5, -0.1, "half", True):
+        d["channel"]["interference_scale"] = bad
+        out.write_text(json.dumps(d))
+        with pytest.raises(ConfigError) as e:
+            read_plan(out)
+        assert e.value.key == "channel.interference_scale"
+    with pytest.raises(ValueError, match="interference_scale"):
+        Channel((Band(-40.0, 0.2, SIGMA),), K=1.0, interference_scale=2.0)
+
+
+def test_config_reads_the_scale(tmp_path):
+    base = ('[channel]\nc1_db = -40.0\nc2_db_per_m = 0.2\nnoise_w = 1e-10\nK = 5.0\n'
+            'interference = "physical"\n{extra}'
+            '[[nodes]]\nid = 0\nposition = [0.0, 0.0]\nfixed = true\np_max = 2e-5\n'
+            '[[nodes]]\nid = 1\nposition = [60.0, 0.0]\np_max = 2e-5\n'
+            '[[flows]]\ndest = 0\ndemand = {{1 = 1.0}}\n')
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(base.format(extra=""))
+    assert load_config(cfg).channel.interference_scale == 1.0
+    cfg.write_text(base.format(extra="interference_scale = 0.02\n"))
+    assert load_config(cfg).channel.interference_scale == 0.02
+    cfg.write_text(base.format(extra="interference_scale = 3\n"))
+    with pytest.raises(ConfigError) as e:
+        load_config(cfg)
+    assert e.value.key == "channel.interference_scale" and "[0, 1]" in str(e.value)
+    # the planner's headroom for rounded-up powers
+    cfg.write_text(base.format(extra="[planner]\ninterference_headroom = 2.0\n"))
+    assert load_config(cfg).settings.interference_headroom == 2.0
+    cfg.write_text(base.format(extra="[planner]\ninterference_headroom = 0.5\n"))
+    with pytest.raises(ConfigError) as e:
+        load_config(cfg)
+    assert e.value.key == "planner.interference_headroom"
+
+
+def test_headroom_keeps_plans_feasible_when_powers_round_up():
+    """rho = 2 (HM-TRP's largest step, 2 -> 5 dBm): solved at 2 x 1/50, kept at 1/50; every
+    link's power doubled (the most rounding up can do) still meets (8)."""
+    base = scaled(fig3_request("physical", n_robots=3), 0.02, trust_region_m=200.0)
+    room = Planner(replace(base, settings=replace(base.settings,
+                                                  interference_headroom=2.0))).project()
+    tight = Planner(base).project()
+    assert room.feasible and tight.feasible
+    assert room.channel.interference_scale == 0.02          # what it is checked with
+    radii = [np.hypot(*nd.position) for nd in room.nodes[1:]]
+    assert radii == pytest.approx([circle_radius(0.04)] * 3, abs=0.05)   # solved at 0.04
+
+    def doubled(plan, victim):
+        return replace(plan, links=tuple(lk if lk.src == victim else
+                                         replace(lk, power_w=2 * lk.power_w)
+                                         for lk in plan.links))
+
+    for victim in (1, 2, 3):
+        # (the doubled interferers break their budgets (10) here; it is (8) that matters)
+        assert [v for v in check_plan(doubled(room, victim)) if v.startswith("(8)")] == []
+        assert any(v.startswith(f"(8) link {victim}->0") for v in
+                   check_plan(doubled(tight, victim)))
+    # nothing above (22) as printed: at scale 1 the headroom changes nothing
+    printed = fig3_request("physical", n_robots=3, trust=40.0)
+    a = Planner(printed).project()
+    b = Planner(replace(printed, settings=replace(printed.settings,
+                                                  interference_headroom=2.0))).project()
+    assert [nd.position for nd in a.nodes] == [nd.position for nd in b.nodes]
+    with pytest.raises(ValueError, match="interference_headroom"):
+        Settings(interference_headroom=0.5)

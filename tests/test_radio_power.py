@@ -131,3 +131,81 @@ def replace_pmax(nd: Node, p: float) -> Node:
     from dataclasses import replace
 
     return replace(nd, p_max=p)
+
+
+def test_capacity_lost_to_a_rounded_up_interferer_is_won_back():
+    """Two links into node 0 on one band (physical, interference x 1/50, the noise at about
+    the scaled interference): planned at 1.9 and 2.1 dBm, they round up to 2 and 5 dBm, and
+    link 1 -> 0 (+0.1 dB against +2.9 dB of its interferer) falls short; one level up (5 dBm)
+    gives it back its SINR and link 2 -> 0 keeps its own."""
+    from dataclasses import replace
+
+    from groundstation.planner import FlowPlan, LinkPlan, check_plan, exact_link_capacities
+
+    ch = Channel((Band(-40.0, 0.2, 3e-10),), K=1.0, interference="physical",
+                 interference_scale=0.02)
+    nodes = (Node(0, (0.0, 0.0), (0.0, 0.0), True, 0.1),
+             Node(1, (50.0, 0.0), (50.0, 0.0), False, 0.1),
+             Node(2, (-50.0, 0.0), (-50.0, 0.0), False, 0.1))
+    links = (LinkPlan(1, 0, 0, rp.dbm_to_w(1.9), 0.0), LinkPlan(2, 0, 0, rp.dbm_to_w(2.1), 0.0))
+    draft = Plan(nodes, ch, links, (), 0.0, True, 1, 0.0, "x")
+    cap = exact_link_capacities(draft)      # tight: each link planned at its exact capacity
+    flows = (FlowPlan(0, {1: float(cap[0]), 2: float(cap[1])},
+                      {(1, 0): float(cap[0]), (2, 0): float(cap[1])}),)
+    plan = replace(draft, links=tuple(replace(lk, capacity=float(c))
+                                      for lk, c in zip(links, cap, strict=True)), flows=flows)
+    assert check_plan(plan) == []
+    # rounded up only, link 1 -> 0 is short of its capacity
+    rounded = replace(plan, links=(replace(links[0], power_w=rp.dbm_to_w(2), capacity=cap[0]),
+                                   replace(links[1], power_w=rp.dbm_to_w(5), capacity=cap[1])))
+    short = check_plan(rounded)
+    assert len(short) == 1 and short[0].startswith("(8) link 1->0")
+    sp = rp.snap_plan(plan, "hm-trp")
+    assert sp.feasible and sp.violations == () and sp.lowered == ()
+    assert sp.raised == ((1, 0, 0),)
+    assert sp.levels_dbm == {(1, 0, 0): 5, (2, 0, 0): 5}
+    # a node budget that cannot pay the raise leaves the shortfall reported
+    poor = replace(plan, nodes=(nodes[0], replace(nodes[1], p_max=rp.dbm_to_w(2.5)), nodes[2]))
+    sp = rp.snap_plan(poor, "hm-trp")
+    assert not sp.feasible and sp.raised == () and sp.levels_dbm[(1, 0, 0)] == 2
+    assert any(v.startswith("(8) link 1->0") for v in sp.violations)
+
+
+def test_a_short_link_at_the_radio_maximum_gives_its_shortfall_to_another_route():
+    """Link 1 -> 0 planned at 19.9 dBm (its radio's maximum is 20) and tight; its interferer
+    2 -> 0 rounds up from 17.1 to 20 dBm.  1 -> 0 cannot go up: the flows are routed again at
+    the snapped powers, the shortfall over 1 -> 2 -> 0; without that route the plan stays
+    infeasible."""
+    from dataclasses import replace
+
+    from groundstation.planner import FlowPlan, LinkPlan, check_plan, exact_link_capacities
+
+    ch = Channel((Band(-40.0, 0.2, 3e-10),), K=1.0, interference="physical",
+                 interference_scale=0.02)
+    nodes = (Node(0, (0.0, 0.0), (0.0, 0.0), True, 0.3),
+             Node(1, (50.0, 0.0), (50.0, 0.0), False, 0.3),
+             Node(2, (-50.0, 0.0), (-50.0, 0.0), False, 0.3))
+    links = (LinkPlan(1, 0, 0, rp.dbm_to_w(19.9), 0.0), LinkPlan(2, 0, 0, rp.dbm_to_w(17.1), 0.0),
+             LinkPlan(1, 2, 0, rp.dbm_to_w(11.0), 0.0))
+    draft = Plan(nodes, ch, links, (), 0.0, True, 1, 0.0, "x")
+    c10, c20, _ = exact_link_capacities(draft).tolist()
+    a1, a2 = c10, 0.8 * c20                   # 1 -> 0 tight, 2 -> 0 with room
+    plan = replace(draft, links=(replace(links[0], capacity=a1), replace(links[1], capacity=a2),
+                                 links[2]),
+                   flows=(FlowPlan(0, {1: a1, 2: a2}, {(1, 0): a1, (2, 0): a2}),))
+    assert check_plan(plan) == []
+    sp = rp.snap_plan(plan, "hm-trp")
+    assert sp.levels_dbm == {(1, 0, 0): 20, (2, 0, 0): 20, (1, 2, 0): 11}
+    assert sp.raised == () and sp.rerouted
+    assert sp.feasible and sp.violations == () and check_plan(sp.plan) == []
+    r = sp.plan.flows[0].rates
+    C = exact_link_capacities(sp.plan)
+    assert r[1, 0] == pytest.approx(C[0], rel=1e-5)      # as much as 1 -> 0 still carries
+    assert r[1, 0] + r[1, 2] == pytest.approx(a1, rel=1e-9)
+    assert r[2, 0] == pytest.approx(a2 + r[1, 2], rel=1e-9)
+    assert 0.4 < r[1, 2] < 0.6                            # measured 0.525 of 4.33
+    # no other route: the shortfall stays, and the re-check says where
+    alone = replace(plan, links=plan.links[:2])
+    sp = rp.snap_plan(alone, "hm-trp")
+    assert not sp.feasible and not sp.rerouted
+    assert any(v.startswith("(8) link 1->0") for v in sp.violations)
