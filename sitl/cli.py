@@ -388,7 +388,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_cmd_sim_connectivity)
     rt = simsub.add_parser("rates", help="the paper's Fig. 3 experiment: coverage with end-to-end "
                                          "rates held by the ground station's projection (25)")
-    rt.add_argument("scenario", nargs="?", help="scenario file (default: the packaged fig3)")
+    rt.add_argument("scenario", nargs="?",
+                    help="scenario file (default: the packaged fig3, a band per link; "
+                         "sitl/scenarios/fig3_shared.toml: one shared band, as in the paper)")
     rt.add_argument("--periods", type=int, default=None, help="periods (default: the file's)")
     rt.add_argument("--out", help="run directory (default runs/rates-<UTC time>)")
     rt.set_defaults(func=_cmd_sim_rates)

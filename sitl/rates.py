@@ -20,8 +20,15 @@ still cost in lost packets the data plane's per-hop retransmission recovers.
 
 ``[rates]`` keys of a scenario file: ``dest`` and ``demand`` (every mobile robot sends
 ``demand`` to ``dest``), ``bytes_per_unit`` (payload bytes per second per rate unit), ``K``,
-``gap_db``, ``margin_db``, ``fit_distance_m``, ``interference`` (``none``: every link is its
-own SiK pair on its own channel, as the simulator's links are), ``board`` (SiK power table),
+``gap_db``, ``margin_db``, ``fit_distance_m``, ``interference`` (the planner's model of (22):
+``none`` when every link is its own SiK pair on its own channel, as the simulator's links are
+by default; ``physical`` or ``paper`` with ``[channel] shared_band = true``),
+``interference_scale`` (times every interference term of (22), in [0, 1]; default: with a
+shared band ``1 / num_channels`` of the scenario's radios, the mean interference of SiK pairs
+hopping independently over that many channels with every interferer always on the air, see
+``sitl.shared_band``; else 1; the projection is solved with it times the board's largest step
+between power levels, ``groundstation.planner.Settings.interference_headroom``, so that the
+radios' rounding up cannot break a plan), ``board`` (SiK power table),
 ``p_max_dbm`` (power budget per node, default the board's maximum times the node's radios),
 ``min_level_dbm`` (every radio link's lowest level, for the control traffic every link
 carries: heartbeats, positions, Floodmin; default 17), ``trust_region_m``,
@@ -44,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from groundstation.planner import Band, Channel, Flow, Node, PlanRequest, Settings
-from groundstation.radio_power import SIK_TX_POWER_LEVELS_DBM, dbm_to_w
+from groundstation.radio_power import SIK_TX_POWER_LEVELS_DBM, dbm_to_w, level_step_ratio
 from groundstation.service import AgentEntry, GcsConfig, GroundStation
 from onboard import spsa
 from onboard.agent import Agent, AlgorithmParams, PeriodTiming, RateMode
@@ -72,7 +79,7 @@ from sitl.outputs import write_metrics
 from sitl.scenario import Scenario, ScenarioError
 
 _KEYS = {"dest", "demand", "bytes_per_unit", "K", "gap_db", "margin_db", "fit_distance_m",
-         "interference", "min_level_dbm", "on_ground_loss",
+         "interference", "interference_scale", "min_level_dbm", "on_ground_loss",
          "board", "p_max_dbm", "trust_region_m", "transient", "timing"}
 
 
@@ -89,6 +96,8 @@ class RatesSetup:
     margin_db: float = 8.0
     fit_distance_m: float = 150.0
     interference: str = "none"
+    #: None: 1 / num_channels on a shared band, else 1 (:meth:`scale`)
+    interference_scale: float | None = None
     board: str = "hm-trp"
     p_max_dbm: float | None = None
     min_level_dbm: float | None = 17.0
@@ -164,6 +173,10 @@ class RatesSetup:
                 raise fail(key, f"a number of dB, got {v!r}")
         if self.interference not in ("none", "paper", "physical"):
             raise fail("interference", "one of none, paper, physical")
+        s = self.interference_scale
+        if s is not None and (isinstance(s, bool) or not isinstance(s, (int, float))
+                              or not 0.0 <= s <= 1.0):
+            raise fail("interference_scale", f"a number in [0, 1], got {s!r}")
         if self.on_ground_loss not in ("hold", "connectivity"):
             raise fail("on_ground_loss", "one of hold, connectivity")
         if self.on_ground_loss == "connectivity" and self.timing.pairs < 1:
@@ -173,9 +186,19 @@ class RatesSetup:
         if not isinstance(self.transient, int) or not 0 <= self.transient < self.periods:
             raise fail("transient", f"an integer in [0, periods), got {self.transient!r}")
 
+    def scale(self, sc: Scenario) -> float:
+        """The planner's interference scale: as configured, else 1 / num_channels of the
+        scenario's radios on a shared band (SiK's FHSS, ``sitl.shared_band``), else 1."""
+        if self.interference_scale is not None:
+            return float(self.interference_scale)
+        if sc.shared_band:
+            return 1.0 / sc.sik_params("a").num_channels
+        return 1.0
+
 
 def planner_channel(sc: Scenario, setup: RatesSetup) -> Channel:
-    """The planner's model: (19) tangent to the truth's mean path loss, noise + SNR gap."""
+    """The planner's model: (19) tangent to the truth's mean path loss, noise + SNR gap, and
+    the interference model of (22) with its scale."""
     band = sc.channel_model().bands[0]
     pl = band.pathloss
     d = setup.fit_distance_m
@@ -186,7 +209,8 @@ def planner_channel(sc: Scenario, setup: RatesSetup) -> Channel:
         slope = (float(pl.gain_db(d * 0.99)) - float(pl.gain_db(d * 1.01))) / (0.02 * d)
     c2 = max(slope, 1e-6)
     noise_w = dbm_to_w(band.noise_dbm + setup.gap_db + setup.margin_db)
-    return Channel((Band(g + c2 * d, c2, noise_w),), setup.K, setup.interference)
+    return Channel((Band(g + c2 * d, c2, noise_w),), setup.K, setup.interference,
+                   setup.scale(sc))
 
 
 def plan_request(sc: Scenario, setup: RatesSetup) -> PlanRequest:
@@ -201,8 +225,11 @@ def plan_request(sc: Scenario, setup: RatesSetup) -> PlanRequest:
                   for v in sc.vehicles)
     demand = {v.id: float(setup.demand) for v in sc.vehicles
               if not v.fixed and v.id != setup.dest}
+    # the radios round every power up to the board's next level: the projection leaves the
+    # interference room for that (Settings.interference_headroom)
     settings = Settings(trust_region_m=setup.trust_region_m,
-                        links=tuple((a, b) for a, b in sc.links), link_p_max_w=radio_max)
+                        links=tuple((a, b) for a, b in sc.links), link_p_max_w=radio_max,
+                        interference_headroom=level_step_ratio(setup.board))
     return PlanRequest(nodes, (Flow(setup.dest, demand),), planner_channel(sc, setup), settings)
 
 
@@ -216,9 +243,13 @@ class RatesReport:
     def text(self) -> str:
         """A short human-readable summary."""
         d = self.data
+        band = "one shared band" if d.get("shared_band") else "a band per link"
+        scale = d.get("interference_scale", 1.0)
         lines = [f"mavswarm sim rates: {d['scenario']}, {d['periods']} periods, "
                  f"{d['sources']} sources x {d['demand']} to node {d['dest']} "
-                 f"({d['bytes_per_unit']:.0f} B/s per unit), interference {d['interference']!r}"]
+                 f"({d['bytes_per_unit']:.0f} B/s per unit); radios on {band}, planner's "
+                 f"interference {d['interference']!r}"
+                 + (f" x {scale:.4g}" if scale != 1.0 and d["interference"] != "none" else "")]
         s = d["delivered"]
         lines.append(f"  delivered after period {d['transient']}: "
                      f"{s['total']:.3f} of {s['demanded']:.3f} units "
@@ -407,7 +438,8 @@ def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
     data = {
         "scenario": sc.name, "periods": K, "dest": setup.dest, "demand": setup.demand,
         "sources": len(sources), "bytes_per_unit": setup.bytes_per_unit,
-        "interference": setup.interference, "transient": tr, "period_s": period,
+        "interference": setup.interference, "interference_scale": setup.scale(sc),
+        "shared_band": sc.shared_band, "transient": tr, "period_s": period,
         "flight_s": K * period, "wall_s": wall, "simulated_s": t_end,
         "delivered": {"total": float(after.sum(axis=1).mean()), "demanded": demanded,
                       "ratio": float(after.sum(axis=1).mean() / demanded),

@@ -40,9 +40,10 @@ Example (every table but ``vehicles`` is optional)::
     weights = [1.0]
 
     [channel]           # radio_sim.channel.ChannelModel.from_config, and:
-    shared_band = false # true: every radio on ONE band (the paper's Section V, Fig. 3), so
-                        # every transmitting radio interferes with every other link's receivers
-                        # (sitl.fastsim); false: one band per link, no interference
+    shared_band = false # true: every radio on ONE band (the paper's Section V, Fig. 3), the
+                        # pairs hopping over [radio] num_channels channels as SiK's do, so a
+                        # radio hits another link's receivers when on their channel and on the
+                        # air (sitl.shared_band); false: one band per link, no interference
     [radio]             # radio_sim.sik.SikParams fields, or preset = "ubc-2018"
     [algorithm]         # read by the onboard agent (kept as given here)
     [rates]             # rate-constrained mission (Section V): read by sitl.rates

@@ -21,6 +21,8 @@ from sitl.rates import RatesSetup, plan_request, planner_channel, run_rates
 from sitl.scenario import ScenarioError, load_scenario, parse_scenario
 
 FIG3 = Path(__file__).parent.parent / "sitl" / "scenarios" / "fig3.toml"
+#: the same mission on one shared band, every SiK pair hopping over 50 channels
+FIG3_SHARED = FIG3.with_name("fig3_shared.toml")
 
 
 def _check_run(out: Path, data: dict, tol: float) -> None:
@@ -80,6 +82,55 @@ def test_rates_mission_fig3_150_events(tmp_path):
     _check_run(tmp_path, rep.data, tol=0.05)
     # coverage still works under the constraints: the windowed cost falls
     assert rep.data["cost_last"] < 0.8 * rep.data["cost_first"]
+
+
+def test_rates_mission_shared_band_short(tmp_path):
+    """Fig. 3 on one band: the planner's physical (22) at 1/50 (SiK's 50 channels), the truth's
+    hopping collisions; every projection feasible, every flow within 5%."""
+    sc = load_scenario(FIG3_SHARED)
+    assert sc.shared_band and sc.sik_params().num_channels == 50
+    setup = replace(RatesSetup.from_scenario(sc, 24), transient=6)
+    rep = run_rates(sc, tmp_path, 24, setup)
+    d = rep.data
+    assert d["shared_band"] is True and d["interference"] == "physical"
+    assert d["interference_scale"] == pytest.approx(0.02)
+    _check_run(tmp_path, d, tol=0.05)
+    plan = read_plan(sorted((tmp_path / "gcs").glob("plan-*.json"))[0])
+    assert plan.channel.interference == "physical"
+    assert plan.channel.interference_scale == pytest.approx(0.02)
+    assert "x 0.02" in rep.text() and "one shared band" in rep.text()
+
+
+@pytest.mark.slow
+def test_rates_mission_fig3_shared_band_150_events(tmp_path):
+    """The shared-band Fig. 3: every flow within 5% of its demand after the transient."""
+    sc = load_scenario(FIG3_SHARED)
+    rep = run_rates(sc, tmp_path)
+    assert rep.data["periods"] == 150
+    _check_run(tmp_path, rep.data, tol=0.05)
+    assert rep.data["cost_last"] < 0.8 * rep.data["cost_first"]
+
+
+def test_interference_scale_of_the_planner():
+    shared, own = load_scenario(FIG3_SHARED), load_scenario(FIG3)
+    setup = RatesSetup.from_scenario(shared)
+    assert setup.interference_scale is None and setup.scale(shared) == pytest.approx(1 / 50)
+    assert planner_channel(shared, setup).interference_scale == pytest.approx(1 / 50)
+    # solved with room for the radios' rounding up: HM-TRP's largest step, 2 -> 5 dBm
+    assert plan_request(shared, setup).settings.interference_headroom == pytest.approx(
+        10 ** 0.3)
+    # the radios' S10 sets it; a configured value wins; without a shared band it is 1
+    fewer = replace(shared, radio={**shared.radio, "num_channels": 20})
+    assert RatesSetup.from_scenario(fewer).scale(fewer) == pytest.approx(1 / 20)
+    assert replace(setup, interference_scale=1.0).scale(shared) == 1.0
+    assert RatesSetup.from_scenario(own).scale(own) == 1.0
+    raw = {"vehicles": [{"position": [0, 0], "fixed": True}, {"position": [30, 0]}],
+           "rates": {"dest": 1, "interference": "physical", "interference_scale": 0.1}}
+    assert RatesSetup.from_scenario(parse_scenario(raw)).interference_scale == 0.1
+    for bad in (1.5, -0.5, "auto"):
+        raw["rates"]["interference_scale"] = bad
+        with pytest.raises(ScenarioError, match=r"rates\.interference_scale"):
+            RatesSetup.from_scenario(parse_scenario(raw))
 
 
 def test_planner_model_is_conservative():
