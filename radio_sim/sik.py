@@ -52,9 +52,12 @@ Models (and where they come from)
   (116 with ECC, which also doubles the time per byte).  A radio with nothing to send in its
   window sends its 4-byte statistics packet (when due, every 0.52 s) and then a zero-length packet
   that yields the rest of the window; if the other radio decodes it, that one may send in the rest
-  of the window (``bonus_transmit``).  The pair is assumed synchronised at all times; frequency
-  hopping (50 channels), listen-before-talk and duty-cycle limits are not modelled (defaults off /
-  irrelevant for one pair), nor is lock loss and re-scanning after long outages.
+  of the window (``bonus_transmit``).  The pair is assumed synchronised at all times: its own
+  frequency hopping (50 channels) changes nothing for one pair and is not modelled here; what
+  hopping does between pairs on one band (collisions with probability ``1 / num_channels``) is
+  the caller's, as interference given to :meth:`SikLink.set_channel` (the fast simulator's
+  ``sitl.shared_band``).  Listen-before-talk and duty-cycle limits (defaults off) are not
+  modelled, nor is lock loss and re-scanning after long outages.
 * Serial (serial.c): input buffer 2048 bytes, output buffer 512 bytes, both at the baud rate
   (10 bits per byte).  Air data that does not fit the output buffer is cut off (counted).
   ``txbuf`` = ``serial_read_space()`` = percent free of the input buffer, in 8-byte units.
@@ -184,7 +187,8 @@ class SikParams:
     ecc: bool = False
     #: S6 MAVLINK framing and status reports
     mavlink: bool = True
-    #: S10 NUM_CHANNELS (only used for the 0.4 s window cap)
+    #: S10 NUM_CHANNELS (here the 0.4 s window cap; the collision rate between pairs on a
+    #: shared band is the simulator's)
     num_channels: int = 50
     #: S15 MAX_WINDOW in ms
     max_window: int = 131
