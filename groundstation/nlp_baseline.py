@@ -13,8 +13,10 @@ are hard: there is no slack; a point that does not meet them is reported infeasi
 Gradients are analytic.  With ``M`` the interference mask (paper: every link of the band;
 physical: links whose transmitter is not the receiver; none: the link itself) and ``W_eg`` the
 power of ``g`` received where it counts for ``e`` (paper: ``h_g p_g``; physical:
-``h(x_{tx g}, x_{rx e}) p_g``), ``C_e = K [ln(sigma + sum_g M_eg W_eg) - ln(sigma + sum_{g != e}
-M_eg W_eg)]``; each ``W_eg`` depends on ``y_g`` and on one distance.
+``h(x_{tx g}, x_{rx e}) p_g``), times the channel's ``interference_scale`` for ``g != e``,
+``C_e = K [ln(sigma + sum_g M_eg W_eg) - ln(sigma + sum_{g != e} M_eg W_eg)]``; each ``W_eg``
+depends on ``y_g`` and on one distance.  The planner's control-traffic floors
+(``Settings.link_p_min_w``) are not part of this baseline.
 """
 
 from __future__ import annotations
@@ -72,7 +74,9 @@ class _Problem:
         self.lpmax = np.log([nodes[t].p_max for t in self.tx]) if self.E else np.zeros(0)
         E = self.E
         same = self.band[:, None] == self.band[None, :]
-        model = channel.interference
+        # the model in effect (``none`` at scale 0), every interference term times the scale
+        model = channel.heard
+        self.wscale = np.where(np.eye(E, dtype=bool), 1.0, channel.interference_scale)
         if model == "paper":
             self.M = same
             # W_eg depends on the distance of g's own link
@@ -121,7 +125,8 @@ class _Problem:
                                                               np.ndarray]:
         v = x[self.da] - x[self.db]
         d = np.linalg.norm(v, axis=2)
-        W = np.where(self.M, np.exp(self.c1[None, :] - self.c2[None, :] * d + y[None, :]), 0.0)
+        W = np.where(self.M, self.wscale * np.exp(self.c1[None, :] - self.c2[None, :] * d
+                                                  + y[None, :]), 0.0)
         return W, v, d
 
     def capacity(self, z: np.ndarray) -> np.ndarray:

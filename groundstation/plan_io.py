@@ -27,6 +27,9 @@ A bad configuration fails with :class:`ConfigError` naming the file and the key.
                                 # default: every pair.  Not part of the plan file.
     link_p_max_w = 0.1          # most power one link may use (its radio's maximum), W;
                                 # default: only the node budgets p_max
+    link_p_min_w = 0.05         # least power on every direction of every radio link, W (the
+                                # control traffic's floor; yields to the budgets); default none
+    node_p_min_w = {2 = 0.025}  # per node id, its radio links' floor instead, W
     interference_headroom = 2.0 # solve with interference_scale times this (at most 1), for
                                 # powers the radios round up by up to this factor; default 1
 
@@ -46,7 +49,9 @@ channel entries carry ``"band"`` and ``"channel"`` is a list of per-band entries
 entry carries ``"interference_scale"`` only when it is not 1 (the plan was made, and must be
 checked, with every interference term of (22) times that factor); a reader that finds no such
 key takes 1, so plans written before it existed, and by tools that do not know it, read as
-(22) as printed.
+(22) as printed.  Likewise ``"link_floors"`` (``[{"from", "to", "power_w"}]``, the control-
+traffic floors the plan holds, ``Plan.floors``) is written only when the plan has floors; a
+plan without the key has none.
 """
 
 from __future__ import annotations
@@ -83,11 +88,14 @@ FLOW_KEYS = {"dest", "demand", "link_rates"}
 RATE_KEYS = {"from", "to", "rate"}
 PLAN_KEYS = {"nodes", "channel", "links", "flows", "objective", "feasible", "iterations",
              "solve_s", "solver"}
+#: written only when the plan has floors (module docstring)
+PLAN_OPTIONAL_KEYS = {"link_floors"}
+FLOOR_KEYS = {"from", "to", "power_w"}
 _BAND_KEYS = {"c1_db", "c2_db_per_m", "noise_w"}
 _TOP = {"channel", "planner", "nodes", "flows"}
 _PLANNER_KEYS = {"trust_region_m", "max_iterations", "tolerance", "candidates", "min_gain_db",
                  "slack_penalty", "start", "zero_capacity", "feas_tol", "formulation", "links",
-                 "link_p_max_w", "interference_headroom"}
+                 "link_p_max_w", "link_p_min_w", "node_p_min_w", "interference_headroom"}
 
 
 class ConfigError(ValueError):
@@ -219,6 +227,8 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
         feas_tol=r.number(pl, "feas_tol", "planner.feas_tol", d.feas_tol, positive=True),
         link_p_max_w=r.number(pl, "link_p_max_w", "planner.link_p_max_w", positive=True)
         if "link_p_max_w" in pl else None,
+        link_p_min_w=r.number(pl, "link_p_min_w", "planner.link_p_min_w", positive=True)
+        if "link_p_min_w" in pl else None,
         interference_headroom=r.number(pl, "interference_headroom",
                                        "planner.interference_headroom",
                                        d.interference_headroom, lo=1.0))
@@ -248,6 +258,8 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
             raise r.err(f"nodes[{k}].id", f"duplicate node id {nid}")
     if "links" in pl:
         settings = replace(settings, links=_links(r, pl["links"], ids))
+    if "node_p_min_w" in pl:
+        settings = replace(settings, node_p_min_w=_node_floors(r, pl["node_p_min_w"], ids))
 
     raw_flows = data.get("flows")
     if not isinstance(raw_flows, list) or not raw_flows:
@@ -305,6 +317,19 @@ def _links(r: _Reader, v: Any, ids: list[int]) -> tuple[tuple[int, int], ...]:
     return tuple(out)
 
 
+def _node_floors(r: _Reader, v: Any, ids: list[int]) -> tuple[tuple[int, float], ...]:
+    """``[planner] node_p_min_w``: a table {node id = W} of existing nodes."""
+    if not isinstance(v, dict):
+        raise r.err("planner.node_p_min_w", f"expected a table {{node id = W}}, got {_short(v)}")
+    out = []
+    for key in v:
+        name = f"planner.node_p_min_w.{key}"
+        if not (key.isascii() and key.isdigit()) or int(key) not in ids:
+            raise r.err(name, "expected the id of a node")
+        out.append((int(key), r.number(v, key, name, positive=True)))
+    return tuple(out)
+
+
 def load_config(path: str | Path) -> PlanRequest:
     """Read and check a planner configuration file."""
     path = Path(path)
@@ -346,7 +371,7 @@ def plan_to_dict(plan: Plan) -> dict[str, Any]:
         if multi:
             e["band"] = lk.band
         links.append(e)
-    return {
+    out: dict[str, Any] = {
         "nodes": [{"id": nd.id, "position": list(nd.position), "target": list(nd.target),
                    "fixed": nd.fixed, "p_max": nd.p_max} for nd in plan.nodes],
         "channel": [band_entry(b) for b in range(len(ch.bands))] if multi else band_entry(0),
@@ -360,6 +385,10 @@ def plan_to_dict(plan: Plan) -> dict[str, Any]:
         "solve_s": float(plan.solve_s),
         "solver": plan.solver,
     }
+    if plan.floors:
+        out["link_floors"] = [{"from": i, "to": j, "power_w": f}
+                              for (i, j), f in sorted(plan.floors.items())]
+    return out
 
 
 def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
@@ -369,7 +398,7 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
     :class:`ConfigError` naming the key, never with whatever the conversion would raise.
     """
     r = _Reader(source)
-    r.keys(d, "", PLAN_KEYS)
+    r.keys(d, "", PLAN_KEYS | PLAN_OPTIONAL_KEYS)
     for key in sorted(PLAN_KEYS):
         if key not in d:
             raise r.err(key, "required")
@@ -448,9 +477,15 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
         raise r.err("feasible", f"expected true or false, got {_short(d['feasible'])}")
     if not isinstance(d["solver"], str):
         raise r.err("solver", f"expected a string, got {_short(d['solver'])}")
+    floors = {}
+    for k, e in enumerate(items(d.get("link_floors", []), "link_floors")):
+        name = f"link_floors[{k}]"
+        e = table(e, name, FLOOR_KEYS)
+        floors[(r.integer(e, "from", f"{name}.from"), r.integer(e, "to", f"{name}.to"))] = \
+            r.number(e, "power_w", f"{name}.power_w", positive=True)
     return Plan(tuple(nodes), channel, tuple(links), tuple(flows), objective, d["feasible"],
                 r.integer(d, "iterations", "iterations"),
-                r.number(d, "solve_s", "solve_s", lo=0.0), d["solver"])
+                r.number(d, "solve_s", "solve_s", lo=0.0), d["solver"], floors=floors)
 
 
 def _no_constant(name: str) -> float:

@@ -37,6 +37,21 @@ spanning tree, so that a threshold never leaves a demand without a route
 exist (each is one SiK radio pair, usable both ways); the spanning tree and the direct links
 stay inside it.
 
+Control-traffic floors (``Settings.link_p_min_w``, per node ``node_p_min_w``): every radio
+link carries heartbeats, positions, Floodmin and the plans themselves whether or not a flow is
+routed over it, so each direction of each radio link (``Settings.links``; every pair without
+it) is planned on the air at least at the floor.  Floored links are in every subproblem,
+candidates or not (links out of a node that sends no data too); fixing one to zero only
+switches off its capacity row, its power stays in the budgets (10) and in every interference
+sum; the floor is a lower bound on ``p~`` (under the printed (22), which hears the received
+``q~``, on ``q~ + c2 d`` through the distance's linear minorant, which implies it); the least
+powers keep it (:func:`_least_powers`), and :func:`check_plan` verifies it (``Plan.floors``).
+So a plan holds with every radio at its floor, where a floor added after planning takes
+capacity from the planned links.  Where a node's budget cannot hold its floors, or a floor is
+above ``link_p_max_w``, the floor yields: to the node's even share of its budget over its
+floored band-links, or to the radio's maximum (:func:`link_floors`; the nodes are listed in
+``Plan.floor_lowered``).
+
 Sequential convex approximation (26)-(30)
 -----------------------------------------
 Around ``c~`` the capacity constraint (26) becomes (27)-(28) with ``eta = 1/K``,
@@ -106,11 +121,12 @@ Positions are solved as displacements in units of the trust radius (``x = x0 + R
 After the last subproblem powers are tightened: first (30)'s relaxation (``p = e^{q~ + c2 d}``),
 then, at the planned positions, to the componentwise least powers that give every link exactly
 the capacity its flows use (the linear system of SINR targets; it exists because the solution
-is a feasible point and it is below it, so budgets (10) still hold).  Links that carry nothing
-are switched off.  Finally every constraint is re-checked numerically with the exact (19),
-(21), (22) (:func:`check_plan`); a plan is ``feasible`` only if that check passes and no demand
-is unmet.  :class:`Planner` keeps :attr:`Planner.last_feasible`; callers apply that, never an
-infeasible projection.
+is a feasible point and it is below it, so budgets (10) still hold; with floors, the least
+fixed point above them).  Links that carry nothing are switched off, floored ones kept at their
+floor.  Finally every constraint is re-checked numerically with the exact (19), (21), (22)
+(:func:`check_plan`); a plan is ``feasible`` only if that check passes and no demand is unmet.
+:class:`Planner` keeps :attr:`Planner.last_feasible`; callers apply that, never an infeasible
+projection.
 
 Solver: Clarabel, an interior-point solver with native exponential and second-order cones,
 accurate to ~1e-8 (needed to re-check (8)-(12) at 1e-7), run with a step of 0.9 of the way to
@@ -163,6 +179,8 @@ _TOL_FLOOR = 1e-4
 #: a warm start can only drop links (those fixed to zero stay so); every this many warm
 #: projections of a structure the next one starts from the split start again
 _WARM_RUN = 10
+#: a floor that yields to a budget or a radio's maximum is set this far below it (relative)
+_FLOOR_MARGIN = 1e-4
 #: Clarabel settings, tried in turn until one ends "optimal".  Its default step, 0.99 of the way
 #: to the cone boundary, leaves these exponential-cone subproblems "almost solved" or stalled:
 #: of 74 subproblems of the benchmark's teams (9 and 19 robots, both interference models, trust
@@ -270,6 +288,13 @@ class Settings:
     #: most power one link may use, W (each link is its own radio, whose maximum this is);
     #: None: only the node budgets (10)
     link_p_max_w: float | None = None
+    #: least power on every direction of every radio link (``links``; None: every pair), W,
+    #: for the control traffic each link carries with or without a flow; lowered where a
+    #: node's budget or ``link_p_max_w`` cannot hold it (:func:`link_floors`).  None: no floor
+    link_p_min_w: float | None = None
+    #: (node id, W) pairs: the floor of that node's radio links in place of ``link_p_min_w``
+    #: (e.g. the highest radio level its budget holds on all of them); other ids are ignored
+    node_p_min_w: tuple[tuple[int, float], ...] | None = None
     #: rho >= 1: the projection counts interference at ``min(1, rho * interference_scale)``
     #: while the plan keeps the channel's own scale (what it is checked with), so that powers
     #: rounded up to the radios' next level (at most rho times the planned power) cannot take
@@ -290,6 +315,23 @@ class Settings:
         if self.link_p_max_w is not None and not (math.isfinite(self.link_p_max_w)
                                                   and self.link_p_max_w > 0):
             raise ValueError(f"link_p_max_w must be positive, got {self.link_p_max_w!r}")
+        f = self.link_p_min_w
+        if f is not None and not _positive(f):
+            raise ValueError(f"link_p_min_w must be a positive number, got {f!r}")
+        if self.node_p_min_w is not None:
+            items = self.node_p_min_w.items() if isinstance(self.node_p_min_w, Mapping) \
+                else self.node_p_min_w
+            try:
+                per = tuple(sorted((int(i), w) for i, w in items))
+            except (TypeError, ValueError):
+                raise ValueError("node_p_min_w must be (node id, W) pairs, got "
+                                 f"{self.node_p_min_w!r}") from None
+            for i, w in per:
+                if not _positive(w):
+                    raise ValueError(f"node_p_min_w of node {i} must be a positive number, "
+                                     f"got {w!r}")
+            # a tuple, so that Settings stays hashable whatever was passed
+            object.__setattr__(self, "node_p_min_w", tuple((i, float(w)) for i, w in per))
         if self.candidates not in CANDIDATE_RULES:
             raise ValueError(f"candidates must be one of {CANDIDATE_RULES}")
         if self.start not in STARTS:
@@ -299,6 +341,10 @@ class Settings:
         h = self.interference_headroom
         if isinstance(h, bool) or not isinstance(h, int | float) or not 1.0 <= h < math.inf:
             raise ValueError(f"interference_headroom must be a number >= 1, got {h!r}")
+
+
+def _positive(v: object) -> bool:
+    return not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v) and v > 0
 
 
 @dataclass(frozen=True)
@@ -351,6 +397,11 @@ class Plan:
     solver_s: float = 0.0            # inside Clarabel, summed over the subproblems
     subproblems: int = 0
     initial: Plan | None = None      # the high-SINR solution, when it was the start
+    #: (src, dst) -> least power of each of that radio link's band-links, W (Settings.
+    #: link_p_min_w as it yields to the budgets); :func:`check_plan` verifies it
+    floors: dict[tuple[int, int], float] = field(default_factory=dict)
+    #: nodes whose floor was lowered to fit their budget or their radios' maximum
+    floor_lowered: tuple[int, ...] = ()
 
     def total_power(self) -> float:
         """Sum of all transmit powers, W."""
@@ -402,26 +453,47 @@ def exact_capacities(pos: np.ndarray, tx: np.ndarray, rx: np.ndarray, band: np.n
 
 
 def _least_powers(pos: np.ndarray, tx: np.ndarray, rx: np.ndarray, band: np.ndarray,
-                  gamma: np.ndarray, channel: Channel) -> np.ndarray | None:
-    """Componentwise least p with SINR_e >= gamma_e: (I - diag(gamma/h) G) p = gamma sigma/h."""
+                  gamma: np.ndarray, channel: Channel,
+                  floor: np.ndarray | None = None) -> np.ndarray | None:
+    """Componentwise least p with SINR_e >= gamma_e: (I - diag(gamma/h) G) p = gamma sigma/h.
+
+    With ``floor`` (W per link, 0: none) also ``p >= floor``: the least fixed point of
+    ``p = max(floor, gamma/h (sigma + G p))``, links without a target held at their floor.
+    Active set: a link below its floor is held there, a held link whose target needs more is
+    released; each step only raises powers and stays below the fixed point, so a link is held
+    and released at most once.
+    """
     h = _own_gain(pos, tx, rx, band, channel)
     G = _interference_matrix(pos, tx, rx, band, channel)
     sigma = np.array([channel.bands[b].noise_w for b in band])
-    on = gamma > 0
-    p = np.zeros(len(tx))
-    if not on.any():
-        return p
-    g, hh = gamma[on], h[on]
-    A = np.eye(int(on.sum())) - (g / hh)[:, None] * G[np.ix_(on, on)]
-    try:
-        sol = np.linalg.solve(A, g * sigma[on] / hh)
-    except np.linalg.LinAlgError:
-        return None
-    # a negative entry means the targets are out of reach (spectral radius >= 1)
-    if not np.all(np.isfinite(sol)) or np.any(sol < 0):
-        return None
-    p[on] = sol
-    return p
+    E = len(tx)
+    fl = np.zeros(E) if floor is None else np.asarray(floor, float)
+    need = gamma > 0
+    held = ~need & (fl > 0)
+    p = np.zeros(E)
+    for _ in range(2 * E + 1):
+        free = need & ~held
+        p = np.where(held, fl, 0.0)
+        if free.any():
+            g, hh = gamma[free], h[free]
+            A = np.eye(int(free.sum())) - (g / hh)[:, None] * G[np.ix_(free, free)]
+            try:
+                sol = np.linalg.solve(A, g * (sigma[free] + G[np.ix_(free, held)] @ fl[held])
+                                      / hh)
+            except np.linalg.LinAlgError:
+                return None
+            # a negative entry means the targets are out of reach (spectral radius >= 1)
+            if not np.all(np.isfinite(sol)) or np.any(sol < 0):
+                return None
+            p[free] = sol
+        # relative slack against rounding cycling a link in and out at its floor
+        low = free & (p < fl * (1 - 1e-12))
+        want = np.where(need, gamma / h * (sigma + G @ p), 0.0)
+        high = held & need & (want > fl * (1 + 1e-12))
+        if not low.any() and not high.any():
+            return np.maximum(p, fl)
+        held = (held | low) & ~high
+    return None
 
 
 def exact_link_capacities(plan: Plan) -> np.ndarray:
@@ -438,6 +510,40 @@ def exact_link_capacities(plan: Plan) -> np.ndarray:
                             np.array([lk.power_w for lk in links]), plan.channel)
 
 
+def link_floors(nodes: Sequence[Node], settings: Settings, bands: int = 1
+                ) -> tuple[dict[tuple[int, int], float], tuple[int, ...]]:
+    """The control-traffic floor of every directed radio link (node-index pairs), W, and the
+    ids of the nodes whose floor had to be lowered.
+
+    Every direction of every radio link (``settings.links``; None: every pair) gets
+    ``link_p_min_w`` (or its transmitter's ``node_p_min_w``) on each of its ``bands``
+    band-links; where that does not fit, the floor yields: to the node's even share of its
+    budget (10) over its floored band-links, and to ``link_p_max_w``.  A floor that yields is
+    set ``_FLOOR_MARGIN`` below the bound it meets, so that the subproblem keeps an interior (a
+    floor equal to a cap would pin the power).
+    """
+    per = dict(settings.node_p_min_w or ())
+    if settings.link_p_min_w is None and not per:
+        return {}, ()
+    mask = link_mask(nodes, settings.links)
+    np.fill_diagonal(mask, False)
+    cap = math.inf if settings.link_p_max_w is None else settings.link_p_max_w
+    out: dict[tuple[int, int], float] = {}
+    lowered = []
+    for t, nd in enumerate(nodes):
+        mine = np.nonzero(mask[t])[0]
+        f = per.get(nd.id, settings.link_p_min_w)
+        if not len(mine) or f is None:
+            continue
+        bound = min(cap, nd.p_max / (bands * len(mine)))
+        ft = f if f <= bound * (1 - _FLOOR_MARGIN) else bound * (1 - _FLOOR_MARGIN)
+        if ft < f:
+            lowered.append(nd.id)
+        for j in mine:
+            out[t, int(j)] = ft
+    return out, tuple(lowered)
+
+
 def capacity_reference(plan: Plan) -> float:
     """The absolute scale of :func:`check_plan`'s tolerances on rates and capacities: the
     largest demand (at least 1)."""
@@ -450,7 +556,8 @@ def check_plan(plan: Plan, current: Mapping[int, Sequence[float]] | None = None,
 
     (8)/(21)/(22): capacity <= exact C^f_ij; (10): budgets; (9)+(12): sum of flow rates <=
     sum over bands of capacities; (11): flow balance against the demands; rates and powers
-    non-negative; and, given ``current``, fixed nodes unmoved and motion within the trust region.
+    non-negative; ``plan.floors``: every band-link of a floored radio link at least at its
+    floor; and, given ``current``, fixed nodes unmoved and motion within the trust region.
     Tolerances are relative (``tol``) with an absolute floor of ``tol`` times the largest
     demand or power budget.
     """
@@ -468,6 +575,16 @@ def check_plan(plan: Plan, current: Mapping[int, Sequence[float]] | None = None,
             if cap[k] > C[k] * (1 + tol) + tol * a_ref:
                 out.append(f"(8) link {lk.src}->{lk.dst} band {lk.band}: capacity {cap[k]:.9g}"
                            f" > exact C {C[k]:.9g}")
+    if plan.floors:
+        power = {(lk.src, lk.dst, lk.band): lk.power_w for lk in links}
+        for (i, j), f in sorted(plan.floors.items()):
+            if i not in idx or j not in idx:
+                continue
+            for b in range(len(plan.channel.bands)):
+                pw = power.get((i, j, b), 0.0)
+                if pw < f * (1 - tol):
+                    out.append(f"floor link {i}->{j} band {b}: power {pw:.9g} W < floor "
+                               f"{f:.9g} W")
     for nd in plan.nodes:
         used = sum(lk.power_w for lk in links if lk.src == nd.id)
         if used > nd.p_max * (1 + tol):
@@ -602,11 +719,19 @@ class Subproblem:
     offset such as -80 in the exponent, against which the tie-breakers push the cone variables
     (to values around e^-80); its variables are held in narrow boxes, so every variable stays
     bounded and no cone sits at such extreme values.
+
+    ``floors`` (pair of node indices -> W, :func:`link_floors`): those pairs' band-links always
+    transmit, at least at the floor: ``p~ >= ln floor`` (what the budgets (10) and the physical
+    interference count); under the printed (22), whose interference is the received ``q~``,
+    ``q~ >= ln floor - c2 u.(x_i - x_j)`` instead (the distance's linear minorant: the power
+    ``e^(q~ + c2 d)`` holds the floor, and through (29) so does ``p~``).  Fixed to zero, such a
+    link only loses its capacity row (``row`` off); its power stays in every sum (``on``).
     """
 
     def __init__(self, nodes: Sequence[Node], pairs: Sequence[tuple[int, int]],
                  flows: Sequence[Flow], channel: Channel, vectorised: bool = True,
-                 formulation: str = "aggregate", link_p_max: float | None = None) -> None:
+                 formulation: str = "aggregate", link_p_max: float | None = None,
+                 floors: Mapping[tuple[int, int], float] | None = None) -> None:
         if formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}")
         t0 = time.perf_counter()
@@ -637,6 +762,12 @@ class Subproblem:
         # a link's own cap: its node's budget, or its radio's maximum if that is lower
         self.lcap_e = self.lpmax_e if link_p_max is None else \
             np.minimum(self.lpmax_e, math.log(link_p_max))
+        floors = floors or {}
+        #: per band-link, its floor (W, 0: none)
+        self.floor_e = np.array([floors.get(self.pairs[p], 0.0) for p in self.pair_of], float)
+        self.floored = self.floor_e > 0
+        #: the printed (22) hears q~: floors bound it too (class docstring)
+        self._q_floor = channel.heard == "paper"
         # ln of the most any receiver can hear on a band, before the distance minorant (gain
         # <= e^c1); the minorant can overstate a gain by e^(4 c2 R) (set_linearisation)
         self._t_top = np.array([math.log(bd.noise_w + math.exp(bd.c1)
@@ -659,7 +790,9 @@ class Subproblem:
         self.sR = cp.Parameter(nonneg=True, name="trust_region_scaled")
         self.la = cp.Parameter(E, name="ln_alpha")
         self.bc = cp.Parameter(E, nonneg=True, name="c_coefficient")
+        # on: the link transmits (in every sum of power); row: its capacity row is on
         self.on = cp.Parameter(E, nonneg=True, name="link_on")
+        self.row = cp.Parameter(E, nonneg=True, name="row_on")
         self.cub = cp.Parameter(E, nonneg=True, name="c_bound")
         # boxes [qlo, qhi] for q~, [., phi] for p~: a switched-off link's pair is held in a box
         # 1 neper wide (free-floating variables with no cost leave the solver's final point
@@ -703,6 +836,18 @@ class Subproblem:
                 cons += self._rows_pairwise(vectorised)
             else:
                 cons += self._rows_aggregate(vectorised)
+            fl = np.nonzero(self.floored)[0]
+            if len(fl):
+                lfl = np.log(self.floor_e[fl])
+                if self._q_floor:
+                    # the printed (22) has no distance minorants of its own; linear here, so
+                    # no auxiliary variable (:meth:`_distance_minorants`).  It implies p~ >=
+                    # ln floor through (29): p~ >= q~ + c2 d >= q~ + c2 u.(x_i - x_j)
+                    w = self._distance_minorants(self.tx[fl] * n + self.rx[fl], aux=False)
+                    cons.append(self.qt[fl] + cp.multiply(c2[fl], w[self._minorant_of(
+                        self.tx[fl], self.rx[fl])]) >= lfl)
+                else:
+                    cons.append(self.pt[fl] >= lfl)
             cons += self._aux
             if self.p_rel is None:
                 # (10): sum_j sum_f p_ij <= p_max, in units of p_max (e^(p~ - ln p_max)):
@@ -723,8 +868,12 @@ class Subproblem:
         if P:
             bal = (Inc @ self.r.T).T
             cons.append(cp.multiply(dmask, bal - self.a + self.s) == 0)
-            if rzero.any():
-                cons.append(cp.multiply(rzero, self.r) == 0)
+            for phi in range(F):
+                # only the rates out of the destination (a masked equality would carry a
+                # trivial row per rate)
+                out_of_dest = np.nonzero(rzero[phi])[0]
+                if len(out_of_dest):
+                    cons.append(self.r[phi, out_of_dest] == 0)
         cons.append(self.s <= self.a)
         obj = cp.sum(cp.multiply(self.ws, self.s)) + self.wr * cp.sum(self.r)
         if len(self.mobile):
@@ -739,11 +888,18 @@ class Subproblem:
         # (a loose bound such as 1e6 inflates the solver's residual norms)
         self.c_max = 1.0
 
-    def _distance_minorants(self, keys: np.ndarray) -> cp.Expression:
-        """``u_kj . (x_k - x_j)`` for the node pairs ``keys = k * n + j`` (sorted, unique).
+    def _minorant_of(self, k: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Rows of :meth:`_distance_minorants`'s result for node pairs (k, j)."""
+        where = {kj: m for m, kj in enumerate(self.kj)}
+        return np.array([where[int(a), int(b)] for a, b in zip(k, j, strict=True)], int)
 
-        As ``u.(x0_k - x0_j) + (R u).(dx_k - dx_j)`` with both factors parameters (DPP).
+    def _distance_minorants(self, keys: np.ndarray, aux: bool = True) -> cp.Expression:
+        """``u_kj . (x_k - x_j)`` for the node pairs ``keys = k * n + j`` (made unique).
+
+        As ``u.(x0_k - x0_j) + (R u).(dx_k - dx_j)`` with both factors parameters (DPP);
+        ``aux``: as a variable constrained to it (for use inside exponents).
         """
+        keys = np.unique(keys)
         self.kj = [(int(k) // self.n, int(k) % self.n) for k in keys]
         M = len(self.kj)
         self.u = np.zeros((M, 2))
@@ -754,10 +910,13 @@ class Subproblem:
                              np.r_[[k for k, _ in self.kj], [j for _, j in self.kj]])),
                            shape=(M, self.n))
         self._Dk = Dk
+        expr = self.ux0 + cp.sum(cp.multiply(self.uR, Dk @ self.dx), axis=1)
+        if not aux:
+            return expr
         # a variable equal to the minorant keeps the exponents parameter-free, so that their
         # on/off multipliers (parameters) stay DPP
         w = cp.Variable(M, name="distance_minorant")
-        self._aux.append(w == self.ux0 + cp.sum(cp.multiply(self.uR, Dk @ self.dx), axis=1))
+        self._aux.append(w == expr)
         return w
 
     def _rows_pairwise(self, vectorised: bool) -> list[cp.Constraint]:
@@ -918,7 +1077,7 @@ class Subproblem:
             # above anything the group hears plus the link's own signal (finite when off)
             cons.append(self.v <= GE @ self.tmax + 1.0)
             lt = self.v
-        cons.append(self.la + cp.multiply(self.bc, self.c) + cp.multiply(self.on, lt)
+        cons.append(self.la + cp.multiply(self.bc, self.c) + cp.multiply(self.row, lt)
                     - c1 - self.qt <= 0)
         return cons
 
@@ -971,9 +1130,9 @@ class Subproblem:
                           high_sinr: bool = False) -> None:
         """Parameters of (27)-(28) around capacities ``ct`` and positions ``x_lin``.
 
-        ``active`` false fixes a link to zero: its row is switched off and it is removed from
-        every sum of received or sent power.  ``high_sinr``: ``C ~ K ln SINR`` instead.
-        Needs ``x0`` and ``radius`` set.
+        ``active`` false fixes a link to zero: its row is switched off and, unless it has a
+        floor, it is removed from every sum of received or sent power.  ``high_sinr``: ``C ~ K
+        ln SINR`` instead.  Needs ``x0`` and ``radius`` set.
         """
         E, eta = self.E, self.channel.eta
         if high_sinr:
@@ -985,7 +1144,8 @@ class Subproblem:
             la = y + np.log(-np.expm1(-y)) - beta * y / eta
             # aggregate rows approximate ln(1 - e^{-eta c}) = ln(e^{eta c} - 1) - eta c
             b = beta if self.formulation == "pairwise" else eta / np.expm1(y)
-        on = active.astype(float)
+        sends = active | self.floored
+        on = sends.astype(float)
         # q~ floor: far below the noise, and low enough that a switched-off link's power stays
         # within its budget wherever the trust region lets the two ends go
         x0, R = self.x0.value, float(self.radius.value)
@@ -1002,8 +1162,10 @@ class Subproblem:
         else:
             # the aggregate row of a switched-off link is its q~ floor
             la_off = qlo + self.c1e
-        self.qhi.value = np.where(active, self.lcap_e, qlo + 1.0)
-        self.phi.value = np.where(active, self.lcap_e, qlo + self.c2e * d_far + 2.0)
+        # a floored link's p~ (and, under the printed (22), its q~) is free above its floor
+        self.qhi.value = np.where(active | (self.floored & self._q_floor), self.lcap_e,
+                                  qlo + 1.0)
+        self.phi.value = np.where(sends, self.lcap_e, qlo + self.c2e * d_far + 2.0)
         if self.formulation == "aggregate":
             live = np.zeros(len(self._lsig_g), bool)
             live[self._grp_of[active]] = True
@@ -1013,12 +1175,13 @@ class Subproblem:
             self.tlo.value = np.where(live, self._lsig_g, tmax - 1.0)
             if self.channel.heard == "physical":
                 sending = np.zeros(len(self._ptot_floor), bool)
-                sending[self._tx_of[active]] = True
+                sending[self._tx_of[sends]] = True
                 lp_tx = self._ptot_floor + 40.0
                 self.ptot_hi.value = np.where(sending, lp_tx, self._ptot_floor + 1.0)
         self.la.value = np.where(active, la, la_off)
         self.bc.value = np.where(active, b, 0.0)
         self.on.value = on
+        self.row.value = active.astype(float)
         self.cub.value = np.where(active, self.c_max, 0.0)
         if self.uR is not None:
             u = np.zeros((len(self.kj), 2))
@@ -1036,13 +1199,13 @@ class Subproblem:
             self.own.value = np.full(E, 0.0 if high_sinr else 1.0)
         if self.m is not None and self.channel.heard == "paper":
             # high-SINR: I - S, with at most one link on a band that is the noise alone (or,
-            # scaled, I - S over-stated as sigma + s T)
-            self.m.value = np.zeros(E) if high_sinr and self.own is None else on
+            # scaled, I - S over-stated as sigma + s T); floored links without a row are heard
+            self.m.value = np.where(active, 0.0, on) if high_sinr and self.own is None else on
         elif self.m is not None:
             m = np.ones(self.m.shape)
             if high_sinr:
                 # I - S: receiver j's group without its (only) transmitter
-                m[self._own_term] = 0.0
+                m[self._own_term[active]] = 0.0
             self.m.value = m
 
     def is_dpp(self) -> bool:
@@ -1198,6 +1361,20 @@ def route_powers(nodes: Sequence[Node], pairs: Sequence[tuple[int, int]], flows:
     return None if best is None else (best[1], best[2])
 
 
+def _fit_floors(p: np.ndarray, floor: np.ndarray, tx: np.ndarray,
+                nodes: Sequence[Node]) -> np.ndarray:
+    """``p`` (>= ``floor``) with each node's power above its floors scaled down to fit its
+    budget (10); the floors themselves fit (:func:`link_floors`)."""
+    p = p.copy()
+    for t in set(tx.tolist()):
+        mine = tx == t
+        extra = float(np.sum(p[mine] - floor[mine]))
+        room = nodes[t].p_max - float(np.sum(floor[mine]))
+        if extra > 0 and float(np.sum(p[mine])) > nodes[t].p_max:
+            p[mine] = floor[mine] + (p[mine] - floor[mine]) * max(room, 0.0) / extra
+    return p
+
+
 def _next_hops(n: int, pi: np.ndarray, pj: np.ndarray, w: np.ndarray, dest: int) -> np.ndarray:
     """Per node, the candidate pair of its first hop on a least-``w`` path to ``dest`` (-1: none).
 
@@ -1244,6 +1421,10 @@ class Planner:
             raise ValueError("node ids must be unique")
         link_mask(request.nodes, request.settings.links)
         self._check_flows(request.flows)
+        #: control-traffic floors by node-index pair (Settings.link_p_min_w, link_floors)
+        self.floors, self.floor_lowered = link_floors(request.nodes, request.settings,
+                                                      len(ch.bands))
+        self._floors_by_id = {(ids[i], ids[j]): f for (i, j), f in self.floors.items()}
 
     def _check_flows(self, flows: Sequence[Flow]) -> None:
         ids = [nd.id for nd in self.request.nodes]
@@ -1266,7 +1447,7 @@ class Planner:
         if sub is None:
             sub = Subproblem(nodes, pairs, flows, self.model, self.vectorised,
                              self.request.settings.formulation,
-                             self.request.settings.link_p_max_w)
+                             self.request.settings.link_p_max_w, self.floors)
             self.cache[key] = sub
         return sub
 
@@ -1318,10 +1499,12 @@ class Planner:
         nodes = tuple(replace(nd, target=nd.position) if nd.fixed else nd for nd in nodes)
         idx = {nd.id: k for k, nd in enumerate(nodes)}
         cand = candidate_pairs(nodes, req.flows, req.channel, st)
-        sub = self._structure(cand, nodes, req.flows)
+        # floored radio links transmit whether candidates or not (e.g. out of the base
+        # station); structures stay sorted, so their candidate links are in ``cand``'s order
+        in_cand = set(cand)
+        sub = self._structure(sorted(in_cand | set(self.floors)), nodes, req.flows)
         pairs, key = sub.pairs, self._key(sub.pairs, req.flows)
         # the structure's links that are candidates now; the others stay switched off
-        in_cand = set(cand)
         allowed_pair = np.array([p in in_cand for p in pairs], bool)
         allowed = np.tile(allowed_pair, sub.B)
         compiled_before = sub.compiled
@@ -1440,13 +1623,26 @@ class Planner:
                 return None
             p0, r0 = np.zeros(E), np.zeros((F, sub.P))
             p0[allowed], r0[:, allowed_pair] = route
+            on_path = p0 > 0
+            if sub.floored.any():
+                # the routed loads again at the least powers that also hold the floors
+                load = np.tile(r0.sum(axis=0), sub.B) / sub.B
+                gamma = np.where(on_path, np.expm1(self.model.eta * load), 0.0)
+                pf = _least_powers(x0, sub.tx, sub.rx, sub.band, gamma, self.model,
+                                   sub.floor_e)
+                p0 = _fit_floors(np.maximum(p0, sub.floor_e) if pf is None else pf,
+                                 sub.floor_e, sub.tx, nodes)
             p0 = np.minimum(p0, np.exp(sub.lcap_e))   # a radio gives no more than its maximum
-            return ("route", None, exact_capacities(x0, sub.tx, sub.rx, sub.band, p0,
-                                                    self.model), x0, p0, r0)
+            # links off the paths start switched off (floored ones still transmit)
+            ct = np.where(on_path, exact_capacities(x0, sub.tx, sub.rx, sub.band, p0,
+                                                    self.model), 0.0)
+            return ("route", None, ct, x0, p0, r0)
 
         def split_start() -> tuple:
             p0 = np.zeros(E)
             p0[allowed] = split_powers(nodes, cand, sub.B)
+            if sub.floored.any():
+                p0 = _fit_floors(np.maximum(p0, sub.floor_e), sub.floor_e, sub.tx, nodes)
             p0 = np.minimum(p0, np.exp(sub.lcap_e))
             return ("split", None, exact_capacities(x0, sub.tx, sub.rx, sub.band, p0,
                                                     self.model), x0, p0, np.zeros((F, sub.P)))
@@ -1516,7 +1712,8 @@ class Planner:
                         stay, False, iterations, time.perf_counter() - t_start, SOLVER,
                         {(phi, i): v for phi, f in enumerate(flows)
                          for i, v in f.demand.items()},
-                        ("no subproblem solved",), start, compile_s, 0.0, nsub)
+                        ("no subproblem solved",), start, compile_s, 0.0, nsub,
+                        floors=dict(self._floors_by_id), floor_lowered=self.floor_lowered)
             return plan
         x = it.x.copy()
         x[sub.fixed] = x0[sub.fixed]
@@ -1537,8 +1734,10 @@ class Planner:
             np.logical_or.at(pair_on, sub.pair_of, on)
             r[:, ~pair_on] = 0.0
             d = np.linalg.norm(x[sub.tx] - x[sub.rx], axis=1)
-            # (30) tightened: the power that delivers the received power q~
-            p_tight = np.where(on, np.minimum(np.exp(it.qt + sub.c2e * d), np.exp(it.pt)), 0.0)
+            # (30) tightened: the power that delivers the received power q~; floored links
+            # transmit, at least at their floor (<= e^p~, which the budgets count)
+            p_tight = np.where(on | sub.floored, np.maximum(sub.floor_e, np.minimum(
+                np.exp(it.qt + sub.c2e * d), np.exp(it.pt))), 0.0)
             used = r.sum(axis=0)                          # per pair
             csum = np.zeros(sub.P)
             np.add.at(csum, sub.pair_of, np.where(on, it.c, 0.0))
@@ -1546,7 +1745,7 @@ class Planner:
             c_t = np.where(on, it.c, 0.0) * frac[sub.pair_of]
             gamma = np.exp(ch.eta * c_t) if high_sinr else np.expm1(ch.eta * c_t)
             gamma = np.where(c_t > 0, gamma, 0.0)
-            p_least = _least_powers(x, sub.tx, sub.rx, sub.band, gamma, ch)
+            p_least = _least_powers(x, sub.tx, sub.rx, sub.band, gamma, ch, sub.floor_e)
             budget_ok = p_least is not None and all(
                 p_least[sub.tx == t].sum() <= nodes[t].p_max * (1 + st.feas_tol)
                 for t in set(sub.tx.tolist()))
@@ -1579,7 +1778,7 @@ class Planner:
         objective = float(np.sum((x[mob] - xhat[mob]) ** 2))
         plan = Plan(planned, true_ch, links, tuple(fplans), objective, False, iterations,
                     time.perf_counter() - t_start, SOLVER, unmet, (), start, compile_s, 0.0,
-                    nsub)
+                    nsub, floors=dict(self._floors_by_id), floor_lowered=self.floor_lowered)
         if high_sinr:
             # the high-SINR solution is judged by its own model, C = K ln SINR <= (21)
             plan.feasible = not unmet

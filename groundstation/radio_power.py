@@ -27,8 +27,17 @@ is feasible only if the original was and nothing is violated.
 Control traffic (heartbeats, positions, Floodmin, the plans themselves) crosses every radio
 link, whether the plan routes data over it or not, and the lowest level leaves a long link
 deaf. ``floor_dbm`` with ``links`` (the radio links, undirected pairs of node ids) sets every
-direction of every radio link to at least that level, adding the links the plan left out
-(carrying no flow, capacity 0), before budgets are repaired and the plan re-checked.
+direction of every radio link (on every band) to at least that level, adding the links the
+plan left out (carrying no flow, capacity 0), before budgets are repaired and the plan
+re-checked. A plan made with the floor (``groundstation.planner.Settings.link_p_min_w``)
+carries it (``Plan.floors``) and already has every radio link at it, its interference
+accounted for, so only the rounding of the planned links is left to repair here; a floor added
+to a plan made without it takes capacity from the planned links, which the re-check may then
+find short. The snapped plan's floors are the plan's (which already yielded to the budgets)
+and ``floor_dbm``'s on the radio links the plan has none for, lowered where the budget repair
+lowered a link below them (the floor yields to the budget, as in the planner); the re-check
+verifies them. :func:`drop_floors` is the last resort when a plan does not hold with its
+floors: links that carry nothing go to the board's lowest level.
 """
 
 from __future__ import annotations
@@ -149,19 +158,25 @@ def snap_plan(plan: Plan, board: str | Mapping[int, str] = "hm-trp",
 
     p_max = {nd.id: nd.p_max for nd in plan.nodes}
     present = {nd.id for nd in plan.nodes}
-    if floor_dbm is not None and links:
-        have = {(lk.src, lk.dst) for lk in plan.links}
-        extra = [LinkPlan(i, j, 0, 0.0, 0.0) for a, b in links for i, j in ((a, b), (b, a))
-                 if i in present and j in present and (i, j) not in have]
+    # floors per directed pair, W: the plan's own (they already yielded to its budgets), and
+    # floor_dbm's on the radio links it has none for
+    floors = {pq: f for pq, f in plan.floors.items() if set(pq) <= present}
+    if floor_dbm is not None:
+        pairs = {(lk.src, lk.dst) for lk in plan.links} if links is None else {
+            (i, j) for a, b in links for i, j in ((a, b), (b, a)) if {i, j} <= present}
+        for pq in pairs - set(floors):
+            floors[pq] = dbm_to_w(floor_dbm)
+    if floors:
+        have = {(lk.src, lk.dst, lk.band) for lk in plan.links}
+        extra = [LinkPlan(i, j, b, 0.0, 0.0) for (i, j) in sorted(floors)
+                 for b in range(len(plan.channel.bands)) if (i, j, b) not in have]
         plan = replace(plan, links=(*plan.links, *extra))
     key = [(lk.src, lk.dst, lk.band) for lk in plan.links]
     lv = {k: level_up(board_of(k[0]), w_to_dbm(lk.power_w))
           for k, lk in zip(key, plan.links, strict=True)}
-    if floor_dbm is not None:
-        on_radio = None if links is None else {frozenset(p) for p in links}
-        for k in key:
-            if on_radio is None or frozenset(k[:2]) in on_radio:
-                lv[k] = max(lv[k], level_up(board_of(k[0]), floor_dbm))
+    for k in key:
+        if k[:2] in floors:
+            lv[k] = max(lv[k], level_up(board_of(k[0]), w_to_dbm(floors[k[:2]])))
     lowered: list[tuple[int, int, int]] = []
     for node, budget in p_max.items():
         mine = sorted((k for k in key if k[0] == node), key=lambda k: -lv[k])
@@ -176,9 +191,15 @@ def snap_plan(plan: Plan, board: str | Mapping[int, str] = "hm-trp",
                 lowered.append(down[0])
             mine.sort(key=lambda k: -lv[k])
 
+    # the floor yields to the budget repair
+    for k in lowered:
+        if k[:2] in floors:
+            floors[k[:2]] = min(floors[k[:2]], dbm_to_w(lv[k]))
+
     def at_levels() -> Plan:
-        return replace(plan, links=tuple(replace(lk, power_w=dbm_to_w(lv[k]))
-                                         for k, lk in zip(key, plan.links, strict=True)))
+        return replace(plan, floors=floors,
+                       links=tuple(replace(lk, power_w=dbm_to_w(lv[k]))
+                                   for k, lk in zip(key, plan.links, strict=True)))
 
     snapped = at_levels()
     raised: list[tuple[int, int, int]] = []
@@ -211,6 +232,15 @@ def snap_plan(plan: Plan, board: str | Mapping[int, str] = "hm-trp",
     snapped = replace(snapped, feasible=plan.feasible and not violations,
                       violations=tuple(violations) or plan.violations)
     return SnappedPlan(snapped, lv, tuple(lowered), tuple(violations), tuple(raised), rerouted)
+
+
+def drop_floors(plan: Plan) -> Plan:
+    """``plan`` without its control-traffic floors: the links that carry nothing (capacity 0)
+    at zero power, so that :func:`snap_plan` puts their radios at the board's lowest level (in
+    the plan and its re-check, rather than left at whatever they last had); the others keep
+    their powers.  Lowering interferers only raises the other links' capacities."""
+    return replace(plan, floors={}, links=tuple(
+        replace(lk, power_w=0.0) if lk.capacity <= 0.0 else lk for lk in plan.links))
 
 
 def reroute(plan: Plan) -> Plan | None:

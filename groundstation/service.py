@@ -26,6 +26,14 @@ The pieces, each narrow:
   destination is dropped); one :class:`groundstation.planner.Planner` per set of included
   nodes keeps its compiled subproblems (DPP) for the next time that set comes back.  The plan
   is snapped to the SiK levels (:func:`groundstation.radio_power.snap_plan`).
+* the control-traffic floor (``min_level_dbm``): every direction of every radio link carries
+  heartbeats, positions, Floodmin and the plans, so the projection is made with that level's
+  power as the planner's floor (``Settings.link_p_min_w``, yielding to the budgets): the plan
+  holds with every radio link at least there, their interference counted, and snapping has
+  only the rounding of the planned links to repair.  If the snapped plan still fails the
+  re-check, the floor is dropped (:func:`groundstation.radio_power.drop_floors`: links that
+  carry nothing at the board's lowest level) and the plan snapped and checked again; that
+  is counted (``floor_dropped``), logged, and in the period's record (``floor``).
 * plan distribution (:class:`Delivery`): a feasible snapped plan becomes the plan in force;
   each agent gets its ``PLAN`` (waypoint, ATS4 level per outgoing planned link) and one
   ``ROUTE`` per flow (its outgoing planned rates; empty when it carries nothing of the flow).
@@ -76,8 +84,16 @@ from onboard.protocol import AGENT_COMPID, Plan, PlanAck, ProtocolError, Route, 
 
 from .link import GcsLink
 from .plan_io import ConfigError, read_plan, write_plan
-from .planner import Flow, Node, Planner, PlanRequest, check_plan
-from .radio_power import SnappedPlan, radio_level, snap_plan
+from .planner import Flow, Node, Planner, PlanRequest, check_plan, link_mask
+from .radio_power import (
+    SnappedPlan,
+    dbm_to_w,
+    drop_floors,
+    level_below,
+    level_up,
+    radio_level,
+    snap_plan,
+)
 
 log = logging.getLogger(__name__)
 
@@ -100,7 +116,8 @@ LOG_EVERY_S = 10.0
 METRICS_FILE = "gcs-metrics.json"
 RECORD_KEYS = ("period", "requested_t", "sent_t", "agents_reported", "agents_lost", "feasible",
                "snapped_feasible", "objective", "iterations", "solve_s", "solver_s",
-               "compile_s", "start", "unmet", "acks", "retries", "ack_latency_s", "flows")
+               "compile_s", "start", "unmet", "acks", "retries", "ack_latency_s", "flows",
+               "floor", "floor_lowered")
 #: the plan files of a run directory, by period
 PLAN_FILE = re.compile(r"plan-(\d+)\.json")
 
@@ -124,8 +141,9 @@ class GcsConfig:
     period_s: float                   # the agents' period length (the station's period
     #                                   clock, against which XHATs far ahead are refused)
     board: str = "hm-trp"             # SiK board for snap_plan
-    #: lowest level of every radio link (request.settings.links), for control traffic; a plan
-    #: that does not hold with it is re-snapped without it (counted in ``floor_dropped``)
+    #: lowest level of every radio link (request.settings.links), for control traffic: the
+    #: planner's floor (its level's power); a plan that does not hold with it at the SiK
+    #: levels is re-snapped without it (counted in ``floor_dropped``)
     min_level_dbm: float | None = None
     retry_s: float = 0.5              # resend an unacknowledged PLAN (+ its ROUTEs)
     wait_s: float = 2.0               # after the first XHAT of period k, wait at most this
@@ -204,6 +222,12 @@ class GroundStation:
             for k, a in enumerate(cfg.agents)}
         self._flows: tuple[Flow, ...] = tuple(req.flows)
         self._dests: list[int] = [f.dest for f in req.flows]
+        #: nodes whose floor level is below ``min_level_dbm`` (their budget cannot hold it)
+        self.floor_lowered: tuple[int, ...] = ()
+        if cfg.min_level_dbm is not None:
+            req = self._with_floor(req)
+        #: the request the planners are made from (the configuration's, with the floor)
+        self._request = req
         full = Planner(req)      # validates flows and links against the nodes
         self._planners: OrderedDict[frozenset[int], Planner] = OrderedDict(
             [(frozenset(self._nodes), full)])
@@ -231,6 +255,31 @@ class GroundStation:
              "ack_unknown", "projections", "infeasible", "solver_errors", "plans_sent",
              "resends", "forward_in_bytes", "forward_dropped", "handler_errors",
              "write_errors", "floor_dropped"), 0)
+
+    def _with_floor(self, req: PlanRequest) -> PlanRequest:
+        """``req`` with ``min_level_dbm`` as the planner's floor, at the power of the level the
+        radios really set; a node whose budget cannot hold that level on all its radio links
+        (every band) gets the highest level it can (``Settings.node_p_min_w``), as the budget
+        repair of :func:`snap_plan` would lower it, so that the planned floors are levels."""
+        st, board = req.settings, self.cfg.board
+        top = level_up(board, self.cfg.min_level_dbm)
+        bands = len(req.channel.bands)
+        radio = link_mask(req.nodes, st.links)
+        per = dict(st.node_p_min_w or ())
+        lowered = []
+        for k, nd in enumerate(req.nodes):
+            n_links = bands * (int(radio[k].sum()) - int(radio[k, k]))
+            lv = top
+            while n_links * dbm_to_w(lv) > nd.p_max and (b := level_below(board, lv)) \
+                    is not None:
+                lv = b
+            if lv < top:
+                lowered.append(nd.id)
+                per[nd.id] = min(per.get(nd.id, math.inf), dbm_to_w(lv))
+        self.floor_lowered = tuple(lowered)
+        return replace(req, settings=replace(
+            st, link_p_min_w=max(dbm_to_w(top), st.link_p_min_w or 0.0),
+            node_p_min_w=tuple(per.items()) or None))
 
     @staticmethod
     def _check(cfg: GcsConfig) -> None:
@@ -476,7 +525,7 @@ class GroundStation:
         key = frozenset(nd.id for nd in nodes)
         planner = self._planners.get(key)
         if planner is None:
-            req = self.cfg.request
+            req = self._request
             st = req.settings
             if st.links is not None:
                 st = replace(st, links=tuple((a, b) for a, b in st.links
@@ -522,17 +571,16 @@ class GroundStation:
             "solve_s": 0.0, "solver_s": 0.0, "compile_s": 0.0, "start": "", "unmet": [],
             "acks": {}, "retries": 0, "ack_latency_s": None,
             "flows": [{"dest": f.dest, "demand": float(sum(f.demand.values())),
-                       "planned_in": 0.0} for f in flows]}
+                       "planned_in": 0.0} for f in flows],
+            "floor": None, "floor_lowered": []}
         t0 = time.perf_counter()
         snapped: SnappedPlan | None = None
         msgs: dict[int, list[Any]] | None = None
         try:
             plan = self._planner(nodes, tuple(flows)).project(positions, targets, flows)
-            snapped = snap_plan(plan, self.cfg.board, floor_dbm=self.cfg.min_level_dbm,
-                                links=self.cfg.request.settings.links)
-            if not snapped.feasible and plan.feasible and self.cfg.min_level_dbm is not None:
-                self.counters["floor_dropped"] += 1
-                snapped = snap_plan(plan, self.cfg.board)
+            snapped, record["floor"] = self._snap(k, plan)
+            record["floor_lowered"] = sorted(set(plan.floor_lowered)
+                                             | (set(self.floor_lowered) & included))
         except Exception:
             self.counters["solver_errors"] += 1
             log.exception("period %d: projection failed", k)
@@ -575,6 +623,23 @@ class GroundStation:
         release = now + solve_s if self.cfg.charge_solve_time else now
         self._releases.append(_Release(release, Delivery(k, msgs, record)))
         self._releases.sort(key=lambda r: r.t)
+
+    def _snap(self, k: int, plan: Any) -> tuple[SnappedPlan, str | None]:
+        """The plan at SiK levels with the floor (``"kept"``), or, if that fails the
+        re-check, without it (``"dropped"``: counted and logged); None without a floor or
+        for an infeasible projection (nothing of it is sent)."""
+        floor = self.cfg.min_level_dbm
+        snapped = snap_plan(plan, self.cfg.board, floor_dbm=floor,
+                            links=self.cfg.request.settings.links)
+        if floor is None or not plan.feasible:
+            return snapped, None
+        if snapped.feasible:
+            return snapped, "kept"
+        self.counters["floor_dropped"] += 1
+        log.warning("period %d: the plan does not hold at the SiK levels with every radio "
+                    "link at %g dBm (%s): floor dropped", k, floor,
+                    "; ".join(snapped.violations[:2]) or "re-check failed")
+        return snap_plan(drop_floors(plan), self.cfg.board), "dropped"
 
     def _powers(self, snapped: SnappedPlan | None, i: int) -> tuple[tuple[int, float], ...]:
         if snapped is None:
@@ -767,7 +832,7 @@ class GroundStation:
         snapped = snap_plan(plan, self.cfg.board, floor_dbm=self.cfg.min_level_dbm,
                             links=req.settings.links)
         if not snapped.feasible and self.cfg.min_level_dbm is not None:
-            snapped = snap_plan(plan, self.cfg.board)
+            snapped = snap_plan(drop_floors(plan), self.cfg.board)
         if not snapped.feasible:
             return None, "; ".join(snapped.violations[:3]) or "infeasible at SiK levels"
         try:

@@ -31,7 +31,8 @@ between power levels, ``groundstation.planner.Settings.interference_headroom``, 
 radios' rounding up cannot break a plan), ``board`` (SiK power table),
 ``p_max_dbm`` (power budget per node, default the board's maximum times the node's radios),
 ``min_level_dbm`` (every radio link's lowest level, for the control traffic every link
-carries: heartbeats, positions, Floodmin; default 17), ``trust_region_m``,
+carries: heartbeats, positions, Floodmin; default 17; the ground station plans with it,
+``groundstation.service``), ``trust_region_m``,
 ``transient`` (periods left out of the delivered-rate score; default a quarter of the run, at
 most 10), ``on_ground_loss`` (``hold`` or ``connectivity``, see ``onboard.agent``), and
 ``timing = {flood_s, plan_s, move_s, dwell_s, pairs}`` (``pairs`` > 0: SPSA perturbations as
@@ -259,6 +260,12 @@ class RatesReport:
         lines.append(f"  projections: {p['feasible']}/{p['count']} feasible, solve "
                      f"{p['mean_solve_s']:.3f} s mean, {p['max_solve_s']:.3f} s max; plan "
                      f"acknowledged by every agent in {p['all_acked']}/{p['count']} periods")
+        fl = d.get("floor")
+        if fl and fl["dbm"] is not None:
+            lines.append(f"  control floor {fl['dbm']:g} dBm on every radio link: kept in "
+                         f"{fl['kept']}/{p['count']} periods, dropped in {fl['dropped']}; "
+                         f"link-loss failsafes {sum(d['link_lost'].values())}, periods sat "
+                         f"out {sum(d['sat_out'].values())}")
         lines.append(f"  coverage cost (windowed): {d['cost_first']:.0f} -> {d['cost_last']:.0f}"
                      f"; flight time {d['flight_s'] / 60:.1f} min; simulated in "
                      f"{d['wall_s']:.1f} s")
@@ -451,6 +458,14 @@ def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
                         "max_solve_s": float(np.max(solve)) if solve else math.nan,
                         "all_acked": sum(r.get("ack_latency_s") is not None
                                          for r in projections)},
+        "floor": {"dbm": setup.min_level_dbm,
+                  "kept": sum(r.get("floor") == "kept" for r in projections),
+                  "dropped": sum(r.get("floor") == "dropped" for r in projections)},
+        # per robot: times it went into the link-loss failsafe, and periods it did not run
+        "link_lost": {str(vid): sum(kind.endswith("-> link_lost") for _, kind, _ in a.events)
+                      for vid, a in agents.items()},
+        "sat_out": {str(vid): sum(not any(pr.k == k for pr in a.records) for k in range(K))
+                    for vid, a in agents.items() if vid in sources},
         "cost_first": float(windowed[0]), "cost_last": float(windowed[-1]),
         "constraints": checks or {},
         "refused": {

@@ -753,3 +753,207 @@ def test_headroom_keeps_plans_feasible_when_powers_round_up():
     assert [nd.position for nd in a.nodes] == [nd.position for nd in b.nodes]
     with pytest.raises(ValueError, match="interference_headroom"):
         Settings(interference_headroom=0.5)
+
+
+# --- control-traffic floors on every radio link ----------------------------------------------
+
+FLOOR = 1e-4
+TRIANGLE = ((0, 1), (0, 2), (1, 2))
+
+
+def triangle_request(model: str, form: str = "aggregate", floor: float | None = FLOOR,
+                     p_max: float = 1e-3, **settings: object) -> PlanRequest:
+    """A base (0, fixed, the destination, sending nothing) and robots at 40 m east (1) and
+    north (2), all three pairs radio links, robot 1 sending a_i = 1; targets where they are."""
+    pos = {0: (0.0, 0.0), 1: (40.0, 0.0), 2: (0.0, 40.0)}
+    nodes = tuple(Node(i, pos[i], pos[i], i == 0, p_max) for i in range(3))
+    ch = Channel((Band(-40.0, 0.2, SIGMA),), K=2.0, interference=model)
+    return PlanRequest(nodes, (Flow(0, {1: 1.0}),), ch,
+                       Settings(trust_region_m=10.0, links=TRIANGLE, formulation=form,
+                                link_p_min_w=floor, **settings))
+
+
+def db_gain(d: float) -> float:
+    return 10 ** ((-40.0 - 0.2 * d) / 10)
+
+
+@pytest.mark.parametrize("model", ["physical", "paper"])
+@pytest.mark.parametrize("form", FORMULATIONS)
+def test_floored_links_carry_the_floor_and_their_interference_is_planned(model, form):
+    planner = Planner(triangle_request(model, form))
+    plan = planner.project()
+    assert plan.feasible, plan.violations
+    want = {(a, b) for x, y in TRIANGLE for a, b in ((x, y), (y, x))}
+    assert plan.floors == dict.fromkeys(want, FLOOR) and plan.floor_lowered == ()
+    power = {(lk.src, lk.dst): lk.power_w for lk in plan.links}
+    cap = {(lk.src, lk.dst): lk.capacity for lk in plan.links}
+    # every direction is on the air (out of the base too, which sends no data); the five that
+    # carry nothing at exactly the floor, with no capacity
+    assert set(power) == want
+    for pq in want - {(1, 0)}:
+        assert power[pq] == pytest.approx(FLOOR, rel=1e-9) and cap[pq] == 0.0
+    assert plan.flows[0].rates == pytest.approx({(1, 0): 1.0})
+    # 1 -> 0 at the least power that gives SINR = e^(1/K) - 1 against the floored links
+    h40, h57 = db_gain(40.0), db_gain(40.0 * math.sqrt(2))
+    if model == "physical":
+        # receiver 0 hears 1's other link at h(1, 0) and 2's two links at h(2, 0)
+        heard = h40 * FLOOR + 2 * h40 * FLOOR
+    else:
+        # (22) as printed: every other link at its own gain
+        heard = 3 * h40 * FLOOR + 2 * h57 * FLOOR
+    p10 = math.expm1(1 / 2.0) * (SIGMA + heard) / h40
+    assert power[1, 0] == pytest.approx(p10, rel=1e-6)      # 2.01e-4 W / 2.51e-4 W
+    assert p10 > 1.9 * FLOOR and check_plan(plan) == []
+    assert independent_check(plan_to_dict(plan), model) == []
+    (sub,) = planner.cache.values()
+    assert sub.is_dpp() and sub.floored.all()
+    # a floored link below its floor, or missing, fails the re-check
+    low = replace(plan, links=tuple(replace(lk, power_w=0.9 * FLOOR) if (lk.src, lk.dst)
+                                    == (0, 2) else lk for lk in plan.links))
+    assert check_plan(low) == [f"floor link 0->2 band 0: power {0.9 * FLOOR:.9g} W < floor "
+                               f"{FLOOR:.9g} W"]
+    gone = replace(plan, links=tuple(lk for lk in plan.links if (lk.src, lk.dst) != (2, 1)))
+    assert [v.split(":")[0] for v in check_plan(gone)] == ["floor link 2->1 band 0"]
+    # the floor plans 1 -> 0 against interference the plain plan never sees
+    plain = Planner(triangle_request(model, form, floor=None)).project()
+    assert plain.feasible and plain.floors == {}
+    assert max(lk.power_w for lk in plain.links) < 0.1 * p10
+
+
+def test_floors_under_no_interference_still_count_in_the_budgets():
+    plan = Planner(triangle_request("none")).project()
+    assert plan.feasible and check_plan(plan) == []
+    assert len(plan.links) == 6 and all(lk.power_w >= FLOOR * (1 - 1e-9) for lk in plan.links)
+    # the budget of a node holds its floors: 2 x 1e-4 of 1e-3
+    tight = Planner(triangle_request("none", p_max=2.5e-4)).project()
+    assert tight.feasible and check_plan(tight) == []
+    assert all(sum(lk.power_w for lk in tight.links if lk.src == i) <= 2.5e-4 * (1 + 1e-7)
+               for i in range(3))
+
+
+def test_floors_yield_to_budgets_and_the_radio_maximum():
+    # 2 radio links per node: a budget of 1.5e-4 holds 0.75e-4 on each (less the margin)
+    plan = Planner(triangle_request("physical", p_max=1.5e-4)).project()
+    assert plan.floor_lowered == (0, 1, 2)
+    assert list(plan.floors.values()) == pytest.approx([0.75e-4 * (1 - 1e-4)] * 6, rel=1e-12)
+    assert check_plan(plan) == []
+    # per node, and capped by link_p_max_w
+    req = triangle_request("physical", node_p_min_w={2: 5e-5}, link_p_max_w=8e-5)
+    planner = Planner(req)
+    assert planner.floor_lowered == (0, 1)
+    assert planner.floors[2, 0] == planner.floors[2, 1] == 5e-5
+    assert planner.floors[0, 1] == pytest.approx(8e-5 * (1 - 1e-4))
+    plan = planner.project()
+    assert check_plan(plan) == [] and plan.floors[2, 1] == 5e-5
+    assert min(lk.power_w for lk in plan.links if lk.src == 2) == pytest.approx(5e-5)
+    for bad in (0.0, -1.0, math.inf, True):
+        with pytest.raises(ValueError, match="link_p_min_w"):
+            Settings(link_p_min_w=bad)
+    with pytest.raises(ValueError, match="node_p_min_w of node 2"):
+        Settings(node_p_min_w={2: 0.0})
+    assert Settings(node_p_min_w={3: 1e-3, 1: 2e-3}).node_p_min_w == ((1, 2e-3), (3, 1e-3))
+
+
+def test_floored_team_stays_feasible_and_reuses_its_structure():
+    """A 10-robot team with every gain-rule candidate as a radio link floored: warm
+    projections re-solve the same compiled problem, every plan holds its floors."""
+    req = random_team(10, "physical", trust_region_m=30.0)
+    cand = candidate_pairs(req.nodes, req.flows, req.channel, req.settings)
+    links = tuple(sorted({tuple(sorted(p)) for p in cand}))
+    req = replace(req, settings=replace(req.settings, links=links, link_p_min_w=1e-6))
+    planner = Planner(req)
+    first = planner.project()
+    assert first.feasible and len(first.floors) == 2 * len(links)
+    for k in range(3):
+        moved = {nd.id: (nd.position[0] + 0.5 * k, nd.position[1]) for nd in first.nodes}
+        plan = planner.project(positions={i: p for i, p in moved.items()
+                                          if not req.nodes[i].fixed})
+        assert plan.feasible and check_plan(plan) == [] and plan.compile_s == 0.0
+    assert len(planner.cache) == 1
+
+
+def test_least_powers_with_floors_is_the_least_fixed_point():
+    from groundstation.planner import _interference_matrix, _least_powers, _own_gain
+
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(0, 80, (5, 2))
+    tx, rx = np.array([1, 2, 3, 4, 0, 1]), np.array([0, 0, 1, 2, 3, 4])
+    band = np.zeros(6, int)
+    ch = Channel((Band(-40.0, 0.2, SIGMA),), K=2.0, interference="physical")
+    gamma = np.array([0.15, 0.1, 0.0, 0.25, 0.0, 0.05])
+    floor = np.array([5e-5, 0.0, 2e-5, 1e-7, 3e-6, 0.0])
+    p = _least_powers(pos, tx, rx, band, gamma, ch, floor)
+    h, G = _own_gain(pos, tx, rx, band, ch), _interference_matrix(pos, tx, rx, band, ch)
+    q = floor.copy()
+    for _ in range(2000):       # the monotone iteration from below
+        q = np.maximum(floor, np.where(gamma > 0, gamma * (SIGMA + G @ q) / h, 0.0))
+    np.testing.assert_allclose(p, q, rtol=1e-9)
+    assert np.all(p >= floor) and p[1] > 0 and p[5] > 0
+    assert np.all(h * p >= gamma * (SIGMA + G @ p) * (1 - 1e-9))
+    # link 0 held at its floor with SINR to spare, link 3 above its floor at its target
+    assert p[0] == floor[0] and h[0] * p[0] > 1.5 * gamma[0] * (SIGMA + G[0] @ p)
+    assert p[3] > 100 * floor[3]
+    assert h[3] * p[3] == pytest.approx(gamma[3] * (SIGMA + G[3] @ p), rel=1e-9)
+    # links with neither a target nor a floor stay off; none: the floors alone
+    np.testing.assert_allclose(_least_powers(pos, tx, rx, band, np.zeros(6), ch, floor), floor)
+
+
+def test_plan_file_carries_floors_and_config_reads_them(tmp_path):
+    plan = Planner(triangle_request("physical")).project()
+    d = plan_to_dict(plan)
+    assert set(d) == PLAN_KEYS | {"link_floors"}
+    assert d["link_floors"][0] == {"from": 0, "to": 1, "power_w": FLOOR}
+    out = tmp_path / "p.json"
+    out.write_text(json.dumps(d))
+    back = read_plan(out)
+    assert back.floors == plan.floors and check_plan(back) == []
+    d["links"] = [e for e in d["links"] if (e["from"], e["to"]) != (0, 2)]
+    out.write_text(json.dumps(d))
+    assert [v.split(":")[0] for v in check_plan(read_plan(out))] == ["floor link 0->2 band 0"]
+    assert "link_floors" not in plan_to_dict(Planner(triangle_request(
+        "physical", floor=None)).project())
+    d["link_floors"][0]["power_w"] = -1.0
+    out.write_text(json.dumps(d))
+    with pytest.raises(ConfigError) as e:
+        read_plan(out)
+    assert e.value.key == "link_floors[0].power_w"
+    base = ('[channel]\nc1_db = -40.0\nc2_db_per_m = 0.2\nnoise_w = 1e-10\nK = 5.0\n'
+            '[planner]\n{extra}'
+            '[[nodes]]\nid = 0\nposition = [0.0, 0.0]\nfixed = true\np_max = 2e-5\n'
+            '[[nodes]]\nid = 1\nposition = [60.0, 0.0]\np_max = 2e-5\n'
+            '[[flows]]\ndest = 0\ndemand = {{1 = 1.0}}\n')
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(base.format(extra="link_p_min_w = 1e-6\nnode_p_min_w = {1 = 5e-7}\n"))
+    st = load_config(cfg).settings
+    assert st.link_p_min_w == 1e-6 and st.node_p_min_w == ((1, 5e-7),)
+    for extra, key in (("link_p_min_w = 0.0\n", "planner.link_p_min_w"),
+                       ("node_p_min_w = {7 = 1e-6}\n", "planner.node_p_min_w.7"),
+                       ("node_p_min_w = 1e-6\n", "planner.node_p_min_w")):
+        cfg.write_text(base.format(extra=extra))
+        with pytest.raises(ConfigError) as e:
+            load_config(cfg)
+        assert e.value.key == key
+
+
+@pytest.mark.parametrize("model", ["paper", "physical"])
+def test_nlp_baseline_applies_the_interference_scale(model):
+    from groundstation.nlp_baseline import _Problem
+    from groundstation.planner import exact_capacities
+
+    req = scaled(fig3_request(model, n_robots=3), 0.02, trust_region_m=200.0)
+    planner = Planner(req)
+    plan = planner.project()
+    start = planner.last_start
+    pb = _Problem(start, req.channel, 200.0)
+    z = pb.pack(start.x, np.log(np.maximum(start.power, 1e-30)), np.zeros(pb.E), start.rates)
+    exact = exact_capacities(start.x, pb.tx, pb.rx, pb.band, start.power, req.channel)
+    np.testing.assert_allclose(pb.capacity(z), exact, rtol=1e-9)
+    printed = exact_capacities(start.x, pb.tx, pb.rx, pb.band, start.power,
+                               replace(req.channel, interference_scale=1.0))
+    assert np.all(printed < 0.9 * exact)
+    # and it ends on the scaled circle, as the SCA does
+    res = solve_nlp(start, req.channel, 200.0)
+    assert res.plan.feasible, res.plan.violations
+    assert [np.hypot(*nd.position) for nd in res.plan.nodes[1:]] == pytest.approx(
+        [circle_radius(0.02)] * 3, abs=0.05)
+    assert res.plan.objective == pytest.approx(plan.objective, rel=1e-3)

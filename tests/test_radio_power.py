@@ -209,3 +209,90 @@ def test_a_short_link_at_the_radio_maximum_gives_its_shortfall_to_another_route(
     sp = rp.snap_plan(alone, "hm-trp")
     assert not sp.feasible and not sp.rerouted
     assert any(v.startswith("(8) link 1->0") for v in sp.violations)
+
+
+# --- the floor in the plan -----------------------------------------------------------------
+
+#: the planner's model of sitl/scenarios/fig3_shared.toml: (19) fitted at 150 m, the SiK
+#: noise floor plus the SNR gap and margin, physical (22) at 1/50 (50 hopping channels)
+SHARED = Channel((Band(-92.64, 0.1013, 3.98e-13),), K=2.0, interference="physical",
+                 interference_scale=0.02)
+FLOOR_DBM = 17.0
+
+
+def _triangle(floor_w: float | None, p_max: float = 0.2) -> tuple[Plan, list]:
+    """Base 0, robot 1 at 250 m (sending 1), robot 2 at 63 m between them (sending 1), every
+    pair a radio link, HM-TRP radios (100 mW each, headroom for their 2 -> 5 dBm step)."""
+    from groundstation.planner import Settings
+
+    pos = {0: (0.0, 0.0), 1: (250.0, 0.0), 2: (60.0, 20.0)}
+    nodes = tuple(Node(i, pos[i], pos[i], i == 0, p_max) for i in range(3))
+    radio = [(0, 1), (0, 2), (1, 2)]
+    st = Settings(trust_region_m=10.0, links=tuple(radio), link_p_max_w=0.1,
+                  link_p_min_w=floor_w, interference_headroom=rp.level_step_ratio("hm-trp"))
+    return Planner(PlanRequest(nodes, (Flow(0, {1: 1.0, 2: 1.0}),), SHARED, st)).project(), \
+        radio
+
+
+def test_a_plan_made_with_the_floor_snaps_without_repair():
+    from groundstation.planner import check_plan
+
+    floored, radio = _triangle(rp.dbm_to_w(FLOOR_DBM))
+    assert floored.feasible and len(floored.links) == 6
+    sp = rp.snap_plan(floored, "hm-trp", floor_dbm=FLOOR_DBM, links=radio)
+    assert sp.feasible and check_plan(sp.plan) == []
+    # nothing to repair: no link lowered or raised, no re-routing
+    assert sp.lowered == () and sp.raised == () and not sp.rerouted
+    assert sp.plan.floors == pytest.approx(dict.fromkeys({k[:2] for k in sp.levels_dbm},
+                                                         rp.dbm_to_w(FLOOR_DBM)))
+    assert min(sp.levels_dbm.values()) == FLOOR_DBM
+    # the same plan made without the floor: the floor added at snapping takes capacity from
+    # the planned links, and only re-routing within the snapped capacities saves it
+    plain, _ = _triangle(None)
+    assert plain.feasible and len(plain.links) == 3
+    late = rp.snap_plan(plain, "hm-trp", floor_dbm=FLOOR_DBM, links=radio)
+    assert late.rerouted and late.plan.flows[0].rates != plain.flows[0].rates
+
+
+def test_the_plans_floors_stand_and_yield_only_to_the_budget_repair():
+    from dataclasses import replace
+
+    from groundstation.planner import check_plan
+
+    floored, radio = _triangle(rp.dbm_to_w(FLOOR_DBM))
+    # a node floor the plan lowered (to 14 dBm) is not raised back to floor_dbm
+    low = rp.dbm_to_w(14.0)
+    plan = replace(floored, floors={**floored.floors, (2, 1): low}, links=tuple(
+        replace(lk, power_w=low) if (lk.src, lk.dst) == (2, 1) else lk for lk in floored.links))
+    assert check_plan(plan) == []
+    sp = rp.snap_plan(plan, "hm-trp", floor_dbm=FLOOR_DBM, links=radio)
+    assert sp.levels_dbm[2, 1, 0] == 14 and sp.plan.floors[2, 1] == low and sp.feasible
+    # floor_dbm on a radio link the plan has no floor for: added, and verified
+    sp = rp.snap_plan(replace(plan, floors={}, links=tuple(
+        lk for lk in plan.links if (lk.src, lk.dst) != (0, 2))), "hm-trp",
+        floor_dbm=FLOOR_DBM, links=radio)
+    assert sp.levels_dbm[0, 2, 0] == 17 and sp.plan.floors[0, 2] == rp.dbm_to_w(FLOOR_DBM)
+    # a budget that cannot pay the floor's levels lowers a link below it: the floor yields
+    # there (and the re-check holds the rest to theirs)
+    poor = replace(floored, nodes=tuple(replace(nd, p_max=0.09) if nd.id == 0 else nd
+                                        for nd in floored.nodes))
+    sp = rp.snap_plan(poor, "hm-trp", floor_dbm=FLOOR_DBM, links=radio)
+    assert len(sp.lowered) == 1 and sp.lowered[0][0] == 0
+    (k,) = sp.lowered
+    assert sp.levels_dbm[k] == 14 and sp.plan.floors[k[:2]] == rp.dbm_to_w(14.0)
+    assert not any(v.startswith("floor") for v in sp.violations)
+
+
+def test_dropping_the_floor_puts_idle_links_at_the_lowest_level():
+    from groundstation.planner import check_plan
+
+    floored, _ = _triangle(rp.dbm_to_w(FLOOR_DBM))
+    bare = rp.drop_floors(floored)
+    assert bare.floors == {} and len(bare.links) == len(floored.links)
+    idle = {(lk.src, lk.dst) for lk in floored.links if lk.capacity == 0.0}
+    assert len(idle) == 3 and all(lk.power_w == 0.0 for lk in bare.links
+                                  if (lk.src, lk.dst) in idle)
+    sp = rp.snap_plan(bare, "hm-trp")
+    assert sp.feasible and check_plan(sp.plan) == []
+    assert {k[:2]: lv for k, lv in sp.levels_dbm.items() if k[:2] in idle} == dict.fromkeys(
+        idle, 1)

@@ -30,6 +30,15 @@ def _check_run(out: Path, data: dict, tol: float) -> None:
     assert p["count"] >= data["periods"] - 1
     assert p["feasible"] == p["count"]
     assert p["all_acked"] >= p["count"] - 1
+    # the control floor held in (nearly) every period: planned with it, the snapped plan
+    # passes the re-check with every radio link at 17 dBm; no robot lost a radio link long
+    # enough for the failsafe, none sat a period out
+    fl = data["floor"]
+    assert fl["dbm"] == 17.0
+    assert fl["kept"] >= p["count"] - max(1, p["count"] // 50) and fl["dropped"] <= 1 + \
+        p["count"] // 50
+    assert sum(data["link_lost"].values()) == 0, data["link_lost"]
+    assert sum(data["sat_out"].values()) == 0, data["sat_out"]
     s = data["delivered"]
     for src, rate in s["per_source"].items():
         assert abs(rate - data["demand"]) <= tol * data["demand"], (src, rate)
@@ -41,6 +50,8 @@ def _check_run(out: Path, data: dict, tol: float) -> None:
         plan = read_plan(f)
         if plan.feasible:
             assert check_plan(plan) == [], f.name
+            # with its floors: both directions of the 11 radio links, at 17 dBm or more
+            assert len(plan.floors) == 2 * 11 and min(plan.floors.values()) >= 0.05
 
 
 def test_rates_mission_short(tmp_path):
@@ -99,6 +110,7 @@ def test_rates_mission_shared_band_short(tmp_path):
     assert plan.channel.interference == "physical"
     assert plan.channel.interference_scale == pytest.approx(0.02)
     assert "x 0.02" in rep.text() and "one shared band" in rep.text()
+    assert "control floor 17 dBm on every radio link: kept in" in rep.text()
 
 
 @pytest.mark.slow

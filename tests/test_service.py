@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import random
+from dataclasses import replace
 
 import pytest
 from pymavlink import mavutil
@@ -487,3 +488,74 @@ def test_charge_solve_time_delays_the_release():
     sim.flush_out(due)
     assert rec["sent_t"] == due
     assert all([t for t, _ in a.plans] == [due] for a in sim.agents.values())
+
+
+# --- (i) the control-traffic floor is planned --------------------------------------------------
+
+def test_floor_is_planned_so_the_snapped_plan_holds_with_it(tmp_path):
+    """At 17 dBm: robot 1's two radios (0.1 W budget) cannot both have 17 dBm (2 x 50.1 mW),
+    so its floor is the level below, 14 dBm; the others keep 17.  The plan is made with those
+    floors: sent with them, every period, and the agents' powers and routes pass the re-check
+    with them.  The same floors added to a plan made without them fail it."""
+    from groundstation.planner import Planner
+    from groundstation.radio_power import snap_plan
+
+    cfg = chain_cfg(min_level_dbm=17.0)
+    sim = Sim(cfg, run_dir=tmp_path)
+    assert sim.gs.floor_lowered == (1,)
+    st = sim.gs._request.settings
+    assert st.link_p_min_w == pytest.approx(dbm_to_w(17.0))
+    assert st.node_p_min_w == ((1, pytest.approx(dbm_to_w(14.0))),)
+    sim.until(2.0)
+    for k in (1, 2, 3):
+        before = {i: a.pos for i, a in sim.agents.items()}
+        rec = sim.period(k)
+        assert rec["feasible"] and rec["snapped_feasible"]
+        assert rec["floor"] == "kept" and rec["floor_lowered"] == [1]
+        powers = [dict(sim.agents[i].of(k)[0][0].powers_dbm) for i in range(3)]
+        # every direction of every radio link, at least at its floor; 1 -> 0 carries both
+        assert powers[0] == {1: 17.0} and powers[2] == {1: 17.0}
+        assert powers[1][2] == 14.0 and powers[1][0] >= 14.0
+        got = received_plan(sim, k, cfg.request)
+        got = replace(got, floors={(0, 1): dbm_to_w(17.0), (2, 1): dbm_to_w(17.0),
+                                   (1, 0): dbm_to_w(14.0), (1, 2): dbm_to_w(14.0)})
+        assert check_plan(got, before, TRUST, tol=1e-4) == []
+        assert sim.gs.in_force.raised == () and not sim.gs.in_force.rerouted
+    assert sim.gs.counters["floor_dropped"] == 0
+    sim.gs.close()
+    # the plan files carry the floors, and check with them
+    plan3 = read_plan(tmp_path / "plan-3.json")
+    assert plan3.floors[1, 2] == pytest.approx(dbm_to_w(14.0)) and check_plan(plan3) == []
+    # the old order, the floor only at snapping: short of capacity on 1 -> 0
+    plain = Planner(cfg.request).project()
+    late = snap_plan(plain, "hm-trp", floor_dbm=17.0, links=cfg.request.settings.links)
+    assert plain.feasible and not late.feasible
+    assert any(v.startswith("(8) link 1->0") for v in late.violations)
+
+
+def test_a_plan_that_breaks_with_the_floor_drops_it_counted_and_logged(monkeypatch, caplog):
+    import groundstation.service as service
+
+    real = service.snap_plan
+
+    def failing(plan, board, tol=1e-7, floor_dbm=None, links=None):
+        sp = real(plan, board, tol, floor_dbm, links)
+        if floor_dbm is None:
+            return sp
+        # as if rounding had broken a capacity that no repair could win back
+        return replace(sp, plan=replace(sp.plan, feasible=False),
+                       violations=("(8) link 1->0 band 0: short",))
+
+    monkeypatch.setattr(service, "snap_plan", failing)
+    sim = Sim(chain_cfg(min_level_dbm=11.0))
+    sim.until(2.0)
+    with caplog.at_level("WARNING", logger="groundstation.service"):
+        rec = sim.period(1)
+    assert rec["snapped_feasible"] and rec["floor"] == "dropped"
+    assert sim.gs.counters["floor_dropped"] == 1
+    assert any("floor dropped" in r.message and "(8) link 1->0" in r.message
+               for r in caplog.records)
+    # without the floor the links that carry nothing are at the lowest level, not left out
+    powers = [dict(sim.agents[i].of(1)[0][0].powers_dbm) for i in range(3)]
+    assert powers[0] == {1: 1.0} and powers[1][2] == 1.0 and powers[2][1] >= 1.0
+    assert sim.gs.in_force.plan.floors == {}
