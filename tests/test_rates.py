@@ -85,9 +85,11 @@ def test_rates_mission_short(tmp_path):
 
 
 @pytest.mark.slow
-def test_rates_mission_fig3_150_events(tmp_path):
-    """The issue's check: every flow within 5% of its demand after the transient."""
-    sc = load_scenario(FIG3)
+@pytest.mark.parametrize("path", [FIG3, FIG3_SHARED], ids=["own-channels", "shared-band"])
+def test_rates_mission_fig3_150_events(tmp_path, path):
+    """The issue's check, on every link's own channel and on one shared band: every flow within
+    5% of its demand after the transient."""
+    sc = load_scenario(path)
     rep = run_rates(sc, tmp_path)
     assert rep.data["periods"] == 150
     _check_run(tmp_path, rep.data, tol=0.05)
@@ -111,16 +113,6 @@ def test_rates_mission_shared_band_short(tmp_path):
     assert plan.channel.interference_scale == pytest.approx(0.02)
     assert "x 0.02" in rep.text() and "one shared band" in rep.text()
     assert "control floor 17 dBm on every radio link: kept in" in rep.text()
-
-
-@pytest.mark.slow
-def test_rates_mission_fig3_shared_band_150_events(tmp_path):
-    """The shared-band Fig. 3: every flow within 5% of its demand after the transient."""
-    sc = load_scenario(FIG3_SHARED)
-    rep = run_rates(sc, tmp_path)
-    assert rep.data["periods"] == 150
-    _check_run(tmp_path, rep.data, tol=0.05)
-    assert rep.data["cost_last"] < 0.8 * rep.data["cost_first"]
 
 
 def test_interference_scale_of_the_planner():
