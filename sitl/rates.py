@@ -152,10 +152,7 @@ class RatesSetup:
         for key in ("max_step_m", "min_separation_m", "window"):
             if key in a:
                 kw[key] = a[key]
-        # Three copies of each Floodmin round: links held at the control floor lose round
-        # messages as the robots spread out (fig3, 150 events: complete in 61% of
-        # agent-periods with two copies, 83% with three); a late third copy is only wasted
-        alg["floodmin_copies"] = int(a.get("floodmin_copies", 3))
+        alg["floodmin_copies"] = int(a.get("floodmin_copies", 2))
         setup = cls(periods=periods or sc.periods, algorithm=AlgorithmParams(**alg), **kw)
         setup.check(sc)
         return setup
