@@ -126,10 +126,12 @@ def _pooled_seed(n: int, s: int, periods: int, pairs: int, copies: int | None):
         setup = replace(setup, algorithm=replace(setup.algorithm, floodmin_copies=copies))
     ev = cn.draw_events(sc, periods, s)
     t0 = time.perf_counter()
-    traj, _, info = cn.run_spsa(sc, ev, setup)
+    traj, agents, info = cn.run_spsa(sc, ev, setup)
     wall = time.perf_counter() - t0
+    complete = cn.floodmin_complete(agents)
     return (cn.metrics(sc, traj, ev, setup),
-            cn.metrics(sc, cn.run_oracle(sc, ev, setup), ev, setup), wall, info["flight_s"])
+            cn.metrics(sc, cn.run_oracle(sc, ev, setup), ev, setup), wall, info["flight_s"],
+            complete)
 
 
 def bench_pooled(n: int, seeds: int, periods: int, jobs: int, pairs: int = 1,
@@ -145,7 +147,9 @@ def bench_pooled(n: int, seeds: int, periods: int, jobs: int, pairs: int = 1,
                               cn.ConnectivitySetup.from_scenario(cn.fig1_like(n)).algorithm
                               .floodmin_copies, "seeds": seeds, "periods": periods,
                               "flight_min_per_run": flight / 60.0, "run_s_summed": wall,
-                              "jobs": jobs}
+                              "jobs": jobs,
+                              # agent-periods whose Floodmin heard every neighbour every round
+                              "floodmin_complete": float(np.mean([r[4] for r in res]))}
     for k in (100, 300, 500):
         if k > periods:
             continue

@@ -241,6 +241,13 @@ def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
     return traj, agents, info
 
 
+def floodmin_complete(agents: dict[int, Agent]) -> float:
+    """Share of the mobile agents' periods whose Floodmin heard every neighbour in every round
+    (the others take no coverage step)."""
+    recs = [r for a in agents.values() if not a.cfg.fixed for r in a.records]
+    return sum(r.floodmin_complete for r in recs) / max(len(recs), 1)
+
+
 def hold_missing(traj: np.ndarray) -> None:
     """In place: a period an agent missed (failsafe, NaN) keeps its previous position."""
     for k in range(1, len(traj)):
@@ -307,19 +314,21 @@ class ConnectivityReport:
                          f"{o['mean_link_m'][k]:.0f} m")
         lines.append(f"  flight time {d['flight_s'] / 60:.1f} min ({d['period_s']:.0f} s per "
                      f"period); simulated in {d['wall_s']:.1f} s")
+        lines.append(f"  Floodmin complete in {100 * d['floodmin_complete']:.1f}% of agent-periods")
         lines.append(f"  outputs in {self.run_dir}/: " + ", ".join(d["files"]))
         return "\n".join(lines)
 
 
 def _one_seed(sc: Scenario, s: int, setup: ConnectivitySetup
-              ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], float]:
-    """SPSA and oracle metrics of seed offset ``s`` (runs in a worker process)."""
+              ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], float, float]:
+    """SPSA and oracle metrics of seed offset ``s`` (runs in a worker process), the run time
+    and the Floodmin completeness."""
     sc_s = replace(sc, seed=sc.seed + s)
     events = draw_events(sc_s, setup.periods, sc_s.seed)
-    traj, _, info = run_spsa(sc_s, events, setup)
+    traj, agents, info = run_spsa(sc_s, events, setup)
     otraj = run_oracle(sc_s, events, setup)
     return metrics(sc_s, traj, events, setup), metrics(sc_s, otraj, events, setup), \
-        info["wall_s"]
+        info["wall_s"], floodmin_complete(agents)
 
 
 def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds: int = 1,
@@ -350,7 +359,7 @@ def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds:
         first = {"traj": traj, "oracle": otraj, "events": events, "info": info,
                  "agents": agents}
         results = [(metrics(sc0, traj, events, setup), metrics(sc0, otraj, events, setup),
-                    info["wall_s"])]
+                    info["wall_s"], floodmin_complete(agents))]
         if pool is not None:
             results += [f.result() for f in futures]
         else:
@@ -359,7 +368,7 @@ def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     wall = sum(r[2] for r in results)
-    for m_spsa, m_oracle, _ in results:
+    for m_spsa, m_oracle, _, _ in results:
         pooled["spsa"].append(m_spsa)
         pooled["oracle"].append(m_oracle)
     mean = {k: {m: np.mean([r[m] for r in v], axis=0) for m in v[0]} for k, v in pooled.items()}
@@ -369,6 +378,7 @@ def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds:
         "penalty": setup.algorithm.penalty, "kappa_1": setup.algorithm.kappa_1,
         "h_1": setup.algorithm.h_1, "period_s": first["info"]["period_s"],
         "flight_s": first["info"]["flight_s"], "wall_s": wall,
+        "floodmin_complete": float(np.mean([r[3] for r in results])),
         "spsa": {k: v.tolist() for k, v in mean["spsa"].items()},
         "oracle": {k: v.tolist() for k, v in mean["oracle"].items()},
         "files": files,

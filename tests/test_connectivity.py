@@ -81,6 +81,13 @@ def test_spsa_agents_run_the_experiment(fig1, tmp_path):
     logs = [p for p in (tmp_path / "tlogs").glob("agent*-autopilot.tlog") if p.stat().st_size]
     assert len(logs) == 6   # the base station has no autopilot
     assert d["flight_s"] == pytest.approx(12 * d["period_s"])
+    # Two copies of each round's message: a clean run's Floodmin rarely misses a neighbour.
+    mobile = [a for vid, a in ag.items() if int(vid) != fig1.vehicles[0].id]
+    recs = [r for a in mobile for r in a["records"]]
+    assert len(recs) == 6 * 12
+    assert d["floodmin_complete"] == pytest.approx(
+        sum(r["floodmin_complete"] for r in recs) / len(recs))
+    assert d["floodmin_complete"] >= 0.9
 
 
 def _check_pooled(d, fall, cost_tol, link_tol, gain_margin_db, transient):
