@@ -30,6 +30,9 @@ A bad configuration fails with :class:`ConfigError` naming the file and the key.
     link_p_min_w = 0.05         # least power on every direction of every radio link, W (the
                                 # control traffic's floor; yields to the budgets); default none
     node_p_min_w = {2 = 0.025}  # per node id, its radio links' floor instead, W
+    link_range_m = 250.0        # longest a radio link may be planned (where its radios still
+                                # hear each other at their floor), m; a link already longer is
+                                # not planned longer than it is; default no limit
     interference_headroom = 2.0 # solve with interference_scale times this (at most 1), for
                                 # powers the radios round up by up to this factor; default 1
 
@@ -51,7 +54,8 @@ checked, with every interference term of (22) times that factor); a reader that 
 key takes 1, so plans written before it existed, and by tools that do not know it, read as
 (22) as printed.  Likewise ``"link_floors"`` (``[{"from", "to", "power_w"}]``, the control-
 traffic floors the plan holds, ``Plan.floors``) is written only when the plan has floors; a
-plan without the key has none.
+plan without the key has none; so is ``"link_ranges"`` (``[{"from", "to", "max_m"}]``, the
+longest each radio link may be in this plan, ``Plan.ranges``) when the planner had a range.
 """
 
 from __future__ import annotations
@@ -89,13 +93,15 @@ RATE_KEYS = {"from", "to", "rate"}
 PLAN_KEYS = {"nodes", "channel", "links", "flows", "objective", "feasible", "iterations",
              "solve_s", "solver"}
 #: written only when the plan has floors (module docstring)
-PLAN_OPTIONAL_KEYS = {"link_floors"}
+PLAN_OPTIONAL_KEYS = {"link_floors", "link_ranges"}
 FLOOR_KEYS = {"from", "to", "power_w"}
+RANGE_KEYS = {"from", "to", "max_m"}
 _BAND_KEYS = {"c1_db", "c2_db_per_m", "noise_w"}
 _TOP = {"channel", "planner", "nodes", "flows"}
 _PLANNER_KEYS = {"trust_region_m", "max_iterations", "tolerance", "candidates", "min_gain_db",
                  "slack_penalty", "start", "zero_capacity", "feas_tol", "formulation", "links",
-                 "link_p_max_w", "link_p_min_w", "node_p_min_w", "interference_headroom"}
+                 "link_p_max_w", "link_p_min_w", "node_p_min_w", "interference_headroom",
+                 "link_range_m"}
 
 
 class ConfigError(ValueError):
@@ -229,6 +235,8 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
         if "link_p_max_w" in pl else None,
         link_p_min_w=r.number(pl, "link_p_min_w", "planner.link_p_min_w", positive=True)
         if "link_p_min_w" in pl else None,
+        link_range_m=r.number(pl, "link_range_m", "planner.link_range_m", positive=True)
+        if "link_range_m" in pl else None,
         interference_headroom=r.number(pl, "interference_headroom",
                                        "planner.interference_headroom",
                                        d.interference_headroom, lo=1.0))
@@ -388,6 +396,9 @@ def plan_to_dict(plan: Plan) -> dict[str, Any]:
     if plan.floors:
         out["link_floors"] = [{"from": i, "to": j, "power_w": f}
                               for (i, j), f in sorted(plan.floors.items())]
+    if plan.ranges:
+        out["link_ranges"] = [{"from": i, "to": j, "max_m": v}
+                              for (i, j), v in sorted(plan.ranges.items())]
     return out
 
 
@@ -483,9 +494,16 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
         e = table(e, name, FLOOR_KEYS)
         floors[(r.integer(e, "from", f"{name}.from"), r.integer(e, "to", f"{name}.to"))] = \
             r.number(e, "power_w", f"{name}.power_w", positive=True)
+    ranges = {}
+    for k, e in enumerate(items(d.get("link_ranges", []), "link_ranges")):
+        name = f"link_ranges[{k}]"
+        e = table(e, name, RANGE_KEYS)
+        ranges[(r.integer(e, "from", f"{name}.from"), r.integer(e, "to", f"{name}.to"))] = \
+            r.number(e, "max_m", f"{name}.max_m", positive=True)
     return Plan(tuple(nodes), channel, tuple(links), tuple(flows), objective, d["feasible"],
                 r.integer(d, "iterations", "iterations"),
-                r.number(d, "solve_s", "solve_s", lo=0.0), d["solver"], floors=floors)
+                r.number(d, "solve_s", "solve_s", lo=0.0), d["solver"], floors=floors,
+                ranges=ranges)
 
 
 def _no_constant(name: str) -> float:

@@ -52,6 +52,15 @@ above ``link_p_max_w``, the floor yields: to the node's even share of its budget
 floored band-links, or to the radio's maximum (:func:`link_floors`; the nodes are listed in
 ``Plan.floor_lowered``).
 
+A floor keeps a link's radios on the air, not in range of each other: that is the link range
+(``Settings.link_range_m``), the distance up to which a radio link's two radios hear each
+other at the floor.  Every radio link is planned no longer than its range, or no longer than
+it is now where it already is (a second-order cone row per link on the positions, with the
+bound a parameter, so the structure stays DPP and staying put always satisfies it);
+:func:`check_plan` verifies it (``Plan.ranges``).  Without it a link no flow uses can be
+stretched until it drops, and the robot at its end goes into the link-loss failsafe against
+the plan.
+
 Sequential convex approximation (26)-(30)
 -----------------------------------------
 Around ``c~`` the capacity constraint (26) becomes (27)-(28) with ``eta = 1/K``,
@@ -295,6 +304,11 @@ class Settings:
     #: (node id, W) pairs: the floor of that node's radio links in place of ``link_p_min_w``
     #: (e.g. the highest radio level its budget holds on all of them); other ids are ignored
     node_p_min_w: tuple[tuple[int, float], ...] | None = None
+    #: the longest a radio link (``links``; None: every pair) may be planned, m: where its
+    #: radios still hear each other at their floor, for the control traffic (heartbeats,
+    #: positions, Floodmin) a link carries with or without a flow.  A link already longer is
+    #: not planned any longer than it is.  None: no limit
+    link_range_m: float | None = None
     #: rho >= 1: the projection counts interference at ``min(1, rho * interference_scale)``
     #: while the plan keeps the channel's own scale (what it is checked with), so that powers
     #: rounded up to the radios' next level (at most rho times the planned power) cannot take
@@ -315,6 +329,9 @@ class Settings:
         if self.link_p_max_w is not None and not (math.isfinite(self.link_p_max_w)
                                                   and self.link_p_max_w > 0):
             raise ValueError(f"link_p_max_w must be positive, got {self.link_p_max_w!r}")
+        if self.link_range_m is not None and not _positive(self.link_range_m):
+            raise ValueError(f"link_range_m must be a positive number, got "
+                             f"{self.link_range_m!r}")
         f = self.link_p_min_w
         if f is not None and not _positive(f):
             raise ValueError(f"link_p_min_w must be a positive number, got {f!r}")
@@ -402,6 +419,10 @@ class Plan:
     floors: dict[tuple[int, int], float] = field(default_factory=dict)
     #: nodes whose floor was lowered to fit their budget or their radios' maximum
     floor_lowered: tuple[int, ...] = ()
+    #: (id, id) of each radio link -> the longest it may be in this plan, m (Settings.
+    #: link_range_m, or its length before the projection if that was longer); check_plan
+    #: verifies it
+    ranges: dict[tuple[int, int], float] = field(default_factory=dict)
 
     def total_power(self) -> float:
         """Sum of all transmit powers, W."""
@@ -557,7 +578,8 @@ def check_plan(plan: Plan, current: Mapping[int, Sequence[float]] | None = None,
     (8)/(21)/(22): capacity <= exact C^f_ij; (10): budgets; (9)+(12): sum of flow rates <=
     sum over bands of capacities; (11): flow balance against the demands; rates and powers
     non-negative; ``plan.floors``: every band-link of a floored radio link at least at its
-    floor; and, given ``current``, fixed nodes unmoved and motion within the trust region.
+    floor; ``plan.ranges``: every radio link no longer than its range; and, given
+    ``current``, fixed nodes unmoved and motion within the trust region.
     Tolerances are relative (``tol``) with an absolute floor of ``tol`` times the largest
     demand or power budget.
     """
@@ -585,6 +607,11 @@ def check_plan(plan: Plan, current: Mapping[int, Sequence[float]] | None = None,
                 if pw < f * (1 - tol):
                     out.append(f"floor link {i}->{j} band {b}: power {pw:.9g} W < floor "
                                f"{f:.9g} W")
+    for (i, j), lim in sorted(plan.ranges.items()):
+        if i in idx and j in idx:
+            d = math.dist(plan.nodes[idx[i]].position, plan.nodes[idx[j]].position)
+            if d > lim * (1 + tol) + 1e-6:
+                out.append(f"range link {i}-{j}: {d:.9g} m > {lim:.9g} m")
     for nd in plan.nodes:
         used = sum(lk.power_w for lk in links if lk.src == nd.id)
         if used > nd.p_max * (1 + tol):
@@ -731,7 +758,8 @@ class Subproblem:
     def __init__(self, nodes: Sequence[Node], pairs: Sequence[tuple[int, int]],
                  flows: Sequence[Flow], channel: Channel, vectorised: bool = True,
                  formulation: str = "aggregate", link_p_max: float | None = None,
-                 floors: Mapping[tuple[int, int], float] | None = None) -> None:
+                 floors: Mapping[tuple[int, int], float] | None = None,
+                 ranged: Sequence[tuple[int, int]] = ()) -> None:
         if formulation not in FORMULATIONS:
             raise ValueError(f"formulation must be one of {FORMULATIONS}")
         t0 = time.perf_counter()
@@ -814,6 +842,17 @@ class Subproblem:
 
         self.x = self.x0 + self.radius * self.dx
         cons = []
+        #: node-index pairs whose distance is bounded by ``dlim`` (Settings.link_range_m)
+        self.ranged = [tuple(map(int, pr)) for pr in ranged]
+        self.dlim: cp.Parameter | None = None
+        if self.ranged:
+            L = len(self.ranged)
+            Dr = sp.csr_matrix((np.r_[np.ones(L), -np.ones(L)],
+                                (np.r_[np.arange(L), np.arange(L)],
+                                 np.r_[[a for a, _ in self.ranged], [b for _, b in self.ranged]])),
+                               shape=(L, n))
+            self.dlim = cp.Parameter(L, nonneg=True, name="link_range")
+            cons.append(cp.norm(Dr @ self.x, 2, axis=1) <= self.dlim)
         if len(self.fixed):
             cons.append(self.dx[self.fixed] == 0)
         if len(self.mobile):
@@ -1425,6 +1464,14 @@ class Planner:
         self.floors, self.floor_lowered = link_floors(request.nodes, request.settings,
                                                       len(ch.bands))
         self._floors_by_id = {(ids[i], ids[j]): f for (i, j), f in self.floors.items()}
+        #: radio links under Settings.link_range_m, node-index pairs (i < j)
+        self.ranged: list[tuple[int, int]] = []
+        if request.settings.link_range_m is not None:
+            m = link_mask(request.nodes, request.settings.links)
+            m = m | m.T
+            self.ranged = [(i, j) for i in range(len(ids)) for j in range(i + 1, len(ids))
+                           if m[i, j]]
+        self._ranges_by_id: dict[tuple[int, int], float] = {}
 
     def _check_flows(self, flows: Sequence[Flow]) -> None:
         ids = [nd.id for nd in self.request.nodes]
@@ -1447,7 +1494,7 @@ class Planner:
         if sub is None:
             sub = Subproblem(nodes, pairs, flows, self.model, self.vectorised,
                              self.request.settings.formulation,
-                             self.request.settings.link_p_max_w, self.floors)
+                             self.request.settings.link_p_max_w, self.floors, self.ranged)
             self.cache[key] = sub
         return sub
 
@@ -1526,6 +1573,14 @@ class Planner:
         sub.xs0.value = scale * (x0[mob] - xhat[mob])
         sub.sR.value = scale * st.trust_region_m
         sub.a.value = a
+        if sub.dlim is not None:
+            # no radio link longer than its range, or than it is now if it already is; the
+            # solver's bound a millimetre inside, so its tolerance cannot break the check
+            lim = np.array([max(st.link_range_m, float(np.linalg.norm(x0[i] - x0[j])))
+                            for i, j in sub.ranged])
+            sub.dlim.value = np.maximum(lim - 1e-3, 0.0)
+            self._ranges_by_id = {(nodes[i].id, nodes[j].id): float(v)
+                                  for (i, j), v in zip(sub.ranged, lim, strict=True)}
         sub.ws.value = np.where(a > 0, st.slack_penalty / np.where(a > 0, a, 1.0), 0.0)
         sub.wr.value = _W_RATE / max(a.sum(), 1e-12)
         sub.c_max = float(max(a.sum(), 1e-12))
@@ -1713,7 +1768,8 @@ class Planner:
                         {(phi, i): v for phi, f in enumerate(flows)
                          for i, v in f.demand.items()},
                         ("no subproblem solved",), start, compile_s, 0.0, nsub,
-                        floors=dict(self._floors_by_id), floor_lowered=self.floor_lowered)
+                        floors=dict(self._floors_by_id), floor_lowered=self.floor_lowered,
+                        ranges=dict(self._ranges_by_id))
             return plan
         x = it.x.copy()
         x[sub.fixed] = x0[sub.fixed]
@@ -1778,7 +1834,8 @@ class Planner:
         objective = float(np.sum((x[mob] - xhat[mob]) ** 2))
         plan = Plan(planned, true_ch, links, tuple(fplans), objective, False, iterations,
                     time.perf_counter() - t_start, SOLVER, unmet, (), start, compile_s, 0.0,
-                    nsub, floors=dict(self._floors_by_id), floor_lowered=self.floor_lowered)
+                    nsub, floors=dict(self._floors_by_id), floor_lowered=self.floor_lowered,
+                    ranges=dict(self._ranges_by_id))
         if high_sinr:
             # the high-SINR solution is judged by its own model, C = K ln SINR <= (21)
             plan.feasible = not unmet

@@ -957,3 +957,71 @@ def test_nlp_baseline_applies_the_interference_scale(model):
     assert [np.hypot(*nd.position) for nd in res.plan.nodes[1:]] == pytest.approx(
         [circle_radius(0.02)] * 3, abs=0.05)
     assert res.plan.objective == pytest.approx(plan.objective, rel=1e-3)
+
+
+# --- radio links kept in range (Settings.link_range_m) ---------------------------------------
+
+def _ranged_request(range_m: float | None, trust: float = 200.0) -> PlanRequest:
+    """fig3_request's team (no interference), its radio links a tree out of the base station:
+    0-1, 1-2, 0-3, 1-4, all shorter than 50 m; the targets pull them apart."""
+    req = fig3_request("none", n_robots=4, trust=trust)
+    links = ((0, 1), (1, 2), (0, 3), (1, 4))
+    return replace(req, settings=replace(req.settings, links=links, link_range_m=range_m))
+
+
+def _lengths(plan) -> dict[tuple[int, int], float]:
+    pos = {nd.id: nd.position for nd in plan.nodes}
+    return {(a, b): math.dist(pos[a], pos[b]) for a, b in ((0, 1), (1, 2), (0, 3), (1, 4))}
+
+
+def test_radio_links_are_planned_within_their_range():
+    free = Planner(_ranged_request(None)).project()
+    held = Planner(_ranged_request(80.0)).project()
+    assert free.feasible and held.feasible
+    # without a range the targets stretch links well beyond 80 m
+    assert max(_lengths(free).values()) > 95.0
+    assert all(v <= 80.0 + 1e-6 for v in _lengths(held).values()), _lengths(held)
+    assert held.ranges == dict.fromkeys(((0, 1), (0, 3), (1, 2), (1, 4)), 80.0)
+    assert held.objective > free.objective          # the range costs coverage
+    assert check_plan(held) == []
+    # a planned position past the range is a violation of the plan, found from it alone
+    bad = replace(held, nodes=tuple(replace(nd, position=(150.0, 0.0)) if nd.id == 1 else nd
+                                    for nd in held.nodes))
+    assert any(v.startswith("range link 0-1") for v in check_plan(bad))
+
+
+def test_a_link_already_too_long_is_not_stretched_further():
+    req = _ranged_request(80.0, trust=30.0)
+    # robot 2 starts 120 m from robot 1, beyond the range; its target is farther still
+    nodes = tuple(replace(nd, position=(160.0, 10.0), target=(300.0, 10.0)) if nd.id == 2
+                  else nd for nd in req.nodes)
+    req = replace(req, nodes=nodes)
+    d0 = math.dist(nodes[1].position, nodes[2].position)
+    plan = Planner(req).project()
+    assert plan.feasible and plan.ranges[1, 2] == pytest.approx(d0)
+    assert _lengths(plan)[1, 2] <= d0 + 1e-6
+    assert all(v <= 80.0 + 1e-6 for k, v in _lengths(plan).items() if k != (1, 2))
+
+
+def test_plan_file_carries_ranges_and_config_reads_them(tmp_path):
+    plan = Planner(_ranged_request(80.0)).project()
+    d = plan_to_dict(plan)
+    assert set(d) == PLAN_KEYS | {"link_ranges"}
+    assert {"from": 0, "to": 1, "max_m": 80.0} in d["link_ranges"]
+    out = tmp_path / "p.json"
+    out.write_text(json.dumps(d))
+    back = read_plan(out)
+    assert back.ranges == plan.ranges and check_plan(back) == []
+    assert "link_ranges" not in plan_to_dict(Planner(_ranged_request(None)).project())
+    cfg = tmp_path / "c.toml"
+    base = ('[channel]\nc1_db = -40.0\nc2_db_per_m = 0.2\nnoise_w = 1e-10\nK = 5.0\n'
+            '[planner]\nlink_range_m = {v}\n'
+            '[[nodes]]\nid = 0\nposition = [0.0, 0.0]\nfixed = true\np_max = 2e-5\n'
+            '[[nodes]]\nid = 1\nposition = [60.0, 0.0]\np_max = 2e-5\n'
+            '[[flows]]\ndest = 0\ndemand = {{1 = 1.0}}\n')
+    cfg.write_text(base.format(v="150.0"))
+    assert load_config(cfg).settings.link_range_m == 150.0
+    cfg.write_text(base.format(v="-1.0"))
+    with pytest.raises(ConfigError) as e:
+        load_config(cfg)
+    assert e.value.key == "planner.link_range_m"
