@@ -57,9 +57,18 @@ SPSA connectivity step is added as well.  On the ground port the agent also send
 With ``PeriodTiming.pairs = m > 1`` the four phases move1..dwell2 repeat ``m`` times with a
 fresh ``Delta`` each (``move1#2`` ...), and the update uses the mean of the ``m`` estimates.
 
-If Floodmin does not complete (a neighbour's message missing in some round), the agent does
-not take the coverage step this period, whatever it believes ``i*`` is: two robots moving for
-one event is worse than none.
+Floodmin: every round's message carries the sender's best ``(dist, id)`` and its *reach*,
+the number of hops around the sender that best is known to cover.  An agent starts a period
+with reach 0 (itself); folding in its neighbours' messages (any round's, the latest best
+wins) gives it ``1 + min_j reach_j`` over its neighbours ``j``, since every robot within that
+many hops is within ``reach_j`` of some neighbour.  Floodmin is complete when the reach is at
+least the topology's hop diameter (``AlgorithmParams.floodmin_diameter``, by default the number
+of rounds): then its best is the whole team's.  Without losses, ``R`` rounds give reach ``R``;
+a message lost in one round costs one hop of reach unless a later round makes it up, so rounds
+beyond the diameter tolerate losses (sitl's scenarios give one round more than the diameter
+where they can).  If Floodmin does not complete, the agent does not take the coverage step
+this period, whatever it believes ``i*`` is: two robots moving for one event is worse than
+none.
 
 Clock offsets between vehicles (their ``SYSTEM_TIME``): a neighbour's message for round ``r``
 must arrive before the receiver folds round ``r`` in, at the start of its round ``r + 1``
@@ -218,6 +227,9 @@ class AlgorithmParams:
     eps: spsa.StepSchedule = field(default_factory=lambda: spsa.StepSchedule("constant", 5.0))
     cost: str = "quadratic"
     floodmin_rounds: int = 3
+    #: hops across the radio topology (``None``: ``floodmin_rounds``); with more rounds than
+    #: hops, a message lost in one round is made up by the next round's (module docstring)
+    floodmin_diameter: int | None = None
     #: copies of each round's message, ``FLOOD_COPY_GAP`` of a round apart: SiK does not
     #: retransmit, and one lost message makes the whole period's Floodmin incomplete, so no
     #: coverage step (fig1, 4 seeds, period 100: windowed cost 1.50x the oracle's with one
@@ -943,6 +955,8 @@ class Agent:
             else math.inf
         self._best = (d, self.cfg.id)
         self._flood_complete = z is not None
+        # hops around this robot its best is known to cover (no radio links: all of them)
+        self._reach = 0 if self.cfg.radios else 255
 
     _round_sent = -1
     _copy_sent = -1
@@ -958,23 +972,28 @@ class Agent:
             return
         # Before sending round r, fold in what arrived for round r - 1.
         if r > self._round_sent and r > 0:
-            self._fold(r - 1)
+            self._fold()
         self._round_sent, self._copy_sent = r, c
         d, best_id = self._best
         msg = Floodmin(self._k % 2**32, r, best_id, self.cfg.id,
-                       d if math.isfinite(d) else 3.0e38).to_tunnel()
+                       d if math.isfinite(d) else 3.0e38, self._reach).to_tunnel()
         for name in self.cfg.radios:
             self.ports[name].send(msg, now)
         self.counters["floodmin_sent"] += 1
 
-    def _fold(self, r: int) -> None:
-        got = self._flood.get(r, {})
+    def _fold(self) -> None:
+        """Fold in every neighbour message of this period so far (a late or early one is as
+        good as any: only its ``reach`` says what it covers)."""
+        k = self._k % 2**32
+        reach = []
         for port in self.cfg.radios:
-            m = got.get(port)
-            if m is None or m.period != self._k % 2**32:
-                self._flood_complete = False
-                continue
-            self._best = min(self._best, (m.best_dist, m.best_id))
+            ms = [got[port] for got in self._flood.values()
+                  if port in got and got[port].period == k]
+            for m in ms:
+                self._best = min(self._best, (m.best_dist, m.best_id))
+            reach.append(max((m.reach for m in ms), default=-1))
+        if reach:
+            self._reach = max(self._reach, 1 + min(reach))
 
     @staticmethod
     def _split(phase: str) -> tuple[str, int]:
@@ -1004,7 +1023,10 @@ class Agent:
     def _leave_phase(self, now: float, phase: str) -> None:
         kind, pair = self._split(phase)
         if kind == "flood":
-            self._fold(self.cfg.algorithm.floodmin_rounds - 1)
+            self._fold()
+            alg = self.cfg.algorithm
+            if self._reach < (alg.floodmin_diameter or alg.floodmin_rounds):
+                self._flood_complete = False
         elif kind == "dwell1":
             self._h1 = {p: self._snapshot(link) for p, link in self.links.items()}
         elif kind == "dwell2":

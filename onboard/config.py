@@ -290,6 +290,11 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
                                       base.floodmin_rounds, lo=1, hi=255)
     kw["floodmin_copies"] = r.integer(alg_d, "floodmin_copies", "algorithm.floodmin_copies",
                                       base.floodmin_copies, lo=1, hi=3)
+    if "floodmin_diameter" in alg_d:
+        # a reach beyond the rounds can never be certified: no period would complete
+        kw["floodmin_diameter"] = r.integer(alg_d, "floodmin_diameter",
+                                            "algorithm.floodmin_diameter", 1, lo=1,
+                                            hi=kw["floodmin_rounds"])
     for key, choices in (("penalty", spsa.PENALTIES), ("cost", tuple(spsa.COSTS))):
         v = alg_d.get(key, getattr(base, key))
         if v not in choices:

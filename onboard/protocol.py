@@ -15,7 +15,8 @@ counts and logs it, and keeps running).
 ====== ======== ====================== ==================================================
 type   name     direction              layout (after the u32 period)
 ====== ======== ====================== ==================================================
-0x8D01 FLOODMIN agent -> neighbours    round u8, best_id u8, sender u8, best_dist f32
+0x8D01 FLOODMIN agent -> neighbours    round u8, best_id u8, sender u8, best_dist f32,
+                                       reach u8
 0x8D02 EVENT    event source -> agents east f32, north f32
 0x8D03 XHAT     agent -> ground        id u8, east, north, east_hat, north_hat f32
 0x8D04 PLAN     ground -> agent        id u8, feasible u8, east, north f32, n u8,
@@ -114,26 +115,34 @@ class _Payload:
 
 @dataclass(frozen=True)
 class Floodmin(_Payload):
-    """One Floodmin round (Lynch, Distributed Algorithms, 1996): the smallest (dist, id) known."""
+    """One Floodmin round (Lynch, Distributed Algorithms, 1996): the smallest (dist, id) known.
+
+    ``reach``: the sender's best already covers every robot within that many hops of it
+    (0: only itself); how an agent tells a complete Floodmin from one a lost message spoiled
+    (``onboard.agent``, "Floodmin").
+    """
 
     TYPE: ClassVar[int] = 0x8D01
-    FMT: ClassVar[str] = "<IBBBf"
+    FMT: ClassVar[str] = "<IBBBfB"
     period: int
     round: int
     best_id: int
     sender: int
     best_dist: float
+    reach: int = 0
 
     def __post_init__(self) -> None:
         _finite(self.best_dist)
         if self.best_dist < 0:
             raise ProtocolError("negative distance")
+        if self.reach < 0:
+            raise ProtocolError("negative reach")
 
     def pack(self) -> bytes:
         # A finite distance beyond float32 (to an absurd but finite event) goes as the largest
         # float32: still "farther than anything", where struct would raise.
         return struct.pack(self.FMT, self.period, self.round, self.best_id, self.sender,
-                           min(self.best_dist, FLT32_MAX))
+                           min(self.best_dist, FLT32_MAX), min(self.reach, 255))
 
 
 @dataclass(frozen=True)

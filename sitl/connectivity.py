@@ -59,6 +59,28 @@ def hop_diameter(sc: Scenario) -> int:
     return int(d[np.isfinite(d)].max())
 
 
+def floodmin_defaults(sc: Scenario, alg: dict[str, Any], timing: dict[str, Any],
+                      flood_s_default: float = PeriodTiming.flood_s) -> None:
+    """In place: Floodmin's rounds, diameter and phase length from the topology, where the
+    scenario leaves them out.
+
+    Floodmin finds the minimum over the whole team only after as many rounds as the topology's
+    hop diameter (Lynch's FloodMin, the paper's [23]); fewer leave two robots each believing it
+    is i* on a team wider than that (fig1_like(20): 4-5 hops).  One round more than the
+    diameter (at least the agent's default 3) lets a round's lost message be made up by the
+    next round's (``onboard.agent``, "Floodmin"); each round keeps ``FLOOD_ROUND_S``.
+    """
+    diam = hop_diameter(sc)
+    if "floodmin_rounds" not in alg:
+        rounds = max(AlgorithmParams.floodmin_rounds, diam + 1)
+        if rounds > AlgorithmParams.floodmin_rounds:
+            alg["floodmin_rounds"] = rounds
+            timing.setdefault("flood_s", max(flood_s_default, rounds * FLOOD_ROUND_S))
+    rounds = alg.get("floodmin_rounds", AlgorithmParams.floodmin_rounds)
+    if "floodmin_diameter" not in alg and 1 <= diam <= rounds:
+        alg["floodmin_diameter"] = diam
+
+
 @dataclass
 class ConnectivitySetup:
     """Everything about a run that is not the scenario file itself."""
@@ -76,15 +98,7 @@ class ConnectivitySetup:
         """Read the scenario's ``[algorithm]`` table (unknown keys are errors)."""
         a = dict(sc.algorithm)
         timing_kw = dict(a.pop("timing", {}))
-        if "floodmin_rounds" not in a:
-            # Floodmin finds the minimum over the whole team only after as many rounds as the
-            # topology's diameter (Lynch's FloodMin, the paper's [23]); fewer rounds leave two
-            # robots each believing it is i* on a team wider than that (fig1_like(20): 4 hops)
-            diam = hop_diameter(sc)
-            if diam > AlgorithmParams.floodmin_rounds:
-                a["floodmin_rounds"] = diam
-                timing_kw.setdefault("flood_s", max(PeriodTiming.flood_s,
-                                                    diam * FLOOD_ROUND_S))
+        floodmin_defaults(sc, a, timing_kw)
         timing = PeriodTiming(**timing_kw)
         kw: dict[str, Any] = {}
         for key in ("max_step_m", "min_separation_m", "window", "tx_power_dbm"):
@@ -92,7 +106,7 @@ class ConnectivitySetup:
                 kw[key] = a.pop(key)
         alg_kw: dict[str, Any] = {}
         for key in ("kappa_1", "h_1", "penalty", "softness_db", "cost", "floodmin_rounds",
-                    "floodmin_copies"):
+                    "floodmin_copies", "floodmin_diameter"):
             if key in a:
                 alg_kw[key] = a.pop(key)
         for key in ("gamma", "eps"):

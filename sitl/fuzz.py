@@ -313,7 +313,8 @@ class Hostile:
         r, f, u = self.rng, self.f32, self.uint
         if ptype == proto.Floodmin.TYPE:
             return struct.pack(proto.Floodmin.FMT, u(32), u(8), u(8), u(8),
-                               self.pick((-1.0, -1e-30, 0.0, 3.0e38, math.nan, math.inf, f())))
+                               self.pick((-1.0, -1e-30, 0.0, 3.0e38, math.nan, math.inf, f())),
+                               u(8))
         if ptype == proto.Event.TYPE:
             return struct.pack(proto.Event.FMT, u(32), f(), f())
         if ptype == proto.XHat.TYPE:
@@ -592,7 +593,11 @@ class _Neighbour:
                 p = proto.decode_tunnel(m)
                 if isinstance(p, proto.Floodmin):
                     self.floodmin_heard += 1
-                    reply = proto.Floodmin(p.period, p.round, self.id, self.id, 1.0e6)
+                    # a leaf: the agent is its one neighbour, so its minimum covers one hop
+                    # more than the agent's message did
+                    best_dist, best_id = min((1.0e6, self.id), (p.best_dist, p.best_id))
+                    reply = proto.Floodmin(p.period, p.round, best_id, self.id, best_dist,
+                                           p.reach + 1)
                     out += self.enc(reply.to_tunnel(), self.id, proto.AGENT_COMPID)
         return out
 

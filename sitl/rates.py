@@ -32,7 +32,12 @@ radios' rounding up cannot break a plan), ``board`` (SiK power table),
 ``p_max_dbm`` (power budget per node, default the board's maximum times the node's radios),
 ``min_level_dbm`` (every radio link's lowest level, for the control traffic every link
 carries: heartbeats, positions, Floodmin; default 17; the ground station plans with it,
-``groundstation.service``), ``trust_region_m``,
+``groundstation.service``), ``control_snr_db`` (default 14: SiK decodes nearly every short
+packet there) and ``link_range_m`` (the longest radio link the planner plans,
+``groundstation.planner.Settings.link_range_m``; default: where the truth's mean path loss
+leaves a link at ``min_level_dbm`` ``control_snr_db + margin_db`` above the noise, so that the
+control traffic every link carries keeps flowing and no robot's link-loss failsafe fights the
+plan; 0: none), ``trust_region_m``,
 ``transient`` (periods left out of the delivered-rate score; default a quarter of the run, at
 most 10), ``on_ground_loss`` (``hold`` or ``connectivity``, see ``onboard.agent``), and
 ``timing = {flood_s, plan_s, move_s, dwell_s, pairs}`` (``pairs`` > 0: SPSA perturbations as
@@ -63,6 +68,7 @@ from sitl.connectivity import (
     EVENT_LEAD_S,
     MISSION_START_S,
     draw_events,
+    floodmin_defaults,
     hold_missing,
     sim_agent_config,
     windowed_mean,
@@ -81,7 +87,8 @@ from sitl.scenario import Scenario, ScenarioError
 
 _KEYS = {"dest", "demand", "bytes_per_unit", "K", "gap_db", "margin_db", "fit_distance_m",
          "interference", "interference_scale", "min_level_dbm", "on_ground_loss",
-         "board", "p_max_dbm", "trust_region_m", "transient", "timing"}
+         "board", "p_max_dbm", "trust_region_m", "transient", "timing", "control_snr_db",
+         "link_range_m"}
 
 
 @dataclass
@@ -102,6 +109,13 @@ class RatesSetup:
     board: str = "hm-trp"
     p_max_dbm: float | None = None
     min_level_dbm: float | None = 17.0
+    #: SNR at which SiK still decodes nearly every short packet (the emulation's FSK: half of
+    #: 128-byte packets are lost near 11 dB, ``radio_sim.sik``); with ``margin_db`` it sets
+    #: how far a radio link's radios hear each other at ``min_level_dbm``
+    control_snr_db: float = 14.0
+    #: the planner's ``Settings.link_range_m``; None: from the above and the truth's mean path
+    #: loss (:meth:`link_range`); 0: no range
+    link_range_m: float | None = None
     on_ground_loss: str = "hold"
     trust_region_m: float = 20.0
     transient: int = 10
@@ -153,6 +167,15 @@ class RatesSetup:
             if key in a:
                 kw[key] = a[key]
         alg["floodmin_copies"] = int(a.get("floodmin_copies", 2))
+        for key in ("floodmin_rounds", "floodmin_diameter"):
+            if key in a:
+                alg[key] = int(a[key])
+        flood = {"flood_s": r["timing"]["flood_s"]} \
+            if "flood_s" in r.get("timing", {}) else {}
+        timing = kw.get("timing") or cls.__dataclass_fields__["timing"].default_factory()
+        floodmin_defaults(sc, alg, flood, flood_s_default=timing.flood_s)
+        if flood:
+            kw["timing"] = replace(timing, flood_s=float(flood["flood_s"]))
         setup = cls(periods=periods or sc.periods, algorithm=AlgorithmParams(**alg), **kw)
         setup.check(sc)
         return setup
@@ -168,7 +191,11 @@ class RatesSetup:
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise fail(key, f"a positive number, got {v!r}")
-        for key in ("gap_db", "margin_db"):
+        r = self.link_range_m
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float))
+                              or not math.isfinite(r) or r < 0):
+            raise fail("link_range_m", f"a distance >= 0 (0: none), got {r!r}")
+        for key in ("gap_db", "margin_db", "control_snr_db"):
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise fail(key, f"a number of dB, got {v!r}")
@@ -186,6 +213,24 @@ class RatesSetup:
             raise fail("board", f"one of {sorted(SIK_TX_POWER_LEVELS_DBM)}")
         if not isinstance(self.transient, int) or not 0 <= self.transient < self.periods:
             raise fail("transient", f"an integer in [0, periods), got {self.transient!r}")
+
+    def link_range(self, sc: Scenario) -> float | None:
+        """The longest radio link the planner may plan, m: where the mean path loss leaves a
+        link at the floor level ``control_snr_db + margin_db`` above the noise (None without a
+        floor, or with ``link_range_m = 0``)."""
+        if self.link_range_m is not None:
+            return float(self.link_range_m) or None
+        if self.min_level_dbm is None:
+            return None
+        band = sc.channel_model().bands[0]
+        need = band.noise_dbm + self.control_snr_db + self.margin_db - self.min_level_dbm
+        lo, hi = 1.0, 1.0e5
+        if float(band.pathloss.gain_db(lo)) < need:
+            return lo
+        for _ in range(60):          # the mean gain falls with distance: bisection
+            mid = math.sqrt(lo * hi)
+            lo, hi = (mid, hi) if float(band.pathloss.gain_db(mid)) >= need else (lo, mid)
+        return lo
 
     def scale(self, sc: Scenario) -> float:
         """The planner's interference scale: as configured, else 1 / num_channels of the
@@ -230,7 +275,8 @@ def plan_request(sc: Scenario, setup: RatesSetup) -> PlanRequest:
     # interference room for that (Settings.interference_headroom)
     settings = Settings(trust_region_m=setup.trust_region_m,
                         links=tuple((a, b) for a, b in sc.links), link_p_max_w=radio_max,
-                        interference_headroom=level_step_ratio(setup.board))
+                        interference_headroom=level_step_ratio(setup.board),
+                        link_range_m=setup.link_range(sc))
     return PlanRequest(nodes, (Flow(setup.dest, demand),), planner_channel(sc, setup), settings)
 
 
@@ -266,6 +312,11 @@ class RatesReport:
                          f"{fl['kept']}/{p['count']} periods, dropped in {fl['dropped']}; "
                          f"link-loss failsafes {sum(d['link_lost'].values())}, periods sat "
                          f"out {sum(d['sat_out'].values())}")
+        if d.get("link_range_m"):
+            lines.append(f"  radio links planned within {d['link_range_m']:.0f} m (their radios"
+                         f" hear each other at the floor); longest flown "
+                         f"{d['constraints'].get('longest_radio_link_m', 0.0):.0f} m; Floodmin"
+                         f" complete in {100 * d['floodmin_complete']:.1f}% of agent-periods")
         lines.append(f"  coverage cost (windowed): {d['cost_first']:.0f} -> {d['cost_last']:.0f}"
                      f"; flight time {d['flight_s'] / 60:.1f} min; simulated in "
                      f"{d['wall_s']:.1f} s")
@@ -347,11 +398,16 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
     if failing:
         FailingProjections(gcs, failing)
     mobile = np.array([not v.fixed for v in sc.vehicles])
-    checks = {"samples": 0, "outside_fence": 0, "too_close": 0, "min_separation_m": math.inf}
+    checks = {"samples": 0, "outside_fence": 0, "too_close": 0, "min_separation_m": math.inf,
+              "longest_radio_link_m": 0.0}
+    radio_ij = np.array([(sc.index(a), sc.index(b)) for a, b in sc.links], int).reshape(-1, 2)
 
     def check(now: float) -> None:
-        o, c, sep = constraint_violations(sim.positions(), mobile, sc.workspace,
-                                          setup.min_separation_m)
+        pos = sim.positions()
+        o, c, sep = constraint_violations(pos, mobile, sc.workspace, setup.min_separation_m)
+        if len(radio_ij):
+            checks["longest_radio_link_m"] = max(checks["longest_radio_link_m"], float(
+                np.linalg.norm(pos[radio_ij[:, 0], :2] - pos[radio_ij[:, 1], :2], axis=1).max()))
         checks["samples"] += 1
         checks["outside_fence"] += o
         checks["too_close"] += c
@@ -458,6 +514,9 @@ def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
                         "max_solve_s": float(np.max(solve)) if solve else math.nan,
                         "all_acked": sum(r.get("ack_latency_s") is not None
                                          for r in projections)},
+        "link_range_m": setup.link_range(sc),
+        "floodmin_complete": sum(r["floodmin_complete"] for r in rows)
+        / max(1, sum(r["agents_in_period"] for r in rows)),
         "floor": {"dbm": setup.min_level_dbm,
                   "kept": sum(r.get("floor") == "kept" for r in projections),
                   "dropped": sum(r.get("floor") == "dropped" for r in projections)},

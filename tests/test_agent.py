@@ -174,6 +174,72 @@ def test_floodmin_copies_survive_a_lost_message():
         assert all(r.floodmin_complete and r.i_star == 3 for r in a.records)
 
 
+@pytest.mark.parametrize("diameter", [2, None])
+def test_a_spare_round_makes_up_for_a_lost_floodmin_message(diameter):
+    """A chain of 3 (2 hops), 3 rounds, one copy; the middle agent never hears vehicle 3's
+    round 1.  Its later round carries the same knowledge, with the reach that says so: with
+    the diameter configured (2) every period completes; with the default (reach = rounds)
+    the chain's ends cannot certify 3 hops and vehicle 3 takes no coverage step."""
+    from onboard.protocol import Floodmin
+
+    sc = line_scenario(3, spacing_m=40.0, seed=2)
+    sim, agents = _team(sc, alg=AlgorithmParams(floodmin_copies=1,
+                                                floodmin_diameter=diameter))
+    P = _announce(sim, agents, [np.array([150.0, 10.0])] * 5)
+    mid = agents[2]
+    orig = mid._tunnel
+    dropped: set[int] = set()
+
+    def lossy(m, now, port):
+        if m.get_type() == "TUNNEL" and m.payload_type == Floodmin.TYPE and \
+                m.get_srcSystem() == 3:
+            p = Floodmin.unpack(bytes(m.payload[:m.payload_length]))
+            if p.round == 1:
+                dropped.add(p.period)
+                return
+        orig(m, now, port)
+
+    mid._tunnel = lossy
+    sim.run_until(START + 4 * P + 1.0)
+    assert len(dropped) >= 4
+    for vid, a in agents.items():
+        assert len(a.records) == 4
+        if diameter == 2 or vid == 2:
+            assert all(r.floodmin_complete and r.i_star == 3 for r in a.records), vid
+        else:
+            # the ends heard the middle's reach 1 in the last round: 2 hops certified, not 3
+            assert not any(r.floodmin_complete for r in a.records), vid
+            assert all(np.linalg.norm(r.u1) == 0 for r in a.records)
+    if diameter == 2:
+        assert all(np.linalg.norm(r.u1) > 0 for r in agents[3].records)
+
+
+def test_floodmin_reach_never_certifies_what_was_not_heard():
+    """Reach is 1 + the least reach among the neighbours: a neighbour that only ever sent
+    reach 0 (it heard nobody) caps this agent at 1 hop, whatever else arrives."""
+    from onboard.protocol import Floodmin
+
+    sc = line_scenario(3, spacing_m=40.0, seed=2)
+    sim, agents = _team(sc, alg=AlgorithmParams(floodmin_copies=1, floodmin_diameter=2))
+    P = _announce(sim, agents, [np.array([150.0, 10.0])] * 4)
+    # vehicle 1 hears nothing from the middle: its messages all say reach 0
+    end = agents[1]
+    orig = end._tunnel
+
+    def deaf(m, now, port):
+        if m.get_type() == "TUNNEL" and m.payload_type == Floodmin.TYPE:
+            return
+        orig(m, now, port)
+
+    end._tunnel = deaf
+    sim.run_until(START + 3 * P + 1.0)
+    assert not any(r.floodmin_complete for r in end.records)
+    # the middle agent's reach: 1 + min(reach of 1 = 0, reach of 3) = 1 < 2
+    assert not any(r.floodmin_complete for r in agents[2].records)
+    # vehicle 3 hears the middle's reach 1 at most: 2 hops, which is the diameter
+    assert all(r.floodmin_complete and r.i_star == 3 for r in agents[3].records)
+
+
 def test_pilot_taking_over_stops_setpoints_until_guided_again():
     sc = line_scenario(2, spacing_m=30.0, seed=1)
     sim, agents = _team(sc)

@@ -137,22 +137,25 @@ def test_floodmin_rounds_follow_the_topology_diameter(fig1):
     from sitl.connectivity import FLOOD_ROUND_S, fig1_like, hop_diameter
     from sitl.scenario import VehicleSpec
 
-    # fig1 is 2 hops wide: the default 3 rounds and 2 s stay
+    # fig1 is 2 hops wide: the default 3 rounds and 2 s stay, with a spare round
     assert hop_diameter(fig1) == 2
     st = ConnectivitySetup.from_scenario(fig1, 10)
     assert st.algorithm.floodmin_rounds == 3 and st.timing.flood_s == 2.0
-    # a 6-node chain is 5 hops wide: 5 rounds, each as long as the default's
+    assert st.algorithm.floodmin_diameter == 2
+    # a 6-node chain is 5 hops wide: 6 rounds, each as long as the default's
     chain = replace(fig1, vehicles=[VehicleSpec(k + 1, k + 1, 40.0 * k, 0.0, 20.0,
                                                 fixed=(k == 0)) for k in range(6)],
                     links=[(k, k + 1) for k in range(1, 6)], algorithm={})
     assert hop_diameter(chain) == 5
     st = ConnectivitySetup.from_scenario(chain, 10)
-    assert st.algorithm.floodmin_rounds == 5
-    assert st.timing.flood_s == pytest.approx(5 * FLOOD_ROUND_S)
+    assert (st.algorithm.floodmin_rounds, st.algorithm.floodmin_diameter) == (6, 5)
+    assert st.timing.flood_s == pytest.approx(6 * FLOOD_ROUND_S)
     # a 20-node team (the benchmark's) is 4-5 hops wide
-    assert all(ConnectivitySetup.from_scenario(fig1_like(20, seed=s), 10)
-               .algorithm.floodmin_rounds == hop_diameter(fig1_like(20, seed=s)) >= 4
-               for s in range(3))
-    # the scenario's own choice is kept
+    for s in range(3):
+        sc = fig1_like(20, seed=s)
+        alg = ConnectivitySetup.from_scenario(sc, 10).algorithm
+        assert alg.floodmin_rounds == alg.floodmin_diameter + 1 == hop_diameter(sc) + 1 >= 5
+    # the scenario's own choice is kept (and the diameter only where the rounds can reach it)
     st = ConnectivitySetup.from_scenario(replace(chain, algorithm={"floodmin_rounds": 2}), 10)
+    assert st.algorithm.floodmin_diameter is None
     assert st.algorithm.floodmin_rounds == 2 and st.timing.flood_s == 2.0

@@ -35,7 +35,7 @@ def _through_frame(payload):
 
 
 @pytest.mark.parametrize("payload", [
-    Floodmin(period=7, round=2, best_id=4, sender=3, best_dist=12.5),
+    Floodmin(period=7, round=2, best_id=4, sender=3, best_dist=12.5, reach=2),
     Event(period=7, east=-30.25, north=401.5),
     XHat(period=9, id=2, east=1.0, north=2.0, east_hat=3.5, north_hat=-4.25),
     Plan(period=9, id=2, feasible=True, east=10.0, north=-5.0,

@@ -52,6 +52,14 @@ def _check_run(out: Path, data: dict, tol: float) -> None:
             assert check_plan(plan) == [], f.name
             # with its floors: both directions of the 11 radio links, at 17 dBm or more
             assert len(plan.floors) == 2 * 11 and min(plan.floors.values()) >= 0.05
+            # and every radio link within the range its radios hear each other at the floor
+            assert len(plan.ranges) == 11 and max(plan.ranges.values()) == pytest.approx(
+                data["link_range_m"], rel=1e-9)
+    # the flown links too (the vehicles track their waypoints within a few metres), so the
+    # control traffic got through: Floodmin completed in nearly every agent-period
+    assert 150.0 < data["link_range_m"] < 250.0
+    assert data["constraints"]["longest_radio_link_m"] <= data["link_range_m"] + 5.0
+    assert data["floodmin_complete"] >= 0.9
 
 
 def test_rates_mission_short(tmp_path):
