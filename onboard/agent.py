@@ -74,10 +74,12 @@ Clock offsets between vehicles (their ``SYSTEM_TIME``): a neighbour's message fo
 must arrive before the receiver folds round ``r`` in, at the start of its round ``r + 1``
 (messages that come before the receiver's period has begun are kept).  The tolerance is about
 one round (``flood_s / floodmin_rounds``) less the radio's latency (0.1-0.3 s on SiK) and, with
-copies, less the copies' spacing: about 0.3 s with the defaults of ``sitl.rates``.  Measured
-there (fig3, 25 periods, one vehicle's clock off): Floodmin complete in 99% of agent-periods at
-0.3 s, 81% at 0.6 s and 83% at 1.0 s (``tests/test_faults.py``).  Beyond the tolerance only
-coverage steps are lost; the plan phase (seconds long) and the safety filter are unaffected.
+copies, less the copies' spacing: about 0.3 s with the defaults of ``sitl.rates``.  A spare
+round (``floodmin_diameter`` below the rounds) makes up for some of the messages a larger
+offset makes late.  Measured there (fig3, 30 periods, one vehicle's clock off): Floodmin
+complete in 100% of agent-periods at 0.3 s, 98% at 0.45 s, 96% at 0.6 s and 82% at 1.0 s
+(``bench/faults.py``, ``tests/test_faults.py``).  Beyond the tolerance only coverage steps are
+lost; the plan phase (seconds long) and the safety filter are unaffected.
 """
 
 from __future__ import annotations
