@@ -1,6 +1,6 @@
 """Planner benchmark: projection (25) by SCA against a general NLP solver, cold and warm.
 
-    python bench/planner.py [--quick] [--max-links N] [--trust-region M] [--no-nlp] ...
+    python bench/planner.py [--quick] [--sizes 16 20] [--nlp-maxiter 3000] [--no-nlp] ...
 
 Prints JSON (progress lines on stderr).  Teams (the paper's Fig. 3 set-up): a fixed base station
 at (0, 0) and n mobile robots, each sending a_i = 1 to it on one band.  Every robot's flow has the
@@ -21,7 +21,9 @@ robot moving straight towards its target), and a projection above it is held bac
 * NLP baseline (``groundstation.nlp_baseline``): SLSQP on the nonconvex (25) from the same
   start(s) as the SCA (from each start the SCA ran, best feasible result kept), for the cold
   projection and the first warm one, at most ``--nlp-maxiter`` SLSQP iterations (where a run
-  did not converge, its time and so ``time_ratio`` are lower bounds).  ``time_ratio`` = NLP
+  did not converge, its time and so ``time_ratio`` are lower bounds).  The goals count a time
+  ratio only where SLSQP found a feasible plan; the others are listed
+  (``nlp_found_no_feasible_plan``).  ``time_ratio`` = NLP
   seconds / SCA seconds, ``objective_ratio`` = SCA objective / NLP objective (<= 1: the SCA is
   no worse; objectives below ``OBJ_RESOLUTION_M2`` count as that).
 * Shares of a projection's wall time: ``solver_share`` inside Clarabel (``solver_stats.
@@ -253,16 +255,23 @@ def goals(rows: list[dict[str, object]]) -> dict[str, object]:
         if vals:
             out[key] = {"worst": max(vals), "goal": GOALS[key], "met": max(vals) < GOALS[key]}
     by_n: dict[int, float] = {}
+    failed = []
     for r in rows:
         for k in ("nlp_cold", "nlp_warm"):
-            if k in r:
+            if k not in r:
+                continue
+            if r[k]["feasible"]:
                 by_n[r["n"]] = min(by_n.get(r["n"], math.inf), r[k]["time_ratio"])
+            else:
+                # no feasible plan from SLSQP: there is no time to compare (listed instead)
+                failed.append(f"n={r['n']} {r['interference']} {k[4:]}")
     orat = [r[k]["objective_ratio"] for r in rows for k in ("nlp_cold", "nlp_warm")
             if k in r and r[k]["objective_ratio"] is not None]
     if by_n:
         goal = GOALS["nlp_time_ratio_min"]
         out["nlp_time_ratio"] = {"goal": goal, "min_by_n": by_n,
-                                 "met_for_n": [n for n, v in by_n.items() if v >= goal]}
+                                 "met_for_n": [n for n, v in by_n.items() if v >= goal],
+                                 "nlp_found_no_feasible_plan": failed}
     if orat:
         out["nlp_objective_ratio"] = {"max": max(orat), "goal": 1.0,
                                       "met": max(orat) <= 1.0 + 1e-6}
@@ -281,9 +290,13 @@ def main() -> None:
                     help="candidate rule of the projection rows (default gain)")
     ap.add_argument("--warm-periods", type=int, default=5)
     ap.add_argument("--no-nlp", action="store_true", help="skip the SLSQP baseline")
-    ap.add_argument("--nlp-maxiter", type=int, default=300)
+    # enough for SLSQP to converge on every team here (n = 20: up to ~650 iterations), so
+    # that time ratios are not lower bounds
+    ap.add_argument("--nlp-maxiter", type=int, default=3000)
+    ap.add_argument("--sizes", type=int, nargs="+", default=None,
+                    help=f"team sizes (default {SIZES}; --quick: {QUICK_SIZES})")
     args = ap.parse_args()
-    sizes = QUICK_SIZES if args.quick else SIZES
+    sizes = tuple(args.sizes) if args.sizes else QUICK_SIZES if args.quick else SIZES
     cands = ("gain", "all") if args.candidates == "both" else (args.candidates,)
     rows = []
     for cand in cands:

@@ -488,18 +488,18 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
         raise r.err("feasible", f"expected true or false, got {_short(d['feasible'])}")
     if not isinstance(d["solver"], str):
         raise r.err("solver", f"expected a string, got {_short(d['solver'])}")
-    floors = {}
-    for k, e in enumerate(items(d.get("link_floors", []), "link_floors")):
-        name = f"link_floors[{k}]"
-        e = table(e, name, FLOOR_KEYS)
-        floors[(r.integer(e, "from", f"{name}.from"), r.integer(e, "to", f"{name}.to"))] = \
-            r.number(e, "power_w", f"{name}.power_w", positive=True)
-    ranges = {}
-    for k, e in enumerate(items(d.get("link_ranges", []), "link_ranges")):
-        name = f"link_ranges[{k}]"
-        e = table(e, name, RANGE_KEYS)
-        ranges[(r.integer(e, "from", f"{name}.from"), r.integer(e, "to", f"{name}.to"))] = \
-            r.number(e, "max_m", f"{name}.max_m", positive=True)
+    def per_link(key: str, keys: set[str], value: str) -> dict[tuple[int, int], float]:
+        """An optional list of ``{"from", "to", value}`` entries, by (from, to)."""
+        out = {}
+        for k, e in enumerate(items(d.get(key, []), key)):
+            name = f"{key}[{k}]"
+            e = table(e, name, keys)
+            out[(r.integer(e, "from", f"{name}.from"), r.integer(e, "to", f"{name}.to"))] = \
+                r.number(e, value, f"{name}.{value}", positive=True)
+        return out
+
+    floors = per_link("link_floors", FLOOR_KEYS, "power_w")
+    ranges = per_link("link_ranges", RANGE_KEYS, "max_m")
     return Plan(tuple(nodes), channel, tuple(links), tuple(flows), objective, d["feasible"],
                 r.integer(d, "iterations", "iterations"),
                 r.number(d, "solve_s", "solve_s", lo=0.0), d["solver"], floors=floors,

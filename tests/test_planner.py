@@ -1013,15 +1013,19 @@ def test_plan_file_carries_ranges_and_config_reads_them(tmp_path):
     back = read_plan(out)
     assert back.ranges == plan.ranges and check_plan(back) == []
     assert "link_ranges" not in plan_to_dict(Planner(_ranged_request(None)).project())
-    cfg = tmp_path / "c.toml"
-    base = ('[channel]\nc1_db = -40.0\nc2_db_per_m = 0.2\nnoise_w = 1e-10\nK = 5.0\n'
-            '[planner]\nlink_range_m = {v}\n'
-            '[[nodes]]\nid = 0\nposition = [0.0, 0.0]\nfixed = true\np_max = 2e-5\n'
-            '[[nodes]]\nid = 1\nposition = [60.0, 0.0]\np_max = 2e-5\n'
-            '[[flows]]\ndest = 0\ndemand = {{1 = 1.0}}\n')
-    cfg.write_text(base.format(v="150.0"))
+    cfg = _two_node_config(tmp_path / "c.toml", planner="link_range_m = 150.0\n")
     assert load_config(cfg).settings.link_range_m == 150.0
-    cfg.write_text(base.format(v="-1.0"))
+    _two_node_config(cfg, planner="link_range_m = -1.0\n")
     with pytest.raises(ConfigError) as e:
         load_config(cfg)
     assert e.value.key == "planner.link_range_m"
+
+
+def _two_node_config(path, channel: str = "", planner: str = ""):
+    """A planner configuration file: a base station and one robot 60 m away, one flow."""
+    path.write_text('[channel]\nc1_db = -40.0\nc2_db_per_m = 0.2\nnoise_w = 1e-10\nK = 5.0\n'
+                    + channel + ("[planner]\n" + planner if planner else "")
+                    + '[[nodes]]\nid = 0\nposition = [0.0, 0.0]\nfixed = true\np_max = 2e-5\n'
+                    '[[nodes]]\nid = 1\nposition = [60.0, 0.0]\np_max = 2e-5\n'
+                    '[[flows]]\ndest = 0\ndemand = {1 = 1.0}\n')
+    return path
