@@ -148,7 +148,7 @@ def bench_pooled(n: int, seeds: int, periods: int, jobs: int, pairs: int = 1,
                               .floodmin_copies, "seeds": seeds, "periods": periods,
                               "flight_min_per_run": flight / 60.0, "run_s_summed": wall,
                               "jobs": jobs,
-                              # agent-periods whose Floodmin heard every neighbour every round
+                              # agent-periods whose Floodmin completed (onboard.agent)
                               "floodmin_complete": float(np.mean([r[4] for r in res]))}
     for k in (100, 300, 500):
         if k > periods:

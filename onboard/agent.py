@@ -238,6 +238,13 @@ class AlgorithmParams:
     #: copy, 1.10x with two; bench/agent.py)
     floodmin_copies: int = 2
 
+    def __post_init__(self) -> None:
+        d = self.floodmin_diameter
+        if d is not None and not 1 <= d <= self.floodmin_rounds:
+            # R rounds certify at most R hops: a larger diameter would never complete
+            raise ValueError(f"floodmin_diameter must be in [1, floodmin_rounds = "
+                             f"{self.floodmin_rounds}], got {d}")
+
 
 @dataclass(frozen=True)
 class RateMode:

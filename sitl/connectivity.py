@@ -256,8 +256,8 @@ def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
 
 
 def floodmin_complete(agents: dict[int, Agent]) -> float:
-    """Share of the mobile agents' periods whose Floodmin heard every neighbour in every round
-    (the others take no coverage step)."""
+    """Share of the mobile agents' periods whose Floodmin completed, its reach covering the
+    topology (the others take no coverage step)."""
     recs = [r for a in agents.values() if not a.cfg.fixed for r in a.records]
     return sum(r.floodmin_complete for r in recs) / max(len(recs), 1)
 

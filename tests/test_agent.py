@@ -214,6 +214,13 @@ def test_a_spare_round_makes_up_for_a_lost_floodmin_message(diameter):
         assert all(np.linalg.norm(r.u1) > 0 for r in agents[3].records)
 
 
+def test_floodmin_diameter_must_fit_the_rounds():
+    assert AlgorithmParams(floodmin_rounds=4, floodmin_diameter=4).floodmin_diameter == 4
+    for d in (0, 5):
+        with pytest.raises(ValueError, match="floodmin_diameter"):
+            AlgorithmParams(floodmin_rounds=4, floodmin_diameter=d)
+
+
 def test_floodmin_reach_never_certifies_what_was_not_heard():
     """Reach is 1 + the least reach among the neighbours: a neighbour that only ever sent
     reach 0 (it heard nobody) caps this agent at 1 hop, whatever else arrives."""

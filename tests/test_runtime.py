@@ -160,6 +160,9 @@ def test_example_config_loads_with_documented_values():
       "rates": {"on_ground_loss": "connectivity"}}, "rates.on_ground_loss", "pairs"),
     ({"id": 1, "origin": ORIGIN, "timing": {"plan_s": 3},
       "rates": {"on_ground_loss": "panic"}}, "rates.on_ground_loss", "hold"),
+    # 3 rounds certify 3 hops at most
+    ({"id": 1, "origin": ORIGIN, "algorithm": {"floodmin_diameter": 4}},
+     "algorithm.floodmin_diameter", "[1, 3]"),
 ])
 def test_config_errors_name_file_key_and_expectation(doc, key, words):
     with pytest.raises(ConfigError) as e:
