@@ -46,17 +46,28 @@ def test_separation_is_kept():
 
 def test_infeasible_separation_falls_back_and_outside_vehicle_is_brought_in():
     f = SafetyFilter(SQUARE, max_step=5.0, min_separation=30.0)
-    # Crowded in a corner by two neighbours: separation cannot hold within the step.
-    r = f.filter(np.array([0.0, 0.0]), np.array([2.0, 2.0]),
-                 [np.array([20.0, 2.0]), np.array([2.0, 20.0])])
-    assert r.status in ("no_separation", "clamped", "ok")
-    assert f.inside_fence(r.x) and np.linalg.norm(r.x - [2.0, 2.0]) <= 5.0 + 1e-6
-    # Blown outside the fence: the setpoint is the nearest fence point.
+    nbs = [np.array([20.0, 2.0]), np.array([2.0, 20.0])]
+    # Crowded in a corner by two neighbours: 30 m from both needs x < -10 and y < -10, outside
+    # the fence. The documented first fallback drops separation and keeps fence + step, so
+    # the setpoint is the desired corner itself (2.8 m away, within the step).
+    r = f.filter(np.array([0.0, 0.0]), np.array([2.0, 2.0]), nbs)
+    assert r.status == "no_separation" and f.fallbacks == 1
+    assert r.x == pytest.approx([0.0, 0.0], abs=1e-4)
+    assert min(np.linalg.norm(r.x - p) for p in nbs) < 30.0      # separation really dropped
+    # Same crowding, desired beyond the step: fence + step still bind in the fallback (the
+    # 16-gon's vertex on the diagonal lies on the 5 m circle).
+    r = f.filter(np.array([10.0, 10.0]), np.array([2.0, 2.0]), nbs)
+    assert r.status == "no_separation" and f.fallbacks == 2
+    assert r.x == pytest.approx([2.0 + 5.0 / np.sqrt(2.0)] * 2, abs=1e-3)
+    assert f.inside_fence(r.x) and np.linalg.norm(r.x - [2.0, 2.0]) <= 5.0 + 1e-9
+    # Blown outside the fence: no point within the step is inside, so the filter holds
+    # ("hold") and the setpoint is the nearest fence point, beyond the step limit.
     r = f.filter(np.array([130.0, 50.0]), np.array([120.0, 50.0]))
+    assert r.status == "hold" and f.fallbacks == 3
     assert f.inside_fence(r.x, 1e-4) and r.x == pytest.approx([100.0, 50.0], abs=1e-3)
-    # NaN desired: hold.
+    # NaN desired: hold where it is (logged; the QP itself is feasible, so no fallback).
     r = f.filter(np.array([np.nan, 1.0]), np.array([40.0, 40.0]))
-    assert r.x == pytest.approx([40.0, 40.0], abs=1e-4)
+    assert r.x == pytest.approx([40.0, 40.0], abs=1e-4) and f.fallbacks == 3
 
 
 @settings(max_examples=300, deadline=None)
