@@ -1,9 +1,11 @@
 """Small sans-IO MAVLink client pieces: framing one byte stream, and commands with retries.
 
+:class:`Framer` cuts a byte stream into whole frames (length, header and checksum checked
+before anything else is judged); it is the one framing path of the project, used by
+:class:`MavPort` here, by the ground station's links and by the simulated vehicle.
 ``MavPort`` packs and parses MAVLink 2 frames on one byte stream (advancing the sequence
-number, which pymavlink's ``pack`` alone does not) and can log both directions to a tlog.
-Parsing goes through :func:`parse_stream`: pymavlink's robust parser with two repairs for
-noisy or hostile links (see its docstring); the simulated vehicle parses the same way.
+number, which pymavlink's ``pack`` alone does not), applies MAVLink 2 signing to whole frames
+and can log both directions to a tlog.
 ``CommandQueue`` sends ``COMMAND_LONG``s one at a time and retries each until its
 ``COMMAND_ACK`` arrives, as a ground station must over a lossy radio link; a refused command
 (pre-arm checks failing while the EKF warms up) is retried after a pause.
@@ -28,10 +30,11 @@ M = mavlink2
 _STX1, _STX2 = 0xFE, 0xFD
 log = logging.getLogger(__name__)
 
-#: Consumed bytes a parser may keep before its buffer is compacted.
-COMPACT_AT = 4096
 #: At most one warning about bad input per port in this many seconds (of the caller's clock).
 BAD_LOG_INTERVAL_S = 10.0
+#: Signing streams (link id, system, component) a port keeps before those never seen valid are
+#: dropped: a key holder making up sources must not grow the table without bound.
+MAX_STREAMS = 256
 
 
 def worth_logging(n: int) -> bool:
@@ -40,89 +43,229 @@ def worth_logging(n: int) -> bool:
     return n <= 3 or n % 1000 == 0
 
 
-def _wire_size(msgid: int) -> int:
-    """Largest payload of ``msgid`` (all extension fields), 255 for ids the dialect lacks."""
-    cls = M.mavlink_map.get(msgid)
-    return 255 if cls is None else cls.unpacker.size
+#: Per message id of the dialect: (CRC extra, largest payload).  A start marker followed by an
+#: id outside this table, or by a length its message cannot have, starts no frame.
+_MSG_INFO: dict[int, tuple[int, int]] = {
+    mid: (cls.crc_extra, cls.unpacker.size) for mid, cls in M.mavlink_map.items()}
+_SIG_LEN = M.MAVLINK_SIGNATURE_BLOCK_LEN
+#: A verdict on a frame (:meth:`Framer.feed`): how far to move on from its first byte.
+NOT_A_FRAME = 1
 
 
-def _rescan(mav: Any, data: bytes | bytearray) -> None:
-    """Put ``data`` back in front of the parser's unread bytes, to be parsed again."""
-    mav.buf = bytearray(data) + mav.buf[mav.buf_index:]
-    mav.buf_index = 0
-    mav.expected_length = M.HEADER_LEN_V1 + 2
+def frame_header(frame: bytes | bytearray) -> tuple[int, int, int, int, bool]:
+    """(message id, header length, system, component, signed) of a whole frame."""
+    if frame[0] == _STX2:
+        return (frame[7] | frame[8] << 8 | frame[9] << 16, 10, frame[5], frame[6],
+                bool(frame[2] & 1))
+    return frame[5], 6, frame[3], frame[4], False
 
 
-def parse_stream(mav: Any, data: bytes | bytearray, rescan: bool = True) -> list[Any]:
-    """The messages in ``data``: ``mav.parse_buffer`` (robust parsing) with two repairs.
+def crc_ok(frame: bytes | bytearray) -> bool:
+    """The frame's checksum holds (CRC-16/MCRF4XX over header and payload, then CRC extra)."""
+    msgid, hlen = frame_header(frame)[:2]
+    info = _MSG_INFO.get(msgid)
+    if info is None:
+        return False
+    end = hlen + frame[1]
+    crc = M.x25crc(bytes(frame[1:end]) + bytes((info[0],))).crc
+    return len(frame) >= end + 2 and frame[end] | frame[end + 1] << 8 == crc
 
-    * Resynchronisation (``rescan``).  pymavlink drops a frame that fails its CRC (or flags,
-      or signature) whole, but its start marker was most likely a byte of something else and
-      the true start of the next frame lies inside the dropped bytes: the valid frames in the
-      next 280 bytes are lost, and a stream of near-identical frames (heartbeats, one command
-      retried) can stay out of step for ever.  Here the bytes after the false marker are parsed
-      again.  A frame of an id the dialect lacks cannot have its CRC checked at all, so it is
-      treated the same way and returned as BAD_DATA: nothing in this project uses such ids.
-    * Compaction.  pymavlink frees its buffer only when it is exactly empty, so a stream that
-      always ends mid-frame (a serial port read in arbitrary chunks, or garbage) grows it
-      without bound; consumed bytes are dropped once there are ``COMPACT_AT`` of them.
+
+class Framer:
+    """One byte stream cut into whole MAVLink frames, as a MAVLink router's parser cuts it.
+
+    This is the one framing path of the project: the agent's ports (:class:`MavPort`), the
+    ground station's links and the simulated vehicle's serial ports all read through it.  As
+    in ArduPilot's ``mavlink_parse_char``, nothing is judged before it is known to be a frame:
+
+    * a candidate starts at a start marker (0xFD MAVLink 2, 0xFE MAVLink 1) whose header is
+      possible: a message id the dialect knows (a CRC cannot be checked without its CRC extra),
+      a payload no longer than that message's, no incompatibility flag but signing.  A header
+      that is not possible is noise at once, so a false marker does not hold back what follows
+      until its announced length has arrived;
+    * a candidate is handed to the caller's ``judge`` only when all of it is there.  The judge
+      checks the CRC (by decoding, or :func:`crc_ok`), then applies its own policy (signing,
+      ids it does not read), and says how far to move on: the frame's length (consumed, taken
+      or refused), :data:`NOT_A_FRAME` (the checksum failed: the marker was a byte of
+      something else, so the search resumes at the next byte, and the frames inside the false
+      frame's span are found), or the length less the signature block (a signed frame refused
+      by its signature, which may have been cut short and completed with the start of the
+      next frame: the signature's bytes are searched again);
+    * a candidate still incomplete at the end of the data is held, but if a whole frame with
+      a valid checksum starts after its marker, the held marker was noise and the search goes
+      on from there.  (A frame carried inside another's payload would be taken for such a
+      frame; this project tunnels no MAVLink inside MAVLink.)
+
+    Counters: ``noise`` (chunks of bytes that were no frame: a run of bytes without a start
+    marker, or one false marker), ``unknown`` (markers followed by an id outside the dialect,
+    counted apart from ``noise``), ``undecodable`` (whole frames whose checksum held but that
+    pymavlink could not decode), ``frames`` (whole frames: taken, refused or skipped).  Only
+    the bytes of an incomplete candidate are kept between calls (less than one frame).
     """
-    out = []
-    m = mav.parse_char(data)
-    while m is not None:
-        if isinstance(m, M.MAVLink_unknown):
-            m = M.MAVLink_bad_data(m.get_msgbuf(), f"unknown message id {m.get_msgId()}")
-            if rescan:
-                _rescan(mav, m.get_msgbuf()[1:])
-        elif rescan and m.get_type() == "BAD_DATA" and not m.reason.startswith("Bad prefix"):
-            _rescan(mav, m.get_msgbuf()[1:])
-        out.append(m)
-        m = mav.parse_char(b"")
-    if mav.buf_index >= COMPACT_AT:
-        del mav.buf[:mav.buf_index]
-        mav.buf_index = 0
-    return out
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+        self.noise = 0
+        self.unknown = 0
+        self.frames = 0
+        self.undecodable = 0    # whole frames with a valid checksum that pymavlink refused
+
+    @property
+    def bad(self) -> int:
+        """Chunks of received bytes that were no frame, or no frame pymavlink could decode."""
+        return self.noise + self.unknown + self.undecodable
+
+    @property
+    def pending(self) -> int:
+        """Bytes held: the start of a frame that has not all arrived."""
+        return len(self._buf)
+
+    def _span(self, buf: bytearray, i: int, n: int) -> int:
+        """Length of the candidate frame at ``buf[i]`` (a start marker): 0 when more bytes are
+        needed to tell, -1 when no frame can start there, -2 for an unknown message id."""
+        if buf[i] == _STX2:
+            if n - i < 10:
+                return 0
+            flags = buf[i + 2]
+            if flags & ~1:
+                return -1
+            msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+            flen = 12 + buf[i + 1] + (_SIG_LEN if flags else 0)
+        else:
+            if n - i < 6:
+                return 0
+            msgid, flen = buf[i + 5], 8 + buf[i + 1]
+        info = _MSG_INFO.get(msgid)
+        if info is None:
+            return -2
+        return -1 if buf[i + 1] > info[1] else flen
+
+    def _next_marker(self, buf: bytearray, i: int, n: int) -> int:
+        a, b = buf.find(_STX2, i), buf.find(_STX1, i)
+        if a < 0:
+            return n if b < 0 else b
+        return a if b < 0 else min(a, b)
+
+    def _whole_frame_after(self, buf: bytearray, i: int, n: int) -> int:
+        """The first marker after ``i`` that starts a whole frame with a valid checksum."""
+        j = self._next_marker(buf, i + 1, n)
+        while j < n:
+            flen = self._span(buf, j, n)
+            if flen > 0 and j + flen <= n and crc_ok(buf[j:j + flen]):
+                return j
+            j = self._next_marker(buf, j + 1, n)
+        return -1
+
+    def feed(self, data: bytes | bytearray, judge: Callable[[bytes], int]) -> None:
+        """Add received bytes; ``judge(frame)`` is called on each whole candidate, in order, and
+        returns how far to move on from its first byte (see the class docstring)."""
+        buf = self._buf
+        buf += data
+        i, n = 0, len(buf)
+        while i < n:
+            c = buf[i]
+            if c != _STX2 and c != _STX1:
+                self.noise += 1
+                i = self._next_marker(buf, i + 1, n)
+                continue
+            flen = self._span(buf, i, n)
+            if flen < 0:
+                if flen == -2:
+                    self.unknown += 1
+                else:
+                    self.noise += 1
+                i += 1
+                continue
+            if flen == 0 or n - i < flen:
+                j = self._whole_frame_after(buf, i, n)
+                if j < 0:
+                    break
+                self.noise += 1
+                i = j
+                continue
+            step = judge(bytes(buf[i:i + flen]))
+            if step == NOT_A_FRAME:
+                self.noise += 1
+            else:
+                self.frames += 1
+            i += step if 0 < step <= flen else flen
+        del buf[:i]
+
+    def messages(self, data: bytes | bytearray, mav: Any) -> list[Any]:
+        """Add received bytes and decode every whole frame with ``mav`` (pymavlink, which
+        checks the CRC and, if ``mav`` has a key, the signature): the messages, in order."""
+        out: list[Any] = []
+
+        def judge(frame: bytes) -> int:
+            try:
+                out.append(mav.decode(bytearray(frame)))
+            except M.MAVError as e:
+                if "CRC" in str(e.message):
+                    return NOT_A_FRAME
+                self.undecodable += 1
+            return len(frame)
+
+        self.feed(data, judge)
+        return out
 
 
 class MavPort:
     """One MAVLink byte stream seen from a client: frames out, messages in.
 
-    ``ignore`` lists message ids the consumer never reads: their frames are delimited by the
-    header's length and logged, but not decoded (``ignored`` counts them). ``twins`` maps a
-    message id to the id it duplicates (SiK's legacy ``RADIO`` after each ``RADIO_STATUS``):
-    a frame whose payload equals the frame just before it, of the id it twins, is logged and
-    counted in ``twins_dropped`` instead of decoded. Everything else goes through pymavlink
-    frame by frame, so checksums, signing and its counters apply as usual.
+    Received bytes go through a :class:`Framer`; each whole frame is then judged here:
 
-    ``signing`` (:class:`onboard.signing.Signing`) signs every frame sent and accepts only
-    frames signed with the key, plus the unsigned (id, system, component) it allows; ``sig``
-    counts what signing made of each frame. ``epoch_s`` is the Unix time at the caller's time
-    0 (signature timestamps follow the caller's clock).
+    * with ``signing``, an unsigned frame from a source it does not allow is refused first
+      (``sig.unsigned_rejected``);
+    * ``ignore`` lists message ids the consumer never reads: their frames are checked (CRC) and
+      logged, but not decoded, nor their signatures checked (``ignored`` counts them);
+    * ``twins`` maps a message id to the id it duplicates (SiK's legacy ``RADIO`` after each
+      ``RADIO_STATUS``): a frame whose payload equals the frame just before it, of the id it
+      twins, is checked and logged and counted in ``twins_dropped`` instead of decoded;
+    * ``signing`` (:class:`onboard.signing.Signing`) signs every frame sent and accepts only
+      frames signed with the key, plus the unsigned (id, system, component) it allows; ``sig``
+      counts what signing made of each whole frame.  Frames refused by signing are logged as
+      they arrived.  ``epoch_s`` is the Unix time at the caller's time 0 (signature
+      timestamps follow the caller's clock);
+    * everything else is decoded by pymavlink (``received``).
+
+    ``bad`` counts the chunks that were no frame (noise, bad checksums, impossible headers,
+    unknown ids).
     """
 
     def __init__(self, sysid: int, compid: int, tlog: TlogWriter | None = None,
                  ignore: Iterable[int] = (), twins: Mapping[int, int] | None = None,
                  signing: Signing | None = None, epoch_s: float = 0.0) -> None:
         self.mav = M.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self.mav.robust_parsing = True
+        self.framer = Framer()
         self.signing = signing
         self.epoch_s = epoch_s
         self.sig = SigningCounters()
         self._sig_logged, self._sig_log_t = 0, -math.inf
+        self._unsigned_pass = False
+        # streams that carried a valid signature, most recent last (see _bound_streams)
+        self._good_streams: dict[tuple[int, int, int], None] = {}
         if signing is not None:
             apply_signing(self.mav, signing, epoch_s)
+            # pymavlink asks this for every frame without a valid signature: only the frame
+            # being decoded, already allowed by its source in _judge, passes
+            self.mav.signing.allow_unsigned_callback = lambda _mav, _msgid: self._unsigned_pass
         self.tlog = tlog
         self._out = bytearray()
-        self._in = bytearray()
         self.ignore = frozenset(ignore)
         self.twins = dict(twins or {})
         self._prev: tuple[int, bytes] = (-1, b"")
+        self._now = 0.0
+        self._got: list[Any] = []
         self.sent = 0
         self.received = 0
-        self.bad = 0            # BAD_DATA chunks: noise, bad CRCs, unknown ids, ...
         self._bad_logged, self._bad_log_t = 0, -math.inf
         self.ignored = 0
         self.twins_dropped = 0
+
+    @property
+    def bad(self) -> int:
+        """Chunks of received bytes that were no frame, or no frame pymavlink could decode."""
+        return self.framer.bad
 
     def send(self, msg: Any, now: float) -> None:
         """Queue one message as a MAVLink 2 frame."""
@@ -154,8 +297,13 @@ class MavPort:
         """Parse received bytes; returns the valid messages (bad data is counted, not raised)."""
         if self.signing is not None:
             self._clock(now)
-        out = self._feed_framed(data, now) if self.ignore or self.twins or self.signing \
-            else self._parse(data, now)
+        self._now = now
+        self._got = got = []
+        self.framer.feed(data, self._judge)
+        self._got = []
+        self.received += len(got)
+        if self.signing is not None:
+            self._bound_streams()
         rejected = self.sig.unsigned_rejected + self.sig.bad_signature
         if rejected > self._sig_logged and now - self._sig_log_t >= BAD_LOG_INTERVAL_S:
             log.warning("port %d/%d: %d frames rejected by signing since the last report "
@@ -163,116 +311,91 @@ class MavPort:
                         self.mav.srcSystem, self.mav.srcComponent, rejected - self._sig_logged,
                         self.sig.unsigned_rejected, self.sig.bad_signature)
             self._sig_logged, self._sig_log_t = rejected, now
-        if self.bad > self._bad_logged and now - self._bad_log_t >= BAD_LOG_INTERVAL_S:
+        bad = self.bad
+        if bad > self._bad_logged and now - self._bad_log_t >= BAD_LOG_INTERVAL_S:
             # rate-limited: a noisy or hostile link must not flood the log
             log.warning("port %d/%d: %d bad MAVLink chunks since the last report (%d in all)",
-                        self.mav.srcSystem, self.mav.srcComponent, self.bad - self._bad_logged,
-                        self.bad)
-            self._bad_logged, self._bad_log_t = self.bad, now
-        return out
+                        self.mav.srcSystem, self.mav.srcComponent, bad - self._bad_logged, bad)
+            self._bad_logged, self._bad_log_t = bad, now
+        return got
 
-    def _parse(self, data: bytes | bytearray, now: float, rescan: bool = True) -> list[Any]:
-        good = []
-        for m in parse_stream(self.mav, data, rescan):
-            if m.get_type() == "BAD_DATA":
-                self.bad += 1
-                continue
-            good.append(m)
-            if self.tlog is not None:
-                self.tlog.write_frame(bytes(m.get_msgbuf()), now)
-        self.received += len(good)
-        return good
+    def _log(self, frame: bytes) -> None:
+        if self.tlog is not None:
+            self.tlog.write_frame(frame, self._now)
+
+    def _judge(self, frame: bytes) -> int:
+        """One whole candidate frame: checked, then taken, refused or skipped (Framer.feed)."""
+        msgid, hlen, sysid, compid, signed = frame_header(frame)
+        s = self.signing
+        if s is not None and not signed and (msgid, sysid, compid) not in s.unsigned_ok:
+            if not crc_ok(frame):
+                return NOT_A_FRAME
+            self.sig.unsigned_rejected += 1
+            self._prev = (-1, b"")
+            self._log(frame)                # what arrived, even if refused
+            return len(frame)
+        if msgid in self.ignore:
+            if not crc_ok(frame):
+                return NOT_A_FRAME
+            self.ignored += 1
+            self._log(frame)
+            return len(frame)
+        payload = frame[hlen:hlen + frame[1]]
+        twin_of = self.twins.get(msgid)
+        if twin_of is not None and self._prev == (twin_of, payload):
+            if not crc_ok(frame):
+                return NOT_A_FRAME
+            self.twins_dropped += 1
+            self._log(frame)
+            return len(frame)
+        if s is not None and not signed:
+            self._unsigned_pass = True      # allowed above, by its source
+        try:
+            m = self.mav.decode(bytearray(frame))
+        except M.MAVError as e:
+            if str(e.message).startswith("Invalid signature"):
+                # a whole frame (its checksum held), refused by its signature
+                self.sig.bad_signature += 1
+                self._prev = (-1, b"")
+                self._log(frame)
+                return len(frame) - _SIG_LEN
+            if "CRC" in str(e.message):
+                return NOT_A_FRAME
+            self.framer.undecodable += 1
+            self._prev = (-1, b"")
+            return len(frame)
+        finally:
+            self._unsigned_pass = False
+        if s is not None:
+            if signed:
+                self.sig.signed_ok += 1
+                key = (frame[-_SIG_LEN], sysid, compid)
+                self._good_streams.pop(key, None)
+                self._good_streams[key] = None
+            else:
+                self.sig.unsigned_ok += 1
+        self._prev = (msgid, payload)
+        self._log(frame)
+        self._got.append(m)
+        return len(frame)
+
+    def _bound_streams(self) -> None:
+        st = self.mav.signing.stream_timestamps
+        if len(st) <= MAX_STREAMS:
+            return
+        for k in [k for k in st if k not in self._good_streams]:
+            del st[k]
+        # then the streams valid longest ago (replay protection for them restarts from this
+        # port's clock, which only moves forward)
+        while len(self._good_streams) > MAX_STREAMS // 2:
+            old = next(iter(self._good_streams))
+            del self._good_streams[old]
+            st.pop(old, None)
 
     def _clock(self, now: float) -> None:
         # Signature timestamps never run back, and a new stream is judged against this clock.
         s = self.mav.signing
         s.timestamp = max(s.timestamp, signing_timestamp(self.epoch_s + now))
-
-    def _signed(self, frame: bytes, stx: int, msgid: int, now: float) -> list[Any] | None:
-        """One complete frame through the signing policy; None: rejected before decoding."""
-        assert self.signing is not None
-        if stx == _STX2 and frame[2] & 1:
-            before = self.mav.signing.badsig_count
-            got = self._parse(frame, now, rescan=False)
-            if got:
-                self.sig.signed_ok += 1
-            elif self.mav.signing.badsig_count > before:
-                self.sig.bad_signature += 1
-                self.bad -= 1           # counted here, not as line noise
-                if self.tlog is not None:
-                    self.tlog.write_frame(frame, now)
-                return None             # a whole frame, refused: no resynchronisation
-            return got
-        src = (frame[3], frame[4]) if stx == _STX1 else (frame[5], frame[6])
-        if (msgid, *src) not in self.signing.unsigned_ok:
-            self.sig.unsigned_rejected += 1
-            if self.tlog is not None:
-                self.tlog.write_frame(frame, now)   # what arrived, even if refused
-            return None
-        got = self._parse(frame, now, rescan=False)
-        if got:
-            self.sig.unsigned_ok += 1
-        return got
-
-    def _feed_framed(self, data: bytes, now: float) -> list[Any]:
-        buf = self._in
-        buf += data
-        out: list[Any] = []
-        i, n = 0, len(buf)
-        while i < n:
-            stx = buf[i]
-            if stx == _STX2:
-                if n - i < 10:
-                    break
-                flen = 12 + buf[i + 1] + (13 if buf[i + 2] & 1 else 0)
-                msgid, hlen = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16, 10
-            elif stx == _STX1:
-                if n - i < 6:
-                    break
-                flen, msgid, hlen = 8 + buf[i + 1], buf[i + 5], 6
-            else:
-                # Not a frame start: pymavlink reports the run of garbage as bad data.
-                j = i + 1
-                while j < n and buf[j] != _STX2 and buf[j] != _STX1:
-                    j += 1
-                out += self._parse(buf[i:j], now)
-                i = j
-                continue
-            if msgid in self.ignore and buf[i + 1] > _wire_size(msgid):
-                # An undecoded frame goes unchecked too: a length no such message has means a
-                # false start marker, which would swallow up to 280 bytes of what follows.
-                self.bad += 1
-                i += 1
-                continue
-            if n - i < flen:
-                break
-            frame = bytes(buf[i:i + flen])
-            i += flen
-            payload = frame[hlen:hlen + frame[1]]
-            twin_of = self.twins.get(msgid)
-            if msgid in self.ignore or (twin_of is not None
-                                        and self._prev == (twin_of, payload)):
-                if msgid in self.ignore:
-                    self.ignored += 1
-                else:
-                    self.twins_dropped += 1
-                if self.tlog is not None:
-                    self.tlog.write_frame(frame, now)
-                continue
-            if self.signing is not None:
-                got = self._signed(frame, stx, msgid, now)
-                if got is None:
-                    continue
-            else:
-                got = self._parse(frame, now, rescan=False)
-            if not got:
-                # Most likely a false start marker: look for the true frame from the next byte.
-                i -= flen - 1
-            self._prev = (msgid, payload) if got else (-1, b"")
-            out += got
-        # What is left is shorter than the frame its header announces (at most 280 bytes).
-        del buf[:i]
-        return out
 
 
 @dataclass

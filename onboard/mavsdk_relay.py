@@ -19,9 +19,7 @@ import socket
 from pathlib import Path
 from typing import Any
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
-from onboard.mavio import parse_stream
+from onboard.mavio import NOT_A_FRAME, Framer, crc_ok
 from onboard.tlog import TlogWriter
 
 #: Largest datagram read from MAVSDK in one call (a MAVLink 2 frame is at most 280 bytes).
@@ -32,27 +30,34 @@ DIRECTIONS = ("from_autopilot", "to_autopilot")
 
 
 class FrameLog:
-    """Both directions of a relayed link: bytes in, complete frames into one tlog."""
+    """Both directions of a relayed link: bytes in, complete frames into one tlog.
+
+    Frames are cut by the project's framing path and checked (CRC), not decoded: the relay
+    only logs them.  ``unlogged`` counts the chunks that were no frame.
+    """
 
     def __init__(self, tlog: TlogWriter | None) -> None:
         self.tlog = tlog
-        self._parsers: dict[str, Any] = {}
-        for d in DIRECTIONS:
-            mav = mavlink2.MAVLink(None)
-            mav.robust_parsing = True
-            self._parsers[d] = mav
+        self._framers = {d: Framer() for d in DIRECTIONS}
         self.frames = dict.fromkeys(DIRECTIONS, 0)
-        self.unlogged = dict.fromkeys(DIRECTIONS, 0)
+
+    @property
+    def unlogged(self) -> dict[str, int]:
+        """Per direction, the chunks of bytes that were no frame."""
+        return {d: f.bad for d, f in self._framers.items()}
 
     def seen(self, direction: str, data: bytes, now: float) -> None:
         """``data`` went ``direction`` at ``now`` (monotonic seconds, as the tlog's epoch)."""
-        for m in parse_stream(self._parsers[direction], data):
-            if m.get_type() == "BAD_DATA":
-                self.unlogged[direction] += 1
-                continue
+
+        def judge(frame: bytes) -> int:
+            if not crc_ok(frame):
+                return NOT_A_FRAME
             self.frames[direction] += 1
             if self.tlog is not None:
-                self.tlog.write_frame(bytes(m.get_msgbuf()), now)
+                self.tlog.write_frame(frame, now)
+            return len(frame)
+
+        self._framers[direction].feed(data, judge)
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:

@@ -138,10 +138,29 @@ def apply_signing(mav: Any, s: Signing, unix_now: float) -> None:
 
     pymavlink checks signatures and timestamps; the unsigned frames it may take are the
     ``unsigned_ok`` message ids (the caller checks their source before handing them over).
+    pymavlink records a stream's timestamp before it checks the signature, so one forged frame
+    with a far-future timestamp would make every genuine frame after it look replayed: here a
+    failed check leaves the stream's timestamp as it was.
     """
     ids = frozenset(m for m, _, _ in s.unsigned_ok)
-    mav.signing.secret_key = s.key
-    mav.signing.link_id = s.link_id
-    mav.signing.sign_outgoing = True
-    mav.signing.allow_unsigned_callback = lambda _mav, msgid: msgid in ids
-    mav.signing.timestamp = max(mav.signing.timestamp, timestamp(unix_now))
+    sg = mav.signing
+    sg.secret_key = s.key
+    sg.link_id = s.link_id
+    sg.sign_outgoing = True
+    sg.allow_unsigned_callback = lambda _mav, msgid: msgid in ids
+    sg.timestamp = max(sg.timestamp, timestamp(unix_now))
+    check = mav.check_signature
+
+    def check_keeping_stream(msgbuf: bytearray, system: int, component: int) -> bool:
+        stream = (msgbuf[-13], system, component)
+        before = sg.stream_timestamps.get(stream)
+        ok = check(msgbuf, system, component)
+        if not ok:
+            if before is None:
+                sg.stream_timestamps.pop(stream, None)
+            else:
+                sg.stream_timestamps[stream] = before
+        return bool(ok)
+
+    # pymavlink calls self.check_signature: an instance attribute takes its place
+    mav.check_signature = check_keeping_stream

@@ -78,7 +78,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from onboard.mavio import BAD_LOG_INTERVAL_S, parse_stream
+from onboard.mavio import BAD_LOG_INTERVAL_S, Framer
 from sitl import vehicle_params as vp
 from sitl.vehicle_geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from sitl.vehicle_physics import GaussMarkov, Limits, PointMass, wrap_pi
@@ -169,11 +169,11 @@ class _Cmd:
 
 
 class _Port:
-    __slots__ = ("due", "intervals", "mav", "out")
+    __slots__ = ("due", "framer", "intervals", "mav", "out")
 
     def __init__(self, sysid: int) -> None:
         self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
-        self.mav.robust_parsing = True
+        self.framer = Framer()
         self.out = bytearray()
         self.intervals: dict[int, float] = {}
         self.due: dict[int, float] = {}
@@ -316,13 +316,9 @@ class SimVehicle(Telemetry):
             self.stats["before_boot"] += len(data)
             return
         p = self._ports[port]
-        try:
-            msgs = parse_stream(p.mav, data)
-        except Exception:
-            # robust_parsing makes pymavlink return bad data instead of raising; anything it
-            # still raises is a garbled frame, never a reason to stop
-            self.stats["bad_data"] += 1
-            return
+        bad = p.framer.bad
+        msgs = p.framer.messages(data, p.mav)
+        self.stats["bad_data"] += p.framer.bad - bad
         for msg in msgs:
             self._dispatch(port, msg)
         bad = self.stats["bad_data"]
