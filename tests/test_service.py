@@ -482,8 +482,14 @@ def test_charge_solve_time_delays_the_release():
     rec = sim.gs.records[-1]
     assert rec["requested_t"] == 2.0 and rec["sent_t"] is None and rec["solve_s"] > 0
     assert all(a.plans == [] for a in sim.agents.values())
+    release = 2.0 + rec["solve_s"]
     due = sim.gs.deadline()
-    assert due == pytest.approx(2.0 + rec["solve_s"])
+    while due < release - 1e-6:
+        # the station's other timers (its heartbeat, retries) may come first if the solve was slow
+        sim.flush_out(due)
+        assert rec["sent_t"] is None and all(a.plans == [] for a in sim.agents.values())
+        due = sim.gs.deadline()
+    assert due == pytest.approx(release)
     assert sim.gs.run(due - 1e-6) == {}
     sim.flush_out(due)
     assert rec["sent_t"] == due
