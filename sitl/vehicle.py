@@ -60,9 +60,15 @@ Behaviour (ArduCopter sources followed: ``ArduCopter/GCS_MAVLink_Copter.cpp``,
   wanders by the estimate's error) and wind (mean, for airspeed and attitude; gusts as an
   uncompensated Gauss-Markov velocity).  All randomness comes from ``random.Random(seed)``: the
   same configuration, seed and inputs produce identical bytes.
+* MAVLink 2 signing as ArduPilot does it (``sitl.vehicle_signing``): a key from SETUP_SIGNING
+  (refused while armed) or already stored (``VehicleConfig.signing_key``); once keyed every port
+  signs what it sends (link id = port) and takes only frames signed with the key, except
+  RADIO_STATUS / RADIO from anyone and anything on SERIAL0 (ArduPilot's USB channel);
+  ``MAVn_OPTIONS`` bit 0 keeps a port out of signing.  An all-zero key and timestamp turn it
+  off.  ``stats`` count what signing took and refused.
 
 Not simulated: missions (AUTO cannot be entered armed), fences (FENCE_* are parameters only),
-RC input, batteries draining, failsafes, signing, acceleration-only GUIDED targets (held as a
+RC input, batteries draining, failsafes, acceleration-only GUIDED targets (held as a
 stop), modes other than ``SIMULATED_MODES`` (refused with MAV_RESULT_FAILED).
 """
 
@@ -82,6 +88,7 @@ from onboard.mavio import BAD_LOG_INTERVAL_S, Framer
 from sitl import vehicle_params as vp
 from sitl.vehicle_geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from sitl.vehicle_physics import GaussMarkov, Limits, PointMass, wrap_pi
+from sitl.vehicle_signing import OPTION_SIGNING_DISABLED, StoredKey, VehicleSigning
 from sitl.vehicle_telemetry import SUPPORTED_MESSAGES, Telemetry
 
 M = mavlink2
@@ -151,6 +158,11 @@ class VehicleConfig:
     stream_param_style: str = "MAV"
     #: Parameter values at boot, like SITL's --defaults files.
     params: dict[str, float] = field(default_factory=dict)
+    #: MAVLink 2 signing key already in storage (32 bytes; None: no key stored), and the
+    #: timestamp stored with it (10 us units since 2015-01-01), as a reboot reads them back
+    #: (``SimVehicle.signing.stored``).  Set at run time by SETUP_SIGNING.
+    signing_key: bytes | None = field(default=None, repr=False)
+    signing_timestamp: int = 0
 
 
 @dataclass
@@ -218,7 +230,9 @@ class SimVehicle(Telemetry):
         self._now = cfg.boot_time
         self._rng = random.Random(cfg.seed)
         # invalid: setpoints and parameter values refused (NaN, out of range); refused:
-        # commands answered with anything but ACCEPTED / IN_PROGRESS
+        # commands answered with anything but ACCEPTED / IN_PROGRESS, SETUP_SIGNING while armed.
+        # The signing counters (signed_ok, unsigned_ok, unsigned_refused, bad_signature) are
+        # added by VehicleSigning; per port in self.signing.counters.
         self.stats: dict[str, int] = {"frames": 0, "bad_data": 0, "ignored": 0,
                                       "not_for_us": 0, "before_boot": 0, "invalid": 0,
                                       "refused": 0}
@@ -226,6 +240,10 @@ class SimVehicle(Telemetry):
 
         self._init_params(cfg)
         self._ports = [_Port(self.sysid) for _ in range(cfg.ports)]
+        stored = None if cfg.signing_key is None else \
+            StoredKey(bytes(cfg.signing_key), cfg.signing_timestamp)
+        self.signing = VehicleSigning([p.mav for p in self._ports], stored,
+                                      self._signing_option_disabled, self.stats)
         for i, port in enumerate(self._ports):
             port.intervals[M.MAVLINK_MSG_ID_HEARTBEAT] = 1.0
             port.due[M.MAVLINK_MSG_ID_HEARTBEAT] = self._t0 + cfg.warmup.boot
@@ -288,6 +306,7 @@ class SimVehicle(Telemetry):
             M.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
             M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_set_position_target_local,
             M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_set_position_target_global,
+            M.MAVLINK_MSG_ID_SETUP_SIGNING: self._on_setup_signing,
         }
         self._commands: dict[int, Callable[[int, _Cmd], int]] = {
             M.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
@@ -316,11 +335,18 @@ class SimVehicle(Telemetry):
             self.stats["before_boot"] += len(data)
             return
         p = self._ports[port]
+        sg = self.signing
+        if sg.enabled:
+            self._signing_clock()
         bad = p.framer.bad
-        msgs = p.framer.messages(data, p.mav)
+        # a signed port judges each whole frame by ArduPilot's policy (sitl.vehicle_signing)
+        msgs = sg.feed(port, p.framer, data) if sg.active[port] else \
+            p.framer.messages(data, p.mav)
         self.stats["bad_data"] += p.framer.bad - bad
         for msg in msgs:
             self._dispatch(port, msg)
+        if sg.enabled:
+            sg.log_refusals(self.sysid, now)
         bad = self.stats["bad_data"]
         if bad > self._bad_logged and now - self._bad_log_t >= BAD_LOG_INTERVAL_S:
             log.warning("vehicle %d: %d bad MAVLink chunks since the last report (%d in all)",
@@ -350,6 +376,8 @@ class SimVehicle(Telemetry):
     def poll(self, now: float) -> dict[int, bytes]:
         """Advance to ``now`` and return the frames due per port (ports with none are left out)."""
         self.advance(now)
+        if self.signing.enabled:
+            self._signing_clock()
         return {i: self.outgoing(i) for i, p in enumerate(self._ports) if p.out}
 
     def next_deadline(self) -> float:
@@ -452,6 +480,9 @@ class SimVehicle(Telemetry):
                 name = vp.stream_param_name(cfg.stream_param_style, i, stream)
                 self._add_param(name, vp.INT16, 0)
                 self._stream_param[name] = (i, stream)
+            if cfg.stream_param_style == "MAV":
+                # GCS_MAVLINK's options (bit 0: no signing on this link), read at key load
+                self._add_param(f"MAV{i + 1}_OPTIONS", vp.INT16, 0)
         for name, value in cfg.params.items():
             if name not in self._params:
                 raise ValueError(f"unknown parameter {name!r} in VehicleConfig.params")
@@ -463,6 +494,10 @@ class SimVehicle(Telemetry):
         self._params[name] = float(value)
         self._ptypes[name] = ptype
         self._param_order.append(name)
+
+    def _signing_option_disabled(self, port: int) -> bool:
+        v = self._params.get(f"MAV{port + 1}_OPTIONS", 0.0)
+        return bool(int(v) & OPTION_SIGNING_DISABLED)
 
     def _boot_time_rate(self, port: int, stream: str) -> float:
         return self._params[vp.stream_param_name(self.config.stream_param_style, port, stream)]
@@ -586,6 +621,7 @@ class SimVehicle(Telemetry):
 
     def _ev_gps(self, t: float) -> None:
         self._text(M.MAV_SEVERITY_INFO, "GPS 1: detected u-blox")
+        self._signing_clock()
 
     def _ev_origin(self, t: float) -> None:
         self._origin_set = True
@@ -600,6 +636,12 @@ class SimVehicle(Telemetry):
 
     def _gps_ok(self) -> bool:
         return self._now >= self._t0 + self.config.warmup.gps
+
+    def _signing_clock(self) -> None:
+        # AP_RTC takes GPS time while disarmed (once armed, none from the same source), and
+        # each time raises the signing timestamps
+        if self._gps_ok() and not self.armed:
+            self.signing.clock_set(self.config.epoch_unix + self._now, self._now - self._t0)
 
     def _broadcast_home(self) -> None:
         # Copter::set_home sends HOME_POSITION and GPS_GLOBAL_ORIGIN to every GCS
@@ -932,6 +974,18 @@ class SimVehicle(Telemetry):
                                                         msg.get_srcSystem(),
                                                         msg.get_srcComponent())
         self._queue(port, ack)
+
+    def _on_setup_signing(self, port: int, msg: Any) -> None:
+        # GCS_MAVLINK::handle_setup_signing; it got here past this port's signing policy
+        if not self._for_me(msg):
+            return
+        if self.armed:
+            p = self._ports[port]
+            self._queue(port, p.mav.statustext_encode(
+                M.MAV_SEVERITY_WARNING, b"ERROR: Won't setup signing when armed"))
+            self.stats["refused"] += 1
+            return
+        self.signing.setup(bytes(msg.secret_key), msg.initial_timestamp)
 
     def _on_request_data_stream(self, port: int, msg: Any) -> None:
         if not self._for_me(msg):
@@ -1272,6 +1326,8 @@ class SimVehicle(Telemetry):
         p.mav.seq = (p.mav.seq + 1) % 256  # as MAVLink.send() does; pack() alone does not
 
     def _send(self, port: int, msgid: int, t: float) -> None:
+        if msgid == M.MAVLINK_MSG_ID_HEARTBEAT and self.signing.stored is not None:
+            self.signing.save(t - self._t0)     # GCS_MAVLINK::send_message(MSG_HEARTBEAT)
         msg = self._build(port, msgid, t)
         if msg is not None:
             self._queue(port, msg)
