@@ -556,9 +556,10 @@ def _check(rig: Rig, rep: Report) -> None:
             rep.failures.append(Failure("probe", "", f"{type(e).__name__}: {e}", ""))
 
 
-def _parser_len(mav: Any, port: Any = None) -> int:
-    """Bytes a parser holds: pymavlink's buffer, and a MavPort's own framing buffer."""
-    return len(mav.buf) + len(getattr(port, "_in", b""))
+def _parser_len(port: Any) -> int:
+    """Bytes a port's framer holds (a MavPort, a GcsLink or a vehicle port): at most the start
+    of one frame."""
+    return int(getattr(port, "port", port).framer.pending)
 
 
 def _parse(rx: Any, data: bytes) -> list[Any]:
@@ -868,7 +869,7 @@ class AgentRig:
     def sizes(self) -> dict[str, int]:
         """Parser buffers, send queues, the agent's dicts and logs."""
         a = self.agent
-        out = {f"parser_buf.{n}": _parser_len(p.mav, p) for n, p in a.ports.items()}
+        out = {f"parser_buf.{n}": _parser_len(p) for n, p in a.ports.items()}
         out.update({f"out_queue.{n}": len(p._out) for n, p in a.ports.items()})
         out["event_z"] = len(a.event_z)
         out["flood_rounds"] = sum(len(v) for v in a._flood.values())
@@ -885,7 +886,7 @@ class AgentRig:
     def caps(self) -> dict[str, int]:
         """Bounds that hold whatever the input (logs: a generous rate per virtual minute)."""
         minutes = max(self.now / 60.0, 1.0)
-        out = {f"parser_buf.{n}": 4 * MAX_FRAME + 4096 for n in self.agent.ports}
+        out = {f"parser_buf.{n}": MAX_FRAME for n in self.agent.ports}
         out.update({f"out_queue.{n}": 0 for n in self.agent.ports})   # after run(): drained
         out.update({"event_z": 64, "flood_rounds": 256 * len(self.RADIOS),
                     "neighbour_pos": len(self.RADIOS), "last_good_pos": len(self.RADIOS),
@@ -1088,7 +1089,7 @@ class VehicleRig:
         v = self.v
         out: dict[str, int] = {}
         for i, p in enumerate(v._ports):
-            out[f"parser_buf.{i}"] = _parser_len(p.mav)
+            out[f"parser_buf.{i}"] = _parser_len(p)
             out[f"out_queue.{i}"] = len(p.out)
             out[f"intervals.{i}"] = len(p.intervals) + len(p.due)
         out["params"] = len(v._params)
@@ -1101,7 +1102,7 @@ class VehicleRig:
         from sitl.vehicle_telemetry import SUPPORTED_MESSAGES
         out: dict[str, int] = {}
         for i in range(self.v.ports):
-            out[f"parser_buf.{i}"] = 4 * MAX_FRAME + 4096
+            out[f"parser_buf.{i}"] = MAX_FRAME
             out[f"out_queue.{i}"] = 0          # drained by every poll
             out[f"intervals.{i}"] = 2 * len(SUPPORTED_MESSAGES)
         out.update({"params": len(self.param_names), "timers": 8, "guided_speeds": 3})
@@ -1303,13 +1304,13 @@ class GroundRig:
 
     def sizes(self) -> dict[str, int]:
         """Parser buffer, send queue, decoded tables."""
-        return {"parser_buf": _parser_len(self.port.mav, self.port),
+        return {"parser_buf": _parser_len(self.port),
                 "out_queue": len(self.port._out),
                 "xhat": len(self.xhat), "acks": len(self.acks), "plans": len(self.plans)}
 
     def caps(self) -> dict[str, int]:
         """Bounds that hold whatever the input (ids are one byte)."""
-        return {"parser_buf": 4 * MAX_FRAME + 4096, "out_queue": 0, "xhat": 256, "acks": 256,
+        return {"parser_buf": MAX_FRAME, "out_queue": 0, "xhat": 256, "acks": 256,
                 "plans": 256}
 
     def health(self) -> dict[str, Any]:
@@ -1604,7 +1605,7 @@ class GcsRig:
         link = self.gs.links.get(port)
         if link is not None:   # the parser's buffer right after each read (its peak)
             key = f"parser_buf.{port}"
-            self._peak[key] = max(self._peak.get(key, 0), len(link.mav.buf))
+            self._peak[key] = max(self._peak.get(key, 0), _parser_len(link))
 
     def _tables(self) -> dict[str, int]:
         gs = self.gs
@@ -1971,11 +1972,11 @@ class GcsRig:
         out: dict[str, int] = {}
         for port, link in gs.links.items():
             key = f"parser_buf.{port}"
-            out[key] = max(self._peak.pop(key, 0), len(link.mav.buf))
-            out[f"out_queue.{port}"] = len(link._out)
+            out[key] = max(self._peak.pop(key, 0), _parser_len(link))
+            out[f"out_queue.{port}"] = len(link.port._out)
             if self.signed:
                 out[f"signing_streams.{port}"] = len(link.mav.signing.stream_timestamps)
-                out[f"good_streams.{port}"] = len(link._good_streams)
+                out[f"good_streams.{port}"] = len(link.port._good_streams)
         for k, v in self._tables().items():
             out[k] = max(self._peak.pop(k, 0), v)
         out.update({"records": len(gs.records), "log_records": self.log.count})
@@ -1987,7 +1988,7 @@ class GcsRig:
         ports = len(self.gs.links)
         out: dict[str, int] = {}
         for port in self.gs.links:
-            out[f"parser_buf.{port}"] = 4 * MAX_FRAME + 4096
+            out[f"parser_buf.{port}"] = MAX_FRAME
             out[f"out_queue.{port}"] = 0                  # drained by every run()
             if self.signed:
                 out[f"signing_streams.{port}"] = MAX_STREAMS

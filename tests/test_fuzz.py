@@ -14,19 +14,17 @@ import logging
 import math
 import random
 import struct
-from itertools import pairwise
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from groundstation import plan_io
-from groundstation.link import MAX_STREAMS, GcsLink
 from onboard import protocol as proto
 from onboard.agent import AUTOPILOT, EVENTS, Agent, AgentConfig
 from onboard.geo import Geodetic
-from onboard.mavio import COMPACT_AT, MavPort, parse_stream
+from onboard.mavio import MavPort
 from onboard.rssi import SIK_COMPID, SIK_SYSID
 from sitl import fuzz
 from sitl.vehicle import SimVehicle, VehicleConfig
@@ -71,7 +69,7 @@ def test_agent_survives_hostile_input_and_keeps_flying_periods():
     assert h["periods"] >= 2 and h["floodmin_complete"] >= 1
     assert h["state"] in ("period", "ready") and h["vehicle_mode"] == "GUIDED"
     for name in ("autopilot", "events", "link1-2", "link1-3"):
-        assert rep.max_sizes[f"parser_buf.{name}"] <= 4 * fuzz.MAX_FRAME + COMPACT_AT
+        assert rep.max_sizes[f"parser_buf.{name}"] < fuzz.MAX_FRAME   # the start of one frame
 
 
 def test_vehicle_survives_hostile_input_and_answers_every_port():
@@ -82,7 +80,9 @@ def test_vehicle_survives_hostile_input_and_answers_every_port():
     assert rep.rejected["invalid"] > 0 and rep.rejected["refused"] > 0
     assert rep.rejected["not_for_us"] > 0
     assert rep.health["bad_frames_from_vehicle"] == 0
-    assert rep.health["bringups_sent"] >= 2
+    # re-sent only when hostile commands have landed or disarmed it: once, since no valid
+    # command is lost any more
+    assert rep.health["bringups_sent"] >= 1
 
 
 def test_ground_station_input_side_survives_hostile_input(tmp_path):
@@ -194,84 +194,7 @@ def test_mutations_break_what_they_claim():
         assert lie[1] > frame[1] and lie[2:] == frame[2:]
 
 
-# ---------------------------------------------------------------------------------------------
-# Parsing: counts, resynchronisation, bounded buffers (onboard.mavio)
-def _heartbeats(n, sysid=1):
-    enc = fuzz.Encoder()
-    return [enc(M.MAVLink_heartbeat_message(2, 3, 0, 4, 4, 3), sysid, 1) for _ in range(n)]
-
-
-@pytest.mark.parametrize("framed", [False, True])
-def test_every_wrong_crc_is_counted_and_nothing_valid_is_lost(framed):
-    port = MavPort(1, 191, **({"ignore": (M.MAVLINK_MSG_ID_HEARTBEAT,)} if framed else {}))
-    h = fuzz.Hostile(5)
-    enc = fuzz.Encoder()
-    got = 0
-    for k in range(300):
-        rs = enc(M.MAVLink_radio_status_message(100 + k % 50, 90, 100, 20, 20, 0, 0),
-                 SIK_SYSID, SIK_COMPID)
-        got += len(port.feed(rs, k))
-        # a wrong CRC may itself hold a start marker: then what follows comes a frame later
-        got += len(port.feed(h.wrong_crc(rs), k))
-    assert got == 300 and port.bad >= 300
-
-
-def test_a_stream_of_identical_frames_resynchronises():
-    # GET_MESSAGE_INTERVAL (510 = 0x01FE) carries a 0xFE (MAVLink 1 start) byte 6 bytes before
-    # its end: once a parser is out of step, pymavlink alone never catches up on a stream of
-    # these, since each false frame swallows the first bytes of the next real one.
-    enc = fuzz.Encoder()
-    cmd = M.MAVLink_command_long_message(1, 1, M.MAV_CMD_GET_MESSAGE_INTERVAL, 0, 0, 0, 0, 0,
-                                         0, 0, 0)
-    frames = [enc(cmd, 255, 190) for _ in range(50)]
-    plain, repaired = M.MAVLink(None), M.MAVLink(None)
-    plain.robust_parsing = repaired.robust_parsing = True
-    for mav in (plain, repaired):
-        mav.parse_buffer(frames[0][-6:])          # out of step, as after garbage
-    lost = sum(not any(m.get_type() == "COMMAND_LONG" for m in plain.parse_buffer(f) or [])
-               for f in frames)
-    kept = sum(any(m.get_type() == "COMMAND_LONG" for m in parse_stream(repaired, f))
-               for f in frames)
-    assert lost == 50          # pymavlink as it is: nothing gets through
-    assert kept >= 49
-
-
-def test_parser_buffer_stays_bounded_on_a_stream_that_always_ends_mid_frame():
-    mav = M.MAVLink(None)
-    mav.robust_parsing = True
-    hb = _heartbeats(1)[0]
-    got = 0
-    for i in range(5000):
-        data = hb + hb[:5] if i == 0 else hb[5:] + hb + hb[:5]
-        got += sum(m.get_type() == "HEARTBEAT" for m in parse_stream(mav, data))
-    assert got == 2 * 5000 - 1
-    assert len(mav.buf) < COMPACT_AT + 3 * len(hb)   # pymavlink alone: 170 kB here
-
-
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.binary(max_size=700))
-def test_any_garbage_then_valid_frames_loses_none_of_them(garbage):
-    port = MavPort(1, 191)
-    port.feed(garbage, 0.0)
-    frames = _heartbeats(16, sysid=7)        # 336 bytes: more than any lying length holds
-    got = [m for f in frames for m in port.feed(f, 1.0)]
-    assert sum(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 7 for m in got) == 16
-
-
-@settings(max_examples=200, deadline=None)
-@given(st.binary(max_size=700), st.integers(0, 3))
-def test_radio_port_framing_recovers_after_any_garbage(garbage, cut):
-    # The framed path (agent radio ports): heartbeats are delimited by their header and not
-    # decoded, so a false heartbeat header must not swallow what follows (it did: 280 bytes).
-    port = MavPort(1, 191, ignore=(M.MAVLINK_MSG_ID_HEARTBEAT,),
-                   twins={M.MAVLINK_MSG_ID_RADIO: M.MAVLINK_MSG_ID_RADIO_STATUS})
-    port.feed(garbage[:len(garbage) - cut], 0.0)
-    enc = fuzz.Encoder()
-    reports = [enc(M.MAVLink_radio_status_message(100 + k, 90, 100, 20, 20, 0, 0), SIK_SYSID,
-                   SIK_COMPID) for k in range(32)]   # 32 x 27 bytes
-    got = [m for f in reports for m in port.feed(f, 1.0)]
-    assert sum(m.get_type() == "RADIO_STATUS" for m in got) >= 31
-    assert got and got[-1].rssi == 131
+# Parsing (counts, resynchronisation, bounded buffers, signed ports): tests/test_framing.py
 
 
 # ---------------------------------------------------------------------------------------------
@@ -523,25 +446,6 @@ def test_logging_of_bad_frames_is_rate_limited(caplog):
 # ---------------------------------------------------------------------------------------------
 # What the fuzzing of the ground-station service found (groundstation/link.py,
 # groundstation/service.py), fixed: regression tests
-
-
-def test_gcs_link_buffer_is_bounded_when_every_read_ends_mid_frame():
-    link = GcsLink("agent1")
-    frames = _heartbeats(2001, sysid=11)
-    got = len(link.feed(frames[0][:5], 0.0))
-    for a, b in pairwise(frames):
-        got += len(link.feed(a[5:] + b[:5], 1.0))
-    assert got == 2000
-    assert len(link.mav.buf) < COMPACT_AT + 3 * len(frames[0])     # 42 kB here
-
-
-def test_gcs_signing_streams_stay_bounded_for_key_holders_from_many_sources():
-    link = GcsLink("agent1", key=fuzz.GCS_KEY, epoch_s=fuzz.GCS_EPOCH)
-    enc = fuzz.SigningEncoder(fuzz.GCS_KEY, fuzz.GCS_EPOCH)
-    hb = M.MAVLink_heartbeat_message(18, 8, 0, 3, 4, 3)
-    for n in range(2 * MAX_STREAMS):
-        assert len(link.feed(enc(hb, 1 + n % 250, 191, 2 + n // 250, 1.0), 1.0)) == 1
-    assert len(link.mav.signing.stream_timestamps) <= MAX_STREAMS
 
 
 def test_one_xhat_before_the_first_projection_does_not_stop_the_planner():
