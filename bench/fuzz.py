@@ -16,12 +16,12 @@ absurd values) interleaved with valid traffic, checked after every ``--batch`` i
 
 Targets: ``agent`` (without the inputs of its open issues: autopilot mode and clock spoofs,
 non-TUNNEL messages on the events port; see ``tests/test_fuzz.py``), ``agent_all`` (with them),
-``vehicle``, ``ground`` (the ground station's decoders), ``gcs`` (the ground-station service,
-``GroundStation``, on its agent ports; one probe = one projection, so ``--batch`` bounds the
-projections) and ``gcs_signed`` (the same with MAVLink 2 signing).
+``vehicle``, ``gcs`` (the ground-station service, ``GroundStation``, on its agent ports; one
+probe = one projection, so ``--batch`` bounds the projections) and ``gcs_signed`` (the same
+with MAVLink 2 signing).
 
     python bench/fuzz.py [--inputs 100000] [--trace-inputs 10000] [--batch 1000] [--seed 0]
-                         [--targets agent,agent_all,vehicle,ground,gcs,gcs_signed] [--quick]
+                         [--targets agent,agent_all,vehicle,gcs,gcs_signed] [--quick]
 """
 
 from __future__ import annotations
@@ -46,13 +46,12 @@ RIGS = {
     "agent": lambda seed: fuzz.AgentRig(seed, state_spoofs=False, foreign_events=False),
     "agent_all": lambda seed: fuzz.AgentRig(seed, state_spoofs=True, foreign_events=True),
     "vehicle": fuzz.VehicleRig,
-    "ground": fuzz.GroundRig,
     "gcs": fuzz.GcsRig,
     "gcs_signed": lambda seed: fuzz.GcsRig(seed, signed=True),
 }
 WARMUP = {"agent": fuzz.WARMUP_TICKS["agent"], "agent_all": fuzz.WARMUP_TICKS["agent"],
-          "vehicle": fuzz.WARMUP_TICKS["vehicle"], "ground": 0,
-          "gcs": fuzz.WARMUP_TICKS["gcs"], "gcs_signed": fuzz.WARMUP_TICKS["gcs_signed"]}
+          "vehicle": fuzz.WARMUP_TICKS["vehicle"], "gcs": fuzz.WARMUP_TICKS["gcs"],
+          "gcs_signed": fuzz.WARMUP_TICKS["gcs_signed"]}
 
 
 def _run(name: str, n: int, seed: int, batch: int, trace: bool) -> fuzz.Report:

@@ -1,7 +1,7 @@
 """Hostile-input fuzzing of the agent, the ground station and the simulated vehicle.
 
-Four targets (and variants), each behind a *rig* that owns the object under test and the valid
-traffic around it:
+Three targets (and variants), each behind a *rig* that owns the object under test and the
+valid traffic around it:
 
 ``agent``
     ``onboard.agent.Agent`` flying a ``SimVehicle`` (its ``"autopilot"`` port), with two
@@ -11,12 +11,6 @@ traffic around it:
 ``vehicle``
     ``sitl.vehicle.SimVehicle`` with a ground station on SERIAL0 and a companion on SERIAL2
     (heartbeats, streams, bring-up, setpoints).  Hostile input goes to any serial port.
-``ground``
-    What the ground station parses: MAVLink frames carrying the agents' ``XHAT``/``PLAN_ACK``
-    (and the ``PLAN`` it sends, as an agent decodes it) through ``onboard.protocol``, planner
-    configurations (``groundstation.plan_io.parse_config``/``load_config``) and plan files
-    (``plan_from_dict``/``read_plan``).  It predates the ground-station service:
-    :class:`GroundRig` is a stand-in that keeps the decoded state and the counters.
 ``gcs`` (``gcs_signed``: MAVLink 2 signing on)
     The real ground-station service, ``groundstation.service.GroundStation`` (its
     ``groundstation.link.GcsLink`` per agent port), with a fixed base and three robots on a
@@ -27,6 +21,8 @@ traffic around it:
     float32 extremes, late, huge or wrapped ("negative") periods, other agents' ids and system
     ids, PLAN_ACKs of unknown periods, XHAT storms, reads that always end mid-frame, and on the
     signed station unsigned, forged, replayed and key holders' frames from other sources.
+    (The planner's configuration and plan files, which the station reads at start, are fuzzed
+    by hypothesis in ``tests/test_fuzz.py``.)
 
 Hostile inputs (:class:`Hostile`): random bytes; valid MAVLink 2 and 1 frames truncated,
 bit-flipped, with a wrong CRC, with a length byte that lies or an oversize payload (CRC
@@ -46,7 +42,7 @@ sends INT32_MIN, which the generators send instead, with the other int32 extreme
   its cap in ``caps()``; optionally ``tracemalloc`` measures the growth after warm-up;
 * valid traffic still flows: ``probe()`` sends fresh valid frames until one is reflected in the
   target's state (a heartbeat's time, a position, a radio report, an event, a command's
-  ``COMMAND_ACK``, a decoded ``XHAT``, a parsed configuration, a projection and its ``PLAN`` s
+  ``COMMAND_ACK``, a projection and its ``PLAN`` s
   at every agent); it fails after ``PROBE_LIMIT`` frames.  After garbage a MAVLink parser may
   be holding a partial frame whose length byte lied, so a few valid frames can be lost to
   resynchronisation: the report keeps the worst count;
@@ -58,15 +54,11 @@ Everything is seeded: the same seed gives the same inputs and the same report (b
 
 from __future__ import annotations
 
-import copy
-import json
 import logging
 import math
 import random
 import struct
-import tempfile
 import time
-import tomllib
 import traceback
 import tracemalloc
 import warnings
@@ -79,19 +71,8 @@ from typing import Any, ClassVar, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from groundstation import plan_io
 from groundstation.link import MAX_STREAMS, signing_timestamp
-from groundstation.planner import (
-    Band,
-    Channel,
-    Flow,
-    FlowPlan,
-    LinkPlan,
-    Node,
-    Plan,
-    PlanRequest,
-    Settings,
-)
+from groundstation.planner import Band, Channel, Flow, Node, PlanRequest, Settings
 from groundstation.service import (
     FORWARD_MAX,
     KEPT_DELIVERIES,
@@ -106,7 +87,6 @@ from groundstation.service import (
 from onboard import protocol as proto
 from onboard.agent import AUTOPILOT, EVENT_HORIZON, EVENTS, Agent, AgentConfig
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
-from onboard.mavio import MavPort
 from onboard.rssi import SIK_COMPID, SIK_SYSID
 from sitl import vehicle_params as vp
 from sitl.vehicle import SimVehicle, VehicleConfig
@@ -1119,267 +1099,6 @@ class VehicleRig:
 
 
 # ---------------------------------------------------------------------------------------------
-# Ground station: MAVLink decoders, planner configurations, plan files
-EXAMPLE_CONFIG = Path(__file__).resolve().parents[1] / "groundstation" / "examples" / "fig3.toml"
-
-
-def sample_plan() -> Plan:
-    """A small plan with every field of the plan file (no solve needed)."""
-    ch = Channel((Band(-40.0, 0.2, 1e-10),), 5.0, "paper")
-    nodes = (Node(0, (0.0, 0.0), (0.0, 0.0), True, 2e-5),
-             Node(1, (40.0, 10.0), (120.0, 30.0), False, 2e-5))
-    return Plan(nodes, ch, (LinkPlan(1, 0, 0, 1e-5, 1.5),),
-                (FlowPlan(0, {1: 1.0}, {(1, 0): 1.0}),), 123.0, True, 7, 0.25, "CLARABEL")
-
-
-class GroundRig:
-    """The ground station's input side (a stand-in that predates the service; :class:`GcsRig`
-    drives the real one).
-
-    ``counters``: frames and payloads rejected, configurations and plan files rejected, and what
-    was accepted.  Only :class:`onboard.protocol.ProtocolError` and
-    :class:`groundstation.plan_io.ConfigError` (and TOML/JSON syntax errors, which
-    ``load_config`` turns into ``ConfigError``) are rejections; anything else escaping is a crash.
-    """
-
-    name = "ground"
-    AGENTS = 20
-
-    def __init__(self, seed: int = 0, tmp_dir: str | Path | None = None) -> None:
-        self.port = MavPort(255, 190)
-        self.enc = Encoder()
-        self.now = 0.0
-        self.xhat: dict[int, proto.XHat] = {}
-        self.acks: dict[int, proto.PlanAck] = {}
-        self.plans: dict[int, proto.Plan] = {}
-        self.counters: Counter[str] = Counter()
-        self.config_text = EXAMPLE_CONFIG.read_text()
-        self.config_doc = tomllib.loads(self.config_text)
-        self.config_ref = plan_io.parse_config(copy.deepcopy(self.config_doc))
-        self.plan_ref = sample_plan()
-        self.plan_doc = plan_io.plan_to_dict(self.plan_ref)
-        self.plan_text = json.dumps(self.plan_doc)
-        self._tmp = tempfile.TemporaryDirectory(prefix="mavswarm-fuzz-") \
-            if tmp_dir is None else None
-        self.tmp = Path(tmp_dir if tmp_dir is not None else self._tmp.name)
-        self._k = 0
-        self._period = 0
-
-    # -- valid traffic: every agent's x_hat and plan ack, one agent per tick
-    def _valid_payloads(self, h: Hostile | None = None) -> list[Any]:
-        i = self._k % self.AGENTS
-        k = self._period
-        return [proto.XHat(k, i, 1.0 * i, -2.0, 3.5 * i, 4.0),
-                proto.PlanAck(k, i, 0),
-                proto.Plan(k, i, True, 10.0, -5.0, ((1, 17.0), (3, 20.0)))]
-
-    def tick(self) -> None:
-        """One agent's x_hat, plan ack and plan."""
-        self._k += 1
-        if self._k % self.AGENTS == 0:
-            self._period += 1
-        self.now += 0.01
-        data = b"".join(self.enc(p.to_tunnel(), 1 + self._k % self.AGENTS, proto.AGENT_COMPID)
-                        for p in self._valid_payloads())
-        self._bytes(data)
-
-    def _bytes(self, data: bytes) -> None:
-        for m in self.port.feed(data, self.now):
-            if m.get_type() != "TUNNEL":
-                self.counters["other_messages"] += 1
-                continue
-            try:
-                p = proto.decode_tunnel(m)
-            except proto.ProtocolError:
-                self.counters["bad_tunnel"] += 1
-                continue
-            if isinstance(p, proto.XHat):
-                self.xhat[p.id] = p
-            elif isinstance(p, proto.PlanAck):
-                self.acks[p.id] = p
-            elif isinstance(p, proto.Plan):
-                self.plans[p.id] = p
-            elif p is None:
-                self.counters["foreign_tunnel"] += 1
-            else:
-                self.counters["unexpected_payload"] += 1
-
-    # -- hostile input
-    def next_input(self, h: Hostile) -> Input:
-        """Frames (55%), configuration documents (30%), plan documents (15%)."""
-        r = h.rng
-        roll = r.random()
-        if roll < 0.55:
-            sub = r.random()
-            if sub < 0.15:
-                return Input("random", "mavlink", [h.random_bytes()])
-            frame = self.enc(h.tunnel(), r.randrange(1, 255), proto.AGENT_COMPID)
-            if sub < 0.55:
-                kind, data = h.mutate(frame)
-                return Input(kind, "mavlink", [data])
-            if sub < 0.65:
-                return Input("fragmented", "mavlink", h.fragments(
-                    frame + self.enc(self._valid_payloads()[0].to_tunnel(), 7, 191)))
-            if sub < 0.75:
-                return Input("random_fields", "mavlink", [h.random_fields(
-                    M.MAVLINK_MSG_ID_TUNNEL, 9, proto.AGENT_COMPID)])
-            return Input("absurd", "mavlink", [frame])
-        if roll < 0.85:
-            if r.random() < 0.8:
-                return Input("config_absurd", "config", [absurd_doc(h, self.config_doc)])
-            text = self.config_text.encode()
-            kind, data = h.pick(("truncated", "bit_flipped")), b""
-            data = h.truncated(text) if kind == "truncated" else h.bit_flipped(text)
-            return Input(f"config_text_{kind}", "config_text", [data])
-        if r.random() < 0.8:
-            return Input("plan_absurd", "plan", [absurd_doc(h, self.plan_doc)])
-        text = self.plan_text.encode()
-        kind = h.pick(("truncated", "bit_flipped", "nan"))
-        if kind == "nan":
-            data = text.replace(b"123.0", h.pick((b"NaN", b"Infinity", b"-Infinity", b"1e999")))
-        else:
-            data = h.truncated(text) if kind == "truncated" else h.bit_flipped(text)
-        return Input(f"plan_text_{kind}", "plan_text", [data])
-
-    def feed(self, inp: Input) -> None:
-        """Decode the input the way the ground station would."""
-        doc = inp.chunks[0]
-        if inp.port == "mavlink":
-            for c in inp.chunks:
-                self._bytes(c)
-        elif inp.port == "config":
-            try:
-                plan_io.parse_config(doc, "<fuzz>")
-                self.counters["config_accepted"] += 1
-            except plan_io.ConfigError:
-                self.counters["config_rejected"] += 1
-        elif inp.port == "config_text":
-            path = self.tmp / "config.toml"
-            path.write_bytes(doc)
-            try:
-                plan_io.load_config(path)
-                self.counters["config_accepted"] += 1
-            except plan_io.ConfigError:
-                self.counters["config_rejected"] += 1
-        elif inp.port == "plan":
-            try:
-                plan_io.plan_from_dict(doc)
-                self.counters["plan_accepted"] += 1
-            except plan_io.ConfigError:
-                self.counters["plan_rejected"] += 1
-        elif inp.port == "plan_text":
-            path = self.tmp / "plan.json"
-            path.write_bytes(doc)
-            try:
-                plan_io.read_plan(path)
-                self.counters["plan_accepted"] += 1
-            except plan_io.ConfigError:
-                self.counters["plan_rejected"] += 1
-
-    # -- checks
-    def probe(self) -> int:
-        """A valid XHAT frame is decoded; the example config and the sample plan load."""
-        self._period += 1
-        want = proto.XHat(self._period, 3, 1.5, -2.5, 3.5, -4.5)
-        frame = self.enc(want.to_tunnel(), 4, proto.AGENT_COMPID)
-        frames = 0
-        while self.xhat.get(3) != want:
-            frames += 1
-            if frames > PROBE_LIMIT:
-                raise ProbeError(f"ground: XHAT not decoded after {PROBE_LIMIT} valid frames")
-            self.now += 1e-4
-            self._bytes(frame)
-        if plan_io.parse_config(copy.deepcopy(self.config_doc)) != self.config_ref:
-            raise ProbeError("ground: the example configuration no longer parses the same")
-        if plan_io.plan_from_dict(copy.deepcopy(self.plan_doc)) != self.plan_ref:
-            raise ProbeError("ground: the sample plan no longer loads the same")
-        return frames
-
-    def rejected(self) -> dict[str, int]:
-        """Bad frames, bad TUNNEL payloads, rejected configurations and plan files."""
-        c = self.counters
-        return {"bad_frames": self.port.bad, "bad_tunnel": c["bad_tunnel"],
-                "foreign_tunnel": c["foreign_tunnel"], "config_rejected": c["config_rejected"],
-                "plan_rejected": c["plan_rejected"]}
-
-    def sizes(self) -> dict[str, int]:
-        """Parser buffer, send queue, decoded tables."""
-        return {"parser_buf": _parser_len(self.port),
-                "out_queue": len(self.port._out),
-                "xhat": len(self.xhat), "acks": len(self.acks), "plans": len(self.plans)}
-
-    def caps(self) -> dict[str, int]:
-        """Bounds that hold whatever the input (ids are one byte)."""
-        return {"parser_buf": MAX_FRAME, "out_queue": 0, "xhat": 256, "acks": 256,
-                "plans": 256}
-
-    def health(self) -> dict[str, Any]:
-        """What was accepted."""
-        c = self.counters
-        return {"config_accepted": c["config_accepted"], "plan_accepted": c["plan_accepted"],
-                "xhat_agents": len(self.xhat), "acks": len(self.acks),
-                "unexpected_payload": c["unexpected_payload"]}
-
-    def close(self) -> None:
-        """Remove the temporary folder."""
-        if self._tmp is not None:
-            self._tmp.cleanup()
-
-
-#: Values that a document's leaves are replaced with.
-ABSURD_VALUES: tuple[Any, ...] = (
-    math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, 10 ** 400, -10 ** 400, 2 ** 63, -1,
-    0, 0.0, -0.0, True, False, "", "x" * 1000, "1", "nan", [], {}, [1.0], [math.nan, 0.0],
-    [1e308, 1e308, 1e308], {"": 1}, None)
-
-
-def absurd_doc(h: Hostile, doc: Any) -> Any:
-    """A deep copy of ``doc`` with one to three mutations: a leaf replaced by an absurd value, a
-    key dropped or added, a list emptied, shortened, repeated or swapped for a scalar."""
-    out = copy.deepcopy(doc)
-    for _ in range(h.rng.randint(1, 3)):
-        out = _mutate_doc(h, out)
-    return out
-
-
-def _paths(doc: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
-    out = [prefix]
-    if isinstance(doc, dict):
-        for k, v in doc.items():
-            out += _paths(v, (*prefix, k))
-    elif isinstance(doc, list):
-        for k, v in enumerate(doc):
-            out += _paths(v, (*prefix, k))
-    return out
-
-
-def _mutate_doc(h: Hostile, doc: Any) -> Any:
-    r = h.rng
-    path = h.pick(_paths(doc))
-    if not path:
-        return h.pick(ABSURD_VALUES) if r.random() < 0.05 else doc
-    parent = doc
-    for k in path[:-1]:
-        parent = parent[k]
-    key = path[-1]
-    node = parent[key]
-    roll = r.random()
-    if roll < 0.6:
-        parent[key] = copy.deepcopy(h.pick(ABSURD_VALUES))
-    elif roll < 0.7 and isinstance(parent, dict):
-        del parent[key]
-    elif roll < 0.78 and isinstance(parent, dict):
-        parent[h.pick(("bogus", "id", "1", "-1", "bands", "demand"))] = h.pick(ABSURD_VALUES)
-    elif roll < 0.9 and isinstance(node, list):
-        parent[key] = h.pick(([], node[:1], node * h.rng.randint(2, 40), node[::-1]))
-    elif isinstance(node, float):
-        parent[key] = h.pick((-node, node * 1e300, node + 1, -1e-300))
-    else:
-        parent[key] = copy.deepcopy(h.pick(ABSURD_VALUES))
-    return doc
-
-
-# ---------------------------------------------------------------------------------------------
 # Ground-station service: a real GroundStation, hostile input on its agent ports
 GCS_KEY = bytes(range(32))
 GCS_EPOCH = 1_700_000_000.0
@@ -2030,11 +1749,11 @@ class GcsRig:
 
 # ---------------------------------------------------------------------------------------------
 TARGETS: dict[str, Callable[[int], Rig]] = {
-    "agent": AgentRig, "vehicle": VehicleRig, "ground": GroundRig, "gcs": GcsRig,
+    "agent": AgentRig, "vehicle": VehicleRig, "gcs": GcsRig,
     "gcs_signed": lambda seed: GcsRig(seed, signed=True)}
 #: Ticks of valid traffic before the first hostile input (bring-up done, periods started; the
 #: gcs rigs bring their station up themselves: heartbeats, period 1 projected).
-WARMUP_TICKS = {"agent": 2500, "vehicle": 500, "ground": 0, "gcs": 0, "gcs_signed": 0}
+WARMUP_TICKS = {"agent": 2500, "vehicle": 500, "gcs": 0, "gcs_signed": 0}
 
 
 def fuzz_target(name: str, n: int, seed: int = 0, batch: int = 1000,

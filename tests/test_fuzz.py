@@ -1,26 +1,32 @@
-"""Hostile input into the agent, the ground station (its decoders, and the service) and the
-simulated vehicle.
+"""Hostile input into the agent, the ground-station service, the simulated vehicle, and what
+the station and the agent decode and load.
 
 The seeded runs of ``sitl.fuzz`` (a few thousand inputs per target here; ``bench/fuzz.py`` runs
-100,000) and hypothesis properties, then one regression test per bug the fuzzing found, and the
-agent's former issues as regression tests.
+100,000); hypothesis properties of the decoders and of the planner's configuration and
+plan-file loaders; then one regression test per bug the fuzzing found, and the agent's former
+issues as regression tests.  (The framing properties are in ``tests/test_framing.py``.)
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import logging
 import math
 import random
 import struct
+import tomllib
+from collections import Counter
+from pathlib import Path
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from groundstation import plan_io
+from groundstation.planner import Band, Channel, FlowPlan, LinkPlan, Node, Plan
 from onboard import protocol as proto
 from onboard.agent import AUTOPILOT, EVENTS, Agent, AgentConfig
 from onboard.geo import Geodetic
@@ -83,16 +89,6 @@ def test_vehicle_survives_hostile_input_and_answers_every_port():
     # re-sent only when hostile commands have landed or disarmed it: once, since no valid
     # command is lost any more
     assert rep.health["bringups_sent"] >= 1
-
-
-def test_ground_station_input_side_survives_hostile_input(tmp_path):
-    rig = fuzz.GroundRig(SEED, tmp_dir=tmp_path)
-    rep = fuzz.run(rig, N, SEED, batch=500)
-    _common(rep)
-    r = rep.rejected
-    assert r["bad_frames"] >= _invalid_inputs(rep)
-    assert r["bad_tunnel"] > 0 and r["config_rejected"] > 0 and r["plan_rejected"] > 0
-    assert rep.health["config_accepted"] > 0 and rep.health["plan_accepted"] > 0
 
 
 def _gcs_run(signed: bool) -> fuzz.Report:
@@ -170,7 +166,7 @@ def test_gcs_runs_are_deterministic():
 
 
 def test_memory_is_traced_when_asked():
-    rep = fuzz.fuzz_target("ground", 300, seed=1, batch=100, trace_memory=True)
+    rep = fuzz.fuzz_target("vehicle", 300, seed=1, batch=100, trace_memory=True)
     assert rep.memory_peak_growth_bytes is not None
     assert rep.memory_growth_bytes < 5_000_000
 
@@ -234,7 +230,77 @@ def test_floodmin_with_a_distance_beyond_float32_still_packs():
 
 
 # ---------------------------------------------------------------------------------------------
-# groundstation.plan_io loaders
+# groundstation.plan_io loaders: what the station reads at start (its planner configuration,
+# plan files).  Only ConfigError is a refusal (load_config and read_plan turn TOML and JSON
+# syntax errors into it); anything else escaping is a crash.
+EXAMPLE_CONFIG = Path(__file__).resolve().parents[1] / "groundstation" / "examples" / "fig3.toml"
+EXAMPLE_DOC = tomllib.loads(EXAMPLE_CONFIG.read_text())
+
+
+def _sample_plan() -> Plan:
+    """A small plan with every field of the plan file (no solve needed)."""
+    ch = Channel((Band(-40.0, 0.2, 1e-10),), 5.0, "paper")
+    nodes = (Node(0, (0.0, 0.0), (0.0, 0.0), True, 2e-5),
+             Node(1, (40.0, 10.0), (120.0, 30.0), False, 2e-5))
+    return Plan(nodes, ch, (LinkPlan(1, 0, 0, 1e-5, 1.5),),
+                (FlowPlan(0, {1: 1.0}, {(1, 0): 1.0}),), 123.0, True, 7, 0.25, "CLARABEL")
+
+
+#: Values that a document's leaves are replaced with.
+ABSURD_VALUES: tuple = (
+    math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, 10 ** 400, -10 ** 400, 2 ** 63, -1,
+    0, 0.0, -0.0, True, False, "", "x" * 1000, "1", "nan", [], {}, [1.0], [math.nan, 0.0],
+    [1e308, 1e308, 1e308], {"": 1}, None)
+
+
+def _absurd_doc(h: fuzz.Hostile, doc):
+    """A deep copy of ``doc`` with one to three mutations: a leaf replaced by an absurd value, a
+    key dropped or added, a list emptied, shortened, repeated or swapped for a scalar."""
+    out = copy.deepcopy(doc)
+    for _ in range(h.rng.randint(1, 3)):
+        out = _mutate_doc(h, out)
+    return out
+
+
+def _paths(doc, prefix: tuple = ()) -> list[tuple]:
+    out = [prefix]
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            out += _paths(v, (*prefix, k))
+    elif isinstance(doc, list):
+        for k, v in enumerate(doc):
+            out += _paths(v, (*prefix, k))
+    return out
+
+
+def _mutate_doc(h: fuzz.Hostile, doc):
+    r = h.rng
+    path = h.pick(_paths(doc))
+    if not path:
+        return h.pick(ABSURD_VALUES) if r.random() < 0.05 else doc
+    parent = doc
+    for k in path[:-1]:
+        parent = parent[k]
+    key = path[-1]
+    node = parent[key]
+    roll = r.random()
+    if roll < 0.6:
+        parent[key] = copy.deepcopy(h.pick(ABSURD_VALUES))
+    elif roll < 0.7 and isinstance(parent, dict):
+        del parent[key]
+    elif roll < 0.78 and isinstance(parent, dict):
+        parent[h.pick(("bogus", "id", "1", "-1", "bands", "demand"))] = h.pick(ABSURD_VALUES)
+    elif roll < 0.9 and isinstance(node, list):
+        parent[key] = h.pick(([], node[:1], node * h.rng.randint(2, 40), node[::-1]))
+    elif isinstance(node, float):
+        parent[key] = h.pick((-node, node * 1e300, node + 1, -1e-300))
+    else:
+        parent[key] = copy.deepcopy(h.pick(ABSURD_VALUES))
+    return doc
+
+
+
+
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=5),
     lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=6), kids,
@@ -250,12 +316,63 @@ def test_parse_config_raises_only_config_error(doc):
 
 
 @settings(max_examples=300, deadline=None)
+@given(st.integers(0, 2 ** 32))
+def test_parse_config_of_a_mutated_example_raises_only_config_error(seed):
+    # random documents rarely get past the first checks; mutations of a real one reach all
+    with contextlib.suppress(plan_io.ConfigError):
+        plan_io.parse_config(_absurd_doc(fuzz.Hostile(seed), EXAMPLE_DOC), "<fuzz>")
+
+
+@settings(max_examples=300, deadline=None)
 @given(st.data())
 def test_plan_from_dict_raises_only_config_error(data):
-    doc = plan_io.plan_to_dict(fuzz.sample_plan())
+    doc = plan_io.plan_to_dict(_sample_plan())
     h = fuzz.Hostile(data.draw(st.integers(0, 2 ** 32)))
     with contextlib.suppress(plan_io.ConfigError):
-        plan_io.plan_from_dict(fuzz.absurd_doc(h, doc))
+        plan_io.plan_from_dict(_absurd_doc(h, doc))
+
+
+def test_mutated_documents_are_accepted_or_refused_and_the_originals_stay_whole():
+    pristine = copy.deepcopy(EXAMPLE_DOC)
+    plan_doc = plan_io.plan_to_dict(_sample_plan())
+    outcomes: Counter = Counter()
+    for seed in range(150):
+        h = fuzz.Hostile(seed)
+        for what, parse, doc in (("config", plan_io.parse_config, EXAMPLE_DOC),
+                                 ("plan", plan_io.plan_from_dict, plan_doc)):
+            try:
+                parse(_absurd_doc(h, doc))
+                outcomes[what, "accepted"] += 1
+            except plan_io.ConfigError:
+                outcomes[what, "refused"] += 1
+    # the mutations are neither all harmless nor all caught by the first check
+    assert all(outcomes[w, o] > 0 for w in ("config", "plan") for o in ("accepted", "refused"))
+    assert pristine == EXAMPLE_DOC and plan_io.plan_from_dict(plan_doc) == _sample_plan()
+
+
+@settings(max_examples=150, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.integers(0, 2 ** 32), st.sampled_from(["truncated", "bit_flipped"]))
+def test_load_config_of_mangled_text_raises_only_config_error(tmp_path, seed, kind):
+    p = tmp_path / "config.toml"
+    p.write_bytes(getattr(fuzz.Hostile(seed), kind)(EXAMPLE_CONFIG.read_bytes()))
+    with contextlib.suppress(plan_io.ConfigError):
+        plan_io.load_config(p)
+
+
+@settings(max_examples=150, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.integers(0, 2 ** 32), st.sampled_from(["truncated", "bit_flipped", "NaN",
+                                                   "Infinity", "-Infinity", "1e999"]))
+def test_read_plan_of_mangled_text_raises_only_config_error(tmp_path, seed, kind):
+    text = json.dumps(plan_io.plan_to_dict(_sample_plan())).encode()
+    h = fuzz.Hostile(seed)
+    data = getattr(h, kind)(text) if kind in ("truncated", "bit_flipped") else \
+        text.replace(b"123.0", kind.encode())
+    p = tmp_path / "plan.json"
+    p.write_bytes(data)
+    with contextlib.suppress(plan_io.ConfigError):
+        plan_io.read_plan(p)
 
 
 @pytest.mark.parametrize("text, key", [
@@ -273,7 +390,7 @@ def test_load_config_rejects_absurd_files_with_config_error(tmp_path, text, key)
 
 
 def test_a_huge_integer_position_is_a_config_error():
-    doc = json.loads(json.dumps(fuzz.GroundRig(0).config_doc))
+    doc = copy.deepcopy(EXAMPLE_DOC)
     doc["nodes"][1]["position"] = [10 ** 400, 0.0]                      # was OverflowError
     with pytest.raises(plan_io.ConfigError) as e:
         plan_io.parse_config(doc)
@@ -290,7 +407,7 @@ def test_a_huge_integer_position_is_a_config_error():
     (lambda d: d["flows"][0]["demand"].update({"x": 1.0}), "flows[0].demand"),
 ])
 def test_plan_from_dict_names_the_bad_key(mutate, key):
-    d = plan_io.plan_to_dict(fuzz.sample_plan())
+    d = plan_io.plan_to_dict(_sample_plan())
     mutate(d)
     with pytest.raises(plan_io.ConfigError) as e:
         plan_io.plan_from_dict(d)
@@ -298,7 +415,7 @@ def test_plan_from_dict_names_the_bad_key(mutate, key):
 
 
 def test_read_plan_rejects_non_json_and_nan_and_round_trips(tmp_path):
-    plan = fuzz.sample_plan()
+    plan = _sample_plan()
     p = tmp_path / "plan.json"
     plan_io.write_plan(plan, p)
     assert plan_io.read_plan(p) == plan
