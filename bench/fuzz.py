@@ -1,27 +1,41 @@
-"""Fuzz benchmark, as JSON: hostile input survived per target (``sitl.fuzz``).
+"""Fuzz benchmark, as JSON: hostile input survived per target, and whether it still works.
 
 For each target, ``--inputs`` hostile inputs (random bytes, truncated, bit-flipped, wrong-CRC,
 oversize and lying-length MAVLink 2/1 frames, frames split across reads, valid frames with
-absurd values) interleaved with valid traffic, checked after every ``--batch`` inputs:
+absurd values; on signed targets also unsigned, wrong-key, replayed and forged-source frames)
+interleaved with valid traffic, checked after every ``--batch`` inputs (``sitl.fuzz.run``):
 
-- ``inputs``, ``inputs_per_s``;
+- ``inputs``, ``inputs_per_s``, ``seconds``;
 - ``rejected_total`` and ``rejected`` (the target's own counters), ``logged_warnings``;
-- ``exceptions`` (must be 0) and the first ``failures`` with the input that raised;
-- memory: ``max_sizes`` of every buffer, queue and table against its cap (``over_cap`` must be
-  empty), ``rss_growth_bytes`` (peak resident size over the run minus the size after warm-up),
-  and a second, traced run of ``--trace-inputs`` inputs (same seed; ``tracemalloc`` makes
-  Python about 10x slower) for ``memory_growth_bytes`` / ``memory_peak_growth_bytes``;
-- ``flowing``: every probe of valid traffic after a batch was reflected in the target's state
-  (``max_probe_frames``: the most valid frames one probe needed), plus ``health``.
+- ``exceptions`` and the first ``failures`` with the input that raised;
+- ``max_sizes`` of every buffer, queue and table against its cap (``over_cap``),
+  ``rss_growth_bytes`` (peak resident size over the run minus the size after warm-up), and a
+  second, traced run of ``--trace-inputs`` inputs (same seed; ``tracemalloc`` makes Python
+  about 10x slower) for ``memory_growth_bytes`` / ``memory_peak_growth_bytes``;
+- ``probes``, ``max_probe_frames``: valid traffic after every batch must be reflected in the
+  target's state, and ``health``;
+- ``baseline`` (agent targets): the health of the same rig, seed and number of steps run
+  without hostile input, in the same bench run;
+- ``checks``: every figure ``all_ok`` requires, each ``{"value", "bound", "op", "ok"}``
+  (``sitl.fuzz.checks``, the same the tests apply): no exception; every probe answered by the
+  first valid frame; every size under its cap; resident growth under 64 MiB and traced growth
+  under 8 MiB; the agent's periods at least the baseline's less one and its Floodmin-complete
+  periods at least 90% of the baseline's, in a period or ready, the vehicle still GUIDED;
+  every serial port of the vehicle answering every probe; the station projecting every
+  probe's period, feasibly, with its PLAN at every agent; nothing malformed sent by any target;
+  every counted input (signing refusals, the station's counters) counted.
 
-Targets: ``agent`` (without the inputs of its open issues: autopilot mode and clock spoofs,
-non-TUNNEL messages on the events port; see ``tests/test_fuzz.py``), ``agent_all`` (with them),
-``vehicle``, ``gcs`` (the ground-station service, ``GroundStation``, on its agent ports; one
-probe = one projection, so ``--batch`` bounds the projections) and ``gcs_signed`` (the same
-with MAVLink 2 signing).
+``all_ok``: every check of every target holds.
+
+Targets: ``agent`` and ``agent_signed`` (MAVLink 2 signing on: the agent, its neighbours and its
+event source sign; the radios' reports stay unsigned), ``agent_all`` (also the autopilot's mode
+and clock spoofs: a mode other than GUIDED is a pilot taking over and ends the period by
+design, so no pace is required), ``vehicle`` (the simulated vehicle, which does not sign yet),
+``gcs`` and ``gcs_signed`` (the ground-station service, ``GroundStation``, on its agent ports;
+one probe = one projection, so ``--batch`` bounds the projections).
 
     python bench/fuzz.py [--inputs 100000] [--trace-inputs 10000] [--batch 1000] [--seed 0]
-                         [--targets agent,agent_all,vehicle,gcs,gcs_signed] [--quick]
+                         [--targets agent,agent_signed,...] [--quick]
 """
 
 from __future__ import annotations
@@ -42,40 +56,27 @@ from _common import machine
 
 from sitl import fuzz
 
-RIGS = {
-    "agent": lambda seed: fuzz.AgentRig(seed, state_spoofs=False, foreign_events=False),
-    "agent_all": lambda seed: fuzz.AgentRig(seed, state_spoofs=True, foreign_events=True),
-    "vehicle": fuzz.VehicleRig,
-    "gcs": fuzz.GcsRig,
-    "gcs_signed": lambda seed: fuzz.GcsRig(seed, signed=True),
-}
-WARMUP = {"agent": fuzz.WARMUP_TICKS["agent"], "agent_all": fuzz.WARMUP_TICKS["agent"],
-          "vehicle": fuzz.WARMUP_TICKS["vehicle"], "gcs": fuzz.WARMUP_TICKS["gcs"],
-          "gcs_signed": fuzz.WARMUP_TICKS["gcs_signed"]}
-
-
-def _run(name: str, n: int, seed: int, batch: int, trace: bool) -> fuzz.Report:
-    rig = RIGS[name](seed)
-    try:
-        return fuzz.run(rig, n, seed, batch, WARMUP[name], trace_memory=trace)
-    finally:
-        if hasattr(rig, "close"):
-            rig.close()
+KEYS = ("inputs", "inputs_per_s", "seconds", "exceptions", "rejected_total", "rejected",
+        "logged_warnings", "rss_growth_bytes", "probes", "probe_failures", "max_probe_frames",
+        "max_sizes", "over_cap", "health", "kinds", "failures")
 
 
 def bench_target(name: str, n: int, n_traced: int, seed: int, batch: int
                  ) -> dict[str, object]:
-    d = _run(name, n, seed, batch, trace=False).as_dict()
-    keys = ("inputs", "inputs_per_s", "seconds", "exceptions", "rejected_total", "rejected",
-            "logged_warnings", "rss_growth_bytes", "probes", "probe_failures",
-            "max_probe_frames", "max_sizes", "over_cap", "health", "kinds", "failures")
-    out = {k: d[k] for k in keys}
-    out["flowing"] = d["probes"] > 0 and d["probe_failures"] == 0
-    if n_traced > 0:
-        t = _run(name, n_traced, seed, batch, trace=True)
+    """One target's figures, its baseline's health and its checks."""
+    v = fuzz.evaluate(name, n, seed, batch, trace_inputs=n_traced)
+    d = v.report.as_dict()
+    out: dict[str, object] = {k: d[k] for k in KEYS}
+    if v.baseline is not None:
+        out["baseline"] = {"steps": v.baseline.steps, "seconds": v.baseline.seconds,
+                           "health": v.baseline.health}
+    if v.traced is not None:
+        t = v.traced
         out["traced"] = {"inputs": t.inputs, "exceptions": t.exceptions,
                          "memory_growth_bytes": t.memory_growth_bytes,
                          "memory_peak_growth_bytes": t.memory_peak_growth_bytes}
+    out["checks"] = {k: c.as_dict() for k, c in v.checks.items()}
+    out["ok"] = v.ok
     return out
 
 
@@ -84,7 +85,7 @@ def main() -> None:
     ap.add_argument("--inputs", type=int, default=100_000)
     ap.add_argument("--batch", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--targets", default=",".join(RIGS))
+    ap.add_argument("--targets", default=",".join(fuzz.TARGETS))
     ap.add_argument("--trace-inputs", type=int, default=10_000,
                     help="inputs of the traced run (0: none)")
     ap.add_argument("--quick", action="store_true", help="5000 inputs, 1000 traced")
@@ -94,10 +95,7 @@ def main() -> None:
     targets = {name: bench_target(name, n, n_traced, args.seed, args.batch)
                for name in args.targets.split(",")}
     out = {"benchmark": "fuzz", "machine": machine(), "seed": args.seed, "batch": args.batch,
-           "targets": targets,
-           "all_ok": all(t["exceptions"] == 0 and t["flowing"] and not t["over_cap"]
-                         and t.get("traced", {}).get("exceptions", 0) == 0
-                         for t in targets.values()),
+           "targets": targets, "all_ok": all(t["ok"] for t in targets.values()),
            "wall_s": time.perf_counter() - t0}
     print(json.dumps(out, indent=1))
 

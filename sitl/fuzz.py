@@ -1,17 +1,25 @@
 """Hostile-input fuzzing of the agent, the ground station and the simulated vehicle.
 
-Three targets (and variants), each behind a *rig* that owns the object under test and the
-valid traffic around it:
+Three targets, each behind a *rig* that owns the object under test and the valid traffic around
+it, each also run with MAVLink 2 signing on where the target signs (``*_signed``):
 
-``agent``
+``agent`` (``agent_signed``; ``agent_all``: with the autopilot's mode and clock spoofs)
     ``onboard.agent.Agent`` flying a ``SimVehicle`` (its ``"autopilot"`` port), with two
     scripted neighbours on its radio ports (SiK ``RADIO_STATUS`` at 1 Hz, their position, and a
     Floodmin reply to every round, so periods complete) and an event source on ``"events"``.
-    Hostile input goes to any of its ports.
+    Hostile input goes to any of its ports.  Signed (:class:`AgentRig` ``signed=True``): the
+    agent holds the swarm's key, the neighbours and the event source sign with the link ids
+    their own ports would use, the radios' reports stay unsigned from 51/68 (SiK cannot sign),
+    the autopilot link stays unsigned (as ArduPilot's by default); hostile frames are signed by
+    key holders (absurd content), or unsigned, signed with a wrong key, replayed, or signed
+    with the key from a source that is not the port's neighbour, and each of those must move
+    its counter.
 ``vehicle``
     ``sitl.vehicle.SimVehicle`` with a ground station on SERIAL0 and a companion on SERIAL2
-    (heartbeats, streams, bring-up, setpoints).  Hostile input goes to any serial port.
-``gcs`` (``gcs_signed``: MAVLink 2 signing on)
+    (heartbeats, streams, bring-up, setpoints).  Hostile input goes to any serial port.  The
+    simulated vehicle does not sign yet: every frame the rig sends goes through
+    :meth:`VehicleRig.frame`, where a signed variant signs it (:class:`SignedPeers`).
+``gcs`` (``gcs_signed``)
     The real ground-station service, ``groundstation.service.GroundStation`` (its
     ``groundstation.link.GcsLink`` per agent port), with a fixed base and three robots on a
     radio-link chain (:class:`GcsRig`): HEARTBEATs, PLAN_ACKs, and at every probe the robots'
@@ -42,20 +50,25 @@ sends INT32_MIN, which the generators send instead, with the other int32 extreme
   its cap in ``caps()``; optionally ``tracemalloc`` measures the growth after warm-up;
 * valid traffic still flows: ``probe()`` sends fresh valid frames until one is reflected in the
   target's state (a heartbeat's time, a position, a radio report, an event, a command's
-  ``COMMAND_ACK``, a projection and its ``PLAN`` s
-  at every agent); it fails after ``PROBE_LIMIT`` frames.  After garbage a MAVLink parser may
-  be holding a partial frame whose length byte lied, so a few valid frames can be lost to
-  resynchronisation: the report keeps the worst count;
+  ``COMMAND_ACK``, a projection and its ``PLAN`` s at every agent); it fails after
+  ``PROBE_LIMIT`` frames, and the report keeps the most one probe needed;
 * invalid input is counted (the targets' own counters, in ``rejected()``) and logged (warnings
   from the project's loggers, counted by :class:`LogCounter` while the run lasts).
+
+``run(..., hostile=False)`` runs the same rig, seed, steps and probes without hostile input:
+the baseline a rig's :meth:`~AgentRig.checks` compares the fuzzed run's health with.
+:func:`checks` gives every figure that must hold beside its bound (:class:`Check`), for the
+tests and ``bench/fuzz.py`` alike.
 
 Everything is seeded: the same seed gives the same inputs and the same report (but wall time).
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
+import operator
 import random
 import struct
 import time
@@ -88,6 +101,7 @@ from onboard import protocol as proto
 from onboard.agent import AUTOPILOT, EVENT_HORIZON, EVENTS, Agent, AgentConfig
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.rssi import SIK_COMPID, SIK_SYSID
+from onboard.signing import RADIO_REPORT_IDS
 from sitl import vehicle_params as vp
 from sitl.vehicle import SimVehicle, VehicleConfig
 
@@ -139,6 +153,28 @@ def frame_v2(msgid: int, payload: bytes, sysid: int = 1, compid: int = 1, seq: i
     return head + payload + struct.pack("<H", crc & 0xFFFF)
 
 
+def frames_in(data: bytes | bytearray) -> int:
+    """How many frames ``data`` holds: whole MAVLink 2/1 frames end to end, as a rig's own valid
+    traffic is (anything else is a bug of the rig: ValueError)."""
+    i = n = 0
+    while i < len(data):
+        if data[i] == 0xFD and i + 2 < len(data):
+            i += 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+        elif data[i] == 0xFE and i + 1 < len(data):
+            i += 8 + data[i + 1]
+        else:
+            raise ValueError(f"not a frame at byte {i}")
+        n += 1
+    if i != len(data):
+        raise ValueError("the last frame is cut short")
+    return n
+
+
+def _taken(port: Any) -> int:
+    """Frames a MavPort has taken: decoded, or delimited as ones it does not read."""
+    return port.received + port.ignored + port.twins_dropped
+
+
 def split_v2(frame: bytes) -> tuple[int, bytes] | None:
     """(msgid, payload) of a well-formed MAVLink 2 frame, None for anything else."""
     if len(frame) < 12 or frame[0] != 0xFD or len(frame) < 12 + frame[1]:
@@ -164,6 +200,98 @@ class Encoder:
         frame = msg.pack(mav, force_mavlink1=v1)
         self._seq[key] = (mav.seq + 1) % 256
         return frame
+
+
+class SigningEncoder:
+    """Packs MAVLink 2 frames signed with ``key`` for any (sysid, compid, link id): what a holder
+    of the key can send (timestamps follow ``epoch_s + now``; a wrong key makes forgeries).
+
+    One timestamp for every stream it signs, which only moves forward: so no frame it signs is
+    older than one it signed before on the same stream, however the senders interleave.
+    """
+
+    def __init__(self, key: bytes, epoch_s: float) -> None:
+        self._mav = M.MAVLink(None)
+        s = self._mav.signing
+        s.secret_key, s.sign_outgoing = key, True
+        self.epoch_s = epoch_s
+        self._seq: dict[int, int] = {}
+
+    def __call__(self, msg: Any, sysid: int, compid: int, link_id: int, now: float) -> bytes:
+        """``msg`` framed and signed as sent by ``sysid``/``compid`` on ``link_id``."""
+        mav, key = self._mav, sysid << 8 | compid
+        mav.srcSystem, mav.srcComponent, mav.seq = sysid, compid, self._seq.get(key, 0)
+        self._stamp(link_id, now)
+        frame = bytes(msg.pack(mav))
+        self._seq[key] = (mav.seq + 1) % 256
+        return frame
+
+    def sign_frame(self, frame: bytes, link_id: int, now: float) -> bytes:
+        """An unsigned MAVLink 2 frame built by hand (:func:`frame_v2`, random fields, say)
+        signed: its flags and CRC redone, the signature block appended."""
+        got = split_v2(frame)
+        if got is None:
+            return frame
+        s = self._stamp(link_id, now)
+        head = frame_v2(got[0], got[1], frame[5], frame[6], frame[4], incompat=1)
+        block = struct.pack("<BQ", link_id, s.timestamp)[:7]
+        sig = hashlib.sha256(s.secret_key + head + block).digest()[:6]
+        s.timestamp += 1
+        return head + block + sig
+
+    def _stamp(self, link_id: int, now: float) -> Any:
+        s = self._mav.signing
+        s.link_id = link_id
+        s.timestamp = max(s.timestamp, signing_timestamp(self.epoch_s + now))
+        return s
+
+
+#: A key that is not the swarm's: what a forger signs with.
+WRONG_KEY = bytes(32)
+
+
+class SignedPeers:
+    """What everyone around a signed target sends: key holders (one :class:`SigningEncoder`
+    for all of them, so their streams' timestamps never run back), a forger with
+    :data:`WRONG_KEY`, senders that do not sign, and each port's last valid frame (to replay).
+
+    A rig signs its valid traffic with :meth:`signed` and records what it delivered intact
+    with :meth:`delivered`; :meth:`hostile` makes the frames each of which one signing counter
+    must count (:data:`KINDS`).
+    """
+
+    #: ``unsigned``, ``wrong_key``, ``replay`` (the port's last delivered valid frame again),
+    #: ``forged_source`` (signed with the key, from a source the port does not take).
+    KINDS = ("unsigned", "wrong_key", "replay", "forged_source")
+
+    def __init__(self, key: bytes, epoch_s: float) -> None:
+        self.key = key
+        self.signer = SigningEncoder(key, epoch_s)
+        self.forger = SigningEncoder(WRONG_KEY, epoch_s)
+        self.plain = Encoder()
+        self.last: dict[str, bytes] = {}
+
+    def signed(self, msg: Any, sysid: int, compid: int, link_id: int, now: float) -> bytes:
+        """``msg`` signed by a key holder."""
+        return self.signer(msg, sysid, compid, link_id, now)
+
+    def delivered(self, port: str, frame: bytes) -> None:
+        """``frame`` (valid, signed) was handed to the target on ``port``."""
+        self.last[port] = frame
+
+    def hostile(self, kind: str, port: str, msg: Any, sysid: int, compid: int, link_id: int,
+                now: float) -> bytes:
+        """A frame of ``kind`` (:data:`KINDS`) carrying ``msg`` (``replay``: the port's last
+        valid frame; ``forged_source``: the caller gives the source the port refuses)."""
+        if kind == "unsigned":
+            return self.plain(msg, sysid, compid)
+        if kind == "wrong_key":
+            return self.forger(msg, sysid, compid, link_id, now)
+        if kind == "replay":
+            return self.last[port]
+        if kind == "forged_source":
+            return self.signer(msg, sysid, compid, link_id, now)
+        raise ValueError(f"unknown signing kind {kind!r}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -361,7 +489,9 @@ class Report:
 
     target: str
     seed: int
-    inputs: int = 0
+    inputs: int = 0      # hostile inputs fed (0 in a run without them)
+    steps: int = 0       # steps of valid traffic after the warm-up, one per input
+    batch: int = 0       # steps between checks (each with a probe)
     kinds: dict[str, int] = field(default_factory=dict)
     exceptions: int = 0
     failures: list[Failure] = field(default_factory=list)
@@ -394,6 +524,70 @@ class Report:
         return d
 
 
+#: The comparisons a :class:`Check` makes.
+_OPS: dict[str, Callable[[Any, Any], bool]] = {">=": operator.ge, "<=": operator.le,
+                                               "==": operator.eq}
+
+
+@dataclass(frozen=True)
+class Check:
+    """One figure of a run beside its bound: ``value op bound`` must hold."""
+
+    value: Any
+    op: str
+    bound: Any
+
+    @property
+    def ok(self) -> bool:
+        """The figure is within its bound."""
+        return self.value is not None and bool(_OPS[self.op](self.value, self.bound))
+
+    def as_dict(self) -> dict[str, Any]:
+        """``{"value", "bound", "op", "ok"}``."""
+        return {"value": self.value, "bound": self.bound, "op": self.op, "ok": self.ok}
+
+
+#: Growth of the resident size over a run after warm-up (``Report.rss_growth_bytes``), and of
+#: Python's traced memory (``memory_growth_bytes``), allowed: see :func:`checks`.  What grows
+#: at all is bounded (caps) or one record per period; measured, the most was the station's
+#: (compiled planners for new node sets, its records): 4.6 MB resident over 20,000 inputs,
+#: 2.9 MB traced over 10,000 (the agent: 12 kB resident over 100,000, 0.2 MB traced over
+#: 10,000).  The bounds are about three times the station's growth extrapolated to the bench's
+#: 100,000 and 10,000 inputs, and a leak of 1 kB per input exceeds them.
+RSS_GROWTH_BOUND = 64 * 2**20
+TRACED_GROWTH_BOUND = 8 * 2**20
+
+
+def checks(rig: Rig, rep: Report, baseline: Report | None = None,
+           traced: Report | None = None) -> dict[str, Check]:
+    """Every figure of ``rep`` (a run of ``rig``) that must hold, beside its bound.
+
+    For every target: no exception, every probe answered within ``rig.PROBE_FRAMES`` valid
+    frames, every size under its cap, memory growth under :data:`RSS_GROWTH_BOUND` (when
+    measured) and, for a ``traced`` run of the same rig, :data:`TRACED_GROWTH_BOUND`; then the
+    rig's own health figures (``rig.checks``), against ``baseline`` (the same rig and seed
+    run with ``hostile=False``) where the rig needs one.
+    """
+    out = {"exceptions": Check(rep.exceptions, "==", 0),
+           "probes": Check(rep.probes, "==", -(-rep.steps // max(rep.batch, 1))),
+           "probe_failures": Check(rep.probe_failures, "==", 0),
+           "max_probe_frames": Check(rep.max_probe_frames, "<=", rig.PROBE_FRAMES),
+           "sizes_over_cap": Check(len(rep.over_cap), "==", 0)}
+    if rep.rss_growth_bytes is not None:
+        out["rss_growth_bytes"] = Check(rep.rss_growth_bytes, "<=", RSS_GROWTH_BOUND)
+    if traced is not None:
+        out["traced.exceptions"] = Check(traced.exceptions, "==", 0)
+        out["traced.memory_growth_bytes"] = Check(traced.memory_growth_bytes, "<=",
+                                                  TRACED_GROWTH_BOUND)
+    out.update(rig.checks(rep, baseline))
+    return out
+
+
+def failed(cs: dict[str, Check]) -> dict[str, dict[str, Any]]:
+    """The checks that do not hold (for an assertion's message)."""
+    return {k: c.as_dict() for k, c in cs.items() if not c.ok}
+
+
 @dataclass
 class Input:
     """One hostile input: its kind, where it goes, and what (byte chunks, or a document)."""
@@ -411,6 +605,10 @@ class Rig(Protocol):
     """A target with its valid traffic (see the module docstring)."""
 
     name: str
+    #: Most valid frames one probe may need (:func:`checks`).
+    PROBE_FRAMES: ClassVar[int]
+    #: :meth:`checks` compares with a run of the same rig and seed without hostile input.
+    NEEDS_BASELINE: ClassVar[bool]
 
     def next_input(self, h: Hostile) -> Input:
         """The next hostile input."""
@@ -436,28 +634,37 @@ class Rig(Protocol):
     def health(self) -> dict[str, Any]:
         """A few numbers that show the target still works (periods run, vehicle answers)."""
 
+    def checks(self, rep: Report, baseline: Report | None) -> dict[str, Check]:
+        """The health figures of ``rep`` (a run of this rig) that must hold."""
+
 
 def run(rig: Rig, n: int, seed: int = 0, batch: int = 1000, warmup_ticks: int = 0,
-        trace_memory: bool = False, keep_failures: int = 20) -> Report:
-    """Feed ``n`` hostile inputs into ``rig``, checking after every ``batch`` (module docstring)."""
+        trace_memory: bool = False, keep_failures: int = 20, hostile: bool = True) -> Report:
+    """Feed ``n`` hostile inputs into ``rig``, checking after every ``batch`` (module docstring).
+
+    ``hostile=False``: the same ``n`` steps of valid traffic and the same probes, without the
+    inputs: what the rig does unfuzzed (the baseline of :func:`checks`).
+    """
     h = Hostile(seed)
-    rep = Report(rig.name, seed)
+    idle = Input("none", "", [])
+    rep = Report(rig.name, seed, batch=batch)
     counter = LogCounter()
     undo = counter.install()
     kinds: Counter[str] = Counter()
     try:
         for _ in range(warmup_ticks):
             rig.tick()
-        baseline = None
+        mem0 = None
         if trace_memory:
             tracemalloc.start()
-            baseline = tracemalloc.get_traced_memory()[0]
+            mem0 = tracemalloc.get_traced_memory()[0]
         rss0 = rss_peak = _rss()
         t0 = time.perf_counter()
         for i in range(n):
-            inp = rig.next_input(h)
-            kinds[inp.kind] += 1
-            for stage in (lambda inp=inp: rig.feed(inp), rig.tick):
+            inp = rig.next_input(h) if hostile else idle
+            kinds[inp.kind] += hostile
+            stages = (lambda inp=inp: rig.feed(inp), rig.tick) if hostile else (rig.tick,)
+            for stage in stages:
                 try:
                     stage()
                 except Exception as e:   # the whole point: keep going and keep the input
@@ -470,16 +677,16 @@ def run(rig: Rig, n: int, seed: int = 0, batch: int = 1000, warmup_ticks: int = 
         rep.seconds = time.perf_counter() - t0
         if rss0 is not None:
             rep.rss_growth_bytes = rss_peak - rss0
-        rep.inputs = n
-        if trace_memory and baseline is not None:
+        rep.inputs, rep.steps = (n if hostile else 0), n
+        if trace_memory and mem0 is not None:
             cur, peak = tracemalloc.get_traced_memory()
-            rep.memory_growth_bytes = cur - baseline
-            rep.memory_peak_growth_bytes = peak - baseline
+            rep.memory_growth_bytes = cur - mem0
+            rep.memory_peak_growth_bytes = peak - mem0
     finally:
         if trace_memory and tracemalloc.is_tracing():
             tracemalloc.stop()
         undo()
-    rep.kinds = dict(sorted(kinds.items()))
+    rep.kinds = {k: v for k, v in sorted(kinds.items()) if v}
     rep.rejected = rig.rejected()
     rep.rejected_total = sum(rep.rejected.values())
     rep.logged_warnings = sum(counter.counts.values())
@@ -548,14 +755,32 @@ def _parse(rx: Any, data: bytes) -> list[Any]:
 
 # ---------------------------------------------------------------------------------------------
 # Agent
-class _Neighbour:
-    """A scripted neighbour behind a SiK radio: reports, its position, Floodmin replies."""
+#: Link ids the agent's peers sign with, as their own ports would: an agent numbers its ports
+#: autopilot 0, events 1, then its radios (a leaf's one radio: 2); the ground station numbers
+#: its links to the agents from 0.
+NEIGHBOUR_LINK_ID = 2
+EVENT_LINK_ID = 0
+#: The event source's identity (a ground station's companion component).
+EVENT_SOURCE = (200, 1)
 
-    def __init__(self, nid: int, east_north: tuple[float, float], seed: int) -> None:
+
+class _Neighbour:
+    """A scripted neighbour behind a SiK radio: reports, its position, Floodmin replies.
+
+    With ``peers`` (a signed swarm) it signs what it sends and checks the agent's signatures;
+    its radio's reports stay unsigned (SiK cannot sign).
+    """
+
+    def __init__(self, nid: int, east_north: tuple[float, float], seed: int, port: str,
+                 peers: SignedPeers | None = None) -> None:
         self.id = nid
+        self.port = port
+        self.peers = peers
         self.enc = Encoder()
         self.rx = M.MAVLink(None)
         self.rx.robust_parsing = True
+        if peers is not None:
+            self.rx.signing.secret_key = peers.key   # unsigned or forged from the agent: bad
         self.rng = random.Random(seed)
         g = _geo(east_north)
         self.lat, self.lon = round(g[0] * 1e7), round(g[1] * 1e7)
@@ -564,7 +789,15 @@ class _Neighbour:
         self.bad_from_agent = 0
         self.floodmin_heard = 0
 
-    def hear(self, data: bytes) -> bytes:
+    def frame(self, msg: Any, now: float) -> bytes:
+        """``msg`` as this neighbour sends it (signed in a signed swarm)."""
+        if self.peers is None:
+            return self.enc(msg, self.id, proto.AGENT_COMPID)
+        f = self.peers.signed(msg, self.id, proto.AGENT_COMPID, NEIGHBOUR_LINK_ID, now)
+        self.peers.delivered(self.port, f)      # the caller hands it to the agent at once
+        return f
+
+    def hear(self, data: bytes, now: float) -> bytes:
         """The agent's bytes on this link; the replies."""
         out = b""
         for m in _parse(self.rx, data):
@@ -579,7 +812,7 @@ class _Neighbour:
                     best_dist, best_id = min((1.0e6, self.id), (p.best_dist, p.best_id))
                     reply = proto.Floodmin(p.period, p.round, best_id, self.id, best_dist,
                                            p.reach + 1)
-                    out += self.enc(reply.to_tunnel(), self.id, proto.AGENT_COMPID)
+                    out += self.frame(reply.to_tunnel(), now)
         return out
 
     def tick(self, now: float) -> bytes:
@@ -593,9 +826,9 @@ class _Neighbour:
                 r.randint(18, 24), 0, 0), SIK_SYSID, SIK_COMPID)
         if now >= self.next_pos:
             self.next_pos = now + 1.0
-            out += self.enc(M.MAVLink_global_position_int_message(
+            out += self.frame(M.MAVLink_global_position_int_message(
                 int(now * 1000) & 0xFFFFFFFF, self.lat, self.lon, 0, 20000, 0, 0, 0, 65535),
-                self.id, proto.AGENT_COMPID)
+                now)
         return out
 
 
@@ -605,31 +838,52 @@ def _geo(east_north: tuple[float, float]) -> tuple[float, float]:
 
 
 class AgentRig:
-    """The onboard agent flying a simulated vehicle, with two neighbours and an event source."""
+    """The onboard agent flying a simulated vehicle, with two neighbours and an event source.
 
-    name = "agent"
+    ``signed``: the swarm signs (module docstring); hostile frames then also include the
+    :data:`SignedPeers.KINDS`, each of which must move its counter (``health()``'s
+    ``counted_inputs`` and ``uncounted``, as :class:`GcsRig`).
+    """
+
     RADIOS: ClassVar[dict[str, int]] = {"link1-2": 2, "link1-3": 3}
+    KEY = bytes(range(100, 132))            # the fuzzed swarm's signing key
+    #: Nothing valid is lost to framing: the first valid frame after any input is taken.
+    PROBE_FRAMES = 1
+    NEEDS_BASELINE = True
+    #: The fuzzed run must reach at least this share of the unfuzzed run's Floodmin-complete
+    #: periods (:meth:`checks`).  Hostile Floodmin messages in a neighbour's name (valid
+    #: frames with an absurd reach or round) may spoil a period's round; measured, none did:
+    #: 70 of 70 complete over 100,000 inputs (seed 0, signed and not), 15 of 15 over 20,000
+    #: (seeds 0-3), as unfuzzed.  0.9 leaves one spoiled period in ten, and still fails the
+    #: framing that lost frames after garbage (2 of 3 complete over 3000 signed inputs).
+    FLOODMIN_SHARE = 0.9
 
-    def __init__(self, seed: int = 0, dt: float = 0.02, state_spoofs: bool = True,
-                 foreign_events: bool = True) -> None:
+    def __init__(self, seed: int = 0, dt: float = 0.02, state_spoofs: bool = False,
+                 signed: bool = False) -> None:
         """``state_spoofs``: also send what a (broken) autopilot could say about its state:
-        heartbeats in other modes, absurd ``SYSTEM_TIME`` clocks.  A mode change is obeyed as a
-        pilot taking over, which ends the period; one clock far in the future stops the agent's
-        periods for good.  ``foreign_events``: also messages other than TUNNEL on the events
-        port (a ground station's heartbeat), which the agent does not survive.  Both are open
-        issues of ``onboard/agent.py`` (strict xfails in ``tests/test_fuzz.py``)."""
+        heartbeats in other modes and absurd ``SYSTEM_TIME`` clocks.  A mode other than GUIDED
+        is obeyed as a pilot taking over, which ends the period (by design, so such a run does
+        not keep pace with an unfuzzed one); one absurd clock alone is ignored
+        (``test_agent_periods_survive_one_absurd_clock``).  Messages other than TUNNEL on the
+        events port (a ground station's heartbeat) are always sent: the agent ignores them
+        (``test_agent_survives_a_heartbeat_on_the_events_port``)."""
+        self.name = "agent" + ("_all" if state_spoofs else "") + ("_signed" if signed else "")
         self.dt = dt
         self.now = 0.0
         self.state_spoofs = state_spoofs
-        self.foreign_events = foreign_events
+        self.signed = signed
+        self.peers = SignedPeers(self.KEY, EPOCH) if signed else None
         self.vehicle = SimVehicle(VehicleConfig(sysid=1, home=HOME, seed=seed, ports=3,
                                                 epoch_unix=EPOCH))
+        # the autopilot link stays unsigned (sign_autopilot off), as ArduPilot's by default
         self.cfg = AgentConfig(id=1, sysid=1, origin=HOME, radios=dict(self.RADIOS),
                                start=(0.0, 0.0), mission_start_unix=EPOCH + 20.0, seed=seed,
-                               altitude_m=10.0)
-        self.agent = Agent(self.cfg)
-        self.neighbours = {"link1-2": _Neighbour(2, (40.0, 0.0), seed + 2),
-                           "link1-3": _Neighbour(3, (0.0, 40.0), seed + 3)}
+                               altitude_m=10.0, signing_key=self.KEY if signed else None)
+        self.agent = Agent(self.cfg, epoch_s=EPOCH)   # signature timestamps: the shared clock
+        self.neighbours = {"link1-2": _Neighbour(2, (40.0, 0.0), seed + 2, "link1-2",
+                                                 self.peers),
+                           "link1-3": _Neighbour(3, (0.0, 40.0), seed + 3, "link1-3",
+                                                 self.peers)}
         self.enc = Encoder()
         self.tap = M.MAVLink(None)           # checks what the agent sends its autopilot
         self.tap.robust_parsing = True
@@ -637,19 +891,46 @@ class AgentRig:
         self._last_k: int | None = None
         self._probe_no = 0
         self.valid_events = 0
+        self.expected: Counter[str] = Counter()
+        self.uncounted: Counter[str] = Counter()
+        self._expect: Callable[[], int] | None = None
+        self.valid_sent: Counter[str] = Counter()
+        self.valid_lost: Counter[str] = Counter()
+
+    def _signs(self, port: str) -> bool:
+        return self.signed and port != AUTOPILOT
+
+    def frame(self, port: str, msg: Any, sysid: int, compid: int, v1: bool = False) -> bytes:
+        """``msg`` from ``sysid``/``compid`` as sent on ``port``: signed by a key holder on a
+        signed port, except MAVLink 1 (which cannot be) and the radio's own reports."""
+        if not self._signs(port) or v1 or ((sysid, compid) == (SIK_SYSID, SIK_COMPID)
+                                            and msg.id in RADIO_REPORT_IDS):
+            return self.enc(msg, sysid, compid, v1=v1)
+        link_id = EVENT_LINK_ID if port == EVENTS else NEIGHBOUR_LINK_ID
+        return self.peers.signed(msg, sysid, compid, link_id, self.now)
 
     # -- valid traffic
+    def _deliver_valid(self, port: str, data: bytes, now: float) -> None:
+        """The rig's own valid traffic: every frame of it must be taken, whatever hostile input
+        came before (a parser holding a false start must resync and lose nothing)."""
+        p = self.agent.ports[port]
+        before = _taken(p)
+        self.agent.deliver(port, data, now)
+        n = frames_in(data)
+        self.valid_sent[port] += n
+        self.valid_lost[port] += max(0, n - (_taken(p) - before))
+
     def tick(self) -> None:
         """Advance by ``dt``: vehicle, neighbours, event source, agent."""
         self.now += self.dt
         now, a = self.now, self.agent
         data = self.vehicle.poll(now).get(2)
         if data:
-            a.deliver(AUTOPILOT, data, now)
+            self._deliver_valid(AUTOPILOT, data, now)
         for port, nb in self.neighbours.items():
             d = nb.tick(now)
             if d:
-                a.deliver(port, d, now)
+                self._deliver_valid(port, d, now)
         self._announce(now)
         for port, d in a.run(now).items():
             if port == AUTOPILOT:
@@ -657,9 +938,9 @@ class AgentRig:
                                            for m in _parse(self.tap, d))
                 self.vehicle.receive_bytes(2, d, now)
             elif port in self.neighbours:
-                reply = self.neighbours[port].hear(d)
+                reply = self.neighbours[port].hear(d, now)
                 if reply:
-                    a.deliver(port, reply, now)
+                    self._deliver_valid(port, reply, now)
 
     def _announce(self, now: float) -> None:
         unix = self.agent.shared_time(now)
@@ -670,18 +951,24 @@ class AgentRig:
         if k != self._last_k:
             self._last_k = k
             ev = proto.Event((k + 1) % 2 ** 32, 30.0, 20.0).to_tunnel()
-            self.agent.deliver(EVENTS, self.enc(ev, 200, 1), now)
+            f = self.frame(EVENTS, ev, *EVENT_SOURCE)
+            if self.peers is not None:
+                self.peers.delivered(EVENTS, f)
+            self._deliver_valid(EVENTS, f, now)
             self.valid_events += 1
 
     # -- hostile input
     def next_input(self, h: Hostile) -> Input:
         """A hostile input for one of the agent's ports."""
         r = h.rng
+        self._expect = None
         x = r.random()
         port = AUTOPILOT if x < 0.35 else EVENTS if x < 0.55 else h.pick(list(self.RADIOS))
         roll = r.random()
         if roll < 0.15:
             return Input("random", port, [h.random_bytes()])
+        if self._signs(port) and roll >= 0.9:
+            return self._counted(h, port)
         frame, v1 = self._valid_frame(h, port)
         if roll < 0.55:
             kind, data = h.mutate(frame)
@@ -690,15 +977,51 @@ class AgentRig:
             return Input("fragmented", port, h.fragments(frame + self._valid_frame(h, port)[0]))
         if roll < 0.72:
             sys_, comp = self._identity(port, h)
-            msgid = h.pick(self._msgids(port))
-            return Input("random_fields", port, [h.random_fields(msgid, sys_, comp)])
+            data = h.random_fields(h.pick(self._msgids(port)), sys_, comp)
+            if self._signs(port) and (sys_, comp) != (SIK_SYSID, SIK_COMPID):
+                data = self.peers.signer.sign_frame(data, NEIGHBOUR_LINK_ID, self.now)
+            return Input("random_fields", port, [data])
         return Input("absurd_v1" if v1 else "absurd", port, [frame])
+
+    def _counted(self, h: Hostile, port: str) -> Input:
+        """A whole frame that signing refuses (or, ``forged_source``, the agent's source check),
+        and the counter it must move."""
+        a, r = self.agent, h.rng
+        sig = a.ports[port].sig
+        kinds = [k for k in SignedPeers.KINDS
+                 if (k != "forged_source" or port != EVENTS)   # the events port takes any
+                 and (k != "replay" or port in self.peers.last)]  # key holder's source
+        kind = h.pick(kinds)
+        if port == EVENTS:
+            msg, (sysid, compid), link_id = h.tunnel(), EVENT_SOURCE, EVENT_LINK_ID
+        else:
+            nb, link_id = self.RADIOS[port], NEIGHBOUR_LINK_ID
+            sysid, compid = nb, proto.AGENT_COMPID
+            msg = h.pick((M.MAVLink_global_position_int_message(
+                0, self.neighbours[port].lat, self.neighbours[port].lon, 0, 0, 0, 0, 0, 0),
+                proto.Floodmin(max(a._k, 0) % 2 ** 32, 0, nb, nb, 1.0).to_tunnel()))
+            if kind == "unsigned" and r.random() < 0.3:
+                # a report from a source that is not the radio's: only 51/68 may be unsigned
+                msg = M.MAVLink_radio_status_message(200, 200, 100, 10, 10, 0, 0)
+                sysid, compid = h.pick(((SIK_SYSID, 1), (SIK_SYSID + 1, SIK_COMPID),
+                                        (nb, SIK_COMPID)))
+            if kind == "forged_source":   # the other neighbour, or anyone, with the key
+                sysid = h.pick([s for s in (*self.RADIOS.values(), 1, 99, SIK_SYSID, 255)
+                                if s != nb])
+        if kind == "unsigned":
+            self._expect = lambda: sig.unsigned_rejected
+        elif kind == "forged_source":
+            self._expect = lambda: a.counters["foreign_source"]
+        else:
+            self._expect = lambda: sig.bad_signature
+        return Input(kind, port, [self.peers.hostile(kind, port, msg, sysid, compid, link_id,
+                                                     self.now)])
 
     def _identity(self, port: str, h: Hostile) -> tuple[int, int]:
         if port == AUTOPILOT:
             return 1, 1
         if port == EVENTS:
-            return 200, 1
+            return EVENT_SOURCE
         return (SIK_SYSID, SIK_COMPID) if h.rng.random() < 0.5 else \
             (self.RADIOS[port], proto.AGENT_COMPID)
 
@@ -709,8 +1032,7 @@ class AgentRig:
             return (*state, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_COMMAND_ACK,
                     M.MAVLINK_MSG_ID_STATUSTEXT)
         if port == EVENTS:
-            return (M.MAVLINK_MSG_ID_TUNNEL, *((M.MAVLINK_MSG_ID_HEARTBEAT,)
-                                              if self.foreign_events else ()))
+            return (M.MAVLINK_MSG_ID_TUNNEL, M.MAVLINK_MSG_ID_HEARTBEAT)
         return (M.MAVLINK_MSG_ID_RADIO_STATUS, M.MAVLINK_MSG_ID_RADIO,
                 M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_TUNNEL)
 
@@ -718,7 +1040,7 @@ class AgentRig:
         """A valid frame with absurd content, as its port's peer would send it."""
         msg, sysid, compid = self._absurd_message(h, port)
         v1 = msg.id < 256 and h.rng.random() < 0.15
-        return self.enc(msg, sysid, compid, v1=v1), v1
+        return self.frame(port, msg, sysid, compid, v1=v1), v1
 
     def _absurd_message(self, h: Hostile, port: str) -> tuple[Any, int, int]:
         r, u = h.rng, h.uint
@@ -746,15 +1068,15 @@ class AgentRig:
                 return M.MAVLink_statustext_message(u(8), r.randbytes(50)), 1, 1
             return M.MAVLink_local_position_ned_message(u(32), *(h.f32() for _ in range(6))), 1, 1
         if port == EVENTS:
-            if self.foreign_events and r.random() < 0.1:
+            if r.random() < 0.1:      # a ground station's heartbeat: not for the agent
                 return M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), 255, 190
             if self._last_k is not None and r.random() < 0.3:
                 # this period's or the next one's event, absurdly far (finite: accepted)
                 body = struct.pack(proto.Event.FMT, (self._last_k + r.randint(0, 1)) % 2 ** 32,
                                    h.pick((3.4e38, -3.4e38, 1e7, 1e-45)), h.f32())
                 return M.MAVLink_tunnel_message(0, 0, proto.Event.TYPE, len(body),
-                                                list(body.ljust(128, b"\0"))), 200, 1
-            return h.tunnel(), 200, 1
+                                                list(body.ljust(128, b"\0"))), *EVENT_SOURCE
+            return h.tunnel(), *EVENT_SOURCE
         nb = self.RADIOS[port]
         c = r.random()
         if c < 0.45:
@@ -776,9 +1098,15 @@ class AgentRig:
         return h.tunnel(), nb, proto.AGENT_COMPID
 
     def feed(self, inp: Input) -> None:
-        """Deliver the input's chunks on its port."""
+        """Deliver the input's chunks on its port; a counted kind must move its counter."""
+        expect, self._expect = self._expect, None
+        before = None if expect is None else expect()
         for c in inp.chunks:
             self.agent.deliver(inp.port, c, self.now)
+        if expect is not None:
+            self.expected[inp.kind] += 1
+            if expect() <= before:
+                self.uncounted[inp.kind] += 1
 
     # -- checks
     def probe(self) -> int:
@@ -813,7 +1141,7 @@ class AgentRig:
         saved = a.event_z.get(k)
         ev = proto.Event(k, 12.5, -7.25).to_tunnel()
         worst = max(worst, self._until(
-            EVENTS, lambda: self.enc(ev, 200, 1),
+            EVENTS, lambda: self.frame(EVENTS, ev, *EVENT_SOURCE),
             lambda t: (z := a.event_z.get(k)) is not None and list(z) == [12.5, -7.25],
             "event"))
         a.event_z.pop(k, None)
@@ -831,7 +1159,8 @@ class AgentRig:
         raise ProbeError(f"agent: {what} not reflected after {PROBE_LIMIT} valid frames")
 
     def rejected(self) -> dict[str, int]:
-        """Bad frames per port, bad TUNNEL payloads, rejected radio reports."""
+        """Bad frames per port, bad TUNNEL payloads, rejected radio reports, and (signed) the
+        frames each port's signing refused."""
         a = self.agent
         out = {f"bad_frames.{n}": p.bad for n, p in a.ports.items()}
         out["bad_tunnel"] = a.counters["bad_tunnel"]
@@ -844,6 +1173,10 @@ class AgentRig:
             out[f"radio_wrong_source.{n}"] = c.wrong_source
             out[f"radio_remote_unheard.{n}"] = c.remote_unheard
             out[f"gain_gated.{n}"] = lk.h_in.rejected + lk.h_out.rejected
+        for n, p in a.ports.items():
+            if p.signing is not None:
+                out[f"unsigned_rejected.{n}"] = p.sig.unsigned_rejected
+                out[f"bad_signature.{n}"] = p.sig.bad_signature
         return out
 
     def sizes(self) -> dict[str, int]:
@@ -875,23 +1208,75 @@ class AgentRig:
         return out
 
     def health(self) -> dict[str, Any]:
-        """Periods run, floodmin completeness, state, the vehicle's view of the agent's output."""
+        """Periods run, floodmin completeness, state, the vehicle's view of the agent's output,
+        and (signed) what signing took and the counted kinds no counter counted."""
         a = self.agent
-        return {"virtual_s": round(self.now, 1), "state": a.state, "periods": len(a.records),
-                "floodmin_complete": sum(r.floodmin_complete for r in a.records),
-                "setpoints": a.counters["setpoints"], "vehicle_mode": self.vehicle.mode_name,
-                "bad_frames_from_agent": self.bad_to_vehicle + sum(
-                    nb.bad_from_agent for nb in self.neighbours.values()),
-                "valid_events_sent": self.valid_events}
+        out = {"virtual_s": round(self.now, 1), "state": a.state, "periods": len(a.records),
+               "floodmin_complete": sum(r.floodmin_complete for r in a.records),
+               "setpoints": a.counters["setpoints"], "vehicle_mode": self.vehicle.mode_name,
+               "bad_frames_from_agent": self.bad_to_vehicle + sum(
+                   nb.bad_from_agent for nb in self.neighbours.values()),
+               "valid_events_sent": self.valid_events,
+               "valid_frames": sum(self.valid_sent.values()),
+               "valid_frames_lost": dict(sorted((k, v) for k, v in self.valid_lost.items()
+                                                if v))}
+        if self.signed:
+            sigs = [p.sig for p in a.ports.values() if p.signing is not None]
+            out.update({"signed_ok": sum(s.signed_ok for s in sigs),
+                        "unsigned_ok": sum(s.unsigned_ok for s in sigs),
+                        "counted_inputs": sum(self.expected.values()),
+                        "uncounted": dict(sorted(self.uncounted.items()))})
+        return out
+
+    def checks(self, rep: Report, baseline: Report | None) -> dict[str, Check]:
+        """The agent still flies as an unfuzzed run of the same rig and seed does: at most one
+        period fewer (a period cut short by hostile input is one period, and the runs end at
+        the same time), Floodmin complete in at least :data:`FLOODMIN_SHARE` of the baseline's
+        periods, still in a period or ready for one in GUIDED, and nothing it sends malformed
+        or unsigned; signed, every counted kind counted.  With ``state_spoofs`` the spoofed
+        mode changes end periods by design: no pace is required."""
+        h = rep.health
+        out = {"valid_frames_lost": Check(sum(h["valid_frames_lost"].values()), "==", 0),
+               "bad_frames_from_agent": Check(h["bad_frames_from_agent"], "==", 0)}
+        if not self.state_spoofs:
+            if baseline is None:
+                raise ValueError(f"{self.name}: the checks need the unfuzzed baseline")
+            b = baseline.health
+            out.update({
+                "periods": Check(h["periods"], ">=", b["periods"] - 1),
+                "floodmin_complete": Check(h["floodmin_complete"], ">=",
+                                           math.ceil(self.FLOODMIN_SHARE
+                                                     * b["floodmin_complete"])),
+                "in_period_or_ready": Check(int(h["state"] in ("period", "ready")), "==", 1),
+                "vehicle_guided": Check(int(h["vehicle_mode"] == "GUIDED"), "==", 1)})
+        if self.signed:
+            out["uncounted"] = Check(sum(h["uncounted"].values()), "==", 0)
+            # about one input in twenty is a counted kind: a run of 100 has some
+            out["counted_inputs"] = Check(h["counted_inputs"], ">=", int(rep.inputs >= 100))
+        return out
 
 
 # ---------------------------------------------------------------------------------------------
 # Simulated vehicle
 class VehicleRig:
-    """A simulated ArduCopter with a ground station on SERIAL0 and a companion on SERIAL2."""
+    """A simulated ArduCopter with a ground station on SERIAL0 and a companion on SERIAL2.
+
+    Every frame the rig sends goes through :meth:`frame`.  The simulated vehicle does not sign
+    yet.  A signed variant (``signed=True``, as :class:`AgentRig`'s) needs of the vehicle what
+    ArduPilot does: a key (``SETUP_SIGNING``, or ``VehicleConfig``), every frame it sends
+    signed with its serial port's number as the link id, unsigned frames refused except
+    ``RADIO_STATUS``/``RADIO`` on any port and anything on SERIAL0 (ArduPilot's channel 0,
+    taken as a secure USB link), and counters of what signing refused in ``stats``.  The rig
+    then signs in :meth:`frame` with a :class:`SignedPeers`, adds the
+    :data:`SignedPeers.KINDS` to :meth:`next_input` on SERIAL1/2 with those counters as
+    :class:`AgentRig` does, and gives each receiver in ``rx`` the key.
+    """
 
     name = "vehicle"
     GCS, COMPANION = (255, 190), (1, 191)
+    #: Nothing valid is lost to framing: the first valid command after any input is answered.
+    PROBE_FRAMES = 1
+    NEEDS_BASELINE = False
 
     def __init__(self, seed: int = 0, dt: float = 0.02) -> None:
         self.dt = dt
@@ -909,10 +1294,24 @@ class VehicleRig:
         self.takeoffs = 0
         self.setpoints = 0
         self.param_names = self.v.param_names()
+        self.answers = [0] * self.v.ports      # probes each port answered
+        self.valid_sent = self.valid_lost = 0
+        self.probes_done = 0
+
+    def frame(self, port: int, msg: Any, who: tuple[int, int], v1: bool = False) -> bytes:
+        """``msg`` from ``who`` (system, component) as sent on serial port ``port``."""
+        return self.enc(msg, *who, v1=v1)
 
     # -- valid traffic
     def _send(self, port: int, msg: Any, who: tuple[int, int] | None = None) -> None:
-        self.v.receive_bytes(port, self.enc(msg, *(who or self.GCS)), self.now)
+        """One valid frame, which the vehicle must take once it has booted (``stats``'
+        ``frames``), whatever hostile input came before."""
+        s = self.v.stats
+        before = (s["frames"], s["before_boot"])
+        self.v.receive_bytes(port, self.frame(port, msg, who or self.GCS), self.now)
+        if s["before_boot"] == before[1]:
+            self.valid_sent += 1
+            self.valid_lost += s["frames"] == before[0]
 
     def _collect(self, out: dict[int, bytes]) -> None:
         for port, data in out.items():
@@ -966,13 +1365,13 @@ class VehicleRig:
             return Input("random", str(port), [h.random_bytes()])
         msg, who = self._absurd_message(h)
         v1 = msg.id < 256 and r.random() < 0.15
-        frame = self.enc(msg, *who, v1=v1)
+        frame = self.frame(port, msg, who, v1=v1)
         if roll < 0.55:
             kind, data = h.mutate(frame)
             return Input(kind, str(port), [data])
         if roll < 0.62:
             m2, w2 = self._absurd_message(h)
-            return Input("fragmented", str(port), h.fragments(frame + self.enc(m2, *w2)))
+            return Input("fragmented", str(port), h.fragments(frame + self.frame(port, m2, w2)))
         if roll < 0.72:
             msgid = h.pick(list(self.v._handlers))
             return Input("random_fields", str(port), [h.random_fields(msgid, *who)])
@@ -1036,7 +1435,8 @@ class VehicleRig:
     # -- checks
     def probe(self) -> int:
         """Every port must answer a COMMAND_LONG (GET_MESSAGE_INTERVAL) with its COMMAND_ACK."""
-        worst = 0
+        worst, silent = 0, []
+        self.probes_done += 1
         for port in range(self.v.ports):
             for k in range(1, PROBE_LIMIT + 1):
                 self.acks.clear()
@@ -1048,10 +1448,13 @@ class VehicleRig:
                        and m.result == M.MAV_RESULT_ACCEPTED and m.target_system == 255
                        for p, m in self.acks):
                     worst = max(worst, k)
+                    self.answers[port] += 1
                     break
             else:
-                raise ProbeError(f"vehicle: port {port} gave no COMMAND_ACK after "
-                                  f"{PROBE_LIMIT} valid commands")
+                silent.append(port)
+        if silent:
+            raise ProbeError(f"vehicle: ports {silent} gave no COMMAND_ACK after "
+                             f"{PROBE_LIMIT} valid commands")
         n, e, d = self.v.position_ned
         vn, ve, vd = self.v.velocity_ned
         if not all(math.isfinite(x) for x in (n, e, d, vn, ve, vd)):
@@ -1095,7 +1498,19 @@ class VehicleRig:
         return {"virtual_s": round(self.now, 1), "mode": v.mode_name, "armed": v.armed,
                 "distance_from_home_m": round(math.hypot(n, e), 1), "alt_m": round(-d, 1),
                 "bringups_sent": self.takeoffs, "setpoints_sent": self.setpoints,
-                "bad_frames_from_vehicle": self.bad_out}
+                "bad_frames_from_vehicle": self.bad_out, "probes": self.probes_done,
+                "valid_frames": self.valid_sent, "valid_frames_lost": self.valid_lost,
+                "ports_answering_every_probe": sum(n == self.probes_done
+                                                   for n in self.answers)}
+
+    def checks(self, rep: Report, baseline: Report | None) -> dict[str, Check]:
+        """Every serial port answered every probe, no valid frame lost, nothing the vehicle sent
+        malformed."""
+        h = rep.health
+        return {"ports_answering_every_probe": Check(h["ports_answering_every_probe"], "==",
+                                                     self.v.ports),
+                "valid_frames_lost": Check(h["valid_frames_lost"], "==", 0),
+                "bad_frames_from_vehicle": Check(h["bad_frames_from_vehicle"], "==", 0)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1129,29 +1544,6 @@ def gcs_config(signed: bool = False) -> GcsConfig:
     agents = tuple(AgentEntry(i, 10 + i, f"agent{i}") for i in ids)
     return GcsConfig(req, agents, period_s=GCS_PERIOD_S, forward_port=GCS_FORWARD,
                      signing_key=GCS_KEY if signed else None)
-
-
-class SigningEncoder:
-    """Packs MAVLink 2 frames signed with ``key`` for any (sysid, compid, link id): what a holder
-    of the key can send (timestamps follow ``epoch_s + now``; a wrong key makes forgeries)."""
-
-    def __init__(self, key: bytes, epoch_s: float) -> None:
-        self._mav = M.MAVLink(None)
-        s = self._mav.signing
-        s.secret_key, s.sign_outgoing = key, True
-        self.epoch_s = epoch_s
-        self._seq: dict[int, int] = {}
-
-    def __call__(self, msg: Any, sysid: int, compid: int, link_id: int, now: float) -> bytes:
-        """``msg`` framed and signed as sent by ``sysid``/``compid`` on ``link_id``."""
-        mav, key = self._mav, sysid << 8 | compid
-        mav.srcSystem, mav.srcComponent, mav.seq = sysid, compid, self._seq.get(key, 0)
-        s = mav.signing
-        s.link_id = link_id
-        s.timestamp = max(s.timestamp, signing_timestamp(self.epoch_s + now))
-        frame = bytes(msg.pack(mav))
-        self._seq[key] = (mav.seq + 1) % 256
-        return frame
 
 
 class _StationLog(logging.Handler):
@@ -1198,7 +1590,9 @@ class _GcsAgent:
         self.pos = GCS_START[entry.id]
         self.next_hb = 0.0
         self.silent = False                       # radio off: sends nothing
-        self.outbox = bytearray()
+        # messages to send at the next tick: framed (signed) then, so that this agent's frames
+        # reach the station in the order it signs them, as on a real link
+        self.outbox: list[Any] = []
         self.last_hb = b""                       # the last heartbeat the station took
         self.plans = 0
         self.routes = 0
@@ -1248,7 +1642,7 @@ class _GcsAgent:
                 self.plans += 1
                 self.last_plan = p
                 if not self.silent:
-                    self.outbox += self.frame(proto.PlanAck(p.period, p.id, 0).to_tunnel(), now)
+                    self.outbox.append(proto.PlanAck(p.period, p.id, 0).to_tunnel())
             elif isinstance(p, proto.Route):
                 self.routes += 1
             else:
@@ -1279,6 +1673,10 @@ class GcsRig:
     ``counted_inputs`` and ``uncounted``.
     """
 
+    #: Nothing valid is lost to framing: every probe's first heartbeats and XHATs are taken.
+    PROBE_FRAMES = 1
+    NEEDS_BASELINE = False
+
     def __init__(self, seed: int = 0, signed: bool = False, ahead: bool = False,
                  cold: bool = False, dt: float = 0.05) -> None:
         self.name = "gcs_signed" if signed else "gcs"
@@ -1293,10 +1691,11 @@ class GcsRig:
         self.mobile = [i for i, a in self.agents.items() if not a.fixed]
         self.enc = Encoder()
         self.insider = SigningEncoder(GCS_KEY, GCS_EPOCH)
-        self.forger = SigningEncoder(bytes(32), GCS_EPOCH)
+        self.forger = SigningEncoder(WRONG_KEY, GCS_EPOCH)
         self.rng = random.Random(seed + 1)      # valid traffic's choices (silent agents)
         self.now = 0.0
         self.forwarded = 0
+        self.valid_sent = self.valid_lost = 0
         self.probes_ok = self.feasible_probes = 0
         self.expected: Counter[str] = Counter()
         self.uncounted: Counter[str] = Counter()
@@ -1319,12 +1718,18 @@ class GcsRig:
     def _last_projected(self) -> int | None:
         return self.gs.records[-1]["period"] if self.gs.records else None
 
-    def _deliver(self, port: str, data: bytes) -> None:
-        self.gs.deliver(port, data, self.now)
+    def _deliver(self, port: str, data: bytes, valid: bool = False) -> None:
+        """``valid``: the agents' own traffic, every frame of which the link must take."""
         link = self.gs.links.get(port)
+        before = None if link is None else link.counters["frames_in"]
+        self.gs.deliver(port, data, self.now)
         if link is not None:   # the parser's buffer right after each read (its peak)
             key = f"parser_buf.{port}"
             self._peak[key] = max(self._peak.get(key, 0), _parser_len(link))
+            if valid:
+                n = frames_in(data)
+                self.valid_sent += n
+                self.valid_lost += max(0, n - (link.counters["frames_in"] - before))
 
     def _tables(self) -> dict[str, int]:
         gs = self.gs
@@ -1378,12 +1783,13 @@ class GcsRig:
                 a.outbox.clear()
                 continue
             if a.outbox:
-                self._deliver(a.entry.port, bytes(a.outbox))
+                self._deliver(a.entry.port, b"".join(a.frame(m, self.now) for m in a.outbox),
+                              valid=True)
                 a.outbox.clear()
             if self.now >= a.next_hb:
                 a.next_hb = self.now + 1.0
                 a.last_hb = a.heartbeat(self.now)
-                self._deliver(a.entry.port, a.last_hb)
+                self._deliver(a.entry.port, a.last_hb, valid=True)
         self._pump()
         self._station_errors()
 
@@ -1739,8 +2145,24 @@ class GcsRig:
                 "handler_errors": c["handler_errors"], "solver_errors": c["solver_errors"],
                 "counted_inputs": sum(self.expected.values()),
                 "uncounted": dict(sorted(self.uncounted.items())),
+                "valid_frames": self.valid_sent, "valid_frames_lost": self.valid_lost,
                 "planner_runtime_warnings": dict(self.runtime_warnings.most_common(5)),
                 "station_tracebacks": self.log.tracebacks[:3]}
+
+    def checks(self, rep: Report, baseline: Report | None) -> dict[str, Check]:
+        """The station projects and plans: every probe's period projected, feasible, and its
+        PLAN at every agent; nothing it sent malformed, none of its own exceptions, every
+        counted kind counted."""
+        h = rep.health
+        return {
+            "probe_projections": Check(h["probe_projections"], ">=", rep.probes),
+            "feasible_probes": Check(h["feasible_probes"], "==", h["probe_projections"]),
+            "plans_received": Check(h["plans_received"], ">=",
+                                    h["probe_projections"] * len(self.agents)),
+            "valid_frames_lost": Check(h["valid_frames_lost"], "==", 0),
+            "bad_frames_from_station": Check(h["bad_frames_from_station"], "==", 0),
+            "station_errors": Check(h["handler_errors"] + h["solver_errors"], "==", 0),
+            "uncounted": Check(sum(h["uncounted"].values()), "==", 0)}
 
     def close(self) -> None:
         """Detach the log handler."""
@@ -1749,20 +2171,57 @@ class GcsRig:
 
 # ---------------------------------------------------------------------------------------------
 TARGETS: dict[str, Callable[[int], Rig]] = {
-    "agent": AgentRig, "vehicle": VehicleRig, "gcs": GcsRig,
+    "agent": AgentRig,
+    "agent_signed": lambda seed: AgentRig(seed, signed=True),
+    "agent_all": lambda seed: AgentRig(seed, state_spoofs=True),
+    "vehicle": VehicleRig,
+    "gcs": GcsRig,
     "gcs_signed": lambda seed: GcsRig(seed, signed=True)}
 #: Ticks of valid traffic before the first hostile input (bring-up done, periods started; the
 #: gcs rigs bring their station up themselves: heartbeats, period 1 projected).
-WARMUP_TICKS = {"agent": 2500, "vehicle": 500, "gcs": 0, "gcs_signed": 0}
+WARMUP_TICKS = {"agent": 2500, "agent_signed": 2500, "agent_all": 2500, "vehicle": 500,
+                "gcs": 0, "gcs_signed": 0}
 
 
 def fuzz_target(name: str, n: int, seed: int = 0, batch: int = 1000,
-                trace_memory: bool = False) -> Report:
+                trace_memory: bool = False, hostile: bool = True) -> Report:
     """Build the rig ``name`` (a key of :data:`TARGETS`) and :func:`run` it."""
+    return _run_target(name, n, seed, batch, trace_memory, hostile)[0]
+
+
+def _run_target(name: str, n: int, seed: int, batch: int, trace_memory: bool = False,
+                hostile: bool = True) -> tuple[Report, Rig]:
     rig = TARGETS[name](seed)
     try:
-        return run(rig, n, seed, batch, WARMUP_TICKS[name], trace_memory)
+        return run(rig, n, seed, batch, WARMUP_TICKS[name], trace_memory,
+                   hostile=hostile), rig
     finally:
         close = getattr(rig, "close", None)
         if close is not None:
             close()
+
+
+@dataclass
+class Verdict:
+    """A fuzz run of one target, what it is compared with, and every check (:func:`checks`)."""
+
+    report: Report
+    baseline: Report | None
+    traced: Report | None
+    checks: dict[str, Check]
+
+    @property
+    def ok(self) -> bool:
+        """Every check holds."""
+        return all(c.ok for c in self.checks.values())
+
+
+def evaluate(name: str, n: int, seed: int = 0, batch: int = 1000,
+             trace_inputs: int = 0) -> Verdict:
+    """Fuzz target ``name`` with ``n`` inputs; run it unfuzzed for the same steps where its
+    checks need that baseline, and traced for ``trace_inputs`` inputs (0: not); check."""
+    rep, rig = _run_target(name, n, seed, batch)
+    base = _run_target(name, n, seed, batch, hostile=False)[0] if rig.NEEDS_BASELINE else None
+    traced = _run_target(name, trace_inputs, seed, batch, trace_memory=True)[0] \
+        if trace_inputs > 0 else None
+    return Verdict(rep, base, traced, checks(rig, rep, base, traced))

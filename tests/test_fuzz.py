@@ -1,10 +1,12 @@
 """Hostile input into the agent, the ground-station service, the simulated vehicle, and what
 the station and the agent decode and load.
 
-The seeded runs of ``sitl.fuzz`` (a few thousand inputs per target here; ``bench/fuzz.py`` runs
-100,000); hypothesis properties of the decoders and of the planner's configuration and
-plan-file loaders; then one regression test per bug the fuzzing found, and the agent's former
-issues as regression tests.  (The framing properties are in ``tests/test_framing.py``.)
+The seeded runs of ``sitl.fuzz`` (3000 inputs per target here, signed and unsigned; 20,000 for
+the agent in the slow tests; ``bench/fuzz.py`` runs 100,000), each held to the checks the bench
+applies and, for the agent, to an unfuzzed run of the same rig and seed; hypothesis properties
+of the decoders and of the planner's configuration and plan-file loaders; then one regression
+test per bug the fuzzing found, and the agent's former issues as regression tests.  (The
+framing properties are in ``tests/test_framing.py``.)
 """
 
 from __future__ import annotations
@@ -46,55 +48,112 @@ def _invalid_inputs(rep: fuzz.Report) -> int:
     return sum(rep.kinds.get(k, 0) for k in INVALID_KINDS)
 
 
-def _common(rep: fuzz.Report, known_over_cap: set[str] = frozenset()) -> None:
+# ---------------------------------------------------------------------------------------------
+# The seeded runs: each must pass the checks bench/fuzz.py applies (sitl.fuzz.checks)
+def _common(rig, rep: fuzz.Report, base: fuzz.Report | None = None) -> None:
     assert rep.inputs == N
     assert rep.exceptions == 0, [f.__dict__ for f in rep.failures[:3]]
-    assert rep.probes >= N // 500 and rep.probe_failures == 0
-    # a lying length byte may hold back up to 280 bytes; rescanning must win them back
-    assert rep.max_probe_frames <= 16
-    assert set(rep.over_cap) <= known_over_cap, rep.over_cap
+    # every probe answered by its first valid frame, nothing valid lost, sizes under their
+    # caps, and the rig's health figures (below)
+    cs = fuzz.checks(rig, rep, base)
+    assert not fuzz.failed(cs), (fuzz.failed(cs), rep.failures[:3])
+    assert cs["probes"].value >= N // 500
     assert rep.logged_warnings > 0
     assert all(rep.kinds.get(k, 0) > 0 for k in INVALID_KINDS), rep.kinds
 
 
-# ---------------------------------------------------------------------------------------------
-# The seeded runs
-def test_agent_survives_hostile_input_and_keeps_flying_periods():
-    # Mode spoofs from the autopilot port are left out: a heartbeat in another mode is a pilot
-    # taking over, and the agent rightly stops its periods for it.
-    rig = fuzz.AgentRig(SEED, state_spoofs=False, foreign_events=True)
-    rep = fuzz.run(rig, N, SEED, batch=500, warmup_ticks=fuzz.WARMUP_TICKS["agent"])
-    _common(rep)
-    bad = sum(v for k, v in rep.rejected.items() if k.startswith("bad_frames."))
-    assert bad >= _invalid_inputs(rep)
-    assert rep.rejected["bad_tunnel"] > 0
-    assert sum(v for k, v in rep.rejected.items() if k.startswith("radio_invalid.")) > 0
-    h = rep.health
-    assert h["bad_frames_from_agent"] == 0          # what it sends stays clean
-    # 2500 + 3000 ticks of 20 ms from t = 0, periods of 29 s from t = 20 s: 3 start
-    assert h["periods"] >= 2 and h["floodmin_complete"] >= 1
+def _agent_runs(signed: bool) -> tuple[fuzz.AgentRig, fuzz.Report, fuzz.Report]:
+    """A fuzzed run, and the unfuzzed run of the same rig, seed, steps and probes."""
+    warm = fuzz.WARMUP_TICKS["agent"]
+    rig = fuzz.AgentRig(SEED, signed=signed)
+    rep = fuzz.run(rig, N, SEED, batch=500, warmup_ticks=warm)
+    base = fuzz.run(fuzz.AgentRig(SEED, signed=signed), N, SEED, batch=500, warmup_ticks=warm,
+                    hostile=False)
+    return rig, rep, base
+
+
+def _agent_keeps_pace(rig: fuzz.AgentRig, rep: fuzz.Report, base: fuzz.Report) -> None:
+    h, b = rep.health, base.health
+    # unfuzzed: 2500 + 3000 ticks of 20 ms, periods of 29 s from t = 20 s, each one with its
+    # Floodmin complete
+    assert b["periods"] == (rig.now - 20.0) // rig.cfg.timing.period_s == 3
+    assert b["floodmin_complete"] == b["periods"] and b["valid_frames_lost"] == {}
+    # Fuzzed, the bounds of bench/fuzz.py: one period fewer at most (one cut short), Floodmin
+    # complete in at least 90% of the baseline's periods (hostile Floodmin messages in a
+    # neighbour's name may spoil a round; measured over 20,000 inputs, seeds 0-3, and 100,000,
+    # seed 0, signed or not: every period complete, as unfuzzed)
+    assert h["periods"] >= b["periods"] - 1
+    assert h["floodmin_complete"] >= math.ceil(0.9 * b["floodmin_complete"])
     assert h["state"] in ("period", "ready") and h["vehicle_mode"] == "GUIDED"
+    assert h["valid_frames_lost"] == {} and h["valid_frames"] > 1000
+    assert h["bad_frames_from_agent"] == 0          # what it sends stays clean (and signed)
     for name in ("autopilot", "events", "link1-2", "link1-3"):
         assert rep.max_sizes[f"parser_buf.{name}"] < fuzz.MAX_FRAME   # the start of one frame
 
 
+def test_agent_survives_hostile_input_and_keeps_flying_periods():
+    # Mode spoofs from the autopilot port are left out: a heartbeat in another mode is a pilot
+    # taking over, and the agent rightly stops its periods for it.
+    rig, rep, base = _agent_runs(signed=False)
+    _common(rig, rep, base)
+    _agent_keeps_pace(rig, rep, base)
+    bad = sum(v for k, v in rep.rejected.items() if k.startswith("bad_frames."))
+    assert bad >= _invalid_inputs(rep)
+    assert rep.rejected["bad_tunnel"] > 0
+    assert sum(v for k, v in rep.rejected.items() if k.startswith("radio_invalid.")) > 0
+
+
+def test_signed_agent_survives_hostile_input_and_keeps_flying_periods():
+    # The swarm signs: neighbours and event source with the key, radio reports unsigned from
+    # 51/68, the autopilot link unsigned; hostile frames also unsigned, with a wrong key,
+    # replayed, or with the key from a source the port does not take.
+    rig, rep, base = _agent_runs(signed=True)
+    _common(rig, rep, base)
+    _agent_keeps_pace(rig, rep, base)
+    r, h = rep.rejected, rep.health
+    radio_and_events = ("events", "link1-2", "link1-3")
+    assert set(k.split(".")[1] for k in r if k.startswith("bad_signature.")) == \
+        set(radio_and_events)                       # the autopilot port does not sign
+    assert sum(r[f"unsigned_rejected.{p}"] for p in radio_and_events) >= rep.kinds["unsigned"]
+    assert sum(r[f"bad_signature.{p}"] for p in radio_and_events) >= \
+        rep.kinds["wrong_key"] + rep.kinds["replay"] > 0
+    assert r["agent.foreign_source"] >= rep.kinds["forged_source"] > 0
+    assert h["uncounted"] == {} and h["counted_inputs"] == sum(
+        rep.kinds[k] for k in fuzz.SignedPeers.KINDS)
+    # the radios' reports were taken unsigned, everything else signed
+    assert h["unsigned_ok"] >= 2 * round(rep.health["virtual_s"] - 1) and h["signed_ok"] > 0
+    # absurd content signed by key holders still reaches the agent's decoders
+    assert rep.rejected["bad_tunnel"] > 0 and r["agent.not_for_us"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("target", ["agent", "agent_signed"])
+def test_agent_keeps_pace_with_an_unfuzzed_run_over_20000_inputs(target):
+    v = fuzz.evaluate(target, 20_000, seed=SEED)
+    assert v.ok, fuzz.failed(v.checks)
+    h, b = v.report.health, v.baseline.health
+    assert b["periods"] >= 14 and h["periods"] >= b["periods"] - 1
+    assert h["floodmin_complete"] >= math.ceil(0.9 * b["floodmin_complete"])
+
+
 def test_vehicle_survives_hostile_input_and_answers_every_port():
-    rep = fuzz.run(fuzz.VehicleRig(SEED), N, SEED, batch=500,
-                   warmup_ticks=fuzz.WARMUP_TICKS["vehicle"])
-    _common(rep)
+    rig = fuzz.VehicleRig(SEED)
+    rep = fuzz.run(rig, N, SEED, batch=500, warmup_ticks=fuzz.WARMUP_TICKS["vehicle"])
+    _common(rig, rep)
     assert rep.rejected["bad_data"] >= _invalid_inputs(rep)
     assert rep.rejected["invalid"] > 0 and rep.rejected["refused"] > 0
     assert rep.rejected["not_for_us"] > 0
-    assert rep.health["bad_frames_from_vehicle"] == 0
-    # re-sent only when hostile commands have landed or disarmed it: once, since no valid
-    # command is lost any more
-    assert rep.health["bringups_sent"] >= 1
+    h = rep.health
+    assert h["bad_frames_from_vehicle"] == 0 and h["valid_frames_lost"] == 0
+    assert h["ports_answering_every_probe"] == rig.v.ports == 3
+    # (bring-up is re-sent only when hostile commands have landed or disarmed it)
+    assert h["bringups_sent"] >= 1 and h["valid_frames"] > 100
 
 
-def _gcs_run(signed: bool) -> fuzz.Report:
+def _gcs_run(signed: bool) -> tuple[fuzz.GcsRig, fuzz.Report]:
     rig = fuzz.GcsRig(SEED, signed=signed)
     try:
-        return fuzz.run(rig, N, SEED, batch=500)
+        return rig, fuzz.run(rig, N, SEED, batch=500)
     finally:
         rig.close()
 
@@ -103,11 +162,12 @@ GCS_KINDS = ("xhat_storm", "xhat_nonfinite", "wrong_sysid", "ack_unknown", "frag
              "mid_frame_reads", "random_fields", "absurd", "absurd_v1")
 
 
-def _gcs_common(rep: fuzz.Report) -> None:
+def _gcs_common(rig: fuzz.GcsRig, rep: fuzz.Report) -> None:
     assert rep.inputs == N
     assert rep.exceptions == 0, [f.__dict__ for f in rep.failures[:3]]
-    assert rep.probes >= N // 500 and rep.probe_failures == 0, rep.failures[:3]
-    assert rep.max_probe_frames <= 4
+    cs = fuzz.checks(rig, rep)
+    assert not fuzz.failed(cs), (fuzz.failed(cs), rep.failures[:3])
+    assert rep.probes >= N // 500
     assert all(rep.kinds.get(k, 0) > 0 for k in (*INVALID_KINDS, *GCS_KINDS)), rep.kinds
     r, h = rep.rejected, rep.health
     # NaN/inf positions are refused when the XHAT is decoded, and counted
@@ -118,25 +178,26 @@ def _gcs_common(rep: fuzz.Report) -> None:
         assert r[k] > 0, k
     # hostile XHATs of the agents' current period are projected too (10 km away: held)
     assert h["projections"] > h["probe_projections"] and h["infeasible"] > 0
-    assert h["feasible_probes"] == h["probe_projections"]
+    assert h["feasible_probes"] == h["probe_projections"] >= rep.probes
     assert h["plans_received"] >= h["plans_sent"] and h["acks"] > 0
     assert h["bad_frames_from_station"] == 0 and h["forwarded_bytes"] > 0
     assert h["handler_errors"] == h["solver_errors"] == 0
+    assert h["valid_frames_lost"] == 0 and h["valid_frames"] > 100
     assert rep.max_sizes["planners"] > 1          # silent agents: smaller node sets planned
     assert rep.logged_warnings > 0 and "log_records" not in rep.over_cap   # rate-limited
 
 
 def test_ground_station_service_survives_hostile_input_and_keeps_planning():
-    rep = _gcs_run(signed=False)
-    _gcs_common(rep)
+    rig, rep = _gcs_run(signed=False)
+    _gcs_common(rig, rep)
     assert rep.over_cap == {}, rep.over_cap
     assert rep.rejected["link.bad_data"] + rep.rejected["link.unknown"] >= _invalid_inputs(rep)
     assert rep.health["uncounted"] == {} and rep.health["counted_inputs"] > 0
 
 
 def test_signed_ground_station_survives_hostile_input_and_keeps_planning():
-    rep = _gcs_run(signed=True)
-    _gcs_common(rep)
+    rig, rep = _gcs_run(signed=True)
+    _gcs_common(rig, rep)
     assert rep.over_cap == {}, rep.over_cap
     r = rep.rejected
     assert r["link.unsigned_rejected"] >= rep.kinds["unsigned"]
@@ -147,28 +208,40 @@ def test_signed_ground_station_survives_hostile_input_and_keeps_planning():
     assert h["uncounted"] == {} and h["counted_inputs"] > 0, h["uncounted"]
 
 
+def _without_timing(d: dict) -> dict:
+    for k in ("seconds", "inputs_per_s", "rss_growth_bytes"):
+        d.pop(k)
+    return d
+
+
 def test_runs_are_deterministic():
-    a = fuzz.fuzz_target("vehicle", 400, seed=3, batch=200)
-    b = fuzz.fuzz_target("vehicle", 400, seed=3, batch=200)
-    da, db = a.as_dict(), b.as_dict()
-    for d in (da, db):
-        for k in ("seconds", "inputs_per_s", "rss_growth_bytes"):
-            d.pop(k)
-    assert da == db
+    a, b = (_without_timing(fuzz.fuzz_target("vehicle", 400, seed=3, batch=200).as_dict())
+            for _ in range(2))
+    assert a == b and a["inputs"] == 400
 
 
 def test_gcs_runs_are_deterministic():
-    a, b = (fuzz.fuzz_target("gcs_signed", 400, seed=3, batch=200).as_dict() for _ in range(2))
-    for d in (a, b):
-        for k in ("seconds", "inputs_per_s", "rss_growth_bytes"):
-            d.pop(k)
+    a, b = (_without_timing(fuzz.fuzz_target("gcs_signed", 400, seed=3, batch=200).as_dict())
+            for _ in range(2))
     assert a == b and a["probes"] == 2
+
+
+def test_an_unfuzzed_run_takes_the_same_steps_and_probes_without_inputs():
+    rep = fuzz.fuzz_target("vehicle", 400, seed=3, batch=200, hostile=False)
+    assert (rep.inputs, rep.steps, rep.probes, rep.kinds) == (0, 400, 2, {})
+    assert rep.rejected_total == 0 and rep.health["valid_frames_lost"] == 0
 
 
 def test_memory_is_traced_when_asked():
     rep = fuzz.fuzz_target("vehicle", 300, seed=1, batch=100, trace_memory=True)
     assert rep.memory_peak_growth_bytes is not None
-    assert rep.memory_growth_bytes < 5_000_000
+    assert rep.memory_growth_bytes < fuzz.TRACED_GROWTH_BOUND
+
+
+def test_checks_hold_only_within_their_bounds():
+    assert fuzz.Check(3, ">=", 2).ok and not fuzz.Check(1, ">=", 2).ok
+    assert fuzz.Check(0, "==", 0).ok and not fuzz.Check(None, "<=", 5).ok
+    assert fuzz.Check(7, "<=", 5).as_dict() == {"value": 7, "bound": 5, "op": "<=", "ok": False}
 
 
 # ---------------------------------------------------------------------------------------------
