@@ -17,22 +17,26 @@ interleaved with valid traffic, checked after every ``--batch`` inputs (``sitl.f
 - ``baseline`` (agent targets): the health of the same rig, seed and number of steps run
   without hostile input, in the same bench run;
 - ``checks``: every figure ``all_ok`` requires, each ``{"value", "bound", "op", "ok"}``
-  (``sitl.fuzz.checks``, the same the tests apply): no exception; every probe answered by the
-  first valid frame; every size under its cap; resident growth under 64 MiB and traced growth
-  under 8 MiB; the agent's periods at least the baseline's less one and its Floodmin-complete
-  periods at least 90% of the baseline's, in a period or ready, the vehicle still GUIDED;
-  every serial port of the vehicle answering every probe; the station projecting every
-  probe's period, feasibly, with its PLAN at every agent; nothing malformed sent by any target;
-  every counted input (signing refusals, the station's counters) counted.
+  (``sitl.fuzz.checks``, the same the tests apply): no exception; every probe answered within
+  two valid frames and at most one valid frame of the rigs' own traffic lost per 10,000 inputs
+  (and one), which only a false frame passing the 16-bit CRC by chance can cost
+  (``sitl.fuzz.PROBE_FRAMES``); every size under its cap; resident growth under 64 MiB and
+  traced growth under 8 MiB; the agent's periods at least the baseline's less one and its
+  Floodmin-complete periods at least 90% of the baseline's, in a period or ready, the vehicle
+  still GUIDED; every serial port of the vehicle answering every probe; the station projecting
+  every probe's period, feasibly, with its PLAN at every agent; nothing malformed (or, signed,
+  unsigned) sent by any target; every counted input (signing refusals, the station's
+  counters) counted.
 
 ``all_ok``: every check of every target holds.
 
 Targets: ``agent`` and ``agent_signed`` (MAVLink 2 signing on: the agent, its neighbours and its
 event source sign; the radios' reports stay unsigned), ``agent_all`` (also the autopilot's mode
 and clock spoofs: a mode other than GUIDED is a pilot taking over and ends the period by
-design, so no pace is required), ``vehicle`` (the simulated vehicle, which does not sign yet),
-``gcs`` and ``gcs_signed`` (the ground-station service, ``GroundStation``, on its agent ports;
-one probe = one projection, so ``--batch`` bounds the projections).
+design, so no pace is required), ``vehicle`` and ``vehicle_signed`` (the simulated vehicle,
+signing as ArduPilot does), ``gcs`` and ``gcs_signed`` (the ground-station service,
+``GroundStation``, on its agent ports; one probe = one projection, so ``--batch`` bounds the
+projections).
 
     python bench/fuzz.py [--inputs 100000] [--trace-inputs 10000] [--batch 1000] [--seed 0]
                          [--targets agent,agent_signed,...] [--quick]

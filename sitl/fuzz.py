@@ -14,11 +14,12 @@ it, each also run with MAVLink 2 signing on where the target signs (``*_signed``
     key holders (absurd content), or unsigned, signed with a wrong key, replayed, or signed
     with the key from a source that is not the port's neighbour, and each of those must move
     its counter.
-``vehicle``
+``vehicle`` (``vehicle_signed``)
     ``sitl.vehicle.SimVehicle`` with a ground station on SERIAL0 and a companion on SERIAL2
-    (heartbeats, streams, bring-up, setpoints).  Hostile input goes to any serial port.  The
-    simulated vehicle does not sign yet: every frame the rig sends goes through
-    :meth:`VehicleRig.frame`, where a signed variant signs it (:class:`SignedPeers`).
+    (heartbeats, streams, bring-up, setpoints).  Hostile input goes to any serial port.
+    Signed: the vehicle holds the key as ArduPilot stores it, its peers sign with the port as
+    the link id, and on SERIAL1/2 (SERIAL0 takes anything, as ArduPilot's channel 0) hostile
+    frames also include unsigned, wrong-key and replayed ones.
 ``gcs`` (``gcs_signed``)
     The real ground-station service, ``groundstation.service.GroundStation`` (its
     ``groundstation.link.GcsLink`` per agent port), with a fixed base and three robots on a
@@ -104,6 +105,7 @@ from onboard.rssi import SIK_COMPID, SIK_SYSID
 from onboard.signing import RADIO_REPORT_IDS
 from sitl import vehicle_params as vp
 from sitl.vehicle import SimVehicle, VehicleConfig
+from sitl.vehicle_signing import MAX_STREAMS as VEHICLE_MAX_STREAMS
 
 M = mavlink2
 log = logging.getLogger(__name__)
@@ -524,6 +526,23 @@ class Report:
         return d
 
 
+#: Valid frames lost to framing.  Nothing valid is lost to noise, with one exception no MAVLink
+#: parser escapes (ArduPilot's, pymavlink's): the CRC is 16 bits, so a false start in noise
+#: passes it about once in 65,536 candidates, and the false frame swallows what it spans,
+#: valid frames included.  Measured over 100,000 inputs (agents and vehicles, signed and not;
+#: the stations over 20,000): one probe of 100 needed a second frame (the signed vehicle's),
+#: no valid frame of the rigs' own traffic was lost.  So a probe may need one frame more, and
+#: one valid frame per 10,000 inputs (and one) may be lost; the framing before the one Framer
+#: lost 27% of the agent's (signed or not) and its probes needed 6-12 frames, over 3000 inputs.
+PROBE_FRAMES = 2
+LOST_PER_INPUTS = 10_000
+
+
+def lost_bound(inputs: int) -> int:
+    """Valid frames a run of ``inputs`` hostile inputs may lose (:data:`LOST_PER_INPUTS`)."""
+    return 1 + inputs // LOST_PER_INPUTS
+
+
 #: The comparisons a :class:`Check` makes.
 _OPS: dict[str, Callable[[Any, Any], bool]] = {">=": operator.ge, "<=": operator.le,
                                                "==": operator.eq}
@@ -718,7 +737,9 @@ def _where(e: BaseException) -> str:
     root = str(Path(__file__).resolve().parents[1])
     last = ""
     for fs in traceback.extract_tb(e.__traceback__):
-        if fs.filename.startswith(root) and not fs.filename.endswith("fuzz.py"):
+        # (the virtualenv may live inside the repository: its packages are not ours)
+        if fs.filename.startswith(root) and not fs.filename.endswith("fuzz.py") \
+                and "site-packages" not in fs.filename:
             last = f"{Path(fs.filename).relative_to(root)}:{fs.lineno} {fs.name}"
     return last
 
@@ -847,8 +868,7 @@ class AgentRig:
 
     RADIOS: ClassVar[dict[str, int]] = {"link1-2": 2, "link1-3": 3}
     KEY = bytes(range(100, 132))            # the fuzzed swarm's signing key
-    #: Nothing valid is lost to framing: the first valid frame after any input is taken.
-    PROBE_FRAMES = 1
+    PROBE_FRAMES = PROBE_FRAMES
     NEEDS_BASELINE = True
     #: The fuzzed run must reach at least this share of the unfuzzed run's Floodmin-complete
     #: periods (:meth:`checks`).  Hostile Floodmin messages in a neighbour's name (valid
@@ -1236,7 +1256,8 @@ class AgentRig:
         or unsigned; signed, every counted kind counted.  With ``state_spoofs`` the spoofed
         mode changes end periods by design: no pace is required."""
         h = rep.health
-        out = {"valid_frames_lost": Check(sum(h["valid_frames_lost"].values()), "==", 0),
+        out = {"valid_frames_lost": Check(sum(h["valid_frames_lost"].values()), "<=",
+                                          lost_bound(rep.inputs)),
                "bad_frames_from_agent": Check(h["bad_frames_from_agent"], "==", 0)}
         if not self.state_spoofs:
             if baseline is None:
@@ -1261,31 +1282,37 @@ class AgentRig:
 class VehicleRig:
     """A simulated ArduCopter with a ground station on SERIAL0 and a companion on SERIAL2.
 
-    Every frame the rig sends goes through :meth:`frame`.  The simulated vehicle does not sign
-    yet.  A signed variant (``signed=True``, as :class:`AgentRig`'s) needs of the vehicle what
-    ArduPilot does: a key (``SETUP_SIGNING``, or ``VehicleConfig``), every frame it sends
-    signed with its serial port's number as the link id, unsigned frames refused except
-    ``RADIO_STATUS``/``RADIO`` on any port and anything on SERIAL0 (ArduPilot's channel 0,
-    taken as a secure USB link), and counters of what signing refused in ``stats``.  The rig
-    then signs in :meth:`frame` with a :class:`SignedPeers`, adds the
-    :data:`SignedPeers.KINDS` to :meth:`next_input` on SERIAL1/2 with those counters as
-    :class:`AgentRig` does, and gives each receiver in ``rx`` the key.
+    Every frame the rig sends goes through :meth:`frame`.  ``signed``: the vehicle holds the
+    key as stored (``sitl.vehicle_signing``, ArduPilot's policy: every port signed, unsigned
+    frames taken only on SERIAL0 and for the radio's reports), the ground station and the
+    companion sign with the port's number as the link id (ArduPilot's convention), the
+    receivers check the vehicle's signatures, and on SERIAL1/2 hostile frames also include the
+    :data:`SignedPeers.KINDS` but ``forged_source`` (the vehicle takes commands from any
+    source), each of which must move the port's signing counter.
     """
 
-    name = "vehicle"
     GCS, COMPANION = (255, 190), (1, 191)
-    #: Nothing valid is lost to framing: the first valid command after any input is answered.
-    PROBE_FRAMES = 1
+    KEY = bytes(range(132, 164))            # the fuzzed vehicle's signing key
+    PROBE_FRAMES = PROBE_FRAMES
     NEEDS_BASELINE = False
 
-    def __init__(self, seed: int = 0, dt: float = 0.02) -> None:
+    def __init__(self, seed: int = 0, dt: float = 0.02, signed: bool = False) -> None:
+        self.name = "vehicle_signed" if signed else "vehicle"
         self.dt = dt
         self.now = 0.0
-        self.v = SimVehicle(VehicleConfig(sysid=1, home=HOME, seed=seed, ports=3))
+        self.signed = signed
+        self.peers = SignedPeers(self.KEY, EPOCH) if signed else None
+        # signed: a key stored a minute before the rig's epoch, so that the ports' timestamps
+        # start at the peers' clock (loading adds a minute; GPS time then keeps them on it)
+        keyed = {"signing_key": self.KEY, "signing_timestamp": signing_timestamp(EPOCH - 60.0),
+                 "epoch_unix": EPOCH} if signed else {}
+        self.v = SimVehicle(VehicleConfig(sysid=1, home=HOME, seed=seed, ports=3, **keyed))
         self.enc = Encoder()
         self.rx = [M.MAVLink(None) for _ in range(self.v.ports)]
         for r in self.rx:
             r.robust_parsing = True
+            if signed:
+                r.signing.secret_key = self.KEY   # unsigned or forged from the vehicle: bad
         self.bad_out = 0
         self.acks: list[tuple[int, Any]] = []
         self.next_hb = 0.0
@@ -1294,13 +1321,23 @@ class VehicleRig:
         self.takeoffs = 0
         self.setpoints = 0
         self.param_names = self.v.param_names()
+        # SETUP_SIGNING is left out: a new key is what it is for, and ArduPilot takes one while
+        # disarmed from anyone on SERIAL0 (or on an unsigned vehicle) and from key holders;
+        # tests/test_vehicle_signing.py covers it
+        self._fuzzed_ids = [i for i in self.v._handlers if i != M.MAVLINK_MSG_ID_SETUP_SIGNING]
         self.answers = [0] * self.v.ports      # probes each port answered
         self.valid_sent = self.valid_lost = 0
         self.probes_done = 0
+        self.expected: Counter[str] = Counter()
+        self.uncounted: Counter[str] = Counter()
+        self._expect: Callable[[], int] | None = None
 
     def frame(self, port: int, msg: Any, who: tuple[int, int], v1: bool = False) -> bytes:
-        """``msg`` from ``who`` (system, component) as sent on serial port ``port``."""
-        return self.enc(msg, *who, v1=v1)
+        """``msg`` from ``who`` (system, component) as sent on serial port ``port`` (signed,
+        with the port as the link id, by a signed rig's senders; MAVLink 1 cannot be)."""
+        if self.peers is None or v1:
+            return self.enc(msg, *who, v1=v1)
+        return self.peers.signed(msg, *who, port, self.now)
 
     # -- valid traffic
     def _send(self, port: int, msg: Any, who: tuple[int, int] | None = None) -> None:
@@ -1308,7 +1345,10 @@ class VehicleRig:
         ``frames``), whatever hostile input came before."""
         s = self.v.stats
         before = (s["frames"], s["before_boot"])
-        self.v.receive_bytes(port, self.frame(port, msg, who or self.GCS), self.now)
+        f = self.frame(port, msg, who or self.GCS)
+        self.v.receive_bytes(port, f, self.now)
+        if self.peers is not None:
+            self.peers.delivered(str(port), f)
         if s["before_boot"] == before[1]:
             self.valid_sent += 1
             self.valid_lost += s["frames"] == before[0]
@@ -1330,7 +1370,10 @@ class VehicleRig:
         now, v = self.now, self.v
         if now >= self.next_hb:
             self.next_hb = now + 1.0
-            self._send(0, M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+            # signed, on every port: the probes' streams are in the vehicle's table (16,
+            # never forgotten, as ArduPilot's) before key holders' made-up sources fill it
+            for port in range(self.v.ports) if self.signed else (0,):
+                self._send(port, M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
             self._send(2, M.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3), self.COMPANION)
         if now >= self.next_bringup:
             self.next_bringup = now + 10.0
@@ -1359,10 +1402,13 @@ class VehicleRig:
     def next_input(self, h: Hostile) -> Input:
         """A hostile input for one of the vehicle's serial ports."""
         r = h.rng
+        self._expect = None
         port = r.randrange(self.v.ports)
         roll = r.random()
         if roll < 0.15:
             return Input("random", str(port), [h.random_bytes()])
+        if self.signed and port > 0 and roll >= 0.9:
+            return self._counted(h, port)
         msg, who = self._absurd_message(h)
         v1 = msg.id < 256 and r.random() < 0.15
         frame = self.frame(port, msg, who, v1=v1)
@@ -1373,9 +1419,26 @@ class VehicleRig:
             m2, w2 = self._absurd_message(h)
             return Input("fragmented", str(port), h.fragments(frame + self.frame(port, m2, w2)))
         if roll < 0.72:
-            msgid = h.pick(list(self.v._handlers))
-            return Input("random_fields", str(port), [h.random_fields(msgid, *who)])
+            msgid = h.pick(self._fuzzed_ids)
+            data = h.random_fields(msgid, *who)
+            if self.peers is not None:
+                data = self.peers.signer.sign_frame(data, port, self.now)
+            return Input("random_fields", str(port), [data])
         return Input("absurd_v1" if v1 else "absurd", str(port), [frame])
+
+    def _counted(self, h: Hostile, port: int) -> Input:
+        """A whole frame that the port's signing refuses, and the counter it must move."""
+        c = self.v.signing.counters[port]
+        kinds = [k for k in SignedPeers.KINDS if k != "forged_source"
+                 and (k != "replay" or str(port) in self.peers.last)]
+        kind = h.pick(kinds)
+        msg = h.pick((M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3),
+                      M.MAVLink_command_long_message(self.v.sysid, 1, M.MAV_CMD_DO_SET_MODE,
+                                                     0, 1, vp.LAND, 0, 0, 0, 0, 0)))
+        self._expect = (lambda: c.unsigned_rejected) if kind == "unsigned" else \
+            (lambda: c.bad_signature)
+        return Input(kind, str(port), [self.peers.hostile(kind, str(port), msg, *self.GCS,
+                                                          port, self.now)])
 
     def _absurd_message(self, h: Hostile) -> tuple[Any, tuple[int, int]]:
         r, f, u, v = h.rng, h.f32, h.uint, self.v
@@ -1426,11 +1489,18 @@ class VehicleRig:
         return M.MAVLink_request_data_stream_message(tgt, tc, u(8), u(16), u(8)), who
 
     def feed(self, inp: Input) -> None:
-        """Bytes on the input's serial port; whatever the vehicle answers is collected."""
+        """Bytes on the input's serial port; whatever the vehicle answers is collected; a
+        counted kind must move its counter."""
+        expect, self._expect = self._expect, None
+        before = None if expect is None else expect()
         port = int(inp.port)
         for c in inp.chunks:
             self.v.receive_bytes(port, c, self.now)
         self._collect(self.v.poll(self.now))
+        if expect is not None:
+            self.expected[inp.kind] += 1
+            if expect() <= before:
+                self.uncounted[inp.kind] += 1
 
     # -- checks
     def probe(self) -> int:
@@ -1462,10 +1532,15 @@ class VehicleRig:
         return worst
 
     def rejected(self) -> dict[str, int]:
-        """The vehicle's own counters."""
+        """The vehicle's own counters (signed: and what each port's signing refused)."""
         s = self.v.stats
-        return {k: s.get(k, 0) for k in ("bad_data", "not_for_us", "ignored", "invalid",
-                                         "refused", "before_boot")}
+        out = {k: s.get(k, 0) for k in ("bad_data", "not_for_us", "ignored", "invalid",
+                                        "refused", "before_boot")}
+        if self.signed:
+            for i, c in enumerate(self.v.signing.counters):
+                out[f"unsigned_rejected.{i}"] = c.unsigned_rejected
+                out[f"bad_signature.{i}"] = c.bad_signature
+        return out
 
     def sizes(self) -> dict[str, int]:
         """Parser buffers, output queues, schedules and tables of every port."""
@@ -1478,6 +1553,8 @@ class VehicleRig:
         out["params"] = len(v._params)
         out["timers"] = len(v._events) + len(v._after_ack)
         out["guided_speeds"] = len(v._guided_speeds)
+        if self.signed:
+            out["signing_streams"] = len(v.signing.streams)
         return out
 
     def caps(self) -> dict[str, int]:
@@ -1489,11 +1566,14 @@ class VehicleRig:
             out[f"out_queue.{i}"] = 0          # drained by every poll
             out[f"intervals.{i}"] = 2 * len(SUPPORTED_MESSAGES)
         out.update({"params": len(self.param_names), "timers": 8, "guided_speeds": 3})
+        if self.signed:
+            out["signing_streams"] = VEHICLE_MAX_STREAMS
         return out
 
     def health(self) -> dict[str, Any]:
-        """Mode, armed, position, the valid bring-ups and setpoints it was sent."""
-        v = self.v
+        """Mode, armed, position, the valid bring-ups and setpoints it was sent, the ports that
+        answered every probe, and (signed) what signing took and the counted kinds uncounted."""
+        v, s = self.v, self.v.stats
         n, e, d = v.position_ned
         return {"virtual_s": round(self.now, 1), "mode": v.mode_name, "armed": v.armed,
                 "distance_from_home_m": round(math.hypot(n, e), 1), "alt_m": round(-d, 1),
@@ -1501,7 +1581,11 @@ class VehicleRig:
                 "bad_frames_from_vehicle": self.bad_out, "probes": self.probes_done,
                 "valid_frames": self.valid_sent, "valid_frames_lost": self.valid_lost,
                 "ports_answering_every_probe": sum(n == self.probes_done
-                                                   for n in self.answers)}
+                                                   for n in self.answers),
+                **({"signed_ok": s["signed_ok"], "unsigned_ok": s["unsigned_ok"],
+                    "counted_inputs": sum(self.expected.values()),
+                    "uncounted": dict(sorted(self.uncounted.items()))}
+                   if self.signed else {})}
 
     def checks(self, rep: Report, baseline: Report | None) -> dict[str, Check]:
         """Every serial port answered every probe, no valid frame lost, nothing the vehicle sent
@@ -1509,8 +1593,12 @@ class VehicleRig:
         h = rep.health
         return {"ports_answering_every_probe": Check(h["ports_answering_every_probe"], "==",
                                                      self.v.ports),
-                "valid_frames_lost": Check(h["valid_frames_lost"], "==", 0),
-                "bad_frames_from_vehicle": Check(h["bad_frames_from_vehicle"], "==", 0)}
+                "valid_frames_lost": Check(h["valid_frames_lost"], "<=",
+                                           lost_bound(rep.inputs)),
+                "bad_frames_from_vehicle": Check(h["bad_frames_from_vehicle"], "==", 0),
+                **({"uncounted": Check(sum(h["uncounted"].values()), "==", 0),
+                    "counted_inputs": Check(h["counted_inputs"], ">=", int(rep.inputs >= 100))}
+                   if self.signed else {})}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1673,8 +1761,7 @@ class GcsRig:
     ``counted_inputs`` and ``uncounted``.
     """
 
-    #: Nothing valid is lost to framing: every probe's first heartbeats and XHATs are taken.
-    PROBE_FRAMES = 1
+    PROBE_FRAMES = PROBE_FRAMES
     NEEDS_BASELINE = False
 
     def __init__(self, seed: int = 0, signed: bool = False, ahead: bool = False,
@@ -2159,7 +2246,7 @@ class GcsRig:
             "feasible_probes": Check(h["feasible_probes"], "==", h["probe_projections"]),
             "plans_received": Check(h["plans_received"], ">=",
                                     h["probe_projections"] * len(self.agents)),
-            "valid_frames_lost": Check(h["valid_frames_lost"], "==", 0),
+            "valid_frames_lost": Check(h["valid_frames_lost"], "<=", lost_bound(rep.inputs)),
             "bad_frames_from_station": Check(h["bad_frames_from_station"], "==", 0),
             "station_errors": Check(h["handler_errors"] + h["solver_errors"], "==", 0),
             "uncounted": Check(sum(h["uncounted"].values()), "==", 0)}
@@ -2175,12 +2262,13 @@ TARGETS: dict[str, Callable[[int], Rig]] = {
     "agent_signed": lambda seed: AgentRig(seed, signed=True),
     "agent_all": lambda seed: AgentRig(seed, state_spoofs=True),
     "vehicle": VehicleRig,
+    "vehicle_signed": lambda seed: VehicleRig(seed, signed=True),
     "gcs": GcsRig,
     "gcs_signed": lambda seed: GcsRig(seed, signed=True)}
 #: Ticks of valid traffic before the first hostile input (bring-up done, periods started; the
 #: gcs rigs bring their station up themselves: heartbeats, period 1 projected).
 WARMUP_TICKS = {"agent": 2500, "agent_signed": 2500, "agent_all": 2500, "vehicle": 500,
-                "gcs": 0, "gcs_signed": 0}
+                "vehicle_signed": 500, "gcs": 0, "gcs_signed": 0}
 
 
 def fuzz_target(name: str, n: int, seed: int = 0, batch: int = 1000,

@@ -53,8 +53,8 @@ def _invalid_inputs(rep: fuzz.Report) -> int:
 def _common(rig, rep: fuzz.Report, base: fuzz.Report | None = None) -> None:
     assert rep.inputs == N
     assert rep.exceptions == 0, [f.__dict__ for f in rep.failures[:3]]
-    # every probe answered by its first valid frame, nothing valid lost, sizes under their
-    # caps, and the rig's health figures (below)
+    # every probe answered by its first valid frame (or, after a chance CRC match, the next),
+    # nothing valid lost but to those, sizes under their caps, the rig's health figures
     cs = fuzz.checks(rig, rep, base)
     assert not fuzz.failed(cs), (fuzz.failed(cs), rep.failures[:3])
     assert cs["probes"].value >= N // 500
@@ -85,7 +85,9 @@ def _agent_keeps_pace(rig: fuzz.AgentRig, rep: fuzz.Report, base: fuzz.Report) -
     assert h["periods"] >= b["periods"] - 1
     assert h["floodmin_complete"] >= math.ceil(0.9 * b["floodmin_complete"])
     assert h["state"] in ("period", "ready") and h["vehicle_mode"] == "GUIDED"
-    assert h["valid_frames_lost"] == {} and h["valid_frames"] > 1000
+    # nothing valid lost but to a chance CRC match (fuzz.LOST_PER_INPUTS)
+    assert sum(h["valid_frames_lost"].values()) <= fuzz.lost_bound(N)
+    assert h["valid_frames"] > 1000
     assert h["bad_frames_from_agent"] == 0          # what it sends stays clean (and signed)
     for name in ("autopilot", "events", "link1-2", "link1-3"):
         assert rep.max_sizes[f"parser_buf.{name}"] < fuzz.MAX_FRAME   # the start of one frame
@@ -144,10 +146,29 @@ def test_vehicle_survives_hostile_input_and_answers_every_port():
     assert rep.rejected["invalid"] > 0 and rep.rejected["refused"] > 0
     assert rep.rejected["not_for_us"] > 0
     h = rep.health
-    assert h["bad_frames_from_vehicle"] == 0 and h["valid_frames_lost"] == 0
+    assert h["bad_frames_from_vehicle"] == 0 and h["valid_frames_lost"] <= fuzz.lost_bound(N)
     assert h["ports_answering_every_probe"] == rig.v.ports == 3
     # (bring-up is re-sent only when hostile commands have landed or disarmed it)
     assert h["bringups_sent"] >= 1 and h["valid_frames"] > 100
+
+
+def test_signed_vehicle_survives_hostile_input_and_answers_every_port():
+    # The vehicle keyed as stored, its peers signing with the port as the link id; on
+    # SERIAL1/2 also unsigned, wrong-key and replayed frames (SERIAL0 takes anything)
+    rig = fuzz.VehicleRig(SEED, signed=True)
+    rep = fuzz.run(rig, N, SEED, batch=500, warmup_ticks=fuzz.WARMUP_TICKS["vehicle"])
+    _common(rig, rep)
+    r, h = rep.rejected, rep.health
+    assert r["unsigned_rejected.0"] == r["bad_signature.0"] == 0     # SERIAL0: anything goes
+    assert r["unsigned_rejected.1"] + r["unsigned_rejected.2"] >= rep.kinds["unsigned"] > 0
+    assert r["bad_signature.1"] + r["bad_signature.2"] >= \
+        rep.kinds["wrong_key"] + rep.kinds["replay"] > 0
+    assert h["uncounted"] == {} and h["counted_inputs"] == sum(
+        rep.kinds[k] for k in ("unsigned", "wrong_key", "replay"))
+    # what it sends is signed (the receivers hold the key), nothing valid lost
+    assert h["bad_frames_from_vehicle"] == 0 and h["valid_frames_lost"] <= fuzz.lost_bound(N)
+    assert h["ports_answering_every_probe"] == 3 and h["signed_ok"] > h["valid_frames"]
+    assert r["invalid"] > 0 and r["refused"] > 0     # absurd content from key holders
 
 
 def _gcs_run(signed: bool) -> tuple[fuzz.GcsRig, fuzz.Report]:
@@ -182,7 +203,7 @@ def _gcs_common(rig: fuzz.GcsRig, rep: fuzz.Report) -> None:
     assert h["plans_received"] >= h["plans_sent"] and h["acks"] > 0
     assert h["bad_frames_from_station"] == 0 and h["forwarded_bytes"] > 0
     assert h["handler_errors"] == h["solver_errors"] == 0
-    assert h["valid_frames_lost"] == 0 and h["valid_frames"] > 100
+    assert h["valid_frames_lost"] <= fuzz.lost_bound(N) and h["valid_frames"] > 100
     assert rep.max_sizes["planners"] > 1          # silent agents: smaller node sets planned
     assert rep.logged_warnings > 0 and "log_records" not in rep.over_cap   # rate-limited
 
