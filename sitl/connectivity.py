@@ -12,6 +12,11 @@ flight (positions jump to the update) -- what Algorithm 1 would do with perfect 
 of each event and its average over a sliding window (Fig. 2, top), the minimum and mean true
 link gain over the topology (Fig. 2, bottom; the channel's mean path loss plus its frozen
 shadowing, in the agents' unit: dB above the receiver's noise floor) and the mean link length.
+
+``seed_figures`` judges one seed against its oracle run (issue 20: the network holds in every
+run, not on average): after a transient, the per-period minimum gain's 5th percentile, lowest
+value and share of periods at ``h_1 - 3 dB`` or more, the longest link at the end, Floodmin's
+completeness and the end cost, each gap to the oracle checked against ``NETWORK_GOALS``.
 """
 
 from __future__ import annotations
@@ -43,6 +48,27 @@ MISSION_START_S = 45.0
 #: Length of one Floodmin round when the rounds follow the topology (the default timing's
 #: 2 s for 3 rounds): SiK's latency (0.1-0.3 s) and the copies must fit in a round.
 FLOOD_ROUND_S = 2.0 / 3.0
+#: Periods left out of the per-seed network figures: the team is still flying out (issue 20
+#: judges "after period 50"); clipped so that at least the last period counts.
+TRANSIENT = 50
+#: A period's minimum gain this far below h_1 still counts as holding the network (issue 20).
+NEAR_H1_DB = 3.0
+#: Issue 20's per-seed goals, each (figure, sense, bound): SPSA's figure minus the oracle's on
+#: the same events for the gains, |SPSA / oracle - 1| for the longest link at the end, SPSA's
+#: own share for Floodmin.
+NETWORK_GOALS: dict[str, tuple[str, str, float]] = {
+    "min_gain_p5": ("min_gain_p5_db", ">=", -2.0),
+    "min_gain_lowest": ("min_gain_lowest_db", ">=", -4.0),
+    "share_near_h1": ("share_near_h1", ">=", -0.05),
+    "longest_link": ("longest_link_m", "<=", 0.20),
+    "floodmin_complete": ("floodmin_complete", ">=", 0.95),
+}
+#: The goals that rank seeds for the worst one (the network's gains, what a field team sees).
+GAIN_GOALS = ("min_gain_p5", "min_gain_lowest", "share_near_h1")
+WORST_RULE = ("the seed whose gain goals (min_gain_p5, min_gain_lowest, share_near_h1) are "
+              "missed by most, each miss (bound - value) in multiples of its allowance "
+              "(2 dB, 4 dB, 0.05), the largest of the three; below 0 all are met, by that "
+              "margin; ties: the lower seed")
 
 
 def hop_diameter(sc: Scenario) -> int:
@@ -293,18 +319,104 @@ def metrics(sc: Scenario, traj: np.ndarray, events: np.ndarray, setup: Connectiv
         x = traj[k]
         d_ev = np.linalg.norm(x[mobile] - events[k], axis=1)
         cost[k] = cost_fn(float(d_ev.min()))
-        pos = np.column_stack([x, alt])
         if len(pairs):
-            g = ch.mean_gain_db(pos)[0]
-            if ch.shadowing is not None:
-                g = g + ch.shadowing.matrix_db(pos)
-            lg = g[pairs[:, 0], pairs[:, 1]] + off
+            lg = _true_link_gains(ch, x, alt, pairs, off)
             gmin[k], gmean[k] = lg.min(), lg.mean()
             length[k] = float(np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1).mean())
         else:
             gmin[k] = gmean[k] = length[k] = np.nan
     return {"cost": cost, "windowed_cost": windowed_mean(cost, setup.window), "min_gain_db": gmin,
             "mean_gain_db": gmean, "mean_link_m": length}
+
+
+def _true_link_gains(ch: Any, x: np.ndarray, alt: np.ndarray, pairs: np.ndarray, off: float
+                     ) -> np.ndarray:
+    """Each link's true gain (mean path loss + frozen shadowing, dB above noise) at ``x``."""
+    pos = np.column_stack([x, alt])
+    g = ch.mean_gain_db(pos)[0]
+    if ch.shadowing is not None:
+        g = g + ch.shadowing.matrix_db(pos)
+    return g[pairs[:, 0], pairs[:, 1]] + off
+
+
+def end_links(sc: Scenario, x: np.ndarray, setup: ConnectivitySetup) -> list[dict[str, Any]]:
+    """The topology's links at positions ``x`` (n, 2): vehicle ids, horizontal length (m, as
+    ``mean_link_m``) and true gain (dB above noise, as ``min_gain_db``)."""
+    if not sc.links:
+        return []
+    pairs = np.array([(sc.index(a), sc.index(b)) for a, b in sc.links], dtype=int)
+    alt = np.array([v.altitude_m for v in sc.vehicles])
+    gains = _true_link_gains(sc.channel_model(), x, alt, pairs, _noise_offset_db(sc, setup))
+    lengths = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
+    return [{"link": [a, b], "length_m": float(d), "gain_db": float(g)}
+            for (a, b), d, g in zip(sc.links, lengths, gains, strict=True)]
+
+
+def _goal(value: float, sense: str, bound: float) -> dict[str, Any]:
+    # A figure exactly at its bound meets it; the tolerance absorbs float rounding of
+    # differences such as 0.47 - 0.52.
+    ok = value >= bound - 1e-9 if sense == ">=" else value <= bound + 1e-9
+    return {"value": value, "bound": bound, "sense": sense, "ok": bool(ok)}
+
+
+def seed_figures(sc: Scenario, result: dict[str, Any], setup: ConnectivitySetup,
+                 transient: int = TRANSIENT) -> dict[str, Any]:
+    """Issue 20's figures of one seed's SPSA and oracle runs and its goals evaluated.
+
+    ``result`` holds both runs' ``metrics`` ("spsa", "oracle"), their end positions ("end"),
+    Floodmin's completeness and the flight time (see ``_seed_result``).  Gain figures are over
+    periods ``transient..K-1`` (``transient`` clipped to ``K - 1``).
+    """
+    h_1 = setup.algorithm.h_1
+    figs: dict[str, Any] = {"seed": result["seed"]}
+    t = max(0, min(transient, len(result["spsa"]["min_gain_db"]) - 1))
+    for who in ("spsa", "oracle"):
+        m = result[who]
+        g = np.asarray(m["min_gain_db"][t:], dtype=float)
+        links = end_links(sc, np.asarray(result["end"][who]), setup)
+        figs[who] = {
+            "min_gain_p5_db": float(np.percentile(g, 5)),
+            "min_gain_lowest_db": float(g.min()),
+            "share_near_h1": float(np.mean(g >= h_1 - NEAR_H1_DB)),
+            "longest_link_m": max((lk["length_m"] for lk in links), default=float("nan")),
+            "windowed_cost_end": float(m["windowed_cost"][-1]),
+            "end_positions": np.asarray(result["end"][who]).tolist(),
+            "end_links": links,
+        }
+    figs["transient"] = t
+    figs["flight_min"] = result["flight_s"] / 60.0
+    figs["floodmin_complete"] = result["floodmin_complete"]
+    s, o = figs["spsa"], figs["oracle"]
+    figs["cost_ratio"] = s["windowed_cost_end"] / o["windowed_cost_end"]
+    goals = {}
+    for name, (fig, sense, bound) in NETWORK_GOALS.items():
+        if name == "floodmin_complete":
+            value = figs["floodmin_complete"]
+        elif name == "longest_link":
+            # An oracle without links (none in the topology) has no length to be within 20% of.
+            value = abs(s[fig] / o[fig] - 1.0) if o[fig] > 0 else float("nan")
+        else:
+            value = s[fig] - o[fig]
+        goals[name] = _goal(value, sense, bound)
+    figs["goals"] = goals
+    figs["goals_ok"] = all(gl["ok"] for gl in goals.values())
+    # WORST_RULE: the gain goal missed by most, in multiples of its allowance.
+    figs["worst_score"] = max((goals[n]["bound"] - goals[n]["value"]) / abs(goals[n]["bound"])
+                              for n in GAIN_GOALS)
+    return figs
+
+
+def worst_seed(per_seed: list[dict[str, Any]]) -> dict[str, Any]:
+    """The per-seed figures of the worst seed by ``WORST_RULE``."""
+    def key(f: dict[str, Any]) -> tuple[float, int]:
+        score = f["worst_score"]
+        return (score if math.isfinite(score) else -math.inf, -f["seed"])
+    return max(per_seed, key=key)
+
+
+def _row(cells: tuple[str, ...], widths: tuple[int, ...]) -> str:
+    return "  ".join(c.rjust(w) if k == 0 else c.ljust(w)
+                     for k, (c, w) in enumerate(zip(cells, widths, strict=True)))
 
 
 @dataclass
@@ -329,28 +441,72 @@ class ConnectivityReport:
         lines.append(f"  flight time {d['flight_s'] / 60:.1f} min ({d['period_s']:.0f} s per "
                      f"period); simulated in {d['wall_s']:.1f} s")
         lines.append(f"  Floodmin complete in {100 * d['floodmin_complete']:.1f}% of agent-periods")
+        lines += self._seed_lines()
         lines.append(f"  outputs in {self.run_dir}/: " + ", ".join(d["files"]))
         return "\n".join(lines)
 
+    def _seed_lines(self) -> list[str]:
+        d = self.data
+        if "per_seed" not in d:
+            return []
+        near = d["h_1"] - NEAR_H1_DB
+        widths = (4, 20, 13, 13, 16, 14, 9)
+        head = ("seed", "end cost (ratio)", "min gain p5", "lowest", f"share >= {near:g} dB",
+                "longest link", "Floodmin")
+        lines = [f"  per seed, SPSA / oracle on the same events; gains (channel truth, dB above "
+                 f"noise) over periods {d['transient']}-{d['periods'] - 1}:",
+                 "    " + _row(head, widths) + " goals"]
+        for f in d["per_seed"]:
+            s, o = f["spsa"], f["oracle"]
+            missed = [n for n, gl in f["goals"].items() if not gl["ok"]]
+            cells = (str(f["seed"]),
+                     f"{s['windowed_cost_end']:.0f} / {o['windowed_cost_end']:.0f} "
+                     f"({f['cost_ratio']:.2f})",
+                     f"{s['min_gain_p5_db']:.1f} / {o['min_gain_p5_db']:.1f}",
+                     f"{s['min_gain_lowest_db']:.1f} / {o['min_gain_lowest_db']:.1f}",
+                     f"{s['share_near_h1']:.2f} / {o['share_near_h1']:.2f}",
+                     f"{s['longest_link_m']:.0f} / {o['longest_link_m']:.0f} m",
+                     f"{100 * f['floodmin_complete']:.0f}%")
+            lines.append("    " + _row(cells, widths) + " "
+                         + ("all met" if not missed else "missed " + ", ".join(missed)))
+        w = d["worst_seed"]
+        met = sum(f["goals_ok"] for f in d["per_seed"])
+        lines.append(f"  seeds meeting every per-seed goal: {met} of {len(d['per_seed'])}; "
+                     f"worst seed {w['seed']} (score {w['worst_score']:.2f}, gain goal "
+                     f"missed by most, in multiples of its allowance): "
+                     + ", ".join(w["files"]))
+        return lines
 
-def _one_seed(sc: Scenario, s: int, setup: ConnectivitySetup
-              ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], float, float]:
-    """SPSA and oracle metrics of seed offset ``s`` (runs in a worker process), the run time
-    and the Floodmin completeness."""
+
+def _seed_result(sc_s: Scenario, events: np.ndarray, traj: np.ndarray, otraj: np.ndarray,
+                 agents: dict[int, Agent], info: dict[str, Any], setup: ConnectivitySetup
+                 ) -> dict[str, Any]:
+    """What the report keeps of one seed's runs (small: it crosses from worker processes)."""
+    return {"seed": sc_s.seed, "spsa": metrics(sc_s, traj, events, setup),
+            "oracle": metrics(sc_s, otraj, events, setup), "wall_s": info["wall_s"],
+            "floodmin_complete": floodmin_complete(agents), "flight_s": info["flight_s"],
+            "end": {"spsa": traj[-1], "oracle": otraj[-1]},
+            "event_mean": events.mean(axis=0)}
+
+
+def _one_seed(sc: Scenario, s: int, setup: ConnectivitySetup) -> dict[str, Any]:
+    """``_seed_result`` of seed offset ``s`` (runs in a worker process)."""
     sc_s = replace(sc, seed=sc.seed + s)
     events = draw_events(sc_s, setup.periods, sc_s.seed)
     traj, agents, info = run_spsa(sc_s, events, setup)
     otraj = run_oracle(sc_s, events, setup)
-    return metrics(sc_s, traj, events, setup), metrics(sc_s, otraj, events, setup), \
-        info["wall_s"], floodmin_complete(agents)
+    return _seed_result(sc_s, events, traj, otraj, agents, info, setup)
 
 
 def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds: int = 1,
-                     setup: ConnectivitySetup | None = None, jobs: int = 1
-                     ) -> ConnectivityReport:
+                     setup: ConnectivitySetup | None = None, jobs: int = 1,
+                     transient: int = TRANSIENT) -> ConnectivityReport:
     """SPSA and oracle on ``seeds`` seeds (pooled means), with metrics, tlogs and plots.
 
-    ``jobs`` processes share the seeds (``wall_s`` in the report is their summed run time).
+    Seed ``s`` of ``seeds`` runs the scenario with ``seed = sc.seed + s`` (channel, events,
+    agents and key all follow it, as if the file said so).  ``jobs`` processes share the seeds
+    (``wall_s`` in the report is their summed run time).  Each seed is also judged on its own
+    (``seed_figures``, gains after ``transient`` periods) and the worst seed plotted.
     """
     setup = setup or ConnectivitySetup.from_scenario(sc, periods)
     if periods is not None:
@@ -372,8 +528,7 @@ def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds:
         otraj = run_oracle(sc0, events, setup)
         first = {"traj": traj, "oracle": otraj, "events": events, "info": info,
                  "agents": agents}
-        results = [(metrics(sc0, traj, events, setup), metrics(sc0, otraj, events, setup),
-                    info["wall_s"], floodmin_complete(agents))]
+        results = [_seed_result(sc0, events, traj, otraj, agents, info, setup)]
         if pool is not None:
             results += [f.result() for f in futures]
         else:
@@ -381,34 +536,52 @@ def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds:
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-    wall = sum(r[2] for r in results)
-    for m_spsa, m_oracle, _, _ in results:
-        pooled["spsa"].append(m_spsa)
-        pooled["oracle"].append(m_oracle)
+    wall = sum(r["wall_s"] for r in results)
+    for r in results:
+        pooled["spsa"].append(r["spsa"])
+        pooled["oracle"].append(r["oracle"])
     mean = {k: {m: np.mean([r[m] for r in v], axis=0) for m in v[0]} for k, v in pooled.items()}
-    files = _write(out, sc, setup, mean, first)
+    per_seed = [seed_figures(replace(sc, seed=r["seed"]), r, setup, transient) for r in results]
+    worst = worst_seed(per_seed)
+    files = _write(out, sc, setup, mean, first, results)
+    wfiles = _worst_plots(out, replace(sc, seed=worst["seed"]), setup,
+                          next(r for r in results if r["seed"] == worst["seed"]), worst)
+    files += wfiles
     data = {
         "scenario": sc.name, "periods": setup.periods, "seeds": seeds,
         "penalty": setup.algorithm.penalty, "kappa_1": setup.algorithm.kappa_1,
         "h_1": setup.algorithm.h_1, "period_s": first["info"]["period_s"],
         "flight_s": first["info"]["flight_s"], "wall_s": wall,
-        "floodmin_complete": float(np.mean([r[3] for r in results])),
+        "floodmin_complete": float(np.mean([r["floodmin_complete"] for r in results])),
         "spsa": {k: v.tolist() for k, v in mean["spsa"].items()},
         "oracle": {k: v.tolist() for k, v in mean["oracle"].items()},
         "files": files,
+        "transient": per_seed[0]["transient"], "near_h1_db": NEAR_H1_DB,
+        "per_seed": per_seed,
+        "seeds_meeting_goals": sum(f["goals_ok"] for f in per_seed),
+        "worst_seed": {**worst, "rule": WORST_RULE, "files": wfiles},
     }
     (out / "report.json").write_text(json.dumps(data))
     return ConnectivityReport(out, data)
 
 
+#: Per-period figures written for every seed too (``<who>_<figure>_seed<seed>``).
+SEED_COLUMNS = ("min_gain_db", "windowed_cost")
+
+
 def _write(out: Path, sc: Scenario, setup: ConnectivitySetup, mean: dict[str, Any],
-           first: dict[str, Any]) -> list[str]:
+           first: dict[str, Any], results: list[dict[str, Any]]) -> list[str]:
     rows = []
     for k in range(setup.periods):
         row: dict[str, Any] = {"period": k}
         for who in ("spsa", "oracle"):
             for m, v in mean[who].items():
                 row[f"{who}_{m}"] = round(float(v[k]), 4)
+        # Each seed's own curves after the pooled ones: the per-seed figures come from these.
+        for r in results:
+            for who in ("spsa", "oracle"):
+                for m in SEED_COLUMNS:
+                    row[f"{who}_{m}_seed{r['seed']}"] = round(float(r[who][m][k]), 4)
         rows.append(row)
     write_metrics(out, rows)
     agents = first["agents"]
@@ -476,3 +649,63 @@ def _plots(out: Path, sc: Scenario, setup: ConnectivitySetup, mean: dict[str, An
     fig.savefig(out / "fig2.png", dpi=100)
     plt.close(fig)
     return ["fig1.png", "fig2.png"]
+
+
+def _worst_plots(out: Path, sc: Scenario, setup: ConnectivitySetup, result: dict[str, Any],
+                 figs: dict[str, Any]) -> list[str]:
+    """The worst seed's end configuration (links coloured by true gain), SPSA beside the
+    oracle, and its minimum gain per period."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    h_1 = setup.algorithm.h_1
+    fixed = np.array([v.fixed for v in sc.vehicles])
+    ws = np.vstack([sc.workspace, sc.workspace[:1]])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5), sharex=True, sharey=True)
+    for ax, who in zip(axes, ("spsa", "oracle"), strict=True):
+        f = figs[who]
+        x = np.asarray(f["end_positions"])
+        ax.plot(ws[:, 0], ws[:, 1], "k-", lw=0.8)
+        for lk in f["end_links"]:
+            i, j = sc.index(lk["link"][0]), sc.index(lk["link"][1])
+            g = lk["gain_db"]
+            # Three classes a field team reads at a glance: above the hinge, within the
+            # h_1 - 3 dB the goals allow, below it.
+            colour = "tab:green" if g >= h_1 else "tab:orange" if g >= h_1 - NEAR_H1_DB \
+                else "tab:red"
+            ax.plot(x[[i, j], 0], x[[i, j], 1], "-", color=colour, lw=1.5)
+            ax.annotate(f"{g:.0f}", (x[[i, j]].mean(axis=0)), fontsize=6, color=colour)
+        ax.plot(x[~fixed, 0], x[~fixed, 1], "o", color="tab:blue", label="robot")
+        ax.plot(x[fixed, 0], x[fixed, 1], "s", color="k", label="base station")
+        ax.plot(*result["event_mean"], "o", color="tab:purple", ms=10, label="event mean")
+        ax.set_title(f"{'SPSA' if who == 'spsa' else 'oracle'} at the end: longest link "
+                     f"{f['longest_link_m']:.0f} m")
+        ax.set_aspect("equal")
+        ax.set_xlabel("east (m)")
+        ax.legend(fontsize=7, loc="lower right")
+    axes[0].set_ylabel("north (m)")
+    fig.suptitle(f"Worst seed {figs['seed']}: links' true gain (dB above noise; green >= h_1, "
+                 f"orange >= h_1 - {NEAR_H1_DB:g}, red below)")
+    fig.tight_layout()
+    fig.savefig(out / "worst_seed_config.png", dpi=100)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    k = np.arange(len(result["spsa"]["min_gain_db"]))
+    ax.plot(k, result["spsa"]["min_gain_db"], label="SPSA (Algorithm 1)")
+    ax.plot(k, result["oracle"]["min_gain_db"], "--", label="oracle (true gradient)")
+    ax.axhline(h_1, color="k", lw=0.8, label="h_1")
+    ax.axhline(h_1 - NEAR_H1_DB, color="k", lw=0.8, ls=":", label=f"h_1 - {NEAR_H1_DB:g} dB")
+    ax.axvline(figs["transient"], color="grey", lw=0.8, ls="--", label="end of transient")
+    ax.set_xlabel("period")
+    ax.set_ylabel("minimum true link gain (dB above noise)")
+    ax.set_title(f"Worst seed {figs['seed']}: minimum link gain per period")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "worst_seed_min_gain.png", dpi=100)
+    plt.close(fig)
+    return ["worst_seed_config.png", "worst_seed_min_gain.png"]
