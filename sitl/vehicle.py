@@ -197,6 +197,15 @@ def _f(x: float) -> float:
 
 
 _I32_MIN, _I32_MAX = -(2 ** 31), 2 ** 31 - 1
+#: What a multirotor's motors can reach, m/s.  ArduPilot takes any WPNAV_* or LAND_* speed a
+#: PARAM_SET gives it and asks for it; the airframe, not the autopilot, is what stops short.
+AIRFRAME_SPEED_MAX = 30.0
+
+
+def _airframe(speed: float, least: float) -> float:
+    """A commanded speed (m/s) as the airframe flies it: at least ``least``, at most
+    :data:`AIRFRAME_SPEED_MAX` (NaN as ``least``)."""
+    return min(max(speed, least), AIRFRAME_SPEED_MAX) if speed == speed else least
 
 
 def _i(x: float, scale: float = 1.0, rounding: bool = False) -> int:
@@ -666,16 +675,17 @@ class SimVehicle(Telemetry):
             speed_dn = self._guided_speeds.get("dn", speed_dn)
         elif self.mode == vp.RTL and p["RTL_SPEED"] > 0:
             speed_xy = p["RTL_SPEED"] / 100.0
-        return Limits(speed_xy=max(speed_xy, 0.2), accel_xy=max(p["WPNAV_ACCEL"], 50.0) / 100.0,
-                      speed_up=max(speed_up, 0.1), speed_down=max(speed_dn, 0.1),
+        return Limits(speed_xy=_airframe(speed_xy, 0.2),
+                      accel_xy=max(p["WPNAV_ACCEL"], 50.0) / 100.0,
+                      speed_up=_airframe(speed_up, 0.1), speed_down=_airframe(speed_dn, 0.1),
                       accel_z=max(p["WPNAV_ACCEL_Z"], 50.0) / 100.0)
 
     def _land_speed(self, alt: float) -> float:
         p = self._params
         if alt * 100.0 > p["LAND_ALT_LOW"]:
             high = p["LAND_SPEED_HIGH"] if p["LAND_SPEED_HIGH"] > 0 else p["WPNAV_SPEED_DN"]
-            return max(high, 30.0) / 100.0
-        return max(p["LAND_SPEED"], 30.0) / 100.0
+            return _airframe(high / 100.0, 0.3)
+        return _airframe(p["LAND_SPEED"] / 100.0, 0.3)
 
     def _stopping_point(self) -> tuple[float, float, float]:
         lim = self._limits()

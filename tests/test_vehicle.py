@@ -662,3 +662,26 @@ def test_warmup_override_and_config_errors():
     assert v.ekf_ready
     with pytest.raises(ValueError):
         SimVehicle(VehicleConfig(stream_param_style="XX"))
+
+
+@pytest.mark.parametrize("name", ["WPNAV_SPEED_DN", "WPNAV_SPEED", "LAND_SPEED_HIGH"])
+def test_an_absurd_speed_parameter_is_flown_as_the_airframe_can(name):
+    # Found by the fuzzer: WPNAV_SPEED_DN = 3.4e38 (ArduPilot takes it), with the accelerations
+    # as absurd, made the point mass descend at 6,000 m/s, and GLOBAL_POSITION_INT's int16
+    # velocity could no longer be packed.  An airframe flies 30 m/s at most.
+    v, g = ready_vehicle()
+    g.set_interval(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10)
+    fly_to_10m(g)
+    for p in (name, "WPNAV_ACCEL", "WPNAV_ACCEL_Z"):
+        g.send(g.tx.param_set_encode(1, 1, p.encode(), 3.4e38, M.MAV_PARAM_TYPE_REAL32))
+    since = g.t
+    g.send(g.tx.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POS_MASK,
+                                                     400, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
+    g.run_for(30.0)
+    assert g.command(M.MAV_CMD_NAV_LAND) == M.MAV_RESULT_ACCEPTED
+    g.run_until(lambda: v.landed, 60)
+    pos = g.messages("GLOBAL_POSITION_INT", since=since)
+    if name == "WPNAV_SPEED":
+        assert max(math.hypot(m.vx, m.vy) for m in pos) > 2000   # it did fly faster than 10 m/s
+    assert max(math.hypot(m.vx, m.vy) for m in pos) <= 3000 + 1     # cm/s, each axis
+    assert max(abs(m.vz) for m in pos) <= 3000 + 1
