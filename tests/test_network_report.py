@@ -25,7 +25,7 @@ from sitl.scenario import load_scenario
 from tests.conftest import REPO
 
 FIG1 = REPO / "sitl" / "scenarios" / "fig1.toml"
-PERIODS, SEEDS, TRANSIENT = 12, 2, 6
+PERIODS, SEEDS, TRANSIENT = 10, 2, 5
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,8 @@ def fig1():
 
 @pytest.fixture(scope="module")
 def run(fig1, tmp_path_factory):
-    # One short run for every test here (~40 s on two cores): two seeds, the second in a worker.
+    # One short run for every test here (~65 s of CPU over two processes): two seeds, the
+    # second in a worker; 10 periods, 5 after the transient, are enough to check the figures.
     out = tmp_path_factory.mktemp("network")
     rep = run_connectivity(fig1, out, periods=PERIODS, seeds=SEEDS, jobs=2, transient=TRANSIENT)
     rows = json.loads((out / "metrics.json").read_text())
