@@ -122,6 +122,83 @@ def test_pooled_500_periods_within_30_percent_of_the_oracle(fig1, tmp_path):
                   transient=100)
 
 
+FIG1_SMALL = REPO / "sitl" / "scenarios" / "fig1_small.toml"
+#: fig1_small's transient: the pooled cost and weakest link settle by period ~15 in both runs.
+SMALL_TRANSIENT = 20
+
+
+def small_team_checks(d: dict, h_1: float) -> dict[str, tuple[float, str, float]]:
+    """fig1_small's headline figures of a pooled report, each as (value, sense, bound).
+
+    ``h_1`` is the scenario file's, so a run with other constants is judged by the same level.
+    The bounds are justified in ``test_small_team_pooled_runs_track_the_oracle``.
+    """
+    s, o = d["spsa"], d["oracle"]
+    w = np.asarray(s["windowed_cost"])
+    t = SMALL_TRANSIENT
+    held = float(np.mean(s["min_gain_db"][t:]))
+    return {
+        "cost fall (end / first)": (float(w[-1] / w[0]), "<=", 0.25),
+        "cost ratio to the oracle": (float(w[-1] / o["windowed_cost"][-1]), "<=", 1.35),
+        "mean link ratio - 1": (abs(s["mean_link_m"][-1] / o["mean_link_m"][-1] - 1), "<=", 0.3),
+        "min gain - oracle's (dB)": (held - float(np.mean(o["min_gain_db"][t:])), ">=", -3.0),
+        "min gain - h_1 (dB)": (held - h_1, ">=", -4.5),
+        "Floodmin complete": (float(d["floodmin_complete"]), ">=", 0.9),
+    }
+
+
+def test_small_team_needs_the_link_penalty(fig1):
+    # The CI-sized check runs fig1's algorithm and constants (only the cost window differs).
+    sc = load_scenario(FIG1_SMALL)
+    assert {k: v for k, v in sc.algorithm.items() if k != "window"} == fig1.algorithm
+    # Its events are placed so the link penalty matters within a short run: the oracle
+    # without it (kappa_1 = 0; the printed constants, whose hinge at 1 dB never acts, run the
+    # same) holds the weakest link lower (10 seeds: 14.9 dB against 17.0 dB).
+    from dataclasses import replace
+    base = ConnectivitySetup.from_scenario(sc)
+    held = {}
+    for kappa in (base.algorithm.kappa_1, 0.0):
+        st = replace(base, algorithm=replace(base.algorithm, kappa_1=kappa))
+        g = []
+        for s in range(10):
+            sc_s = replace(sc, seed=sc.seed + s)
+            ev = draw_events(sc_s, st.periods, sc_s.seed)
+            g.append(metrics(sc_s, run_oracle(sc_s, ev, st), ev, st)["min_gain_db"])
+        held[kappa] = float(np.mean(np.mean(g, axis=0)[SMALL_TRANSIENT:]))
+    assert held[base.algorithm.kappa_1] > held[0.0] + 1.0, held
+
+
+@pytest.mark.slow
+def test_small_team_pooled_runs_track_the_oracle(tmp_path):
+    # The headline of Figs. 1/2 at CI size: fig1_small (a base and 3 robots, 40 periods)
+    # pooled over 9 seeds.  run_connectivity runs seed 0 beside its 2 workers, so 9 seeds split
+    # 1 + 4 + 4: ~4 min on 2 cores (237 s, 460 s of CPU); a 10th seed would add ~50 s.
+    # Bounds from two sets of this run (seeds 1-9 | 11-19) and the spread over 20 seeds
+    # (1-10, 11-20): each is at least 3 standard errors (SE) of a 9-seed mean beyond the
+    # 20 seeds' mean.  Measured:
+    # - cost fall 0.078 | 0.107 (SE 0.02): the team moves to the events, 300 m off (bound
+    #   0.25);
+    # - cost ratio 1.05 | 1.03 (per seed sd 0.11, SE 0.04; the first 40 periods of ten
+    #   60-period runs gave 1.20): SPSA's noisy steps cost a little coverage (bound 1.35);
+    # - mean link ratio 1.12 | 1.16 (seeds 11-20; per seed sd 0.10, SE 0.03): stretched
+    #   like the oracle's, not broken (bound 0.3);
+    # - SPSA's weakest link after the transient minus the oracle's, +1.4 | -0.6 dB (mean
+    #   +0.3, per seed sd 2.8, SE 0.9): SPSA measures the shadowed gain the oracle's mean
+    #   path loss ignores, so it holds some links better, some worse (bound -3 dB);
+    # - that link against h_1: -1.5 | -2.4 dB (mean -2.0, per seed sd 1.7, SE 0.6; bound
+    #   -4.5 dB, still 4.5 dB above SiK's decoding edge); with kappa_1 = 0 or the printed
+    #   constants it sags to -6.3 dB;
+    # - Floodmin complete 0.98 | 0.98 (lowest seed 0.93); 0.82 with kappa_1 = 0 (bound 0.9).
+    sc = load_scenario(FIG1_SMALL)
+    rep = run_connectivity(sc, tmp_path, seeds=9, jobs=2, transient=SMALL_TRANSIENT)
+    d = rep.data
+    assert d["seeds"] == 9 and len(d["spsa"]["windowed_cost"]) == sc.periods
+    checks = small_team_checks(d, sc.algorithm["h_1"])
+    missed = {name: (v, sense, b) for name, (v, sense, b) in checks.items()
+              if not (v <= b if sense == "<=" else v >= b)}
+    assert not missed, (missed, checks)
+
+
 def test_cli_runs_and_rejects_bad_scenarios(tmp_path, capsys):
     assert main(["sim", "connectivity", "--periods", "3", "--out", str(tmp_path / "r")]) == 0
     assert "oracle" in capsys.readouterr().out
