@@ -237,6 +237,18 @@ class AlgorithmParams:
     #: coverage step (fig1, 4 seeds, period 100: windowed cost 1.50x the oracle's with one
     #: copy, 1.10x with two; bench/agent.py)
     floodmin_copies: int = 2
+    #: the connectivity guard (issue 20): a link whose filtered gain this period is below
+    #: ``guard_db`` (``None``: ``h_1``), or was not measured, is not lengthened by the update:
+    #: the safety filter keeps the robot no farther from that neighbour's last known position
+    #: (``onboard.safety``, constraint 4); model-free, it needs only the agent's own RSSI and
+    #: its neighbours' position messages
+    guard: bool = False
+    guard_db: float | None = None
+
+    @property
+    def guard_level_db(self) -> float:
+        """The gain below which a link is guarded."""
+        return self.h_1 if self.guard_db is None else self.guard_db
 
     def __post_init__(self) -> None:
         d = self.floodmin_diameter
@@ -327,6 +339,8 @@ class PeriodRecord:
     #: "timeout", "fallback": Algorithm 1's own update while the station is away)
     x_hat: list[float] | None = None
     plan: str | None = None
+    #: neighbours whose weak links the connectivity guard held this period
+    guarded: list[int] = field(default_factory=list)
 
 
 class Agent:
@@ -663,9 +677,26 @@ class Agent:
         if self._pending is not None:
             self._pending.plan = what
 
-    def _move_to(self, now: float, desired: np.ndarray) -> Any:
-        """The new iterate: ``desired`` through the safety filter, recorded and commanded."""
-        res = self.safety.filter(desired, self.x, list(self.neighbour_pos.values()))
+    def _weak_links(self) -> list[int]:
+        """Neighbours the connectivity guard holds this period: the guard is on, the link's
+        level over this period's dwells is below the guard level or was never measured, and
+        the neighbour's position is known."""
+        alg = self.cfg.algorithm
+        if not alg.guard or self.cfg.fixed:
+            return []
+        level = alg.guard_level_db
+        weak = []
+        for nb, levels in self._levels.items():
+            got = [v for v in levels if v is not None and math.isfinite(v)]
+            if (not got or float(np.mean(got)) < level) and nb in self.neighbour_pos:
+                weak.append(nb)
+        return sorted(weak)
+
+    def _move_to(self, now: float, desired: np.ndarray, guard: Sequence[int] = ()) -> Any:
+        """The new iterate: ``desired`` through the safety filter, recorded and commanded;
+        ``guard``: neighbours whose links must not be lengthened (``_weak_links``)."""
+        res = self.safety.filter(desired, self.x, list(self.neighbour_pos.values()),
+                                 [self.neighbour_pos[nb] for nb in guard])
         if res.status not in ("ok", "clamped"):
             self._event(now, "safety fallback", res.status)
         if self._pending is not None:
@@ -686,7 +717,10 @@ class Agent:
             self._event(now, "ground station lost", f"period {self._k}: flying Algorithm 1 "
                                                     "on its own until a plan comes")
         self._outcome("fallback")
-        self._move_to(now, self._xhat)
+        guard = self._weak_links()
+        if self._pending is not None:
+            self._pending.guarded = guard
+        self._move_to(now, self._xhat, guard)
         self.counters["ground_loss_moves"] += 1
 
     def _apply_powers(self, now: float) -> None:
@@ -950,6 +984,7 @@ class Agent:
         self._deltas = [spsa.perturbation(self.rng) for _ in range(self.cfg.timing.pairs)]
         self._delta = self._deltas[0] if self._deltas else np.zeros(2)
         self._u2s: list[np.ndarray] = []
+        self._levels: dict[int, list[float | None]] = {}
         self._link_log: dict[int, dict[str, float | None]] = {}
         self._eps = alg.eps(k)
         # A neighbour whose clock runs a little ahead sends its round 0 before this period
@@ -1072,6 +1107,7 @@ class Agent:
         for port, (h2_out, h2_in) in h2.items():
             h1_out, h1_in = self._h1.get(port, (None, None))
             meas.append(spsa.LinkMeasurement(h1_out, h2_out, h1_in, h2_in))
+            self._levels.setdefault(self.cfg.radios[port], []).append(meas[-1].level())
             if log_links:
                 self._link_log[self.cfg.radios[port]] = {"h1_out": h1_out, "h2_out": h2_out,
                                                          "h1_in": h1_in, "h2_in": h2_in}
@@ -1103,10 +1139,12 @@ class Agent:
                 x_hat=desired.tolist())
             self.records.append(self._pending)
         else:
-            res = self._move_to(now, desired)
+            guard = self._weak_links()
+            res = self._move_to(now, desired, guard)
             self.records.append(PeriodRecord(
                 k, x.tolist(), None if z is None else z.tolist(), i_star, self._flood_complete,
-                u1.tolist(), u2.tolist(), res.x.tolist(), res.status, link_log))
+                u1.tolist(), u2.tolist(), res.x.tolist(), res.status, link_log,
+                guarded=guard))
         self.event_z.pop(k, None)
         for old in [kk for kk in self.event_z if kk < k]:
             del self.event_z[old]

@@ -48,6 +48,8 @@ Only ``id`` and ``[origin]`` are required::
     penalty = "hinge"            # "printed", "hinge" or "softplus"
     gamma = {kind = "paper", a = 0.05, b = 0.1, c = 0.01}
     eps = 5.0
+    guard = false                # connectivity guard: a link below guard_db is not lengthened
+    guard_db = 1.0               # (default: h_1)
 
     [filter]                     # onboard.rssi.FilterParams
     [safety]
@@ -310,6 +312,12 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
                 kw[key](0)
             except (TypeError, ValueError) as e:
                 raise r.err(f"algorithm.{key}", str(e)) from None
+    g = alg_d.get("guard", base.guard)
+    if not isinstance(g, bool):
+        raise r.err("algorithm.guard", f"expected true or false, got {g!r}")
+    kw["guard"] = g
+    if "guard_db" in alg_d:
+        kw["guard_db"] = r.number(alg_d, "guard_db", "algorithm.guard_db", kw["h_1"])
     algorithm = AlgorithmParams(**kw)
 
     fd = r.table(data, "filter", {f.name for f in fields(FilterParams)})

@@ -9,14 +9,22 @@ positions ``p_j``, it returns the point closest to ``x_des`` that
    allows more than ``max_step``;
 3. keeps ``min_separation`` from each neighbour, linearised at ``x0``: with ``n_j`` the unit
    vector from ``p_j`` to ``x0``, ``n_j . (x - p_j) >= min_separation`` (a half-plane that
-   excludes the disc around ``p_j``, so the true separation is at least as large).
+   excludes the disc around ``p_j``, so the true separation is at least as large);
+4. the connectivity guard (issue 20), for each neighbour ``g`` whose link the caller judges
+   weak: no farther from ``g``'s last known position than ``x0`` is, linearised at ``x0``:
+   ``n_g . (x - g) <= |x0 - g|`` with ``n_g`` the unit vector from ``g`` to ``x0`` (the
+   tangent half-plane: a move along it lengthens the link only to second order, by
+   ``t^2 / (2 |x0 - g|)`` for a sideways move ``t``, a metre for 20 m at 200 m).
 
-    minimise ||x - x_des||^2  subject to 1-3.
+    minimise ||x - x_des||^2  subject to 1-4.
 
 OSQP keeps its factorisation between calls when the sparsity pattern is the same (same number
-of neighbours), and is warm-started from the last solution.  Fallback, in order, when the QP is
-infeasible (e.g. a neighbour crowding a robot against the fence) or the solver fails: drop the
-separation constraints and keep fence + step; if even that fails, hold at ``x0`` if it is
+of rows), and is warm-started from the last solution.  ``x0`` itself meets 1, 2 and 4 when it is
+inside the fence, so only the separation rows can make the QP infeasible (a neighbour crowding
+a robot against the fence or against a guarded link).  Fallback, in order, when the QP is
+infeasible or the solver fails: drop the guard rows and keep the separation (a collision is
+worse than a weak link; status ``"no_guard"``); then drop the separation constraints too and
+keep fence + step (``"no_separation"``); if even that fails, hold at ``x0`` if it is
 inside the fence; a vehicle outside the fence (pushed by wind, or a fence changed under it) is
 sent to the nearest point of the fence, the fence taking precedence over the step limit (the
 autopilot's own speed limits still apply).  Every fallback is
@@ -45,7 +53,7 @@ class SafetyResult:
     """A filtered setpoint and how it was obtained."""
 
     x: np.ndarray
-    status: str          # "ok", "clamped", "no_separation", "hold"
+    status: str          # "ok", "clamped", "no_guard", "no_separation", "hold"
     moved_from_desired: float
 
 
@@ -86,7 +94,7 @@ class SafetyFilter:
         return bool(np.all(self.A_fence @ x <= self.b_fence + tol))
 
     def _qp(self, x_des: np.ndarray, x0: np.ndarray, neighbours: Sequence[np.ndarray],
-            step: bool = True) -> np.ndarray | None:
+            step: bool = True, guard: Sequence[np.ndarray] = ()) -> np.ndarray | None:
         rows = [self.A_fence]
         upper = [self.b_fence]
         lower = [np.full(len(self.b_fence), -np.inf)]
@@ -101,6 +109,15 @@ class SafetyFilter:
             rows.append(n[None, :])
             lower.append(np.array([n @ p + self.min_separation]))
             upper.append(np.array([np.inf]))
+        for g in guard:
+            d = x0 - g
+            dist = float(np.linalg.norm(d))
+            if dist < 1e-6:
+                continue   # on top of it: no direction to hold (separation handles this)
+            n = d / dist
+            rows.append(n[None, :])
+            lower.append(np.array([-np.inf]))
+            upper.append(np.array([n @ g + dist]))
         A = sp.csc_matrix(np.vstack(rows))
         lo, up = np.concatenate(lower), np.concatenate(upper)
         q = -2.0 * np.asarray(x_des, dtype=float)
@@ -129,18 +146,22 @@ class SafetyFilter:
         return self._tighten(x, x0)
 
     def _tighten(self, x: np.ndarray, x0: np.ndarray) -> np.ndarray:
-        """Pull ``x`` towards ``x0`` by the solver's residual so fence and step hold exactly."""
+        """Make fence and step hold exactly despite the solver's tolerance: first push ``x``
+        back across each fence edge it overshoots (by the overshoot, along the edge's normal,
+        so a point on the fence stays where it is rather than collapsing onto ``x0``), then
+        pull it towards ``x0`` until the step holds (which keeps the fence when ``x0`` is
+        inside: the fence is convex)."""
+        x = np.array(x, dtype=float)
+        for _ in range(4):
+            over = self.A_fence @ x - self.b_fence
+            if not (over > 0).any():
+                break
+            x -= (np.maximum(over, 0.0) * (1.0 + 1e-9) + 1e-12 * (over > 0)) @ self.A_fence
         d = x - x0
-        f = 1.0
-        reach = self.A_step @ d
-        if reach.max() > self.apothem:
-            f = min(f, self.apothem / float(reach.max()))
-        if self.inside_fence(x0, 0.0):
-            ad, slack = self.A_fence @ d, self.b_fence - self.A_fence @ x0
-            over = ad * f > slack
-            if over.any():
-                f = min(f, float(np.min(slack[over] / ad[over])))
-        return x0 + f * (1.0 - 1e-12) * d if f < 1.0 else x
+        reach = float((self.A_step @ d).max())
+        if reach > self.apothem:
+            x = x0 + self.apothem / reach * (1.0 - 1e-12) * d
+        return x
 
     def _solve_once(self, A: sp.csc_matrix, q: np.ndarray, lo: np.ndarray, up: np.ndarray
                     ) -> np.ndarray | None:
@@ -154,8 +175,13 @@ class SafetyFilter:
         return np.asarray(res.x, dtype=float)
 
     def filter(self, x_des: np.ndarray, x0: np.ndarray,
-               neighbours: Sequence[np.ndarray] = ()) -> SafetyResult:
-        """The safe setpoint nearest ``x_des`` (see the module docstring for the fallbacks)."""
+               neighbours: Sequence[np.ndarray] = (),
+               guard: Sequence[np.ndarray] = ()) -> SafetyResult:
+        """The safe setpoint nearest ``x_des`` (see the module docstring for the fallbacks).
+
+        ``neighbours``: positions to keep ``min_separation`` from; ``guard``: positions of the
+        neighbours whose links are weak, not to be moved away from (constraint 4).
+        """
         x_des = np.asarray(x_des, dtype=float)
         x0 = np.asarray(x0, dtype=float)
         if not np.all(np.isfinite(x_des)):
@@ -163,8 +189,13 @@ class SafetyFilter:
             x_des = x0.copy()
         nb = [np.asarray(p, dtype=float) for p in neighbours
               if np.all(np.isfinite(p))] if self.min_separation > 0 else []
-        x = self._qp(x_des, x0, nb)
+        gd = [np.asarray(g, dtype=float) for g in guard if np.all(np.isfinite(g))]
+        x = self._qp(x_des, x0, nb, guard=gd)
         status = "ok"
+        if x is None and gd:
+            self.fallbacks += 1
+            status = "no_guard"
+            x = self._qp(x_des, x0, nb)
         if x is None and nb:
             self.fallbacks += 1
             status = "no_separation"

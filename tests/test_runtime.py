@@ -163,12 +163,24 @@ def test_example_config_loads_with_documented_values():
     # 3 rounds certify 3 hops at most
     ({"id": 1, "origin": ORIGIN, "algorithm": {"floodmin_diameter": 4}},
      "algorithm.floodmin_diameter", "[1, 3]"),
+    ({"id": 1, "origin": ORIGIN, "algorithm": {"guard": "yes"}}, "algorithm.guard",
+     "true or false"),
+    ({"id": 1, "origin": ORIGIN, "algorithm": {"guard_db": float("nan")}}, "algorithm.guard_db",
+     "finite"),
 ])
 def test_config_errors_name_file_key_and_expectation(doc, key, words):
     with pytest.raises(ConfigError) as e:
         parse_agent_config(doc, "team/agent1.toml")
     assert e.value.key == key and words in e.value.expected
     assert str(e.value).startswith(f"team/agent1.toml: {key}: ")
+
+
+def test_guard_config():
+    c = parse_agent_config({"id": 1, "origin": ORIGIN, "algorithm": {"h_1": 20.0}}, "a.toml")
+    assert (c.config.algorithm.guard, c.config.algorithm.guard_level_db) == (False, 20.0)
+    c = parse_agent_config({"id": 1, "origin": ORIGIN,
+                            "algorithm": {"h_1": 20.0, "guard": True, "guard_db": 17}}, "a.toml")
+    assert (c.config.algorithm.guard, c.config.algorithm.guard_level_db) == (True, 17.0)
 
 
 def test_rate_mode_config():

@@ -80,3 +80,59 @@ def test_never_outside_fence_nor_beyond_step(xd, yd, x0, y0, step):
     assert f.inside_fence(r.x, 1e-4)
     if f.inside_fence(start):
         assert np.linalg.norm(r.x - start) <= step + 1e-9
+
+
+def test_guard_keeps_a_weak_link_from_lengthening():
+    f = SafetyFilter(SQUARE, max_step=20.0)
+    g = np.array([20.0, 50.0])
+    x0 = np.array([50.0, 50.0])
+    # Desired straight away from the guarded neighbour: held on the tangent line x = 50.
+    r = f.filter(np.array([70.0, 50.0]), x0, guard=[g])
+    assert r.status == "clamped" and r.x == pytest.approx([50.0, 50.0], abs=1e-4)
+    # Away and sideways: the sideways part passes, the outward part does not.
+    r = f.filter(np.array([60.0, 60.0]), x0, guard=[g])
+    assert r.x == pytest.approx([50.0, 60.0], abs=1e-4)
+    # Towards the neighbour: unhindered.
+    r = f.filter(np.array([40.0, 52.0]), x0, guard=[g])
+    assert r.status == "ok" and r.x == pytest.approx([40.0, 52.0], abs=1e-4)
+    # Without the guard the same move goes through (so the rows above did the holding).
+    assert f.filter(np.array([70.0, 50.0]), x0).x == pytest.approx([70.0, 50.0], abs=1e-4)
+
+
+def test_guard_gives_way_to_separation_first():
+    # Crowded: the neighbour 3 m east must be left (separation 8 m) by moving west, which the
+    # guarded link to the west allows; a guarded link to the far east does not, and then
+    # separation wins (the documented order).
+    f = SafetyFilter(SQUARE, max_step=20.0, min_separation=8.0)
+    west, east = np.array([10.0, 50.0]), np.array([53.0, 50.0])
+    r = f.filter(np.array([50.0, 50.0]), np.array([50.0, 50.0]), [east], guard=[west])
+    assert r.status == "clamped" and r.x == pytest.approx([45.0, 50.0], abs=1e-3)
+    r = f.filter(np.array([50.0, 50.0]), np.array([50.0, 50.0]), [east],
+                 guard=[np.array([90.0, 50.0]), west])
+    assert r.status == "no_guard" and f.fallbacks == 1
+    assert np.linalg.norm(r.x - east) >= 8.0 - 1e-5
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3), st.floats(0, 100), st.floats(0, 100),
+       st.lists(st.tuples(st.floats(-50, 150), st.floats(-50, 150)), min_size=0, max_size=4),
+       st.lists(st.tuples(st.floats(-50, 150), st.floats(-50, 150)), min_size=0, max_size=4),
+       st.floats(0.0, 10.0))
+def test_guard_never_breaks_fence_step_or_separation(xd, yd, x0, y0, guards, nbs, sep):
+    """Issue 20: the guard never puts a setpoint outside the workspace or closer than the
+    minimum separation (when the separation is feasible at all) nor beyond the step."""
+    f = SafetyFilter(SQUARE, max_step=20.0, min_separation=sep)
+    start = np.array([x0, y0])
+    nb = [np.array(p) for p in nbs]
+    r = f.filter(np.array([xd, yd]), start, nb, guard=[np.array(p) for p in guards])
+    assert f.inside_fence(r.x, 1e-4)
+    assert np.linalg.norm(r.x - start) <= 20.0 + 1e-9
+    if r.status in ("ok", "clamped", "no_guard") and sep > 0:
+        # the linearised half-planes exclude the discs: the true separation holds
+        assert all(np.linalg.norm(r.x - p) >= sep - 1e-3 for p in nb)
+    if r.status in ("ok", "clamped"):
+        for p in guards:
+            p = np.array(p)
+            d0 = np.linalg.norm(start - p)
+            if d0 > 1e-6:   # the tangent half-plane holds
+                assert (start - p) @ (r.x - p) / d0 <= d0 + 1e-3
