@@ -217,6 +217,14 @@ class PeriodTiming:
         return out
 
 
+#: The guard's default level below ``h_1`` (dB): issue 20 counts a network whose weakest link is
+#: within 3 dB of ``h_1`` as held.  A guard at ``h_1`` itself held fig1_chain's links 2-7 dB
+#: above the oracle's at 1.3-2.7x its coverage cost, one seed's longest link 26% short of the
+#: oracle's; at ``h_1 - 3`` dB every seed met issue 20's goals at 1.1-1.6x (4 seeds, 60
+#: periods; docs/network.md).
+GUARD_MARGIN_DB = 3.0
+
+
 @dataclass
 class AlgorithmParams:
     """Algorithm 1's constants, with the paper's symbols."""
@@ -238,17 +246,18 @@ class AlgorithmParams:
     #: copy, 1.10x with two; bench/agent.py)
     floodmin_copies: int = 2
     #: the connectivity guard (issue 20): a link whose filtered gain this period is below
-    #: ``guard_db`` (``None``: ``h_1``), or was not measured, is not lengthened by the update:
-    #: the safety filter keeps the robot no farther from that neighbour's last known position
-    #: (``onboard.safety``, constraint 4); model-free, it needs only the agent's own RSSI and
-    #: its neighbours' position messages
+    #: ``guard_db`` (``None``: ``h_1 - GUARD_MARGIN_DB``), or was not measured, is not
+    #: lengthened by the update: the safety filter keeps the robot no farther from that
+    #: neighbour's last known position (``onboard.safety``, constraint 4).  Model-free: it needs
+    #: only the agent's own RSSI and its neighbours' position messages.  The penalty starts
+    #: pulling at ``h_1``; the guard is the hard stop below it
     guard: bool = False
     guard_db: float | None = None
 
     @property
     def guard_level_db(self) -> float:
         """The gain below which a link is guarded."""
-        return self.h_1 if self.guard_db is None else self.guard_db
+        return self.h_1 - GUARD_MARGIN_DB if self.guard_db is None else self.guard_db
 
     def __post_init__(self) -> None:
         d = self.floodmin_diameter

@@ -49,7 +49,7 @@ Only ``id`` and ``[origin]`` are required::
     gamma = {kind = "paper", a = 0.05, b = 0.1, c = 0.01}
     eps = 5.0
     guard = false                # connectivity guard: a link below guard_db is not lengthened
-    guard_db = 1.0               # (default: h_1)
+    guard_db = -2.0              # (default: h_1 - 3 dB)
 
     [filter]                     # onboard.rssi.FilterParams
     [safety]

@@ -132,7 +132,7 @@ class ConnectivitySetup:
                 kw[key] = a.pop(key)
         alg_kw: dict[str, Any] = {}
         for key in ("kappa_1", "h_1", "penalty", "softness_db", "cost", "floodmin_rounds",
-                    "floodmin_copies", "floodmin_diameter"):
+                    "floodmin_copies", "floodmin_diameter", "guard", "guard_db"):
             if key in a:
                 alg_kw[key] = a.pop(key)
         for key in ("gamma", "eps"):
@@ -288,6 +288,12 @@ def floodmin_complete(agents: dict[int, Agent]) -> float:
     return sum(r.floodmin_complete for r in recs) / max(len(recs), 1)
 
 
+def guard_share(agents: dict[int, Agent]) -> float:
+    """Share of the mobile agents' periods in which the connectivity guard held a link."""
+    recs = [r for a in agents.values() if not a.cfg.fixed for r in a.records]
+    return sum(bool(r.guarded) for r in recs) / max(len(recs), 1)
+
+
 def hold_missing(traj: np.ndarray) -> None:
     """In place: a period an agent missed (failsafe, NaN) keeps its previous position."""
     for k in range(1, len(traj)):
@@ -386,6 +392,7 @@ def seed_figures(sc: Scenario, result: dict[str, Any], setup: ConnectivitySetup,
     figs["transient"] = t
     figs["flight_min"] = result["flight_s"] / 60.0
     figs["floodmin_complete"] = result["floodmin_complete"]
+    figs["guard_share"] = result.get("guard_share", 0.0)
     s, o = figs["spsa"], figs["oracle"]
     figs["cost_ratio"] = s["windowed_cost_end"] / o["windowed_cost_end"]
     goals = {}
@@ -432,7 +439,8 @@ class ConnectivityReport:
         s, o = d["spsa"], d["oracle"]
         lines = [f"mavswarm sim connectivity: {d['scenario']}, {d['periods']} periods, "
                  f"seeds {d['seeds']}, penalty {d['penalty']!r} (kappa_1 {d['kappa_1']}, "
-                 f"h_1 {d['h_1']} dB above noise)"]
+                 f"h_1 {d['h_1']} dB above noise), connectivity guard "
+                 + (f"at {d['guard_db']:g} dB" if d.get("guard") else "off")]
         for label, k in (("first", 0), ("last", -1)):
             lines.append(f"  {label} window: cost SPSA {s['windowed_cost'][k]:.1f} vs oracle "
                          f"{o['windowed_cost'][k]:.1f}; min gain {s['min_gain_db'][k]:.1f} vs "
@@ -450,9 +458,9 @@ class ConnectivityReport:
         if "per_seed" not in d:
             return []
         near = d["h_1"] - NEAR_H1_DB
-        widths = (4, 20, 13, 13, 16, 14, 9)
+        widths = (4, 20, 13, 13, 16, 14, 9, 6)
         head = ("seed", "end cost (ratio)", "min gain p5", "lowest", f"share >= {near:g} dB",
-                "longest link", "Floodmin")
+                "longest link", "Floodmin", "guard")
         lines = [f"  per seed, SPSA / oracle on the same events; gains (channel truth, dB above "
                  f"noise) over periods {d['transient']}-{d['periods'] - 1}:",
                  "    " + _row(head, widths) + " goals"]
@@ -466,7 +474,8 @@ class ConnectivityReport:
                      f"{s['min_gain_lowest_db']:.1f} / {o['min_gain_lowest_db']:.1f}",
                      f"{s['share_near_h1']:.2f} / {o['share_near_h1']:.2f}",
                      f"{s['longest_link_m']:.0f} / {o['longest_link_m']:.0f} m",
-                     f"{100 * f['floodmin_complete']:.0f}%")
+                     f"{100 * f['floodmin_complete']:.0f}%",
+                     f"{100 * f.get('guard_share', 0.0):.0f}%")
             lines.append("    " + _row(cells, widths) + " "
                          + ("all met" if not missed else "missed " + ", ".join(missed)))
         w = d["worst_seed"]
@@ -485,6 +494,7 @@ def _seed_result(sc_s: Scenario, events: np.ndarray, traj: np.ndarray, otraj: np
     return {"seed": sc_s.seed, "spsa": metrics(sc_s, traj, events, setup),
             "oracle": metrics(sc_s, otraj, events, setup), "wall_s": info["wall_s"],
             "floodmin_complete": floodmin_complete(agents), "flight_s": info["flight_s"],
+            "guard_share": guard_share(agents),
             "end": {"spsa": traj[-1], "oracle": otraj[-1]},
             "event_mean": events.mean(axis=0)}
 
@@ -550,7 +560,8 @@ def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds:
     data = {
         "scenario": sc.name, "periods": setup.periods, "seeds": seeds,
         "penalty": setup.algorithm.penalty, "kappa_1": setup.algorithm.kappa_1,
-        "h_1": setup.algorithm.h_1, "period_s": first["info"]["period_s"],
+        "h_1": setup.algorithm.h_1, "guard": setup.algorithm.guard,
+        "guard_db": setup.algorithm.guard_level_db, "period_s": first["info"]["period_s"],
         "flight_s": first["info"]["flight_s"], "wall_s": wall,
         "floodmin_complete": float(np.mean([r["floodmin_complete"] for r in results])),
         "spsa": {k: v.tolist() for k, v in mean["spsa"].items()},

@@ -199,6 +199,39 @@ def test_small_team_pooled_runs_track_the_oracle(tmp_path):
     assert not missed, (missed, checks)
 
 
+FIG1_CHAIN = REPO / "sitl" / "scenarios" / "fig1_chain.toml"
+#: fig1_chain's transient: the robot serving the events reaches its farthest by period ~20.
+CHAIN_TRANSIENT = 20
+
+
+@pytest.mark.slow
+def test_the_guard_holds_the_network_in_every_seed(tmp_path):
+    # Issue 20 at CI size: fig1_chain (a base and 3 robots, fig1's far events, 60 periods),
+    # seeds 1-3, each judged on its own against the oracle on the same events (the per-seed
+    # goals of sitl.connectivity.NETWORK_GOALS after period 20).  ~5 min on 2 cores.
+    # Measured on seeds 1-4: with the guard at h_1 - 3 dB every seed meets every goal (SPSA's
+    # weakest link's 5th percentile -1.6 to +6.5 dB from the oracle's, longest link within
+    # 2-17% of it, Floodmin 96-98%); without it seeds 1, 2 and 4 miss (links 380-490 m against
+    # the oracle's 260-280 m, 5th percentile 3-5 dB below the oracle's, Floodmin 63-91%), seed 3
+    # meets them.  The guard's price here is coverage: end cost 1.1-1.6x the oracle's against
+    # 0.9-1.35x without it (fig1's pooled cost goal is judged in docs/network.md).
+    sc = load_scenario(FIG1_CHAIN)
+    assert sc.algorithm["guard"] is True
+    with_guard = run_connectivity(sc, tmp_path / "guard", seeds=3, jobs=2,
+                                  transient=CHAIN_TRANSIENT).data
+    missed = {f["seed"]: {n: g for n, g in f["goals"].items() if not g["ok"]}
+              for f in with_guard["per_seed"] if not f["goals_ok"]}
+    assert not missed, missed
+    assert with_guard["seeds_meeting_goals"] == 3
+    assert all(f["guard_share"] > 0.1 for f in with_guard["per_seed"])   # it did the holding
+    from dataclasses import replace
+    off = replace(sc, algorithm={**sc.algorithm, "guard": False})
+    without = run_connectivity(off, tmp_path / "off", seeds=3, jobs=2,
+                               transient=CHAIN_TRANSIENT).data
+    assert without["seeds_meeting_goals"] <= 1, [f["goals"] for f in without["per_seed"]]
+    assert all(f["guard_share"] == 0.0 for f in without["per_seed"])
+
+
 def test_cli_runs_and_rejects_bad_scenarios(tmp_path, capsys):
     assert main(["sim", "connectivity", "--periods", "3", "--out", str(tmp_path / "r")]) == 0
     assert "oracle" in capsys.readouterr().out

@@ -177,7 +177,7 @@ def test_config_errors_name_file_key_and_expectation(doc, key, words):
 
 def test_guard_config():
     c = parse_agent_config({"id": 1, "origin": ORIGIN, "algorithm": {"h_1": 20.0}}, "a.toml")
-    assert (c.config.algorithm.guard, c.config.algorithm.guard_level_db) == (False, 20.0)
+    assert (c.config.algorithm.guard, c.config.algorithm.guard_level_db) == (False, 17.0)
     c = parse_agent_config({"id": 1, "origin": ORIGIN,
                             "algorithm": {"h_1": 20.0, "guard": True, "guard_db": 17}}, "a.toml")
     assert (c.config.algorithm.guard, c.config.algorithm.guard_level_db) == (True, 17.0)
