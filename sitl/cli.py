@@ -83,7 +83,7 @@ def _sim_scenario(args: argparse.Namespace, name: str, default: str, setup_cls: 
 def _cmd_sim_connectivity(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from .connectivity import ConnectivitySetup, run_connectivity
+    from .connectivity import TRANSIENT, ConnectivitySetup, run_connectivity
 
     got = _sim_scenario(args, "connectivity", "fig1.toml", ConnectivitySetup)
     if got is None:
@@ -91,11 +91,18 @@ def _cmd_sim_connectivity(args: argparse.Namespace) -> int:
     sc, setup = got
     if args.paper_constants:
         setup = replace(setup, algorithm=replace(setup.algorithm, kappa_1=2.0, h_1=1.0))
+    if args.guard is not None:
+        setup = replace(setup, algorithm=replace(setup.algorithm, guard=args.guard == "on"))
+    transient = TRANSIENT if args.transient is None else args.transient
+    if transient < 0:
+        print("mavswarm sim connectivity: --transient must be at least 0", file=sys.stderr)
+        return 2
     out = Path(args.out) if args.out else default_run_dir("connectivity")
     if args.jobs < 1 or args.seeds < 1:
         print("mavswarm sim connectivity: --jobs and --seeds must be at least 1", file=sys.stderr)
         return 2
-    report = run_connectivity(sc, out, args.periods, args.seeds, setup, jobs=args.jobs)
+    report = run_connectivity(sc, out, args.periods, args.seeds, setup, jobs=args.jobs,
+                              transient=transient)
     print(report.text())
     return 0
 
@@ -385,6 +392,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", help="run directory (default runs/connectivity-<UTC time>)")
     c.add_argument("--paper-constants", action="store_true",
                    help="kappa_1 = 2, h_1 = 1 as printed (units as in onboard.rssi)")
+    c.add_argument("--guard", choices=("on", "off"), default=None,
+                   help="the connectivity guard on or off whatever the file says (the "
+                        "scenario's [algorithm] guard; level guard_db, default h_1 - 3 dB)")
+    c.add_argument("--transient", type=int, default=None,
+                   help="periods left out of the per-seed network figures while the team "
+                        "flies out (default 50)")
     c.set_defaults(func=_cmd_sim_connectivity)
     rt = simsub.add_parser("rates", help="the paper's Fig. 3 experiment: coverage with end-to-end "
                                          "rates held by the ground station's projection (25)")

@@ -313,3 +313,30 @@ def test_link_loss_retreats_to_the_last_good_position_and_holds():
     a.deliver(AUTOPILOT, _hb(), 14.5)
     a.run(14.6)
     assert a.state == "ready"
+
+
+def test_the_guard_holds_weak_unmeasured_links_and_only_with_a_known_neighbour():
+    # Issue 20's connectivity guard, as the agent decides it: a link below the guard level over
+    # the period's dwells, or never measured, is guarded, if the neighbour's position is known.
+    alg = AlgorithmParams(kappa_1=200.0, h_1=20.0, guard=True)
+    cfg = AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0),
+                      radios={"radio2": 2, "radio3": 3, "radio4": 4, "radio5": 5},
+                      algorithm=alg, workspace=np.array([[-500.0, -500.0], [500.0, -500.0],
+                                                         [500.0, 500.0], [-500.0, 500.0]]))
+    a = Agent(cfg)
+    assert alg.guard_level_db == 17.0
+    a.x = np.array([0.0, 0.0])
+    a.neighbour_pos = {2: np.array([-100.0, 0.0]), 3: np.array([0.0, -100.0]),
+                       4: np.array([100.0, 100.0])}
+    # 2: 16.5 dB over two pairs (weak); 3: never measured; 4: 18 dB; 5: weak, position unknown
+    a._levels = {2: [16.0, 17.0], 3: [None, None], 4: [18.0], 5: [10.0]}
+    assert a._weak_links() == [2, 3]
+    # Desired: 10 m east and north; the guard allows no move away from 2 (west) or 3 (south).
+    res = a._move_to(0.0, np.array([10.0, 10.0]), a._weak_links())
+    assert res.x == pytest.approx([0.0, 0.0], abs=1e-3)
+    a.x = np.array([0.0, 0.0])
+    res = a._move_to(0.0, np.array([10.0, 10.0]))        # unguarded: the move goes through
+    assert res.x == pytest.approx([10.0, 10.0], abs=1e-3)
+    # Off (the default): nothing is guarded.
+    a.cfg.algorithm = AlgorithmParams(kappa_1=200.0, h_1=20.0)
+    assert a._weak_links() == []

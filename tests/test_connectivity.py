@@ -106,7 +106,10 @@ def _check_pooled(d, fall, cost_tol, link_tol, gain_margin_db, transient):
     assert gs >= go - gain_margin_db, (gs, go)
 
 
+@pytest.mark.campaign
 def test_pooled_runs_track_the_oracle_early(fig1, tmp_path):
+    # 2-3.5 min of the default suite's ~10; the slow CI checks (fig1_small pooled, fig1_chain
+    # per seed) judge the same headline at CI size, so this one runs by hand (-m campaign).
     rep = run_connectivity(fig1, tmp_path, periods=40, seeds=2, jobs=2)
     assert rep.data["seeds"] == 2 and len(rep.data["spsa"]["windowed_cost"]) == 40
     _check_pooled(rep.data, fall=0.7, cost_tol=0.5, link_tol=0.3, gain_margin_db=4.0,
@@ -233,8 +236,12 @@ def test_the_guard_holds_the_network_in_every_seed(tmp_path):
 
 
 def test_cli_runs_and_rejects_bad_scenarios(tmp_path, capsys):
-    assert main(["sim", "connectivity", "--periods", "3", "--out", str(tmp_path / "r")]) == 0
+    assert main(["sim", "connectivity", "--periods", "3", "--out", str(tmp_path / "r"),
+                 "--guard", "off", "--transient", "1"]) == 0
     assert "oracle" in capsys.readouterr().out
+    import json
+    d = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert (d["guard"], d["transient"]) == (False, 1)   # fig1 says guard = true: overridden
     bad = tmp_path / "bad.toml"
     bad.write_text('[[vehicles]]\nposition = [0, 0]\n[algorithm]\nkapa = 3\n')
     assert main(["sim", "connectivity", str(bad), "--out", str(tmp_path / "b")]) == 2

@@ -121,6 +121,7 @@ def test_example_config_loads_with_documented_values():
     assert c.timing.period_s == pytest.approx(29.0)
     assert c.mission_start_unix == pytest.approx(1780308000.0)   # 2026-06-01T10:00:00Z
     assert c.algorithm.gamma(0) == pytest.approx(0.15) and c.algorithm.eps(7) == 5.0
+    assert c.algorithm.guard and c.algorithm.guard_level_db == c.algorithm.h_1 - 3.0
     assert c.workspace.shape == (4, 2) and c.start == (30.0, 0.0)
 
 
