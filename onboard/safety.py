@@ -118,7 +118,14 @@ class SafetyFilter:
             rows.append(n[None, :])
             lower.append(np.array([-np.inf]))
             upper.append(np.array([n @ g + dist]))
-        A = sp.csc_matrix(np.vstack(rows))
+        # Every entry stored, zeros too: OSQP's cached factorisation is reused when the row
+        # count is the same, and a normal with an exact zero (a neighbour due north, positions
+        # quantised to 1e-7 degrees) must not change the sparsity pattern under it (OSQP
+        # refuses the update and would solve with the old rows).
+        dense = np.vstack(rows)
+        m = dense.shape[0]
+        A = sp.csc_matrix((dense.T.ravel(), np.tile(np.arange(m), 2), [0, m, 2 * m]),
+                          shape=(m, 2))
         lo, up = np.concatenate(lower), np.concatenate(upper)
         q = -2.0 * np.asarray(x_des, dtype=float)
         if not step:

@@ -136,3 +136,19 @@ def test_guard_never_breaks_fence_step_or_separation(xd, yd, x0, y0, guards, nbs
             d0 = np.linalg.norm(start - p)
             if d0 > 1e-6:   # the tangent half-plane holds
                 assert (start - p) @ (r.x - p) / d0 <= d0 + 1e-3
+
+
+def test_rows_with_exact_zeros_reuse_the_cached_solver_correctly():
+    # Same row count, different zero pattern: a guarded neighbour due west (normal (1, 0)) then
+    # one to the south-west.  The second solve must use its own rows, not the cached ones.
+    f = SafetyFilter(SQUARE, max_step=20.0)
+    x0 = np.array([50.0, 50.0])
+    r = f.filter(np.array([60.0, 50.0]), x0, guard=[np.array([20.0, 50.0])])
+    assert r.x == pytest.approx([50.0, 50.0], abs=1e-4)
+    g = np.array([30.0, 30.0])
+    r = f.filter(np.array([60.0, 60.0]), x0, guard=[g])
+    n = (x0 - g) / np.linalg.norm(x0 - g)
+    assert n @ (r.x - g) <= np.linalg.norm(x0 - g) + 1e-4
+    assert r.x == pytest.approx([50.0, 50.0], abs=1e-3)     # straight away from it: held
+    r = f.filter(np.array([60.0, 40.0]), x0, guard=[g])     # sideways passes
+    assert r.x == pytest.approx([60.0, 40.0], abs=1e-3)
