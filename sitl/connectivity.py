@@ -281,17 +281,21 @@ def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
     return traj, agents, info
 
 
+def _share_of_periods(agents: dict[int, Agent], what: Any) -> float:
+    """Share of the mobile agents' period records for which ``what(record)`` holds."""
+    recs = [r for a in agents.values() if not a.cfg.fixed for r in a.records]
+    return sum(bool(what(r)) for r in recs) / max(len(recs), 1)
+
+
 def floodmin_complete(agents: dict[int, Agent]) -> float:
     """Share of the mobile agents' periods whose Floodmin completed, its reach covering the
     topology (the others take no coverage step)."""
-    recs = [r for a in agents.values() if not a.cfg.fixed for r in a.records]
-    return sum(r.floodmin_complete for r in recs) / max(len(recs), 1)
+    return _share_of_periods(agents, lambda r: r.floodmin_complete)
 
 
 def guard_share(agents: dict[int, Agent]) -> float:
     """Share of the mobile agents' periods in which the connectivity guard held a link."""
-    recs = [r for a in agents.values() if not a.cfg.fixed for r in a.records]
-    return sum(bool(r.guarded) for r in recs) / max(len(recs), 1)
+    return _share_of_periods(agents, lambda r: r.guarded)
 
 
 def hold_missing(traj: np.ndarray) -> None:
