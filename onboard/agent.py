@@ -57,16 +57,21 @@ SPSA connectivity step is added as well.  On the ground port the agent also send
 With ``PeriodTiming.pairs = m > 1`` the four phases move1..dwell2 repeat ``m`` times with a
 fresh ``Delta`` each (``move1#2`` ...), and the update uses the mean of the ``m`` estimates.
 
-Floodmin: every round's message carries the sender's best ``(dist, id)`` and its *reach*,
-the number of hops around the sender that best is known to cover.  An agent starts a period
-with reach 0 (itself); folding in its neighbours' messages (any round's, the latest best
-wins) gives it ``1 + min_j reach_j`` over its neighbours ``j``, since every robot within that
-many hops is within ``reach_j`` of some neighbour.  Floodmin is complete when the reach is at
-least the topology's hop diameter (``AlgorithmParams.floodmin_diameter``, by default the number
-of rounds): then its best is the whole team's.  Without losses, ``R`` rounds give reach ``R``;
-a message lost in one round costs one hop of reach unless a later round makes it up, so rounds
-beyond the diameter tolerate losses (sitl's scenarios give one round more than the diameter
-where they can).  If Floodmin does not complete, the agent does not take the coverage step
+Floodmin: every round's message carries the sender's best ``(dist, id)``, its *reach*, the
+number of hops around the sender that best is known to cover, and the ids it has folded in.
+An agent starts a period with reach 0 and its own id; folding in its neighbours' messages (any
+round's, the latest best wins) gives it ``1 + min_j reach_j`` over its neighbours ``j``, since
+every robot within that many hops is within ``reach_j`` of some neighbour, and the union of
+their ids.  Floodmin is complete when the reach is at least the topology's hop diameter
+(``AlgorithmParams.floodmin_diameter``, by default the number of rounds), or, where the agent
+knows the team (``AlgorithmParams.floodmin_team``), when its ids cover the team: either way its
+best is the whole team's.  Without losses, ``R`` rounds give reach ``R``; a message lost in one
+round costs one hop of reach unless a later round makes it up, so rounds beyond the diameter
+tolerate losses (sitl's scenarios give one round more than the diameter where they can).  The
+reach takes the minimum over every neighbour, so one lossy link holds the reach of everyone
+downstream below the diameter; the ids arrive by whichever path carried them (fig1_team20, 5
+hops, 6 rounds: once, all 20 robots incomplete in one period because one robot missed two
+rounds on one link).  If Floodmin does not complete, the agent does not take the coverage step
 this period, whatever it believes ``i*`` is: two robots moving for one event is worse than
 none.
 
@@ -240,6 +245,11 @@ class AlgorithmParams:
     #: hops across the radio topology (``None``: ``floodmin_rounds``); with more rounds than
     #: hops, a message lost in one round is made up by the next round's (module docstring)
     floodmin_diameter: int | None = None
+    #: ids of every robot that can serve an event (``None``: unknown).  Messages list the ids
+    #: their best has folded in; a period whose folded-in ids cover the team is complete
+    #: however its messages travelled, so a lost message costs nothing where another path
+    #: carried the same ids (the reach test alone stops at the first lossy link's deficit)
+    floodmin_team: tuple[int, ...] | None = None
     #: copies of each round's message, ``FLOOD_COPY_GAP`` of a round apart: SiK does not
     #: retransmit, and one lost message makes the whole period's Floodmin incomplete, so no
     #: coverage step (fig1, 4 seeds, period 100: windowed cost 1.50x the oracle's with one
@@ -265,6 +275,11 @@ class AlgorithmParams:
             # R rounds certify at most R hops: a larger diameter would never complete
             raise ValueError(f"floodmin_diameter must be in [1, floodmin_rounds = "
                              f"{self.floodmin_rounds}], got {d}")
+        if self.floodmin_team is not None:
+            self.floodmin_team = tuple(sorted(set(int(i) for i in self.floodmin_team)))
+            if not self.floodmin_team or not all(1 <= i <= 255 for i in self.floodmin_team):
+                raise ValueError(f"floodmin_team must list ids in [1, 255], got "
+                                 f"{list(self.floodmin_team)}")
 
 
 @dataclass(frozen=True)
@@ -411,6 +426,8 @@ class Agent:
         self._flood: dict[int, dict[str, Floodmin]] = {}
         self._best: tuple[float, int] = (math.inf, cfg.id)
         self._flood_complete = True
+        self._reach = 0
+        self._known: set[int] = set()
         self._next_radio_hb = 0.0
         self._next_pos_share = 0.0
         self._next_setpoint = math.inf
@@ -1008,8 +1025,10 @@ class Agent:
             else math.inf
         self._best = (d, self.cfg.id)
         self._flood_complete = z is not None
-        # hops around this robot its best is known to cover (no radio links: all of them)
+        # hops around this robot its best is known to cover (no radio links: all of them),
+        # and the ids it has folded in
         self._reach = 0 if self.cfg.radios else 255
+        self._known = {self.cfg.id}
 
     _round_sent = -1
     _copy_sent = -1
@@ -1029,7 +1048,8 @@ class Agent:
         self._round_sent, self._copy_sent = r, c
         d, best_id = self._best
         msg = Floodmin(self._k % 2**32, r, best_id, self.cfg.id,
-                       d if math.isfinite(d) else 3.0e38, self._reach).to_tunnel()
+                       d if math.isfinite(d) else 3.0e38, self._reach,
+                       frozenset(self._known)).to_tunnel()
         for name in self.cfg.radios:
             self.ports[name].send(msg, now)
         self.counters["floodmin_sent"] += 1
@@ -1044,9 +1064,18 @@ class Agent:
                   if port in got and got[port].period == k]
             for m in ms:
                 self._best = min(self._best, (m.best_dist, m.best_id))
+                self._known |= m.known
             reach.append(max((m.reach for m in ms), default=-1))
         if reach:
             self._reach = max(self._reach, 1 + min(reach))
+
+    def _flood_certified(self) -> bool:
+        """Whether this period's best is the team's: its folded-in ids cover the team, or
+        its reach covers the topology's diameter (either alone is sound)."""
+        alg = self.cfg.algorithm
+        if alg.floodmin_team is not None and self._known.issuperset(alg.floodmin_team):
+            return True
+        return self._reach >= (alg.floodmin_diameter or alg.floodmin_rounds)
 
     @staticmethod
     def _split(phase: str) -> tuple[str, int]:
@@ -1077,8 +1106,7 @@ class Agent:
         kind, pair = self._split(phase)
         if kind == "flood":
             self._fold()
-            alg = self.cfg.algorithm
-            if self._reach < (alg.floodmin_diameter or alg.floodmin_rounds):
+            if not self._flood_certified():
                 self._flood_complete = False
         elif kind == "dwell1":
             self._h1 = {p: self._snapshot(link) for p, link in self.links.items()}

@@ -297,6 +297,13 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
         kw["floodmin_diameter"] = r.integer(alg_d, "floodmin_diameter",
                                             "algorithm.floodmin_diameter", 1, lo=1,
                                             hi=kw["floodmin_rounds"])
+    if "floodmin_team" in alg_d:
+        team = alg_d["floodmin_team"]
+        if not isinstance(team, list) or not team or not all(
+                isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= 255 for i in team):
+            raise r.err("algorithm.floodmin_team",
+                        f"expected a list of vehicle ids in [1, 255], got {team!r}")
+        kw["floodmin_team"] = tuple(team)
     for key, choices in (("penalty", spsa.PENALTIES), ("cost", tuple(spsa.COSTS))):
         v = alg_d.get(key, getattr(base, key))
         if v not in choices:

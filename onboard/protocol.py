@@ -118,8 +118,14 @@ class Floodmin(_Payload):
     """One Floodmin round (Lynch, Distributed Algorithms, 1996): the smallest (dist, id) known.
 
     ``reach``: the sender's best already covers every robot within that many hops of it
-    (0: only itself); how an agent tells a complete Floodmin from one a lost message spoiled
-    (``onboard.agent``, "Floodmin").
+    (0: only itself); ``known``: the ids whose values the sender's best has folded in (itself
+    and every id its neighbours' messages listed).  Either certifies a complete Floodmin
+    (``onboard.agent``, "Floodmin"); ``known`` does so whatever path the values took, so a
+    lost message on one link costs nothing where another path carried the same ids.
+
+    Wire layout: ``<IBBBfB`` (12 bytes), then ``known`` as a bitmap, bit ``i % 8`` of byte
+    ``i // 8`` for id ``i``, trailing zero bytes left out (0-32 bytes; 12 bytes alone, as
+    before ``known`` existed, is an empty set).
     """
 
     TYPE: ClassVar[int] = 0x8D01
@@ -130,6 +136,7 @@ class Floodmin(_Payload):
     sender: int
     best_dist: float
     reach: int = 0
+    known: frozenset[int] = frozenset()
 
     def __post_init__(self) -> None:
         _finite(self.best_dist)
@@ -137,12 +144,27 @@ class Floodmin(_Payload):
             raise ProtocolError("negative distance")
         if self.reach < 0:
             raise ProtocolError("negative reach")
+        if any(not 0 <= i <= 255 for i in self.known):
+            raise ProtocolError("known ids must be in [0, 255]")
 
     def pack(self) -> bytes:
         # A finite distance beyond float32 (to an absurd but finite event) goes as the largest
         # float32: still "farther than anything", where struct would raise.
-        return struct.pack(self.FMT, self.period, self.round, self.best_id, self.sender,
+        head = struct.pack(self.FMT, self.period, self.round, self.best_id, self.sender,
                            min(self.best_dist, FLT32_MAX), min(self.reach, 255))
+        bits = bytearray((max(self.known) // 8 + 1) if self.known else 0)
+        for i in self.known:
+            bits[i // 8] |= 1 << (i % 8)
+        return head + bytes(bits)
+
+    @classmethod
+    def unpack(cls, data: bytes) -> Floodmin:
+        size = struct.calcsize(cls.FMT)
+        if not size <= len(data) <= size + 32:
+            raise ProtocolError(f"Floodmin: {len(data)} bytes, expected {size} to {size + 32}")
+        known = frozenset(8 * b + j for b, byte in enumerate(data[size:]) for j in range(8)
+                          if byte >> j & 1)
+        return cls(*struct.unpack(cls.FMT, data[:size]), known=known)
 
 
 @dataclass(frozen=True)

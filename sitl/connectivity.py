@@ -94,7 +94,8 @@ def floodmin_defaults(sc: Scenario, alg: dict[str, Any], timing: dict[str, Any],
     hop diameter (Lynch's FloodMin, the paper's [23]); fewer leave two robots each believing it
     is i* on a team wider than that (fig1_like(20): 4-5 hops).  One round more than the
     diameter (at least the agent's default 3) lets a round's lost message be made up by the
-    next round's (``onboard.agent``, "Floodmin"); each round keeps ``FLOOD_ROUND_S``.
+    next round's (``onboard.agent``, "Floodmin"); each round keeps ``FLOOD_ROUND_S``.  The
+    team's robots (``floodmin_team``) let a period complete by the ids its messages carried.
     """
     diam = hop_diameter(sc)
     if "floodmin_rounds" not in alg:
@@ -105,6 +106,9 @@ def floodmin_defaults(sc: Scenario, alg: dict[str, Any], timing: dict[str, Any],
     rounds = alg.get("floodmin_rounds", AlgorithmParams.floodmin_rounds)
     if "floodmin_diameter" not in alg and 1 <= diam <= rounds:
         alg["floodmin_diameter"] = diam
+    if "floodmin_team" not in alg and sc.links:
+        # the robots that can serve an event, so a period completes by ids as well as reach
+        alg["floodmin_team"] = tuple(v.id for v in sc.vehicles if not v.fixed) or None
 
 
 @dataclass
@@ -132,7 +136,8 @@ class ConnectivitySetup:
                 kw[key] = a.pop(key)
         alg_kw: dict[str, Any] = {}
         for key in ("kappa_1", "h_1", "penalty", "softness_db", "cost", "floodmin_rounds",
-                    "floodmin_copies", "floodmin_diameter", "guard", "guard_db"):
+                    "floodmin_copies", "floodmin_diameter", "floodmin_team", "guard",
+                    "guard_db"):
             if key in a:
                 alg_kw[key] = a.pop(key)
         for key in ("gamma", "eps"):

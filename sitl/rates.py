@@ -170,6 +170,8 @@ class RatesSetup:
         for key in ("floodmin_rounds", "floodmin_diameter"):
             if key in a:
                 alg[key] = int(a[key])
+        if "floodmin_team" in a:
+            alg["floodmin_team"] = tuple(int(i) for i in a["floodmin_team"])
         flood = {"flood_s": r["timing"]["flood_s"]} \
             if "flood_s" in r.get("timing", {}) else {}
         timing = kw.get("timing") or cls.__dataclass_fields__["timing"].default_factory()

@@ -214,6 +214,43 @@ def test_a_spare_round_makes_up_for_a_lost_floodmin_message(diameter):
         assert all(np.linalg.norm(r.u1) > 0 for r in agents[3].records)
 
 
+def test_floodmin_ids_certify_what_reach_cannot():
+    """The chain of 3 with vehicle 1 deaf to Floodmin, as above, but the agents know the
+    team: the middle agent has folded in 1's, 3's and its own values, so it and vehicle 3
+    (which hears the middle's ids) complete every period, where the reach rule certified
+    neither the middle nor, without a diameter, vehicle 3; vehicle 1, which heard nobody,
+    still never completes.  And a spare round is not needed: the ids lost in round 1 arrive in
+    round 2."""
+    from onboard.protocol import Floodmin
+
+    sc = line_scenario(3, spacing_m=40.0, seed=2)
+    team = (1, 2, 3)
+    sim, agents = _team(sc, alg=AlgorithmParams(floodmin_copies=1, floodmin_team=team))
+    P = _announce(sim, agents, [np.array([150.0, 10.0])] * 4)
+    end = agents[1]
+    orig = end._tunnel
+
+    def deaf(m, now, port):
+        if m.get_type() == "TUNNEL" and m.payload_type == Floodmin.TYPE:
+            return
+        orig(m, now, port)
+
+    end._tunnel = deaf
+    sim.run_until(START + 3 * P + 1.0)
+    assert len(end.records) == 3
+    assert not any(r.floodmin_complete for r in end.records)
+    for vid in (2, 3):
+        assert all(r.floodmin_complete and r.i_star == 3 for r in agents[vid].records), vid
+    assert all(np.linalg.norm(r.u1) > 0 for r in agents[3].records)
+
+
+def test_floodmin_team_must_be_ids():
+    assert AlgorithmParams(floodmin_team=(3, 2, 3)).floodmin_team == (2, 3)
+    for team in ((), (0, 2), (2, 256)):
+        with pytest.raises(ValueError, match="floodmin_team"):
+            AlgorithmParams(floodmin_team=team)
+
+
 def test_floodmin_diameter_must_fit_the_rounds():
     assert AlgorithmParams(floodmin_rounds=4, floodmin_diameter=4).floodmin_diameter == 4
     for d in (0, 5):

@@ -267,6 +267,8 @@ def test_floodmin_rounds_follow_the_topology_diameter(fig1):
     st = ConnectivitySetup.from_scenario(chain, 10)
     assert (st.algorithm.floodmin_rounds, st.algorithm.floodmin_diameter) == (6, 5)
     assert st.timing.flood_s == pytest.approx(6 * FLOOD_ROUND_S)
+    # the robots (not the fixed node 1) are the team Floodmin's ids must cover
+    assert st.algorithm.floodmin_team == (2, 3, 4, 5, 6)
     # a 20-node team (the benchmark's) is 4-5 hops wide
     for s in range(3):
         sc = fig1_like(20, seed=s)

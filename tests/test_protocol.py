@@ -36,6 +36,8 @@ def _through_frame(payload):
 
 @pytest.mark.parametrize("payload", [
     Floodmin(period=7, round=2, best_id=4, sender=3, best_dist=12.5, reach=2),
+    Floodmin(period=7, round=2, best_id=4, sender=3, best_dist=12.5, reach=2,
+             known=frozenset({0, 3, 4, 9, 255})),
     Event(period=7, east=-30.25, north=401.5),
     XHat(period=9, id=2, east=1.0, north=2.0, east_hat=3.5, north_hat=-4.25),
     Plan(period=9, id=2, feasible=True, east=10.0, north=-5.0,
@@ -57,6 +59,28 @@ def test_payloads_round_trip(payload):
        st.floats(allow_nan=False, allow_infinity=False, width=32))
 def test_event_round_trip_any_finite_float32(e, n):
     assert _through_frame(Event(1, e, n)) == Event(1, e, n)
+
+
+@given(st.frozensets(st.integers(0, 255)))
+def test_floodmin_known_ids_round_trip(known):
+    fm = Floodmin(period=1, round=0, best_id=2, sender=2, best_dist=1.0, known=known)
+    body = fm.pack()
+    # the bitmap stops at the last id's byte
+    assert len(body) == 12 + (max(known) // 8 + 1 if known else 0)
+    assert _through_frame(fm) == fm
+
+
+def test_floodmin_without_ids_is_the_old_layout():
+    """12 bytes, as agents sent before ``known``: an empty set, so such a peer's messages
+    certify by reach alone; a bitmap past id 255 is malformed."""
+    import struct
+    old = struct.pack("<IBBBfB", 5, 1, 2, 3, 4.0, 1)
+    assert Floodmin.unpack(old) == Floodmin(5, 1, 2, 3, 4.0, 1)
+    assert Floodmin(5, 1, 2, 3, 4.0, 1).pack() == old
+    with pytest.raises(ProtocolError):
+        Floodmin.unpack(old + bytes(33))
+    with pytest.raises(ProtocolError):
+        Floodmin(1, 0, 1, 1, 1.0, known=frozenset({256}))
 
 
 def test_bad_payloads_are_rejected():

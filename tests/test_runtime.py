@@ -164,6 +164,10 @@ def test_example_config_loads_with_documented_values():
     # 3 rounds certify 3 hops at most
     ({"id": 1, "origin": ORIGIN, "algorithm": {"floodmin_diameter": 4}},
      "algorithm.floodmin_diameter", "[1, 3]"),
+    ({"id": 1, "origin": ORIGIN, "algorithm": {"floodmin_team": [2, "3"]}},
+     "algorithm.floodmin_team", "vehicle ids"),
+    ({"id": 1, "origin": ORIGIN, "algorithm": {"floodmin_team": []}},
+     "algorithm.floodmin_team", "vehicle ids"),
     ({"id": 1, "origin": ORIGIN, "algorithm": {"guard": "yes"}}, "algorithm.guard",
      "true or false"),
     ({"id": 1, "origin": ORIGIN, "algorithm": {"guard_db": float("nan")}}, "algorithm.guard_db",
@@ -182,6 +186,14 @@ def test_guard_config():
     c = parse_agent_config({"id": 1, "origin": ORIGIN,
                             "algorithm": {"h_1": 20.0, "guard": True, "guard_db": 17}}, "a.toml")
     assert (c.config.algorithm.guard, c.config.algorithm.guard_level_db) == (True, 17.0)
+
+
+def test_floodmin_team_config():
+    c = parse_agent_config({"id": 2, "origin": ORIGIN,
+                            "algorithm": {"floodmin_team": [4, 2, 3]}}, "a.toml")
+    assert c.config.algorithm.floodmin_team == (2, 3, 4)
+    c = parse_agent_config({"id": 2, "origin": ORIGIN}, "a.toml")
+    assert c.config.algorithm.floodmin_team is None
 
 
 def test_rate_mode_config():
