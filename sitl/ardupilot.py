@@ -1,7 +1,7 @@
 """Real ArduPilot SITL behind the harness: ``mavswarm sitl --autopilot arducopter``.
 
-Each vehicle of the scenario is one ``arducopter`` process, started as sim_vehicle.py starts it
-(DESIGN.md, "Real ArduCopter SITL, as measured")::
+Each mobile vehicle of the scenario is one ``arducopter`` process, started as sim_vehicle.py
+starts it (DESIGN.md, "Real ArduCopter SITL, as measured")::
 
     arducopter -w --model + --speedup S -I k --home LAT,LON,ALT,0 --sysid N \\
         --defaults copter.parm[,more.parm] [--base-port P]
@@ -31,7 +31,14 @@ none, gets telemetry.  SERIAL1/SERIAL2 (5762/5763+10k) stay free for direct conn
 Processes are ended by PID on shutdown (SIGTERM, then SIGKILL after ``STOP_TIMEOUT_S``), and on
 Linux also if the harness itself dies (``PR_SET_PDEATHSIG``).  A missing binary, an instance
 that exits before listening, or a port already taken is an :class:`ArduPilotError` naming the
-path, the port and the log file.
+path, the port (and the process holding it) and the log file.
+
+A fixed base station (``VehicleSpec.fixed``: a radio mast, no autopilot) gets no process and no
+proxy ports: its endpoints entry has ``tcp``/``udp``/``serial1``/``serial2``/``autopilot`` null.
+Its radio link ends are served as for every node, at its home on the ground, where a simulated
+vehicle that never takes off would be.  Instance numbers stay the vehicles' places in the
+scenario, so a mobile vehicle's ports do not depend on where the masts are listed.
+:func:`launch_plan` is what would be started, without starting it.
 """
 
 from __future__ import annotations
@@ -39,9 +46,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ctypes
+import errno
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -51,8 +58,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from sitl.harness import PORT_STRIDE, HarnessError, VehicleNode, geodetic_enu
-from sitl.harness_net import FrameTap, LazyTlog, TcpPort, UdpPort
+from sitl.harness import PORT_STRIDE, HarnessError, VehicleNode, geodetic_enu, shared_enu
+from sitl.harness_net import FrameTap, LazyTlog, TcpPort, UdpPort, held_by, probe_tcp_port
 from sitl.vehicle_geo import Geodetic
 
 M = mavlink2
@@ -127,6 +134,27 @@ def instance_command(opts: ArduPilotOptions, instance: int, home: Geodetic, sysi
     return cmd
 
 
+@dataclass
+class PlannedInstance:
+    """One ``arducopter`` process that the backend starts for a vehicle."""
+
+    spec: Any
+    #: the vehicle's place in the scenario: ``-I``, the port offset and the proxy ports
+    instance: int
+    workdir: Path
+    cmd: list[str]
+
+
+def launch_plan(scenario: Any, cfg: Any, defaults: list[Path]) -> list[PlannedInstance]:
+    """The instances to start for ``scenario`` under HarnessConfig ``cfg``: one per mobile
+    vehicle, none for fixed base stations (nothing would ever talk to their autopilot)."""
+    opts: ArduPilotOptions = cfg.ardupilot
+    return [PlannedInstance(spec, k, cfg.out / "ardupilot" / f"vehicle{spec.id}",
+                            instance_command(opts, k, scenario.home_of(spec.id), spec.sysid,
+                                             cfg.speedup, defaults))
+            for k, spec in enumerate(scenario.vehicles) if not spec.fixed]
+
+
 def _die_with_parent() -> None:
     """In the child: SIGTERM when the harness dies, so no SITL outlives it."""
     with contextlib.suppress(Exception):
@@ -165,14 +193,15 @@ class ArduPilotInstance:
         """ArduPilotError if one of this instance's TCP serial ports is taken."""
         for k, off in enumerate(SERIAL_OFFSETS):
             port = self.serial0 + off
-            with socket.socket() as s:
-                try:
-                    s.bind((self.host, port))
-                except OSError:
-                    raise ArduPilotError(
-                        f"TCP port {port} (SERIAL{k} of ArduPilot instance {self.instance}) is "
-                        f"already in use: is another SITL running? Stop it or move the "
-                        f"instances with --sitl-base-port") from None
+            what = f"TCP port {port} (SERIAL{k} of ArduPilot instance {self.instance})"
+            try:
+                probe_tcp_port(self.host, port)
+            except OSError as e:
+                if e.errno != errno.EADDRINUSE:
+                    raise ArduPilotError(f"{what} on {self.host}: {e.strerror}") from None
+                raise ArduPilotError(
+                    f"{what} is already in use, {held_by(port)}: is another SITL running? "
+                    f"Stop it or move the instances with --sitl-base-port") from None
 
     def start(self) -> None:
         """Start the process (its output into its working directory)."""
@@ -247,19 +276,14 @@ class _AutopilotProtocol(asyncio.Protocol):
 class ArduPilotNode(VehicleNode):
     """One ArduPilot SITL instance, its SERIAL0 session and the proxy ports in front of it."""
 
-    def __init__(self, harness: Any, spec: Any, index: int, ports: list[int],
-                 defaults: list[Path]) -> None:
+    def __init__(self, harness: Any, plan: PlannedInstance, ports: list[int]) -> None:
         self.h = harness
-        self.spec = spec
-        self.index = index
+        spec = self.spec = plan.spec
+        self.index = plan.instance
         cfg = harness.config
-        opts: ArduPilotOptions = cfg.ardupilot
         self.home = harness.scenario.home_of(spec.id)
-        workdir = cfg.out / "ardupilot" / f"vehicle{spec.id}"
-        self.sitl = ArduPilotInstance(
-            opts, index, workdir,
-            instance_command(opts, index, self.home, spec.sysid, cfg.speedup, defaults),
-            cfg.host)
+        self.sitl = ArduPilotInstance(cfg.ardupilot, plan.instance, plan.workdir, plan.cmd,
+                                      cfg.host)
         clock = harness.clock
         self.tlog = LazyTlog(cfg.out / f"vehicle{spec.id}-autopilot.tlog", clock)
         self.tap_in = FrameTap(self.tlog.write)   # instance -> harness
@@ -391,8 +415,49 @@ class ArduPilotNode(VehicleNode):
         return s
 
 
+class FixedNode(VehicleNode):
+    """A fixed base station: no autopilot, no ports; it stands at its home for the radios."""
+
+    def __init__(self, harness: Any, spec: Any, index: int) -> None:
+        self.h = harness
+        self.spec = spec
+        self.index = index
+        self.ports = []
+        self.home = harness.scenario.home_of(spec.id)
+        # where the sim backend's vehicle for it stays: at home, on the ground
+        self._enu = shared_enu(harness.scenario.origin, self.home, (0.0, 0.0, 0.0))
+
+    def position_enu(self) -> tuple[float, float, float]:
+        """Its home, in the shared frame."""
+        return self._enu
+
+    def endpoint(self) -> dict[str, Any]:
+        """The sim backend's keys, with no MAVLink port and no autopilot."""
+        return {"id": self.spec.id, "sysid": self.spec.sysid, "fixed": True,
+                "instance": self.index, "tcp": None, "udp": None, "serial1": None,
+                "serial2": None,
+                "home": {"lat": self.home.lat, "lon": self.home.lon, "alt": self.home.alt},
+                "autopilot": None}
+
+    def summary(self) -> dict[str, Any]:
+        """No ports, no autopilot."""
+        return {"autopilot": None}
+
+
+def build_nodes(harness: Any, defaults: list[Path]) -> list[VehicleNode]:
+    """One node per scenario vehicle, in scenario order (the channel's node index); nothing is
+    started or bound."""
+    plan = {p.spec.id: p for p in launch_plan(harness.scenario, harness.config, defaults)}
+    nodes: list[VehicleNode] = []
+    for k, spec in enumerate(harness.scenario.vehicles):
+        p = plan.get(spec.id)
+        nodes.append(FixedNode(harness, spec, k) if p is None
+                     else ArduPilotNode(harness, p, harness.layout["vehicles"][k]))
+    return nodes
+
+
 async def start_ardupilot_nodes(harness: Any) -> list[VehicleNode]:
-    """Start every instance, connect to each, then open the proxy ports."""
+    """Start every planned instance, connect to each, then open the proxy ports."""
     cfg = harness.config
     opts: ArduPilotOptions = cfg.ardupilot
     if opts is None:
@@ -401,18 +466,18 @@ async def start_ardupilot_nodes(harness: Any) -> list[VehicleNode]:
     for p in defaults:
         if not p.is_file():
             raise ArduPilotError(f"defaults file {p}: no such file")
-    nodes = [ArduPilotNode(harness, spec, k, harness.layout["vehicles"][k], defaults)
-             for k, spec in enumerate(harness.scenario.vehicles)]
+    nodes = build_nodes(harness, defaults)
     harness.vehicles = nodes  # so that a failure below still stops what was started
-    for n in nodes:
+    real = [n for n in nodes if isinstance(n, ArduPilotNode)]
+    for n in real:
         n.sitl.check_ports()
-    for n in nodes:
+    for n in real:
         n.sitl.start()
-    results = await asyncio.gather(*(n.connect() for n in nodes), return_exceptions=True)
+    results = await asyncio.gather(*(n.connect() for n in real), return_exceptions=True)
     for r in results:
         if isinstance(r, BaseException):
             raise r
-    for n in nodes:
-        for p in n.ports:
-            await p.start()
+    for n in real:
+        for port in n.ports:
+            await port.start()
     return nodes

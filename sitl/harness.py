@@ -575,7 +575,9 @@ def _announce(h: Harness) -> None:
              f"{len(ep['links'])} radio link(s), speedup {h.config.speedup:g}; "
              f"run directory {h.config.out}"]
     for v in ep["vehicles"]:
-        lines.append(f"  vehicle {v['id']} (sysid {v['sysid']}): {v['tcp']}  {v['udp']}")
+        # the arducopter backend serves a fixed base station no MAVLink port (no autopilot)
+        where = f"{v['tcp']}  {v['udp']}" if v["tcp"] else "fixed, no autopilot"
+        lines.append(f"  vehicle {v['id']} (sysid {v['sysid']}): {where}")
     for lk in ep["links"]:
         lines.append(f"  link {lk['a']}-{lk['b']}: {lk['a_end']}  {lk['b_end']}")
     if h.config.endpoints is not None:

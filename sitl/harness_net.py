@@ -10,6 +10,8 @@
   leaves; ``UdpPort`` replies to the address that last sent to it, as ArduPilot's UDP ports do,
   and sends nothing before anyone has.  Each port records both directions in its own ``.tlog``
   (frames split by pymavlink's parser, stamped with Unix time, file opened on the first frame).
+* :func:`probe_tcp_port` and :func:`held_by` say whether a port can be taken and, if not, which
+  process holds it (from ``/proc``, best effort).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import asyncio
 import errno
 import logging
 import math
+import os
+import socket
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -42,6 +46,90 @@ _EARLY_FIRE_S = 0.005
 
 class PortInUseError(OSError):
     """A port the harness needs is taken; the message names it and the option that moves it."""
+
+
+#: /proc/net files per socket kind; TCP state 0A is LISTEN.
+_PROC_NET = {"tcp": ("tcp", "tcp6"), "udp": ("udp", "udp6")}
+_TCP_LISTEN = "0A"
+
+
+def _socket_inodes(port: int, kind: str, proc: Path) -> list[str]:
+    """Inodes of the sockets bound to local ``port``; for TCP the listeners, else any."""
+    listening: list[str] = []
+    other: list[str] = []
+    for name in _PROC_NET[kind]:
+        try:
+            lines = (proc / "net" / name).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if len(f) < 10 or f[9] == "0":  # inode 0: TIME_WAIT, owned by no process
+                continue
+            try:
+                local_port = int(f[1].rsplit(":", 1)[1], 16)
+            except (IndexError, ValueError):
+                continue
+            if local_port == port:
+                (listening if kind == "tcp" and f[3] == _TCP_LISTEN else other).append(f[9])
+    # a TCP port is held by its listener; a bound or connected socket only if none listens
+    return listening or other
+
+
+def port_holder(port: int, kind: str = "tcp", *, proc: str | os.PathLike[str] = "/proc"
+                ) -> str | None:
+    """``"process PID (comm)"`` of whoever holds local ``port`` (``kind`` tcp or udp).
+
+    Read from ``/proc/net`` (the socket's inode) and ``/proc/*/fd`` (who has that inode open);
+    None if that cannot be told: no such socket, ``/proc`` unreadable, or the holder is another
+    user's process (its fds are not ours to list).
+    """
+    root = Path(proc)
+    inodes = {f"socket:[{i}]" for i in _socket_inodes(port, kind, root)}
+    if not inodes:
+        return None
+    holders: list[str] = []
+    try:
+        pids = sorted((d for d in os.listdir(root) if d.isdigit()), key=int)
+    except OSError:
+        return None
+    for pid in pids:
+        fd_dir = root / pid / "fd"
+        try:
+            fds = os.listdir(fd_dir)
+        except OSError:
+            continue
+        for fd in fds:
+            try:
+                target = os.readlink(fd_dir / fd)
+            except OSError:
+                continue
+            if target in inodes:
+                try:
+                    comm = (root / pid / "comm").read_text().strip()
+                except OSError:
+                    comm = "?"
+                holders.append(f"process {pid} ({comm})")
+                break
+        if len(holders) == 3:  # a forked server shares its socket; a few names are enough
+            break
+    return ", ".join(holders) or None
+
+
+def held_by(port: int, kind: str = "tcp") -> str:
+    """``"held by process PID (comm)"``, or ``"held by an unknown process"``: for messages."""
+    return f"held by {port_holder(port, kind) or 'an unknown process'}"
+
+
+def probe_tcp_port(host: str, port: int) -> None:
+    """Bind ``host:port`` and let go; OSError (EADDRINUSE if taken) when that fails.
+
+    With SO_REUSEADDR, as the harness's and SITL's own listeners set it: a port whose last
+    owner stopped, its connections left in TIME_WAIT, is free to them, so it is free here.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((host, port))
 
 
 class Clock:
@@ -261,7 +349,8 @@ class ServedPort:
     def _busy(self, e: OSError) -> OSError:
         if e.errno == errno.EADDRINUSE:
             return PortInUseError(e.errno, f"{self.kind.upper()} port {self.requested_port} "
-                                           f"({self.what}) is already in use")
+                                           f"({self.what}) is already in use, "
+                                           f"{held_by(self.requested_port, self.kind)}")
         return e
 
 
@@ -310,6 +399,7 @@ class TcpPort(ServedPort):
         """Listen on ``host:port`` (port 0: any free port)."""
         loop = asyncio.get_running_loop()
         try:
+            # SO_REUSEADDR: the port is free again as soon as the last run's listener closed
             self._server = await loop.create_server(lambda: _TcpProtocol(self), self.host,
                                                     self.requested_port, reuse_address=True)
         except OSError as e:
@@ -392,6 +482,7 @@ class UdpPort(ServedPort):
         """Bind ``host:port`` (port 0: any free port)."""
         loop = asyncio.get_running_loop()
         try:
+            # no SO_REUSEADDR: UDP has no TIME_WAIT, and it would let two sockets share a port
             transport, _ = await loop.create_datagram_endpoint(
                 lambda: _UdpProtocol(self), local_addr=(self.host, self.requested_port))
         except OSError as e:
