@@ -437,3 +437,70 @@ def load_agent_config(path: str | Path) -> AgentFile:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(str(p), "(syntax)", f"not valid TOML: {e}") from None
     return parse_agent_config(data, str(p))
+
+
+def _schedule_doc(s: spsa.StepSchedule) -> float | dict[str, Any]:
+    if s.kind == "constant":
+        return s.a
+    return {f.name: getattr(s, f.name) for f in fields(s)}
+
+
+def agent_document(cfg: AgentConfig, backend: str = "mavlink", key_file: str | None = None
+                   ) -> dict[str, Any]:
+    """The TOML document that :func:`parse_agent_config` reads back as ``cfg``.
+
+    What a file cannot say is an error, not a silent loss: a signing key goes by its file
+    (``key_file``, written beside the document by the caller), rate-mode data-plane settings
+    outside the file's keys must be their defaults.  Radios are listed in ``cfg.radios``'s
+    order, which is the order their ``--radio`` ports must be given in.
+    """
+    if cfg.signing_key is not None and key_file is None:
+        raise ValueError("a signed agent's document needs the key's file (key_file)")
+    doc: dict[str, Any] = {"id": cfg.id, "sysid": cfg.sysid, "seed": cfg.seed}
+    if cfg.mission_start_unix:
+        doc["mission_start"] = cfg.mission_start_unix
+    doc["origin"] = {"lat": cfg.origin.lat, "lon": cfg.origin.lon, "alt": cfg.origin.alt}
+    flight: dict[str, Any] = {"altitude_m": cfg.altitude_m, "takeoff": cfg.takeoff,
+                              "fixed": cfg.fixed}
+    if cfg.start is not None:
+        flight["start"] = [float(cfg.start[0]), float(cfg.start[1])]
+    doc["flight"] = flight
+    if cfg.workspace is not None:
+        doc["workspace"] = {"polygon": [[float(e), float(n)] for e, n in cfg.workspace]}
+    nbs = list(cfg.radios.values())
+    doc["radios"] = {"neighbours": nbs,
+                     "sysids": [cfg.neighbour_sysids.get(n, n) for n in nbs],
+                     "heartbeat_hz": cfg.radio_heartbeat_hz,
+                     "idle_heartbeat_hz": cfg.radio_idle_heartbeat_hz}
+    doc["timing"] = {f.name: getattr(cfg.timing, f.name) for f in fields(cfg.timing)}
+    a = cfg.algorithm
+    alg: dict[str, Any] = {k: getattr(a, k) for k in (
+        "kappa_1", "h_1", "penalty", "softness_db", "cost", "floodmin_rounds",
+        "floodmin_copies", "guard")}
+    alg["gamma"], alg["eps"] = _schedule_doc(a.gamma), _schedule_doc(a.eps)
+    for k in ("floodmin_diameter", "guard_db"):
+        if getattr(a, k) is not None:
+            alg[k] = getattr(a, k)
+    if a.floodmin_team is not None:
+        alg["floodmin_team"] = list(a.floodmin_team)
+    doc["algorithm"] = alg
+    doc["filter"] = {f.name: getattr(cfg.filter, f.name) for f in fields(cfg.filter)}
+    doc["safety"] = {"max_step_m": cfg.max_step_m, "min_separation_m": cfg.min_separation_m}
+    doc["failsafe"] = {"heartbeat_timeout_s": cfg.heartbeat_timeout_s,
+                       "link_timeout_s": cfg.link_timeout_s}
+    doc["autopilot"] = {"backend": backend}
+    if key_file is not None:
+        doc["signing"] = {"key_file": key_file, "autopilot": cfg.sign_autopilot}
+    if cfg.rates is not None:
+        rm, dp, base = cfg.rates, cfg.rates.data, DataParams()
+        odd = [k for k in ("ack_delay_s", "window", "max_queue")
+               if getattr(dp, k) != getattr(base, k)]
+        if odd or rm.ground_heartbeat_hz != RateMode().ground_heartbeat_hz:
+            raise ValueError(f"rate mode settings no agent file can hold: "
+                             f"{odd or ['ground_heartbeat_hz']}")
+        doc["rates"] = {"demand": {str(d): float(v) for d, v in rm.demand.items()},
+                        "bytes_per_unit": dp.bytes_per_unit, "body_bytes": dp.body_bytes,
+                        "rto_s": dp.rto_s, "max_tries": dp.max_tries,
+                        "xhat_retry_s": rm.xhat_retry_s, "on_ground_loss": rm.on_ground_loss,
+                        "ground_loss_periods": rm.ground_loss_periods}
+    return doc

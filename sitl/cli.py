@@ -351,6 +351,90 @@ def _add_gcs_parser(sub: argparse._SubParsersAction) -> None:
     g.set_defaults(func=_cmd_gcs)
 
 
+def _cmd_configs(args: argparse.Namespace) -> int:
+    import json
+    import time
+
+    from .connectivity import ConnectivitySetup
+    from .kit import write_kit
+
+    got = _sim_scenario(args, "configs", "fig1.toml", ConnectivitySetup)
+    if got is None:
+        return 2
+    sc, setup = got
+    endpoints = None
+    if args.endpoints:
+        try:
+            endpoints = json.loads(Path(args.endpoints).read_text())
+        except (OSError, ValueError) as e:
+            print(f"mavswarm configs: {args.endpoints}: {e}", file=sys.stderr)
+            return 2
+    start = args.mission_start if args.mission_start is not None else \
+        float(int(time.time()) + 120)
+    try:
+        kit = write_kit(sc, Path(args.out), start, args.periods, setup, endpoints)
+    except ValueError as e:
+        print(f"mavswarm configs: {e}", file=sys.stderr)
+        return 2
+    print(f"configs: {len(kit.agents)} agent files, {kit.key.name}, events.csv, wiring.md in "
+          f"{kit.dir}; period {kit.period_s:g} s, mission start {kit.mission_start:.0f} (Unix)")
+    return 0
+
+
+def _add_configs_parser(sub: argparse._SubParsersAction) -> None:
+    c = sub.add_parser(
+        "configs", help="the field kit of a scenario: one agent.toml per vehicle, the swarm "
+                        "key, the seeded events and a wiring table",
+        description="Writes agent<id>.toml (the fast simulator's agents, read back by "
+                    "mavswarm agent), swarm.key, events.csv (the scenario's seeded draw), "
+                    "wiring.json and wiring.md (ports in --radio order, commands). Where each "
+                    "scenario key goes: sitl/kit.py.")
+    c.add_argument("scenario", nargs="?", help="scenario file (default: the packaged fig1)")
+    c.add_argument("--out", required=True, metavar="DIR", help="where to write the kit")
+    c.add_argument("--periods", type=int, help="events for this many periods (default: the "
+                                               "file's)")
+    c.add_argument("--mission-start", type=float, metavar="UNIX",
+                   help="period 0's start, Unix time (default: 2 minutes from now)")
+    c.add_argument("--endpoints", metavar="FILE",
+                   help="a running mavswarm sitl's endpoints table: wire its ports")
+    c.set_defaults(func=_cmd_configs)
+
+
+def _cmd_events(args: argparse.Namespace) -> int:
+    from groundstation.events import run_cli
+
+    args.out = args.out or str(default_run_dir("events"))
+    return run_cli(args)
+
+
+def _add_events_parser(sub: argparse._SubParsersAction) -> None:
+    e = sub.add_parser(
+        "events", help="the event source in real time: announces each period's event Z^k to "
+                       "the agents (a schedule file and/or an operator's UDP port)",
+        description="Agents connect with --events udpout:HOST:PORT (their heartbeats say "
+                    "where they are); Z^k goes to each of them --lead seconds before period k "
+                    "(groundstation/events.py). Exit status 0 at the mission's end or when "
+                    "stopped, 2 for bad input.")
+    e.add_argument("--config", metavar="AGENT_TOML",
+                   help="an agent's configuration: the mission start and period length")
+    e.add_argument("--mission-start", type=float, metavar="UNIX", help="instead of --config")
+    e.add_argument("--period", type=float, metavar="S", help="instead of --config")
+    e.add_argument("--schedule", metavar="CSV",
+                   help="period,east,north (or t_s,east,north) rows, e.g. a kit's events.csv")
+    e.add_argument("--operator", metavar="CONN",
+                   help='also take {"x": east, "y": north} JSON lines on this UDP port '
+                        "(udpin:HOST:PORT)")
+    e.add_argument("--listen", default="udpin:127.0.0.1:14560", metavar="CONN",
+                   help="where agents connect (default udpin:127.0.0.1:14560; port 0: any)")
+    e.add_argument("--key", metavar="FILE", help="the swarm's signing key (mavswarm keygen)")
+    e.add_argument("--lead", type=float, default=3.0, metavar="S",
+                   help="announce Z^k this long before period k starts (default 3)")
+    e.add_argument("--periods", type=int, metavar="N", help="stop after N periods")
+    e.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    e.add_argument("--out", metavar="DIR", help="run directory (default runs/events-<UTC time>)")
+    e.set_defaults(func=_cmd_events)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     p = argparse.ArgumentParser(
@@ -422,6 +506,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_agent_parser(sub)
     _add_plan_parser(sub)
     _add_gcs_parser(sub)
+    _add_events_parser(sub)
+    _add_configs_parser(sub)
     return p
 
 
