@@ -400,6 +400,57 @@ def _add_configs_parser(sub: argparse._SubParsersAction) -> None:
     c.set_defaults(func=_cmd_configs)
 
 
+def _cmd_mission(args: argparse.Namespace) -> int:
+    from .mission import MissionError, MissionOptions, report_text, run_mission
+    from .scenario import ScenarioError
+
+    path = Path(args.scenario) if args.scenario else \
+        Path(__file__).parent / "scenarios" / "mission_small.toml"
+    out = Path(args.out) if args.out else default_run_dir("mission")
+    opts = MissionOptions(autopilot=args.autopilot, ardupilot_bin=args.ardupilot_bin,
+                          speedup=args.speedup, periods=args.periods, lead_s=args.lead,
+                          at_end=args.at_end, live=args.live, transient=args.transient)
+    try:
+        data = run_mission(path, out, opts)
+    except (MissionError, ScenarioError, ValueError) as e:
+        print(f"mavswarm mission: {e}", file=sys.stderr)
+        return 2
+    print(report_text(data))
+    return 1 if data["exited_early"] else 0
+
+
+def _add_mission_parser(sub: argparse._SubParsersAction) -> None:
+    m = sub.add_parser(
+        "mission", help="the whole swarm in real time from one scenario file: harness, event "
+                        "source and one agent process per node, then the report",
+        description="Starts mavswarm sitl, writes the field kit (mavswarm configs) into the "
+                    "run directory, starts mavswarm events and one mavswarm agent per node, "
+                    "waits for them and runs the periods; Ctrl-C stops everything cleanly. "
+                    "Exit status 0, 1 if an agent exited early, 2 if the mission could not "
+                    "start.")
+    m.add_argument("scenario", nargs="?",
+                   help="scenario file (default: the packaged mission_small, a base and "
+                        "three robots)")
+    m.add_argument("--autopilot", choices=("sim", "arducopter"), default="sim",
+                   help="simulated ArduCopters (default) or real ArduPilot SITL")
+    m.add_argument("--ardupilot-bin", metavar="PATH",
+                   help="the arducopter SITL binary (default $MAVSWARM_ARDUPILOT_BIN)")
+    m.add_argument("--speedup", type=float, default=1.0, help="simulation speed-up")
+    m.add_argument("--periods", type=int, help="periods to run (default: the file's)")
+    m.add_argument("--lead", type=float, default=30.0, metavar="S",
+                   help="bring-up time before period 0, simulated seconds (default 30)")
+    m.add_argument("--at-end", choices=("hold", "land"), default="hold",
+                   help="leave the vehicles holding (default) or land them")
+    m.add_argument("--transient", type=int, default=0, metavar="N",
+                   help="periods left out of the report's per-seed gain figures")
+    view = m.add_mutually_exclusive_group()
+    view.add_argument("--live", dest="live", action="store_true", default=None,
+                      help="the live view even when stdout is not a terminal")
+    view.add_argument("--no-live", dest="live", action="store_false", help="no live view")
+    m.add_argument("--out", metavar="DIR", help="run directory (default runs/mission-<UTC>)")
+    m.set_defaults(func=_cmd_mission)
+
+
 def _cmd_events(args: argparse.Namespace) -> int:
     from groundstation.events import run_cli
 
@@ -508,6 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_gcs_parser(sub)
     _add_events_parser(sub)
     _add_configs_parser(sub)
+    _add_mission_parser(sub)
     return p
 
 

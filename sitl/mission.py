@@ -1,0 +1,478 @@
+"""``mavswarm mission``: the whole swarm in real time from one scenario file.
+
+One command does what a field team does by hand: it starts ``mavswarm sitl`` (simulated
+ArduCopters, or real ArduPilot SITL, and one emulated SiK pair per radio link), writes the
+scenario's field kit into the run directory (``sitl.kit``: every node's ``agent.toml``, the
+swarm key, the seeded events, the wiring table), starts the event source
+(``mavswarm events``) and one ``mavswarm agent`` process per node wired to its autopilot and
+radio link ends, waits until every agent is ready, and lets the mission run its periods.
+Each agent stays its own process, as on vehicles; this module only starts, watches and stops
+them (by PID) and reads what they write.
+
+Timeline: the kit's ``mission_start`` is ``lead_s`` after the agents are started (bring-up:
+warm-up, arming, takeoff, the flight to the start), and the mission ends after ``periods``
+periods, or at Ctrl-C.  Then the agents are stopped (they stop commanding; ArduCopter in
+GUIDED holds its last target), the vehicles are landed or left holding (``at_end``), the
+event source and the harness are stopped, and the report is written.
+
+The report (``report.txt``, ``report.json``, plots) has ``mavswarm sim connectivity``'s form,
+from the agents' own records (each agent's ``metrics.json``): the windowed cost, the minimum
+link gain (the scenario's channel at the recorded positions, as the simulated radios drew
+it; and the agents' own filtered gains), the link lengths, Floodmin's completeness, the
+failsafes each agent logged, and the oracle on the same events for reference.  An agent
+that exits before the end is named, with its last period.
+
+Run directory: ``sitl/`` (the harness: its tlogs, ``endpoints.json``, ``harness.json``),
+``kit/`` (the field kit), ``events/`` (the event source), ``agent<id>/`` (each agent's
+tlogs, metrics, events, status), ``*.log`` (each process's output), and the report.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from onboard.agent import PeriodRecord
+from sitl.connectivity import (
+    ConnectivitySetup,
+    _plots,
+    _seed_result,
+    _worst_plots,
+    draw_events,
+    hold_missing,
+    run_oracle,
+    seed_figures,
+)
+from sitl.kit import Kit, agent_command, write_kit
+from sitl.scenario import Scenario, load_scenario
+
+log = logging.getLogger(__name__)
+
+#: Agent events that are failsafes (``onboard.agent`` state changes and their causes).
+FAILSAFE_STATES = ("link_lost", "no_autopilot", "pilot")
+AT_END = ("hold", "land")
+
+
+class MissionError(RuntimeError):
+    """The mission could not start (named process, what it said)."""
+
+
+@dataclass
+class MissionOptions:
+    """What ``mavswarm mission`` takes besides the scenario."""
+
+    autopilot: str = "sim"                 # "sim" or "arducopter"
+    ardupilot_bin: str | None = None
+    speedup: float = 1.0
+    periods: int | None = None             # default: the scenario's
+    lead_s: float = 30.0                   # agents started -> period 0
+    at_end: str = "hold"
+    live: bool | None = None               # the rich view (None: when stdout is a terminal)
+    transient: int = 0                     # periods left out of the per-seed gain figures
+    python: str = sys.executable
+
+
+@dataclass
+class Proc:
+    """One process of the mission and its log file."""
+
+    name: str
+    popen: subprocess.Popen
+    log_path: Path
+    exited_at: float | None = None
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def tail(self, n: int = 3000) -> str:
+        try:
+            return self.log_path.read_text()[-n:]
+        except OSError:
+            return ""
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int | None:
+        """Signal it (by PID), wait, kill it if it does not stop."""
+        p = self.popen
+        if p.poll() is None:
+            p.send_signal(sig)
+            try:
+                p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                log.warning("mission: %s (pid %d) did not stop in %.0f s: killed", self.name,
+                            p.pid, timeout)
+                p.kill()
+                p.wait(5.0)
+        return p.returncode
+
+
+@dataclass
+class Mission:
+    """A running mission: its processes and files."""
+
+    sc: Scenario
+    setup: ConnectivitySetup
+    out: Path
+    opts: MissionOptions
+    procs: dict[str, Proc] = field(default_factory=dict)
+    kit: Kit | None = None
+    endpoints: dict[str, Any] = field(default_factory=dict)
+    deaths: dict[int, dict[str, Any]] = field(default_factory=dict)
+    landed: dict[int, bool] = field(default_factory=dict)
+
+    def start(self, name: str, args: list[str], cwd: Path | None = None) -> Proc:
+        logf = self.out / f"{name}.log"
+        with logf.open("w") as f:
+            p = subprocess.Popen([self.opts.python, "-m", "sitl.cli", *args], stdout=f,
+                                 stderr=subprocess.STDOUT, cwd=cwd,
+                                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.procs[name] = Proc(name, p, logf)
+        return self.procs[name]
+
+    def wait_file(self, proc: Proc, path: Path, timeout: float) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        while True:
+            with contextlib.suppress(OSError, ValueError):
+                return json.loads(path.read_text())
+            if not proc.alive():
+                raise MissionError(f"{proc.name} exited ({proc.popen.returncode}) before "
+                                   f"writing {path.name}:\n{proc.tail()}")
+            if time.monotonic() > deadline:
+                raise MissionError(f"{proc.name}: no {path.name} after {timeout:.0f} s:\n"
+                                   f"{proc.tail()}")
+            time.sleep(0.1)
+
+    @property
+    def agent_ids(self) -> list[int]:
+        return [v.id for v in self.sc.vehicles]
+
+    def agent_dir(self, vid: int) -> Path:
+        return self.out / f"agent{vid}"
+
+    def read(self, vid: int, name: str) -> Any:
+        with contextlib.suppress(OSError, ValueError):
+            return json.loads((self.agent_dir(vid) / name).read_text())
+        return None
+
+
+def _harness_args(sc_path: Path, m: Mission) -> list[str]:
+    o = m.opts
+    args = ["sitl", str(sc_path), "--out", str(m.out / "sitl"), "--endpoints",
+            str(m.out / "sitl" / "endpoints.json"), "--tcp-base", "0", "--udp-base", "0",
+            "--link-base", "0", "--speedup", f"{o.speedup:g}", "--autopilot", o.autopilot]
+    if o.autopilot == "arducopter" and o.ardupilot_bin:
+        args += ["--ardupilot-bin", o.ardupilot_bin]
+    return args
+
+
+def launch(sc_path: Path, out: Path, opts: MissionOptions) -> Mission:
+    """Start the harness, the event source and every agent; returns the running mission."""
+    if opts.at_end not in AT_END:
+        raise MissionError(f"at_end must be one of {AT_END}, got {opts.at_end!r}")
+    if not opts.speedup > 0:
+        raise MissionError("the speed-up must be positive")
+    sc = load_scenario(sc_path)
+    setup = ConnectivitySetup.from_scenario(sc, opts.periods)
+    out.mkdir(parents=True, exist_ok=True)
+    m = Mission(sc, setup, out, opts)
+    try:
+        h = m.start("sitl", _harness_args(sc_path, m))
+        m.endpoints = m.wait_file(h, out / "sitl" / "endpoints.json",
+                                  180.0 if opts.autopilot == "arducopter" else 60.0)
+        kit_dir = out / "kit"
+        # Period 0 starts lead_s after the agents start (virtual seconds at a speed-up).
+        mission_start = time.time() + opts.lead_s / opts.speedup
+        period_s = setup.timing.period_s
+        kit_dir.mkdir(parents=True, exist_ok=True)
+        # The event source needs the key and the schedule before the agents' wiring can name
+        # its port: the kit is written once without it, then again with it.
+        kit = write_kit(sc, kit_dir, mission_start, setup.periods, setup, m.endpoints)
+        ev = m.start("events", [
+            "events", "--schedule", str(kit.events), "--mission-start", repr(mission_start),
+            "--period", repr(period_s / opts.speedup), "--periods", str(setup.periods),
+            "--listen", "udpin:127.0.0.1:0", "--key", str(kit.key),
+            "--lead", f"{min(3.0, 0.5 * period_s) / opts.speedup:g}",
+            "--out", str(out / "events")])
+        addr = m.wait_file(ev, out / "events" / "events_service.json", 30.0)["agents"]
+        events_conn = "udpout:" + addr.split(":", 1)[1]
+        m.kit = write_kit(sc, kit_dir, mission_start, setup.periods, setup, m.endpoints,
+                          events={vid: events_conn for vid in m.agent_ids})
+        for row in m.kit.wiring:
+            vid = row["id"]
+            m.start(f"agent{vid}", agent_command(row, m.kit.agents[vid], m.agent_dir(vid)))
+        return m
+    except BaseException:
+        shutdown(m)
+        raise
+
+
+def _rows(m: Mission) -> list[dict[str, Any]]:
+    """What the live view shows of each agent (from its status.json and metrics.json)."""
+    rows = []
+    for vid in m.agent_ids:
+        st = m.read(vid, "status.json") or {}
+        recs = m.read(vid, "metrics.json") or []
+        evs = m.read(vid, "events.json") or []
+        last = recs[-1] if recs else None
+        gains = [g for lk in (last or {}).get("links", {}).values() for g in lk.values()
+                 if isinstance(g, int | float)] if last else []
+        proc = m.procs.get(f"agent{vid}")
+        rows.append({
+            "id": vid, "alive": proc is not None and proc.alive(),
+            "state": st.get("state", "starting"), "periods": len(recs),
+            "k": last["k"] if last else None,
+            "position": st.get("position"), "rel_alt": st.get("rel_alt"),
+            "min_gain_db": min(gains) if gains else None,
+            "floodmin": None if last is None else last["floodmin_complete"],
+            "failsafes": sum(1 for e in evs if any(f"-> {s}" in e.get("kind", "")
+                                                   for s in FAILSAFE_STATES)),
+        })
+    return rows
+
+
+def _view(m: Mission, now: float) -> Any:
+    from rich.table import Table
+
+    kit = m.kit
+    assert kit is not None
+    period = kit.period_s / m.opts.speedup
+    k = math.floor((now - kit.mission_start) / period)
+    title = (f"mavswarm mission {m.sc.name}: " +
+             (f"period {k} of {m.setup.periods}" if k >= 0 else
+              f"bring-up, period 0 in {kit.mission_start - now:.0f} s")
+             + f" (speed-up {m.opts.speedup:g})")
+    t = Table(title=title)
+    for col in ("agent", "state", "periods", "east, north (m)", "alt (m)", "min gain (dB)",
+                "Floodmin", "failsafes"):
+        t.add_column(col)
+    for r in _rows(m):
+        pos = r["position"]
+        t.add_row(str(r["id"]) + ("" if r["alive"] else " (exited)"), r["state"],
+                  str(r["periods"]),
+                  "-" if pos is None else f"{pos[0]:.1f}, {pos[1]:.1f}",
+                  "-" if r["rel_alt"] is None else f"{r['rel_alt']:.1f}",
+                  "-" if r["min_gain_db"] is None else f"{r['min_gain_db']:.1f}",
+                  "-" if r["floodmin"] is None else ("complete" if r["floodmin"] else "no"),
+                  str(r["failsafes"]))
+    return t
+
+
+def watch(m: Mission, stop: list[int] | None = None) -> None:
+    """Until every agent has run the mission's periods, the mission's time is up, or
+    ``stop`` gets an entry (Ctrl-C).  Agents that exit early are noted in ``m.deaths``."""
+    kit = m.kit
+    assert kit is not None
+    period = kit.period_s / m.opts.speedup
+    # the last period's final move (to the new iterate) is part of it
+    t_end = kit.mission_start + m.setup.periods * period + 2.0
+    live = m.opts.live if m.opts.live is not None else sys.stdout.isatty()
+    ctx: Any = contextlib.nullcontext()
+    if live:
+        from rich.live import Live
+        ctx = Live(_view(m, time.time()), refresh_per_second=2)
+    stop = stop if stop is not None else []
+    with ctx as view:
+        while not stop:
+            now = time.time()
+            for vid in m.agent_ids:
+                p = m.procs[f"agent{vid}"]
+                if not p.alive() and vid not in m.deaths:
+                    recs = m.read(vid, "metrics.json") or []
+                    m.deaths[vid] = {"returncode": p.popen.returncode, "unix": now,
+                                     "last_period": recs[-1]["k"] if recs else None}
+                    log.warning("mission: agent %d exited (%s) after %d periods", vid,
+                                p.popen.returncode, len(recs))
+            if not m.procs["sitl"].alive():
+                log.error("mission: the harness exited:\n%s", m.procs["sitl"].tail())
+                break
+            done = all(len(m.read(vid, "metrics.json") or []) >= m.setup.periods
+                       for vid in m.agent_ids if vid not in m.deaths)
+            if now >= t_end or (done and now >= kit.mission_start):
+                break
+            if view is not None:
+                view.update(_view(m, now))
+            time.sleep(0.5)
+
+
+def land(m: Mission, timeout_s: float = 60.0) -> dict[int, bool]:
+    """Land every robot through the harness's GCS port (LAND mode); whether each disarmed."""
+    from pymavlink import mavutil
+
+    from sitl.vehicle_params import LAND
+
+    landed: dict[int, bool] = {}
+    for v in m.endpoints.get("vehicles", []):
+        if v.get("fixed") or not v.get("udp"):
+            continue
+        c = mavutil.mavlink_connection(v["udp"], source_system=255, source_component=190)
+        try:
+            deadline = time.monotonic() + timeout_s / m.opts.speedup
+            sent = 0.0
+            landed[v["id"]] = False
+            while time.monotonic() < deadline:
+                if time.monotonic() - sent > 1.0:
+                    c.mav.heartbeat_send(6, 8, 0, 0, 0)
+                    c.mav.set_mode_send(v["sysid"], 1, LAND)
+                    sent = time.monotonic()
+                hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+                if hb is not None and hb.get_srcSystem() == v["sysid"] and \
+                        hb.custom_mode == LAND and not hb.base_mode & 128:
+                    landed[v["id"]] = True
+                    break
+        finally:
+            c.close()
+    return landed
+
+
+def shutdown(m: Mission) -> dict[str, int | None]:
+    """Stop every process: agents first (they stop commanding), then the event source, the
+    landing if asked, and the harness last.  Exit codes by process name."""
+    codes: dict[str, int | None] = {}
+    for name, p in m.procs.items():
+        if name.startswith("agent"):
+            codes[name] = p.stop()
+    if "events" in m.procs:
+        codes["events"] = m.procs["events"].stop()
+    if m.opts.at_end == "land" and "sitl" in m.procs and m.procs["sitl"].alive():
+        m.landed = land(m)
+    if "sitl" in m.procs:
+        codes["sitl"] = m.procs["sitl"].stop(timeout=30.0)
+    return codes
+
+
+def _recorded(m: Mission) -> dict[int, Any]:
+    """Each agent's records, read back from its metrics.json, as the report's agents."""
+    out = {}
+    for v in m.sc.vehicles:
+        rows = m.read(v.id, "metrics.json") or []
+        recs = [PeriodRecord(**r) for r in rows]
+        out[v.id] = SimpleNamespace(cfg=SimpleNamespace(fixed=v.fixed), records=recs)
+    return out
+
+
+def report(m: Mission, codes: dict[str, int | None]) -> dict[str, Any]:
+    """The mission's report (see the module docstring); writes it beside the processes'."""
+    sc, setup, kit = m.sc, m.setup, m.kit
+    assert kit is not None
+    agents = _recorded(m)
+    ks = sorted({r.k for a in agents.values() for r in a.records if r.k >= 0})
+    n_periods = max(ks) + 1 if ks else 0
+    n_periods = min(n_periods, setup.periods)
+    events = draw_events(sc, setup.periods, sc.seed)[:max(n_periods, 1)]
+    traj = np.full((len(events) + 1, len(sc.vehicles), 2), np.nan)
+    for idx, v in enumerate(sc.vehicles):
+        traj[0, idx] = v.position
+        if v.fixed:
+            traj[:, idx] = v.position
+            continue
+        for r in agents[v.id].records:
+            if 0 <= r.k < len(events):
+                traj[r.k + 1, idx] = r.new_x
+    hold_missing(traj)
+    st = replace(setup, periods=len(events), window=min(setup.window, len(events)))
+    otraj = run_oracle(sc, events, st)
+    info = {"wall_s": 0.0, "flight_s": n_periods * kit.period_s}
+    result = _seed_result(sc, events, traj, otraj, agents, info, st)
+    figs = seed_figures(sc, result, st, m.opts.transient)
+    failsafes = {}
+    for vid in m.agent_ids:
+        evs = m.read(vid, "events.json") or []
+        failsafes[vid] = [e for e in evs if any(f"-> {s}" in e.get("kind", "")
+                                                 for s in FAILSAFE_STATES)]
+    own_gains = [g for a in agents.values() if not a.cfg.fixed for r in a.records
+                 for lk in r.links.values() for g in lk.values()
+                 if isinstance(g, int | float)]
+    data = {
+        "scenario": sc.name, "autopilot": m.opts.autopilot, "speedup": m.opts.speedup,
+        "periods": setup.periods, "periods_run": n_periods, "period_s": kit.period_s,
+        "mission_start_unix": kit.mission_start,
+        "per_agent": {vid: {"periods": len(agents[vid].records),
+                            "floodmin_complete": (sum(r.floodmin_complete
+                                                      for r in agents[vid].records)
+                                                  / max(len(agents[vid].records), 1)),
+                            "failsafes": failsafes[vid],
+                            "exit": codes.get(f"agent{vid}")}
+                      for vid in m.agent_ids},
+        "exited_early": {str(k): v for k, v in m.deaths.items()},
+        "floodmin_complete": result["floodmin_complete"],
+        "windowed_cost": result["spsa"]["windowed_cost"].tolist(),
+        "oracle_windowed_cost": result["oracle"]["windowed_cost"].tolist(),
+        "cost": result["spsa"]["cost"].tolist(),
+        "min_gain_db": result["spsa"]["min_gain_db"].tolist(),
+        "mean_link_m": result["spsa"]["mean_link_m"].tolist(),
+        "agents_min_filtered_gain_db": min(own_gains) if own_gains else None,
+        "figures": figs, "exit_codes": codes, "landed": m.landed,
+    }
+    files = ["report.txt", "report.json"]
+    if n_periods:
+        first = {"traj": traj, "oracle": otraj, "events": events}
+        mean = {"spsa": result["spsa"], "oracle": result["oracle"]}
+        files += _plots(m.out, sc, st, mean, first)
+        files += _worst_plots(m.out, sc, st, result, figs)
+    data["files"] = files
+    (m.out / "report.json").write_text(json.dumps(data, indent=1, default=_json))
+    (m.out / "report.txt").write_text(report_text(data) + "\n")
+    return data
+
+
+def _json(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    return str(o)
+
+
+def report_text(d: dict[str, Any]) -> str:
+    """What ``mavswarm mission`` prints at the end."""
+    lines = [f"mavswarm mission: {d['scenario']}, {d['periods_run']} of {d['periods']} periods "
+             f"({d['period_s']:g} s each), autopilot {d['autopilot']}, speed-up "
+             f"{d['speedup']:g}"]
+    if d["periods_run"]:
+        wc, oc = d["windowed_cost"], d["oracle_windowed_cost"]
+        lines.append(f"  cost (windowed): first {wc[0]:.0f}, last {wc[-1]:.0f}; oracle on the "
+                     f"same events {oc[-1]:.0f}")
+        g = [x for x in d["min_gain_db"] if x is not None and math.isfinite(x)]
+        if g:
+            lines.append(f"  minimum link gain (channel truth): lowest {min(g):.1f} dB, last "
+                         f"{g[-1]:.1f} dB above noise; mean link at the end "
+                         f"{d['mean_link_m'][-1]:.0f} m")
+        if d["agents_min_filtered_gain_db"] is not None:
+            lines.append(f"  agents' own filtered gains: lowest "
+                         f"{d['agents_min_filtered_gain_db']:.1f} dB")
+    lines.append(f"  Floodmin complete in {100 * d['floodmin_complete']:.0f}% of agent-periods")
+    for vid, a in d["per_agent"].items():
+        fs = ", ".join(f"{e['kind']} ({e.get('detail', '')})" for e in a["failsafes"]) or "none"
+        lines.append(f"  agent {vid}: {a['periods']} periods, Floodmin "
+                     f"{100 * a['floodmin_complete']:.0f}%, failsafes: {fs}; exit {a['exit']}")
+    for vid, dd in d["exited_early"].items():
+        lines.append(f"  agent {vid} EXITED EARLY (status {dd['returncode']}) after period "
+                     f"{dd['last_period']}")
+    lines.append("  outputs: " + ", ".join(d["files"]))
+    return "\n".join(lines)
+
+
+def run_mission(sc_path: Path, out: Path, opts: MissionOptions) -> dict[str, Any]:
+    """Launch, watch until the end or Ctrl-C, stop everything, report."""
+    stop: list[int] = []
+    old = signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    m = None
+    try:
+        m = launch(sc_path, out, opts)
+        watch(m, stop)
+    finally:
+        signal.signal(signal.SIGINT, old)
+        codes = shutdown(m) if m is not None else {}
+    return report(m, codes)
