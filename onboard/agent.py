@@ -250,6 +250,12 @@ class AlgorithmParams:
     #: however its messages travelled, so a lost message costs nothing where another path
     #: carried the same ids (the reach test alone stops at the first lossy link's deficit)
     floodmin_team: tuple[int, ...] | None = None
+    #: a robot of the team whose id reached no Floodmin of this agent's for this many
+    #: periods in a row is presumed lost (it stopped, or is cut off) and no longer awaited,
+    #: so the rest go on; it is awaited again as soon as its id comes back (0: never
+    #: presume).  A robot cut off but alive then believes itself alone: both parts may take
+    #: a coverage step for one event while the network is split
+    floodmin_lost_periods: int = 2
     #: copies of each round's message, ``FLOOD_COPY_GAP`` of a round apart: SiK does not
     #: retransmit, and one lost message makes the whole period's Floodmin incomplete, so no
     #: coverage step (fig1, 4 seeds, period 100: windowed cost 1.50x the oracle's with one
@@ -428,13 +434,22 @@ class Agent:
         self._flood_complete = True
         self._reach = 0
         self._known: set[int] = set()
+        # neighbour liveness: when each radio's neighbour was last heard (any accepted frame
+        # of its own, not its radio's reports), the silent ones, and the last period each
+        # robot's id reached this agent's Floodmin
+        self._heard: dict[str, float] = {}
+        self.silent: set[int] = set()
+        self._seen_k: dict[int, int] = {}
+        self._first_k: int | None = None
+        self.presumed_lost: set[int] = set()
         self._next_radio_hb = 0.0
         self._next_pos_share = 0.0
         self._next_setpoint = math.inf
         self._setpoint: np.ndarray | None = None
         self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0, "refused": 0,
                          "foreign_source": 0, "not_for_us": 0, "bad_position": 0,
-                         "event_out_of_range": 0, "clock_jumps": 0}
+                         "event_out_of_range": 0, "clock_jumps": 0, "neighbour_silent": 0,
+                         "presumed_lost": 0}
         # rate mode (Section V)
         self.data: DataPlane | None = None
         self.powers_dbm: dict[int, float] = {}     # planned ATS4 level per neighbour
@@ -612,6 +627,10 @@ class Agent:
             # Only the neighbour this radio links to speaks on it (and the radio, above).
             self._refuse(now, "foreign_source", port, m)
             return
+        self._heard[port] = now
+        if nb in self.silent:
+            self.silent.discard(nb)
+            self._event(now, "neighbour back", f"{nb} on {port}")
         if kind == "GLOBAL_POSITION_INT" and (m.lat != 0 or m.lon != 0):
             if not valid_latlon_e7(m.lat, m.lon):
                 self._refuse(now, "bad_position", port, m)
@@ -883,6 +902,7 @@ class Agent:
         if self.state == "to_start":
             self._to_start(now)
         elif self.state in ("ready", "period"):
+            self._check_neighbours(now)
             if not self.cfg.fixed:   # a fixed node cannot retreat
                 self._check_links(now)
             if self.state in ("ready", "period"):
@@ -959,6 +979,18 @@ class Agent:
                 return
 
     _lost_port = ""
+
+    def _check_neighbours(self, now: float) -> None:
+        """A neighbour whose own frames stopped for ``link_timeout_s`` while its radio still
+        reports (its companion computer stopped, say) is logged as silent.  Its link is
+        kept (the radio may still be a relay's, and the gain is still measured)."""
+        for port, t in self._heard.items():
+            nb = self.cfg.radios[port]
+            if nb not in self.silent and now - t > self.cfg.link_timeout_s:
+                self.silent.add(nb)
+                self.counters["neighbour_silent"] += 1
+                self._event(now, "neighbour silent", f"{nb} on {port}: nothing for "
+                                                     f"{now - t:.0f} s")
 
     def _link_lost(self, now: float) -> None:
         link = self.links[self._lost_port]
@@ -1060,6 +1092,8 @@ class Agent:
         k = self._k % 2**32
         reach = []
         for port in self.cfg.radios:
+            if self.cfg.radios[port] in self.silent:
+                continue   # a silent neighbour is no path: its deficit is not ours
             ms = [got[port] for got in self._flood.values()
                   if port in got and got[port].period == k]
             for m in ms:
@@ -1069,11 +1103,36 @@ class Agent:
         if reach:
             self._reach = max(self._reach, 1 + min(reach))
 
+    def _note_seen(self) -> None:
+        """After a flood: which robots' ids came, and which are presumed lost (none of their
+        ids reached this agent for ``floodmin_lost_periods`` periods)."""
+        alg, k = self.cfg.algorithm, self._k
+        if self._first_k is None:
+            self._first_k = k
+        for i in self._known:
+            self._seen_k[i] = k
+            if i in self.presumed_lost:
+                self.presumed_lost.discard(i)
+                self._event(self._phase_now, "robot back", f"{i} in Floodmin again")
+        if alg.floodmin_team is None or alg.floodmin_lost_periods <= 0:
+            return
+        for i in alg.floodmin_team:
+            last = self._seen_k.get(i, self._first_k - 1)
+            if i not in self.presumed_lost and k - last >= alg.floodmin_lost_periods:
+                self.presumed_lost.add(i)
+                self.counters["presumed_lost"] += 1
+                self._event(self._phase_now, "robot presumed lost",
+                            f"{i}: not in Floodmin for {k - last} periods")
+
+    _phase_now = 0.0
+
     def _flood_certified(self) -> bool:
-        """Whether this period's best is the team's: its folded-in ids cover the team, or
-        its reach covers the topology's diameter (either alone is sound)."""
+        """Whether this period's best is the team's: its folded-in ids cover the team (less
+        the robots presumed lost), or its reach covers the topology's diameter (either alone
+        is sound, the first as far as the presumption is right)."""
         alg = self.cfg.algorithm
-        if alg.floodmin_team is not None and self._known.issuperset(alg.floodmin_team):
+        if alg.floodmin_team is not None and self._known.issuperset(
+                set(alg.floodmin_team) - self.presumed_lost):
             return True
         return self._reach >= (alg.floodmin_diameter or alg.floodmin_rounds)
 
@@ -1103,9 +1162,11 @@ class Agent:
                 self._send_xhat(now)
 
     def _leave_phase(self, now: float, phase: str) -> None:
+        self._phase_now = now
         kind, pair = self._split(phase)
         if kind == "flood":
             self._fold()
+            self._note_seen()
             if not self._flood_certified():
                 self._flood_complete = False
         elif kind == "dwell1":

@@ -159,6 +159,10 @@ class MavlinkAutopilot:
         self.commands = CommandQueue(port, sysid)
         self.texts: deque[str] = deque(maxlen=100)   # the vehicle's last STATUSTEXTs
         self.invalid = 0                               # positions no place on Earth has
+        #: the autopilot's latest boot time (``time_boot_ms`` of any message carrying it) and
+        #: how many came: the runtime follows this clock (``onboard.clock``)
+        self.boot_s: float | None = None
+        self.boot_samples = 0
         self._out: list[VehicleEvent] = []
 
     def feed(self, data: bytes, now: float) -> list[VehicleEvent]:
@@ -173,6 +177,10 @@ class MavlinkAutopilot:
         if m.get_srcSystem() != self.sysid or m.get_srcComponent() != 1:
             return []
         self._out = []
+        tb = getattr(m, "time_boot_ms", None)
+        if tb is not None:
+            self.boot_s = tb * 1e-3
+            self.boot_samples += 1
         n_refused = len(self.commands.refused)
         self.commands.handle(m, now)   # acks: on_done callbacks append Bringup events
         if len(self.commands.refused) > n_refused:

@@ -48,6 +48,8 @@ Only ``id`` and ``[origin]`` are required::
     penalty = "hinge"            # "printed", "hinge" or "softplus"
     gamma = {kind = "paper", a = 0.05, b = 0.1, c = 0.01}
     eps = 5.0
+    floodmin_team = [2, 3]       # robots that serve events: a flood whose ids cover them is
+    floodmin_lost_periods = 2    # complete; one absent this many periods is presumed lost
     guard = false                # connectivity guard: a link below guard_db is not lengthened
     guard_db = -2.0              # (default: h_1 - 3 dB)
 
@@ -292,6 +294,9 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
                                       base.floodmin_rounds, lo=1, hi=255)
     kw["floodmin_copies"] = r.integer(alg_d, "floodmin_copies", "algorithm.floodmin_copies",
                                       base.floodmin_copies, lo=1, hi=3)
+    kw["floodmin_lost_periods"] = r.integer(alg_d, "floodmin_lost_periods",
+                                            "algorithm.floodmin_lost_periods",
+                                            base.floodmin_lost_periods, lo=0, hi=1000)
     if "floodmin_diameter" in alg_d:
         # a reach beyond the rounds can never be certified: no period would complete
         kw["floodmin_diameter"] = r.integer(alg_d, "floodmin_diameter",
@@ -476,7 +481,7 @@ def agent_document(cfg: AgentConfig, backend: str = "mavlink", key_file: str | N
     a = cfg.algorithm
     alg: dict[str, Any] = {k: getattr(a, k) for k in (
         "kappa_1", "h_1", "penalty", "softness_db", "cost", "floodmin_rounds",
-        "floodmin_copies", "guard")}
+        "floodmin_copies", "floodmin_lost_periods", "guard")}
     alg["gamma"], alg["eps"] = _schedule_doc(a.gamma), _schedule_doc(a.eps)
     for k in ("floodmin_diameter", "guard_db"):
         if getattr(a, k) is not None:

@@ -5,8 +5,14 @@ One asyncio loop moves raw bytes between pymavlink connections and the sans-IO
 whatever arrives goes to ``Agent.deliver(port, data, now)`` at once, and ``Agent.run(now)`` is
 called whenever something arrived or its ``deadline()`` is due (at least every
 ``MAX_SLEEP_S``, so the period clock is checked often whatever its offset does).  ``now`` is
-``time.monotonic()``; the shared period clock comes from the autopilot's ``SYSTEM_TIME``
-inside the agent, so a runtime never needs the wall clock to agree with other vehicles.
+the autopilot's own clock followed from ``time.monotonic()`` (``onboard.clock``: its boot time,
+at whatever rate it runs, SITL's ``--speedup`` included; a fixed node without one runs on
+the host's); the shared period clock comes from the autopilot's ``SYSTEM_TIME`` inside the
+agent, so a runtime never needs the wall clock to agree with other vehicles.  A fixed node
+may follow a clock source instead (``--clock CONN``: any MAVLink system whose
+``SYSTEM_TIME`` it should keep step with, e.g. the simulated mast of ``mavswarm sitl``, or a
+neighbour's autopilot in SITL at a speed-up); it only listens there and asks for
+``SYSTEM_TIME``, and never commands it.
 
 Connections (``CONN``) are pymavlink connection strings: ``udpout:HOST:PORT``,
 ``udpin:HOST:PORT`` (port 0: any free port, reported in ``agent.json``), ``tcp:HOST:PORT``, and
@@ -59,15 +65,20 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.agent import AUTOPILOT, EVENTS, Agent
-from onboard.autopilot import MavsdkAutopilot, run_mavsdk
+from onboard.autopilot import Clock, MavsdkAutopilot, run_mavsdk
+from onboard.clock import FollowClock
 from onboard.config import AgentFile
+from onboard.mavio import MavPort
 from onboard.mavsdk_relay import MavsdkRelay
 from onboard.protocol import AGENT_COMPID
+from onboard.tlog import TlogWriter
 
 log = logging.getLogger("mavswarm.agent")
 M = mavlink2
 #: Longest time between two calls of ``Agent.run``.
 MAX_SLEEP_S = 0.05
+#: the runtime's port to a fixed node's clock source (``--clock``)
+CLOCK = "clock"
 #: How often outputs are checked for changes and tlogs flushed.
 OUTPUT_S = 1.0
 #: Wait between attempts to reopen a failed port.
@@ -204,7 +215,11 @@ class AgentRuntime:
     """One agent on real connections; ``await run(stop)`` until ``stop`` is set."""
 
     def __init__(self, af: AgentFile, autopilot: str | None, radios: list[str],
-                 events: str | None = None, out: str | Path | None = None) -> None:
+                 events: str | None = None, out: str | Path | None = None,
+                 clock: str | None = None) -> None:
+        if clock is not None and not af.config.fixed:
+            raise AgentStartError(f"{af.source}: --clock is for a fixed node; an agent with an "
+                                  f"autopilot follows its autopilot's clock")
         if (autopilot is None) != af.config.fixed:
             raise AgentStartError(
                 f"{af.source}: a fixed node (flight.fixed) has no autopilot; any other agent "
@@ -217,8 +232,11 @@ class AgentRuntime:
         self.af = af
         self.cfg = af.config
         self.out = Path(out) if out is not None else None
-        # tlog stamps and outputs in Unix time; the agent itself runs on monotonic time
+        # tlog stamps and outputs in Unix time; the agent runs on its autopilot's clock, which
+        # starts as monotonic time (so epoch + now is Unix time until the autopilot speaks)
         self.epoch = time.time() - time.monotonic()
+        self.clock = FollowClock()
+        self._boot_seen = 0
         # (a fixed node has no autopilot, so no backend to drive)
         self.mavsdk = MavsdkAutopilot() if af.backend == "mavsdk" and autopilot is not None \
             else None
@@ -244,6 +262,15 @@ class AgentRuntime:
                     if self.out is not None else None, self.epoch)
         for name, conn in zip(af.radio_ports, radios, strict=True):
             self.ports[name] = Port(name, conn, self.cfg.sysid)
+        #: a fixed node's clock source: listened to for SYSTEM_TIME only, never commanded
+        self.clock_port: MavPort | None = None
+        self._clock_src: tuple[int, int] | None = None
+        self._clock_last = -math.inf
+        if clock is not None:
+            self.ports[CLOCK] = Port(CLOCK, clock, self.cfg.sysid)
+            self.clock_port = MavPort(self.cfg.sysid, AGENT_COMPID, TlogWriter(
+                self.out / f"agent{self.cfg.id}-{CLOCK}.tlog", self.epoch)
+                if self.out is not None else None, epoch_s=self.epoch)
         if events is not None:
             self.ports[EVENTS] = Port(EVENTS, events, self.cfg.sysid)
         elif self.cfg.rates is not None:
@@ -259,6 +286,10 @@ class AgentRuntime:
         self.stopped_by: str | None = None
         self.loop_runs = 0
 
+    def now(self) -> float:
+        """The agent's time: its autopilot's clock (see the module docstring)."""
+        return self.clock.now(time.monotonic())
+
     # ---- ports -------------------------------------------------------------------------------
     def _watch(self, p: Port) -> None:
         assert self._loop is not None
@@ -273,14 +304,57 @@ class AgentRuntime:
         if not data:
             return
         if self.relay is not None and p.name == AUTOPILOT:
-            self.relay.to_mavsdk(data, time.monotonic())
+            self.relay.to_mavsdk(data, self.now())
             return
-        self.agent.deliver(p.name, data, time.monotonic())
+        mono = time.monotonic()
+        if p.name == CLOCK:
+            self._on_clock(data, mono)
+            return
+        self.agent.deliver(p.name, data, self.clock.now(mono))
+        if p.name == AUTOPILOT:
+            ap = self.agent.autopilot
+            n = getattr(ap, "boot_samples", 0)
+            if n != self._boot_seen and ap.boot_s is not None:
+                self._boot_seen = n
+                self.clock.sample(mono, ap.boot_s)
         self._wake.set()
+
+    def _on_clock(self, data: bytes, mono: float) -> None:
+        assert self.clock_port is not None
+        now = self.clock.now(mono)
+        for m in self.clock_port.feed(data, now):
+            src = (m.get_srcSystem(), m.get_srcComponent())
+            if m.get_type() == "HEARTBEAT" and self._clock_src is None and src[1] == 1:
+                self._clock_src = src
+                self.agent.note(now, "clock source", f"system {src[0]}")
+            elif m.get_type() == "SYSTEM_TIME" and m.time_unix_usec > 0 and \
+                    src == self._clock_src:
+                self.clock.sample(mono, m.time_boot_ms * 1e-3)
+                now = self.clock.now(mono)
+                self._clock_last = now
+                self.agent.on_vehicle(Clock(m.time_unix_usec * 1e-6), now)
+        self._wake.set()
+
+    def _clock_keepalive(self, now: float) -> None:
+        """Heartbeat to the clock source, and ask it for SYSTEM_TIME until it comes."""
+        cp, p = self.clock_port, self.ports.get(CLOCK)
+        if cp is None or p is None or p.conn is None:
+            return
+        cp.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER,
+                                            M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                            M.MAV_STATE_ACTIVE, 3), now)
+        if self._clock_src is not None and now - self._clock_last > 3.0:
+            cp.send(M.MAVLink_command_long_message(
+                *self._clock_src, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                M.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6, 0, 0, 0, 0, 0), now)
+        try:
+            p.write(cp.take())
+        except Exception as e:
+            self._port_failed(p, e)
 
     def _on_relay(self) -> None:
         assert self.relay is not None
-        data = self.relay.from_mavsdk(time.monotonic())
+        data = self.relay.from_mavsdk(self.now())
         p = self.ports[AUTOPILOT]
         if data and p.conn is not None:
             try:
@@ -290,7 +364,7 @@ class AgentRuntime:
 
     def _port_failed(self, p: Port, e: BaseException) -> None:
         p.errors += 1
-        self.agent.note(time.monotonic(), "port failed", f"{p.name}: {e}")
+        self.agent.note(self.now(), "port failed", f"{p.name}: {e}")
         if self._loop is not None and p.conn is not None:
             with contextlib.suppress(Exception):
                 self._loop.remove_reader(p.fd)
@@ -308,7 +382,7 @@ class AgentRuntime:
                 log.debug("reopen %s failed: %s", p.name, e)
                 continue
             self._watch(p)
-            self.agent.note(time.monotonic(), "port reopened", p.name)
+            self.agent.note(self.now(), "port reopened", p.name)
             return
 
     def _write(self, out: dict[str, bytes]) -> None:
@@ -325,6 +399,7 @@ class AgentRuntime:
         if now < self._next_keepalive:
             return
         self._next_keepalive = now + 1.0
+        self._clock_keepalive(now)
         hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
                                          0, 0, M.MAV_STATE_ACTIVE, 3)
         # In rate mode the agent heartbeats on its ground link itself.
@@ -353,8 +428,11 @@ class AgentRuntime:
             "position": None if a.position is None else [float(v) for v in a.position],
             "rel_alt": a.rel_alt, "x": None if a.x is None else [float(v) for v in a.x],
             "setpoint": None if a._setpoint is None else [float(v) for v in a._setpoint],
-            "shared_time": a.shared_time(time.monotonic()), "periods": len(a.records),
+            "shared_time": a.shared_time(self.now()), "periods": len(a.records),
+            "clock": {"rate": round(self.clock.rate, 4), "samples": self.clock.samples,
+                      "reboots": self.clock.reboots},
             "counters": dict(a.counters), "loop_runs": self.loop_runs,
+            "silent_neighbours": sorted(a.silent), "presumed_lost": sorted(a.presumed_lost),
             "autopilot_texts": list(getattr(ap, "texts", [])),
             "radios": {n: {"neighbour": a.cfg.radios[n], **asdict(lk.decoder.counters),
                            "h_in_rejected": lk.h_in.rejected, "h_out_rejected": lk.h_out.rejected,
@@ -425,6 +503,8 @@ class AgentRuntime:
             self._described = desc
             write_json_atomic(self.out / "agent.json", desc)
         a.flush()
+        if self.clock_port is not None and self.clock_port.tlog is not None:
+            self.clock_port.tlog.flush()
         if self.relay is not None:
             self.relay.flush()
 
@@ -448,7 +528,7 @@ class AgentRuntime:
             write_json_atomic(self.out / "agent.json", self._described)
 
     def _sink(self, ev: Any) -> None:
-        self.agent.on_vehicle(ev, time.monotonic())
+        self.agent.on_vehicle(ev, self.now())
         self._wake.set()
 
     async def run(self, stop: asyncio.Event) -> None:
@@ -464,7 +544,7 @@ class AgentRuntime:
         stopper = asyncio.create_task(stop.wait())
         try:
             while not stop.is_set():
-                now = time.monotonic()
+                now = self.now()
                 self._keepalive(now)
                 self._write(self.agent.run(now))
                 self.loop_runs += 1
@@ -475,7 +555,9 @@ class AgentRuntime:
                     if driver.exception() is not None:
                         raise AgentStartError(f"MAVSDK backend: {driver.exception()}")
                     break
-                sleep = min(max(self.agent.deadline() - time.monotonic(), 0.0), MAX_SLEEP_S)
+                # the deadline is on the agent's clock: sleep the host time it takes to get there
+                sleep = min(max(self.clock.mono_at(self.agent.deadline()) - time.monotonic(),
+                                0.0), MAX_SLEEP_S)
                 self._wake.clear()
                 waker = asyncio.create_task(self._wake.wait())
                 await asyncio.wait({waker, stopper}, timeout=sleep,
@@ -483,7 +565,7 @@ class AgentRuntime:
                 waker.cancel()
         finally:
             stopper.cancel()
-            self.agent.note(time.monotonic(), "stopped",
+            self.agent.note(self.now(), "stopped",
                               self.stopped_by or "stop requested")
             if driver is not None:
                 stop.set()
@@ -506,12 +588,15 @@ class AgentRuntime:
                     self._loop.remove_reader(self.relay.fileno())
             self.relay.close()
         self.agent.close()
+        if self.clock_port is not None and self.clock_port.tlog is not None:
+            self.clock_port.tlog.close()
 
 
 async def serve(af: AgentFile, autopilot: str | None, radios: list[str], events: str | None,
-                out: Path | None, handle_signals: bool = True) -> AgentRuntime:
+                out: Path | None, handle_signals: bool = True, clock: str | None = None
+                ) -> AgentRuntime:
     """Run an agent until SIGINT/SIGTERM; returns the stopped runtime."""
-    rt = AgentRuntime(af, autopilot, radios, events, out)
+    rt = AgentRuntime(af, autopilot, radios, events, out, clock)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     installed = []
@@ -545,7 +630,8 @@ def run_cli(args: Any) -> int:
     try:
         af = load_agent_config(args.config)
         out = Path(args.out) if args.out else None
-        asyncio.run(serve(af, args.autopilot, list(args.radio or []), args.events, out))
+        asyncio.run(serve(af, args.autopilot, list(args.radio or []), args.events, out,
+                          clock=getattr(args, "clock", None)))
     except (ConfigError, AgentStartError) as e:
         print(f"mavswarm agent: {e}", file=sys.stderr)
         return 2

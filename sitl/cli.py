@@ -217,6 +217,10 @@ def _add_agent_parser(sub: argparse._SubParsersAction) -> None:
                         "radios.neighbours (repeatable)")
     a.add_argument("--config", required=True, metavar="FILE", help="agent configuration (TOML)")
     a.add_argument("--events", metavar="CONN", help="where events are announced (TUNNEL)")
+    a.add_argument("--clock", metavar="CONN",
+                   help="a fixed node only: keep step with this MAVLink system's SYSTEM_TIME "
+                        "(listened to, never commanded), e.g. a simulated mast or a SITL "
+                        "autopilot at a speed-up; default: this computer's clock")
     a.add_argument("--out", metavar="DIR", help="run directory (default runs/agent-<UTC time>)")
     a.set_defaults(func=_cmd_agent)
 

@@ -136,8 +136,8 @@ class ConnectivitySetup:
                 kw[key] = a.pop(key)
         alg_kw: dict[str, Any] = {}
         for key in ("kappa_1", "h_1", "penalty", "softness_db", "cost", "floodmin_rounds",
-                    "floodmin_copies", "floodmin_diameter", "floodmin_team", "guard",
-                    "guard_db"):
+                    "floodmin_copies", "floodmin_diameter", "floodmin_team",
+                    "floodmin_lost_periods", "guard", "guard_db"):
             if key in a:
                 alg_kw[key] = a.pop(key)
         for key in ("gamma", "eps"):

@@ -512,6 +512,11 @@ class Harness:
             "scenario": getattr(sc, "name", None), "autopilot": self.config.autopilot,
             "speedup": self.config.speedup, "pid": os.getpid(),
             "run_dir": str(self.config.out.resolve()),
+            # the simulated vehicles' Unix time (SYSTEM_TIME) is unix0 + speedup x (host
+            # time - unix0); real SITL keeps its own (read its SYSTEM_TIME)
+            "clock": {"unix0": self.clock.unix0 if self.clock else None,
+                      "speedup": self.config.speedup}
+            if self.config.autopilot == "sim" else None,
             "origin": {"lat": sc.origin.lat, "lon": sc.origin.lon, "alt": sc.origin.alt},
             "vehicles": [v.endpoint() for v in self.vehicles],
             "links": [lk.endpoint() for lk in self.links],

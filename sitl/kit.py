@@ -120,7 +120,8 @@ def _conn(endpoints: dict[str, Any] | None, vid: int, nb: int) -> str:
 def wiring(sc: Scenario, configs: dict[int, AgentConfig],
            endpoints: dict[str, Any] | None = None,
            events: dict[int, str] | None = None) -> list[dict[str, Any]]:
-    """One row per node: autopilot connection, radios in ``--radio`` order, events link.
+    """One row per node: autopilot connection, radios in ``--radio`` order, events link, and
+    for a fixed node under the harness its clock source (``mavswarm agent --clock``).
 
     With the harness's ``endpoints`` table the connections are its ports; without, they are
     placeholders for a vehicle's own devices."""
@@ -134,8 +135,15 @@ def wiring(sc: Scenario, configs: dict[int, AgentConfig],
             ap = vehicles[v.id]["tcp"]
         else:
             ap = "AUTOPILOT:921600"   # the companion's serial port to the flight controller
+        clock = None
+        if v.fixed and endpoints is not None:
+            # the harness's mast (the simulated backend has one) or, with real SITL, a
+            # neighbour's spare serial port: the fixed node keeps the simulation's time
+            own = vehicles.get(v.id, {}).get("serial1")
+            nbs = [vehicles.get(nb, {}).get("serial2") for nb in cfg.radios.values()]
+            clock = own or next((c for c in nbs if c), None)
         rows.append({
-            "id": v.id, "sysid": v.sysid, "fixed": v.fixed, "autopilot": ap,
+            "id": v.id, "sysid": v.sysid, "fixed": v.fixed, "autopilot": ap, "clock": clock,
             "radios": [{"neighbour": nb, "neighbour_sysid": cfg.neighbour_sysids.get(nb, nb),
                         "link": name, "connection": _conn(endpoints, v.id, nb)}
                        for name, nb in cfg.radios.items()],
@@ -148,6 +156,8 @@ def agent_command(row: dict[str, Any], config: Path, out: Path | None = None) ->
     cmd = ["agent", "--config", str(config)]
     if row["autopilot"] is not None:
         cmd += ["--autopilot", row["autopilot"]]
+    if row.get("clock"):
+        cmd += ["--clock", row["clock"]]
     for r in row["radios"]:
         cmd += ["--radio", r["connection"]]
     cmd += ["--events", row["events"]]

@@ -9,11 +9,13 @@ radio link ends, waits until every agent is ready, and lets the mission run its 
 Each agent stays its own process, as on vehicles; this module only starts, watches and stops
 them (by PID) and reads what they write.
 
-Timeline: the kit's ``mission_start`` is ``lead_s`` after the agents are started (bring-up:
-warm-up, arming, takeoff, the flight to the start), and the mission ends after ``periods``
-periods, or at Ctrl-C.  Then the agents are stopped (they stop commanding; ArduCopter in
-GUIDED holds its last target), the vehicles are landed or left holding (``at_end``), the
-event source and the harness are stopped, and the report is written.
+Timeline: the kit's ``mission_start`` is on the vehicles' clock (SITL's ``--speedup`` runs it
+faster than the host's), ``lead_s`` vehicle seconds for the bring-up (warm-up, arming,
+takeoff, the flight to the start) plus ``start_wall_s`` host seconds for the processes to
+start after the harness is up.  The mission ends after ``periods`` periods, or at Ctrl-C.
+Then the agents are stopped (they stop commanding; ArduCopter in GUIDED holds its last
+target), the vehicles are landed or left holding (``at_end``), the event source and the
+harness are stopped, and the report is written.
 
 The report (``report.txt``, ``report.json``, plots) has ``mavswarm sim connectivity``'s form,
 from the agents' own records (each agent's ``metrics.json``): the windowed cost, the minimum
@@ -78,7 +80,8 @@ class MissionOptions:
     ardupilot_bin: str | None = None
     speedup: float = 1.0
     periods: int | None = None             # default: the scenario's
-    lead_s: float = 30.0                   # agents started -> period 0
+    lead_s: float = 30.0                   # bring-up: agents started -> period 0 (vehicle s)
+    start_wall_s: float = 8.0              # and the processes' own start, host seconds
     at_end: str = "hold"
     live: bool | None = None               # the rich view (None: when stdout is a terminal)
     transient: int = 0                     # periods left out of the per-seed gain figures
@@ -131,6 +134,32 @@ class Mission:
     endpoints: dict[str, Any] = field(default_factory=dict)
     deaths: dict[int, dict[str, Any]] = field(default_factory=dict)
     landed: dict[int, bool] = field(default_factory=dict)
+    #: host Unix time of period 0's start, and a period in host seconds
+    host_start: float = 0.0
+    period_wall: float = 0.0
+
+    def sim_unix(self, timeout_s: float = 90.0) -> tuple[float, float]:
+        """(the vehicles' Unix time, host Unix time) at one moment: from the harness's clock
+        for simulated vehicles, from a vehicle's SYSTEM_TIME for real SITL."""
+        c = self.endpoints.get("clock")
+        if c and c.get("unix0") is not None:
+            w = time.time()
+            return c["unix0"] + c["speedup"] * (w - c["unix0"]), w
+        from pymavlink import mavutil
+
+        v = next(v for v in self.endpoints["vehicles"] if v.get("udp"))
+        conn = mavutil.mavlink_connection(v["udp"], source_system=255, source_component=190)
+        try:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                conn.mav.heartbeat_send(6, 8, 0, 0, 0)
+                msg = conn.recv_match(type="SYSTEM_TIME", blocking=True, timeout=1.0)
+                if msg is not None and msg.time_unix_usec > 0:
+                    return msg.time_unix_usec * 1e-6, time.time()
+        finally:
+            conn.close()
+        raise MissionError(f"vehicle {v['id']} sent no SYSTEM_TIME with a Unix time in "
+                           f"{timeout_s:.0f} s (no GPS time yet?)")
 
     def start(self, name: str, args: list[str], cwd: Path | None = None) -> Proc:
         logf = self.out / f"{name}.log"
@@ -192,16 +221,24 @@ def launch(sc_path: Path, out: Path, opts: MissionOptions) -> Mission:
         m.endpoints = m.wait_file(h, out / "sitl" / "endpoints.json",
                                   180.0 if opts.autopilot == "arducopter" else 60.0)
         kit_dir = out / "kit"
-        # Period 0 starts lead_s after the agents start (virtual seconds at a speed-up).
-        mission_start = time.time() + opts.lead_s / opts.speedup
+        # Period 0 starts lead_s (the vehicles' seconds) after the agents start, on the
+        # vehicles' clock; the event source runs on this computer's, so it gets the same
+        # moment in host time.
+        sim_now, host_now = m.sim_unix()
+        # (the processes take host seconds to start, which a speed-up makes more vehicle
+        # seconds: both are in the lead)
+        lead = opts.lead_s + opts.start_wall_s * opts.speedup
+        mission_start = sim_now + lead
         period_s = setup.timing.period_s
+        m.host_start = host_now + lead / opts.speedup
+        m.period_wall = period_s / opts.speedup
         kit_dir.mkdir(parents=True, exist_ok=True)
         # The event source needs the key and the schedule before the agents' wiring can name
         # its port: the kit is written once without it, then again with it.
         kit = write_kit(sc, kit_dir, mission_start, setup.periods, setup, m.endpoints)
         ev = m.start("events", [
-            "events", "--schedule", str(kit.events), "--mission-start", repr(mission_start),
-            "--period", repr(period_s / opts.speedup), "--periods", str(setup.periods),
+            "events", "--schedule", str(kit.events), "--mission-start", repr(m.host_start),
+            "--period", repr(m.period_wall), "--periods", str(setup.periods),
             "--listen", "udpin:127.0.0.1:0", "--key", str(kit.key),
             "--lead", f"{min(3.0, 0.5 * period_s) / opts.speedup:g}",
             "--out", str(out / "events")])
@@ -245,13 +282,10 @@ def _rows(m: Mission) -> list[dict[str, Any]]:
 def _view(m: Mission, now: float) -> Any:
     from rich.table import Table
 
-    kit = m.kit
-    assert kit is not None
-    period = kit.period_s / m.opts.speedup
-    k = math.floor((now - kit.mission_start) / period)
+    k = math.floor((now - m.host_start) / m.period_wall)
     title = (f"mavswarm mission {m.sc.name}: " +
              (f"period {k} of {m.setup.periods}" if k >= 0 else
-              f"bring-up, period 0 in {kit.mission_start - now:.0f} s")
+              f"bring-up, period 0 in {m.host_start - now:.0f} s")
              + f" (speed-up {m.opts.speedup:g})")
     t = Table(title=title)
     for col in ("agent", "state", "periods", "east, north (m)", "alt (m)", "min gain (dB)",
@@ -272,11 +306,8 @@ def _view(m: Mission, now: float) -> Any:
 def watch(m: Mission, stop: list[int] | None = None) -> None:
     """Until every agent has run the mission's periods, the mission's time is up, or
     ``stop`` gets an entry (Ctrl-C).  Agents that exit early are noted in ``m.deaths``."""
-    kit = m.kit
-    assert kit is not None
-    period = kit.period_s / m.opts.speedup
     # the last period's final move (to the new iterate) is part of it
-    t_end = kit.mission_start + m.setup.periods * period + 2.0
+    t_end = m.host_start + m.setup.periods * m.period_wall + 2.0
     live = m.opts.live if m.opts.live is not None else sys.stdout.isatty()
     ctx: Any = contextlib.nullcontext()
     if live:
@@ -299,7 +330,7 @@ def watch(m: Mission, stop: list[int] | None = None) -> None:
                 break
             done = all(len(m.read(vid, "metrics.json") or []) >= m.setup.periods
                        for vid in m.agent_ids if vid not in m.deaths)
-            if now >= t_end or (done and now >= kit.mission_start):
+            if now >= t_end or (done and now >= m.host_start):
                 break
             if view is not None:
                 view.update(_view(m, now))
@@ -353,11 +384,12 @@ def shutdown(m: Mission) -> dict[str, int | None]:
 
 
 def _recorded(m: Mission) -> dict[int, Any]:
-    """Each agent's records, read back from its metrics.json, as the report's agents."""
+    """Each agent's records of the mission's periods, read back from its metrics.json, as
+    the report's agents (a period begun after the last one, before the stop, is left out)."""
     out = {}
     for v in m.sc.vehicles:
         rows = m.read(v.id, "metrics.json") or []
-        recs = [PeriodRecord(**r) for r in rows]
+        recs = [PeriodRecord(**r) for r in rows if 0 <= r["k"] < m.setup.periods]
         out[v.id] = SimpleNamespace(cfg=SimpleNamespace(fixed=v.fixed), records=recs)
     return out
 

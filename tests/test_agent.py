@@ -225,7 +225,8 @@ def test_floodmin_ids_certify_what_reach_cannot():
 
     sc = line_scenario(3, spacing_m=40.0, seed=2)
     team = (1, 2, 3)
-    sim, agents = _team(sc, alg=AlgorithmParams(floodmin_copies=1, floodmin_team=team))
+    sim, agents = _team(sc, alg=AlgorithmParams(floodmin_copies=1, floodmin_team=team,
+                                                floodmin_lost_periods=0))
     P = _announce(sim, agents, [np.array([150.0, 10.0])] * 4)
     end = agents[1]
     orig = end._tunnel
@@ -242,6 +243,45 @@ def test_floodmin_ids_certify_what_reach_cannot():
     for vid in (2, 3):
         assert all(r.floodmin_complete and r.i_star == 3 for r in agents[vid].records), vid
     assert all(np.linalg.norm(r.u1) > 0 for r in agents[3].records)
+
+
+def test_a_robot_gone_silent_is_presumed_lost_and_the_rest_go_on():
+    """A chain of 3; from period 1 on, vehicle 3's companion is gone (nothing it sends
+    arrives; its radio still reports).  Its neighbour logs it silent; after
+    floodmin_lost_periods = 2 periods without its id the others presume it lost and complete
+    Floodmin again (vehicle 2 now serves the event), and when it speaks again it is awaited
+    again."""
+    sc = line_scenario(3, spacing_m=40.0, seed=2)
+    sim, agents = _team(sc, alg=AlgorithmParams(floodmin_copies=1, floodmin_team=(2, 3)))
+    P = _announce(sim, agents, [np.array([150.0, 10.0])] * 9)
+    mid = agents[2]
+    gone = {"on": False}
+    for a in (agents[1], mid):
+        orig = a._radio
+
+        def muted(port, m, now, orig=orig, a=a):
+            if gone["on"] and m.get_srcSystem() == 3 and m.get_type() not in (
+                    "RADIO_STATUS", "RADIO"):
+                return
+            orig(port, m, now)
+
+        a._radio = muted
+    sim.run_until(START + P)                    # period 0 runs with everyone
+    gone["on"] = True
+    sim.run_until(START + 6 * P + 1.0)
+    kinds = [e[1] for e in mid.events]
+    assert "neighbour silent" in kinds and mid.counters["neighbour_silent"] == 1
+    assert 3 in mid.presumed_lost and 3 in agents[1].presumed_lost
+    recs = {r.k: r for r in mid.records}
+    # period 1 waits for vehicle 3 (incomplete); in period 2, the second without its id, it
+    # is presumed lost
+    assert not recs[1].floodmin_complete
+    assert all(recs[k].floodmin_complete and recs[k].i_star == 2 for k in (2, 3, 4, 5))
+    assert np.linalg.norm(recs[4].u1) > 0      # vehicle 2 now serves the event
+    gone["on"] = False
+    sim.run_until(START + 9 * P + 1.0)
+    assert "robot back" in [e[1] for e in mid.events] and not mid.presumed_lost
+    assert recs[0].i_star == 3 and {r.k: r for r in mid.records}[8].i_star == 3
 
 
 def test_floodmin_team_must_be_ids():

@@ -69,7 +69,8 @@ def test_wiring_gives_every_radio_its_link_end_in_order(tmp_path):
     sc = load_scenario(SCENARIOS / "fig1_chain.toml")
     links = [{"a": a, "b": b, "a_end": f"udpout:127.0.0.1:{20000 + 2 * i}",
               "b_end": f"udpout:127.0.0.1:{20001 + 2 * i}"} for i, (a, b) in enumerate(sc.links)]
-    vehicles = [{"id": v.id, "tcp": f"tcp:127.0.0.1:{5760 + 10 * v.id}"} for v in sc.vehicles]
+    vehicles = [{"id": v.id, "tcp": f"tcp:127.0.0.1:{5760 + 10 * v.id}",
+                 "serial1": f"tcp:127.0.0.1:{5762 + 10 * v.id}"} for v in sc.vehicles]
     kit = write_kit(sc, tmp_path, 1.8e9, periods=3,
                     endpoints={"links": links, "vehicles": vehicles},
                     events={v.id: "udpout:127.0.0.1:14560" for v in sc.vehicles})
@@ -88,6 +89,9 @@ def test_wiring_gives_every_radio_its_link_end_in_order(tmp_path):
         cmd = agent_command(row, kit.agents[v.id])
         assert cmd.count("--radio") == len(row["radios"])
         assert ("--autopilot" in cmd) != v.fixed
+        # a fixed node keeps the harness's time through its mast's spare port
+        assert row["clock"] == (f"tcp:127.0.0.1:{5762 + 10 * v.id}" if v.fixed else None)
+        assert ("--clock" in cmd) == v.fixed
     assert "| 1 |" in (tmp_path / "wiring.md").read_text()
 
 

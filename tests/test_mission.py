@@ -1,0 +1,155 @@
+"""``mavswarm mission``: the whole swarm in real time, real processes, from one scenario file.
+
+The packaged ``mission_small`` (a fixed base and three robots, 15.5 s periods) on simulated
+vehicles at speed-up 5: about 40 s a run.  Every agent's timers run on its vehicle's clock
+(``onboard.clock``), so the periods are the same as at speed-up 1.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import REPO
+
+SCENARIO = REPO / "sitl" / "scenarios" / "mission_small.toml"
+
+
+def _mission(out: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "sitl.cli", "mission", str(SCENARIO),
+                             "--no-live", "--out", str(out), *args], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _pids(out: Path) -> dict[str, int]:
+    """Every process the mission started, by the PIDs their own files give."""
+    pids = {"sitl": json.loads((out / "sitl" / "endpoints.json").read_text())["pid"],
+            "events": json.loads((out / "events" / "events_service.json").read_text())["pid"]}
+    for d in out.glob("agent*/agent.json"):
+        pids[d.parent.name] = json.loads(d.read_text())["pid"]
+    return pids
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    # a zombie of ours would still answer: check its state
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True
+
+
+def _records(out: Path, vid: int) -> list[dict]:
+    return json.loads((out / f"agent{vid}" / "metrics.json").read_text())
+
+
+def test_mission_small_at_speedup_5(tmp_path):
+    out = tmp_path / "m"
+    p = _mission(out, "--speedup", "5", "--lead", "30")
+    text, _ = p.communicate(timeout=240)
+    assert p.returncode == 0, text
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["periods_run"] == 6 and rep["speedup"] == 5
+    for vid, a in rep["per_agent"].items():
+        assert a["periods"] == 6, (vid, text)
+        assert a["floodmin_complete"] == 1.0, vid
+        assert a["failsafes"] == [] and a["exit"] == 0, vid
+        assert [r["k"] for r in _records(out, int(vid))][:6] == list(range(6))
+    assert rep["exited_early"] == {}
+    # the cost falls: the robots reach the events
+    wc = rep["windowed_cost"]
+    assert wc[-1] < 0.5 * wc[0]
+    for f in ("report.txt", "fig1.png", "fig2.png", "worst_seed_config.png"):
+        assert (out / f).stat().st_size > 0, f
+    # the field kit it flew with, the event source's record, every process's tlogs
+    assert sorted(q.name for q in (out / "kit").glob("agent*.toml")) == \
+        [f"agent{i}.toml" for i in (1, 2, 3, 4)]
+    sent = json.loads((out / "events" / "events.json").read_text())
+    assert [e["period"] for e in sent] == list(range(6)) and all(e["sent_unix"] for e in sent)
+    assert list((out / "agent2").glob("*.tlog")) and list((out / "sitl").glob("*.tlog"))
+    assert "mavswarm mission: mission_small, 6 of 6 periods" in text
+    # no process left
+    for name, pid in _pids(out).items():
+        assert _gone(pid), name
+
+
+def test_one_agent_killed_mid_mission(tmp_path):
+    """Robot 4's agent is killed in period 2.  The others fly on: its neighbours log it
+    silent, Floodmin presumes it lost and completes again, and the report names it."""
+    out = tmp_path / "m"
+    p = _mission(out, "--speedup", "5", "--lead", "30")
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if len(_records(out, 4)) >= 2:
+                    break
+            except (OSError, ValueError):
+                pass
+            assert p.poll() is None and time.monotonic() < deadline, p.stdout.read()
+            time.sleep(0.2)
+        pid = json.loads((out / "agent4" / "agent.json").read_text())["pid"]
+        os.kill(pid, signal.SIGKILL)
+        text, _ = p.communicate(timeout=240)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 1, text            # an agent exited early
+    rep = json.loads((out / "report.json").read_text())
+    assert "4" in rep["exited_early"], text
+    assert "agent 4 EXITED EARLY" in text
+    for vid in (1, 2, 3):
+        recs = _records(out, vid)
+        assert [r["k"] for r in recs][:6] == list(range(6)), vid
+        # after the presumption (two periods without robot 4's id) Floodmin completes again
+        assert recs[-1]["floodmin_complete"], vid
+    events = {vid: [e["kind"] for e in json.loads(
+        (out / f"agent{vid}" / "events.json").read_text())] for vid in (2, 3)}
+    assert all("robot presumed lost" in k for k in events.values()), events
+    # robot 4's radio neighbours noticed it went quiet
+    wiring = json.loads((out / "kit" / "wiring.json").read_text())
+    nbs = [r["id"] for r in wiring if any(x["neighbour"] == 4 for x in r["radios"])]
+    assert nbs and all("neighbour silent" in [e["kind"] for e in json.loads(
+        (out / f"agent{v}" / "events.json").read_text())] for v in nbs), nbs
+
+
+@pytest.mark.slow
+def test_speedup_1_and_5_give_the_same_decisions(tmp_path):
+    """Same seed, same events: the same i* and the same next iterates, period by period."""
+    runs = {}
+    for s in ("1", "5"):
+        out = tmp_path / f"s{s}"
+        p = _mission(out, "--speedup", s, "--lead", "30")
+        text, _ = p.communicate(timeout=400)
+        assert p.returncode == 0, text
+        runs[s] = {vid: _records(out, vid) for vid in (2, 3, 4)}
+    for vid in (2, 3, 4):
+        a, b = runs["1"][vid], runs["5"][vid]
+        assert [r["k"] for r in a] == [r["k"] for r in b] == list(range(6))
+        for ra, rb in zip(a, b, strict=True):
+            assert ra["i_star"] == rb["i_star"] and ra["floodmin_complete"]
+            assert abs(ra["new_x"][0] - rb["new_x"][0]) < 0.5
+            assert abs(ra["new_x"][1] - rb["new_x"][1]) < 0.5
+
+
+@pytest.mark.skipif(not os.environ.get("MAVSWARM_ARDUPILOT_BIN"),
+                    reason="needs a real arducopter SITL binary ($MAVSWARM_ARDUPILOT_BIN)")
+def test_mission_small_on_real_arducopter(tmp_path):
+    out = tmp_path / "m"
+    p = _mission(out, "--autopilot", "arducopter", "--lead", "60")
+    text, _ = p.communicate(timeout=900)
+    assert p.returncode == 0, text
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["periods_run"] == 6
+    for vid, a in rep["per_agent"].items():
+        assert a["periods"] == 6 and a["floodmin_complete"] == 1.0, vid
