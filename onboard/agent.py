@@ -92,7 +92,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -377,8 +377,11 @@ class Agent:
     """See the module docstring."""
 
     def __init__(self, cfg: AgentConfig, tlog_dir: Any = None, epoch_s: float = 0.0,
-                 autopilot: Autopilot | None = None) -> None:
+                 autopilot: Autopilot | None = None,
+                 unix_of: Callable[[float], float] | None = None) -> None:
         """``autopilot``: the vehicle's backend; by default pymavlink on the "autopilot" port.
+        ``unix_of(now)``: the Unix time of the agent's time ``now`` for its tlogs (default
+        ``epoch_s + now``; a runtime whose clock follows a sped-up autopilot gives host time).
 
         Another backend (``onboard.autopilot.MavsdkAutopilot``) has no port here: its driver
         hands the core its events through :meth:`on_vehicle`.
@@ -391,7 +394,8 @@ class Agent:
         names = [*([AUTOPILOT] if autopilot is None else []), EVENTS, *cfg.radios]
         # (a fixed node never talks to an autopilot: no empty tlog for that port)
         self.ports = {n: MavPort(cfg.sysid, AGENT_COMPID,
-                                 TlogWriter(Path(tlog_dir) / f"agent{cfg.id}-{n}.tlog", epoch_s)
+                                 TlogWriter(Path(tlog_dir) / f"agent{cfg.id}-{n}.tlog", epoch_s,
+                                            unix_of)
                                  if tlog_dir is not None and not (cfg.fixed and n == AUTOPILOT)
                                  else None,
                                  **(RADIO_PORT_FRAMING if n in cfg.radios else {}),

@@ -251,7 +251,7 @@ class AgentRuntime:
             self._prev_events = self._load_previous("events.json")
             self._prev_records = self._load_previous("metrics.json")
         self.agent = Agent(self.cfg, tlog_dir=self.out, epoch_s=self.epoch,
-                           autopilot=self.mavsdk)
+                           autopilot=self.mavsdk, unix_of=self.unix_of)
         self.autopilot_conn = autopilot
         self.ports: dict[str, Port] = {}
         if autopilot is not None:
@@ -269,7 +269,7 @@ class AgentRuntime:
         if clock is not None:
             self.ports[CLOCK] = Port(CLOCK, clock, self.cfg.sysid)
             self.clock_port = MavPort(self.cfg.sysid, AGENT_COMPID, TlogWriter(
-                self.out / f"agent{self.cfg.id}-{CLOCK}.tlog", self.epoch)
+                self.out / f"agent{self.cfg.id}-{CLOCK}.tlog", self.epoch, self.unix_of)
                 if self.out is not None else None, epoch_s=self.epoch)
         if events is not None:
             self.ports[EVENTS] = Port(EVENTS, events, self.cfg.sysid)
@@ -290,6 +290,11 @@ class AgentRuntime:
         """The agent's time: its autopilot's clock (see the module docstring)."""
         return self.clock.now(time.monotonic())
 
+    def unix_of(self, t: float) -> float:
+        """This computer's Unix time when the agent's clock read ``t``: outputs and tlogs are
+        stamped in host time, as the harness's and MAVProxy's are, at any speed-up."""
+        return self.epoch + self.clock.mono_at(t)
+
     # ---- ports -------------------------------------------------------------------------------
     def _watch(self, p: Port) -> None:
         assert self._loop is not None
@@ -304,7 +309,7 @@ class AgentRuntime:
         if not data:
             return
         if self.relay is not None and p.name == AUTOPILOT:
-            self.relay.to_mavsdk(data, self.now())
+            self.relay.to_mavsdk(data, time.monotonic())   # (host time: tlog stamps only)
             return
         mono = time.monotonic()
         if p.name == CLOCK:
@@ -354,7 +359,7 @@ class AgentRuntime:
 
     def _on_relay(self) -> None:
         assert self.relay is not None
-        data = self.relay.from_mavsdk(self.now())
+        data = self.relay.from_mavsdk(time.monotonic())
         p = self.ports[AUTOPILOT]
         if data and p.conn is not None:
             try:
@@ -436,7 +441,7 @@ class AgentRuntime:
             "autopilot_texts": list(getattr(ap, "texts", [])),
             "radios": {n: {"neighbour": a.cfg.radios[n], **asdict(lk.decoder.counters),
                            "h_in_rejected": lk.h_in.rejected, "h_out_rejected": lk.h_out.rejected,
-                           "last_valid_unix": (lk.last_valid_t + self.epoch
+                           "last_valid_unix": (self.unix_of(lk.last_valid_t)
                                                if math.isfinite(lk.last_valid_t) else None)}
                        for n, lk in a.links.items()},
             "ports": {n: {"bytes_in": p.bytes_in, "bytes_out": p.bytes_out, "errors": p.errors,
@@ -490,7 +495,7 @@ class AgentRuntime:
         if force or key != self._written:
             self._written = key
             write_json_atomic(self.out / "events.json", self._prev_events +
-                              [{"t_unix": round(t + self.epoch, 3), "t": t, "kind": k,
+                              [{"t_unix": round(self.unix_of(t), 3), "t": t, "kind": k,
                                 "detail": d} for t, k, d in a.events])
             rows = self._prev_records + [asdict(r) for r in a.records]
             write_json_atomic(self.out / "metrics.json", rows)

@@ -8,6 +8,7 @@ takes its timestamps from the caller, so the fast simulator stamps virtual time.
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO
@@ -18,16 +19,21 @@ _STAMP = struct.Struct(">Q")
 class TlogWriter:
     """Append MAVLink frames with timestamps; flushed on :meth:`flush` and on close."""
 
-    def __init__(self, path: str | Path, epoch_s: float = 0.0) -> None:
+    def __init__(self, path: str | Path, epoch_s: float = 0.0,
+                 unix_of: Callable[[float], float] | None = None) -> None:
+        """``unix_of(t)``: the Unix time of the caller's time ``t`` (default ``epoch_s + t``);
+        an agent whose clock follows a sped-up autopilot stamps host time through it."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.epoch_s = float(epoch_s)
+        self.unix_of = unix_of
         self._f: BinaryIO = open(self.path, "ab")  # noqa: SIM115 - closed in close()
         self.frames = 0
 
     def write_frame(self, frame: bytes, t_s: float) -> None:
         """One complete frame received or sent at time ``t_s`` (seconds, relative to epoch)."""
-        usec = round((self.epoch_s + t_s) * 1e6)
+        unix = self.unix_of(t_s) if self.unix_of is not None else self.epoch_s + t_s
+        usec = round(unix * 1e6)
         self._f.write(_STAMP.pack(usec) + frame)
         self.frames += 1
 

@@ -148,8 +148,14 @@ def test_agent_process_retries_arming_through_realistic_warmup(tmp_path, backend
     t = {e["kind"]: e["t_unix"] for e in reversed(a.json("events.json"))}
     armed_virtual = (t["armed"] - t_harness) * speedup
     assert 43.0 <= armed_virtual < 43.0 + 3 * speedup, armed_virtual
-    # retried about once a wall second from the first heartbeat (0.5 s) to 10.75 s
-    assert 5 <= st["counters"]["refused"] <= 15, st["counters"]
+    if backend == "mavsdk":
+        # MAVSDK's driver retries on host time: about once a wall second until 10.75 s
+        assert 5 <= st["counters"]["refused"] <= 15, st["counters"]
+    else:
+        # the agent's own timers run on the vehicle's clock: about once a vehicle second,
+        # from its first heartbeat (a few vehicle seconds after the harness, the process's
+        # start times the speed-up) to 43 s
+        assert 20 <= st["counters"]["refused"] <= 43, st["counters"]
     if backend == "mavsdk":
         assert st["mavsdk"]["arm_refused"] == st["counters"]["refused"]
     else:
