@@ -68,6 +68,18 @@ class HarnessProcess:
             self.log.flush()
         return Path(self.log.name).read_text()
 
+    def vehicle_unix(self, host_unix: float | None = None) -> float:
+        """The simulated vehicles' Unix time (their SYSTEM_TIME) at host time ``host_unix``
+        (now): it runs ``--speedup`` times the host's from the harness's start."""
+        c = self.endpoints["clock"]
+        w = time.time() if host_unix is None else host_unix
+        return c["unix0"] + c["speedup"] * (w - c["unix0"])
+
+    def host_unix(self, vehicle_unix: float) -> float:
+        """The host time at which the vehicles' clock reads ``vehicle_unix``."""
+        c = self.endpoints["clock"]
+        return c["unix0"] + (vehicle_unix - c["unix0"]) / c["speedup"]
+
     def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
         rc = stop_process(self.proc, sig, timeout)
         self.log.close()

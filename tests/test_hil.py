@@ -8,11 +8,10 @@ through pymavlink) runs as with a SiK radio on a USB serial adapter.  The autopi
 the harness's SERIAL0 TCP port.  Events ``Z^k`` are announced by the test on each agent's
 ``--events`` UDP port (a free port the agent reports in ``agent.json``).
 
-Timing: the harness runs at speedup 1.  The agent's runtime is wall time and its period clock
-is the vehicles' SYSTEM_TIME, which the simulated vehicle derives from virtual time: at a
-speedup S the shared clock jumps by (S - 1) s at every 1 Hz SYSTEM_TIME, which would skip
-Floodmin rounds, and the radios' TDM would run S times faster than the agents' heartbeats.
-Short periods (2 + 3 x 2.5 + 2 x 3 = 15.5 s) keep the test under a minute instead.
+Timing: the harness runs at speed-up 3; every agent's timers follow its vehicle's clock
+(``onboard.clock``), the period clock is the vehicles' SYSTEM_TIME, and the mission start is
+on that clock.  Short periods (2 + 3 x 2.5 + 2 x 3 = 15.5 vehicle seconds) keep the test
+near 20 s.
 """
 
 from __future__ import annotations
@@ -48,6 +47,8 @@ TIMING_EPS = 2.0   # the perturbation eps, m
 PERIOD_S = 15.5
 PERIODS = 2                   # periods every agent must have run together
 LEAD_S = 15.0                 # from launching the agents to period 0 (bring-up takes ~11 s)
+SPEEDUP = 3.0
+START_WALL_S = 5.0            # host seconds for the agent processes to start
 
 
 class PtyBridge:
@@ -155,7 +156,7 @@ def _vehicle_view(url: str, sysid: int, origin: Geodetic, timeout: float = 10.0)
 def test_three_agents_on_serial_radio_ports_fly_two_periods(tmp_path):
     t_start = time.monotonic()
     h = HarnessProcess(tmp_path / "sitl", "--vehicles", "3", "--spacing", "30", "--tcp-base",
-                       "0", "--udp-base", "0", "--link-base", "0")
+                       "0", "--udp-base", "0", "--link-base", "0", "--speedup", str(SPEEDUP))
     bridge = PtyBridge()
     agents: dict[int, AgentProcess] = {}
     try:
@@ -168,7 +169,7 @@ def test_three_agents_on_serial_radio_ports_fly_two_periods(tmp_path):
             for vid, other, end in ((lk["a"], lk["b"], "a_end"), (lk["b"], lk["a"], "b_end")):
                 radios[vid].append((other, bridge.add(_udp(lk[end]))))
         bridge.start()
-        mission_start = time.time() + LEAD_S
+        mission_start = h.vehicle_unix() + LEAD_S + START_WALL_S * SPEEDUP
         for v in ep["vehicles"]:
             vid = v["id"]
             doc = agent_config(
@@ -198,11 +199,11 @@ def test_three_agents_on_serial_radio_ports_fly_two_periods(tmp_path):
             return set.intersection(*({r["k"] for r in a.json("metrics.json")}
                                       for a in agents.values()))
 
-        t_end = mission_start + (PERIODS + 1) * PERIOD_S + 5.0
+        t_end = h.host_unix(mission_start + (PERIODS + 1) * PERIOD_S) + 5.0
         agents[1].wait_for(lambda: len(common()) >= PERIODS, t_end - time.time(),
                            f"{PERIODS} periods run by every agent")
         ks = sorted(common())
-        time.sleep(TIMING["move_s"])   # move3 of the last period: to the new iterate
+        time.sleep(TIMING["move_s"] / SPEEDUP)   # move3 of the last period: to the new iterate
         for a in agents.values():
             assert a.stop() == 0, a.output()[-2000:]
         statuses = {vid: a.json("status.json") for vid, a in agents.items()}   # at the stop

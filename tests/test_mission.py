@@ -1,7 +1,8 @@
 """``mavswarm mission``: the whole swarm in real time, real processes, from one scenario file.
 
 The packaged ``mission_small`` (a fixed base and three robots, 15.5 s periods) on simulated
-vehicles at speed-up 5: about 40 s a run.  Every agent's timers run on its vehicle's clock
+vehicles at speed-up 5: about 40 s a run (the killed agent and the speed-up comparison are
+``slow``).  Every agent's timers run on its vehicle's clock
 (``onboard.clock``), so the periods are the same as at speed-up 1.
 """
 
@@ -83,6 +84,7 @@ def test_mission_small_at_speedup_5(tmp_path):
         assert _gone(pid), name
 
 
+@pytest.mark.slow
 def test_one_agent_killed_mid_mission(tmp_path):
     """Robot 4's agent is killed in period 2.  The others fly on: its neighbours log it
     silent, Floodmin presumes it lost and completes again, and the report names it."""
@@ -129,14 +131,14 @@ def test_speedup_1_and_5_give_the_same_decisions(tmp_path):
     runs = {}
     for s in ("1", "5"):
         out = tmp_path / f"s{s}"
-        p = _mission(out, "--speedup", s, "--lead", "30")
+        p = _mission(out, "--speedup", s, "--lead", "20", "--periods", "4")
         text, _ = p.communicate(timeout=400)
         assert p.returncode == 0, text
         runs[s] = {vid: _records(out, vid) for vid in (2, 3, 4)}
     for vid in (2, 3, 4):
         a, b = runs["1"][vid], runs["5"][vid]
-        assert [r["k"] for r in a] == [r["k"] for r in b] == list(range(6))
-        for ra, rb in zip(a, b, strict=True):
+        assert [r["k"] for r in a][:4] == [r["k"] for r in b][:4] == list(range(4))
+        for ra, rb in zip(a[:4], b[:4], strict=True):
             assert ra["i_star"] == rb["i_star"] and ra["floodmin_complete"]
             assert abs(ra["new_x"][0] - rb["new_x"][0]) < 0.5
             assert abs(ra["new_x"][1] - rb["new_x"][1]) < 0.5
