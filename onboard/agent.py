@@ -222,12 +222,14 @@ class PeriodTiming:
         return out
 
 
-#: The guard's default level below ``h_1`` (dB): issue 20 counts a network whose weakest link is
-#: within 3 dB of ``h_1`` as held.  A guard at ``h_1`` itself held fig1_chain's links 2-7 dB
-#: above the oracle's at 1.3-2.7x its coverage cost, one seed's longest link 26% short of the
-#: oracle's; at ``h_1 - 3`` dB every seed met issue 20's goals at 1.1-1.6x (4 seeds, 60
-#: periods; docs/network.md).
-GUARD_MARGIN_DB = 3.0
+#: The guard's default level below ``h_1`` (dB).  A link the guard lets sag by ``m`` dB is
+#: about ``10^(m / 10 n)`` longer than one held at ``h_1`` (path-loss exponent ``n``: 3.5 in
+#: fig1), and issue 20 wants the longest link within 20% of the oracle's, which holds its links
+#: near ``h_1``: 3 dB is 22% longer, 2 dB 14%.  fig1_chain, seeds 1-3 (docs/network.md): at
+#: ``h_1 - 2`` every seed meets every goal (longest link 3-6% over the oracle's); at
+#: ``h_1 - 3`` seed 3's is 23% over; at ``h_1`` itself the links are held 2-7 dB above the
+#: oracle's at up to 2.7x its coverage cost.
+GUARD_MARGIN_DB = 2.0
 
 
 @dataclass
