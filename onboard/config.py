@@ -51,7 +51,7 @@ Only ``id`` and ``[origin]`` are required::
     floodmin_team = [2, 3]       # robots that serve events: a flood whose ids cover them is
     floodmin_lost_periods = 2    # complete; one absent this many periods is presumed lost
     guard = false                # connectivity guard: a link below guard_db is not lengthened
-    guard_db = -2.0              # (default: h_1 - 3 dB)
+    guard_db = -1.0              # (default: h_1 - 2 dB)
 
     [filter]                     # onboard.rssi.FilterParams
     [safety]

@@ -412,7 +412,9 @@ def _cmd_mission(args: argparse.Namespace) -> int:
         Path(__file__).parent / "scenarios" / "mission_small.toml"
     out = Path(args.out) if args.out else default_run_dir("mission")
     opts = MissionOptions(autopilot=args.autopilot, ardupilot_bin=args.ardupilot_bin,
-                          speedup=args.speedup, periods=args.periods, lead_s=args.lead,
+                          speedup=args.speedup, periods=args.periods,
+                          lead_s=args.lead if args.lead is not None else
+                          90.0 if args.autopilot == "arducopter" else 30.0,
                           at_end=args.at_end, live=args.live, transient=args.transient)
     try:
         data = run_mission(path, out, opts)
@@ -441,8 +443,9 @@ def _add_mission_parser(sub: argparse._SubParsersAction) -> None:
                    help="the arducopter SITL binary (default $MAVSWARM_ARDUPILOT_BIN)")
     m.add_argument("--speedup", type=float, default=1.0, help="simulation speed-up")
     m.add_argument("--periods", type=int, help="periods to run (default: the file's)")
-    m.add_argument("--lead", type=float, default=30.0, metavar="S",
-                   help="bring-up time before period 0, simulated seconds (default 30)")
+    m.add_argument("--lead", type=float, default=None, metavar="S",
+                   help="bring-up time before period 0, vehicle seconds (default 30; 90 with "
+                        "--autopilot arducopter, whose EKF takes about 43 s before arming)")
     m.add_argument("--at-end", choices=("hold", "land"), default="hold",
                    help="leave the vehicles holding (default) or land them")
     m.add_argument("--transient", type=int, default=0, metavar="N",
@@ -533,7 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="kappa_1 = 2, h_1 = 1 as printed (units as in onboard.rssi)")
     c.add_argument("--guard", choices=("on", "off"), default=None,
                    help="the connectivity guard on or off whatever the file says (the "
-                        "scenario's [algorithm] guard; level guard_db, default h_1 - 3 dB)")
+                        "scenario's [algorithm] guard; level guard_db, default h_1 - 2 dB)")
     c.add_argument("--transient", type=int, default=None,
                    help="periods left out of the per-seed network figures while the team "
                         "flies out (default 50)")

@@ -121,7 +121,7 @@ def test_example_config_loads_with_documented_values():
     assert c.timing.period_s == pytest.approx(29.0)
     assert c.mission_start_unix == pytest.approx(1780308000.0)   # 2026-06-01T10:00:00Z
     assert c.algorithm.gamma(0) == pytest.approx(0.15) and c.algorithm.eps(7) == 5.0
-    assert c.algorithm.guard and c.algorithm.guard_level_db == c.algorithm.h_1 - 3.0
+    assert c.algorithm.guard and c.algorithm.guard_level_db == c.algorithm.h_1 - 2.0
     assert c.workspace.shape == (4, 2) and c.start == (30.0, 0.0)
 
 
@@ -182,7 +182,7 @@ def test_config_errors_name_file_key_and_expectation(doc, key, words):
 
 def test_guard_config():
     c = parse_agent_config({"id": 1, "origin": ORIGIN, "algorithm": {"h_1": 20.0}}, "a.toml")
-    assert (c.config.algorithm.guard, c.config.algorithm.guard_level_db) == (False, 17.0)
+    assert (c.config.algorithm.guard, c.config.algorithm.guard_level_db) == (False, 18.0)
     c = parse_agent_config({"id": 1, "origin": ORIGIN,
                             "algorithm": {"h_1": 20.0, "guard": True, "guard_db": 17}}, "a.toml")
     assert (c.config.algorithm.guard, c.config.algorithm.guard_level_db) == (True, 17.0)
