@@ -212,12 +212,13 @@ def test_the_guard_holds_the_network_in_every_seed(tmp_path):
     # Issue 20 at CI size: fig1_chain (a base and 3 robots, fig1's far events, 60 periods),
     # seeds 1-3, each judged on its own against the oracle on the same events (the per-seed
     # goals of sitl.connectivity.NETWORK_GOALS after period 20).  ~5 min on 2 cores.
-    # Measured on seeds 1-4: with the guard at h_1 - 3 dB every seed meets every goal (SPSA's
-    # weakest link's 5th percentile -1.6 to +6.5 dB from the oracle's, longest link within
-    # 2-17% of it, Floodmin 96-98%); without it seeds 1, 2 and 4 miss (links 380-490 m against
-    # the oracle's 260-280 m, 5th percentile 3-5 dB below the oracle's, Floodmin 63-91%), seed 3
-    # meets them.  The guard's price here is coverage: end cost 1.1-1.6x the oracle's against
-    # 0.9-1.35x without it (fig1's pooled cost goal is judged in docs/network.md).
+    # Measured on seeds 1-3 (Floodmin certified by ids, the guard at its default h_1 - 2 dB):
+    # with the guard every seed meets every goal (SPSA's weakest link's 5th percentile +0.1 to
+    # +4.6 dB from the oracle's, longest link 3-6% over the oracle's, Floodmin 100%); without
+    # it none does (links 374-418 m against the oracle's 272-296 m, seed 1's weakest at -1.3
+    # dB above noise, the share at h_1 - 3 dB or more 0.15-0.35 against the oracle's 0.12-0.50).
+    # The guard's price here is coverage: end cost 1.3-1.6x the oracle's against 0.97-1.04x
+    # without it (fig1's pooled cost goal is judged in docs/network.md).
     sc = load_scenario(FIG1_CHAIN)
     assert sc.algorithm["guard"] is True
     with_guard = run_connectivity(sc, tmp_path / "guard", seeds=3, jobs=2,
