@@ -1,8 +1,8 @@
 """``mavswarm mission``: the whole swarm in real time, real processes, from one scenario file.
 
 The packaged ``mission_small`` (a fixed base and three robots, 15.5 s periods) on simulated
-vehicles at speed-up 5: about 40 s a run (the killed agent and the speed-up comparison are
-``slow``).  Every agent's timers run on its vehicle's clock
+vehicles at speed-up 5: about 40 s a run (the killed agent is ``slow``, the speed-up
+comparison ``campaign``).  Every agent's timers run on its vehicle's clock
 (``onboard.clock``), so the periods are the same as at speed-up 1.
 """
 
@@ -125,9 +125,11 @@ def test_one_agent_killed_mid_mission(tmp_path):
         (out / f"agent{v}" / "events.json").read_text())] for v in nbs), nbs
 
 
-@pytest.mark.slow
+@pytest.mark.campaign
 def test_speedup_1_and_5_give_the_same_decisions(tmp_path):
-    """Same seed, same events: the same i* and the same next iterates, period by period."""
+    """Same seed, same events: the same i* and the same next iterates, period by period.
+    About 2 min (the real-time run is most of it): beyond what CI's 30 minutes leave, so by
+    hand (``-m campaign``); passed here with the rest of issue 13's tests."""
     runs = {}
     for s in ("1", "5"):
         out = tmp_path / f"s{s}"
