@@ -110,15 +110,15 @@ Starts (``Settings.start``).  The high-SINR problem (``C ~ K ln SINR``: ``alpha 
 demand; with every candidate link on it asks SINR >= 1 of every link, which needs at most one
 link per band under the printed (22) and a matching physically
 (:meth:`Subproblem.high_sinr_possible`), so elsewhere it is not even tried.  ``split``
-(DESIGN.md): the current positions, each node's ``p_max`` split evenly over its links, at their
-exact capacities (a feasible linearisation point).  ``route``: each demand routed evenly over
-three shortest-path routings at the least powers that carry it, a start that meets every demand
-(:func:`route_powers`); links off those paths start switched off, so the routing can only
-shrink.  ``auto``: high-SINR where possible, else in a later projection of the same
+(docs/design.md, "The planner's start"): the current positions, each node's ``p_max`` split evenly
+over its links, at their exact capacities (a feasible linearisation point).  ``route``: each demand
+routed evenly over three shortest-path routings at the least powers that carry it, a start that
+meets every demand (:func:`route_powers`); links off those paths start switched off, so the routing
+can only shrink.  ``auto``: high-SINR where possible, else in a later projection of the same
 candidate-link structure the last SCA iterate before pruning (warm start, if it lies in the new
 trust region; links only drop out of a warm start, so every ``_WARM_RUN``-th projection starts
-afresh), else ``split``, and ``route`` as well only if ``split`` leaves demand unmet (the
-better result is kept).  Demands are elastic (``a_i - s_i``, ``s_i >= 0`` penalised), so every
+afresh), else ``split``, and ``route`` as well only if ``split`` leaves demand unmet (the better
+result is kept).  Demands are elastic (``a_i - s_i``, ``s_i >= 0`` penalised), so every
 subproblem is feasible from any of these; slack left at convergence is unmet demand.
 
 The subproblem's objective is ``||x - x_hat||^2`` normalised to <= ~1 over the trust region,
@@ -1332,7 +1332,8 @@ def band_links(pairs: Sequence[tuple[int, int]], B: int) -> tuple[np.ndarray, np
 
 
 def split_powers(nodes: Sequence[Node], pairs: Sequence[tuple[int, int]], B: int) -> np.ndarray:
-    """DESIGN.md's start: each node's p_max split evenly over its band-links."""
+    """The split start (docs/design.md, "The planner's start"): each node's p_max split evenly
+    over its band-links."""
     tx, _, _ = band_links(pairs, B)
     p = np.zeros(len(tx))
     for t in set(tx.tolist()):
@@ -1703,11 +1704,11 @@ class Planner:
                                                     self.model), x0, p0, np.zeros((F, sub.P)))
 
         if not starts and E:
-            # "auto": DESIGN.md's split start first (every link on, so the SCA chooses the
-            # routing); the routed start, which meets every demand, only if that leaves demand
-            # unmet.  On 48 benchmark teams (8-20 robots, both models, trust regions 20-100 m)
-            # the split start never ended worse, and in 6 closer to the targets (e.g. 342 m^2
-            # to 0, 971 to 500, 66 to 7).
+            # "auto": the split start first (docs/design.md, "The planner's start"; every link
+            # on, so the SCA chooses the routing); the routed start, which meets every demand,
+            # only if that leaves demand unmet.  On 48 benchmark teams (8-20 robots, both
+            # models, trust regions 20-100 m) the split start never ended worse, and in 6
+            # closer to the targets (e.g. 342 m^2 to 0, 971 to 500, 66 to 7).
             first = route_start() if st.start == "route" else split_start()
             starts.append(first if first is not None else split_start())
         it: _Iterate | None = None

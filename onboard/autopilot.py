@@ -371,7 +371,8 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
         tasks = [asyncio.create_task(c()) for c in (heartbeats, armed, positions, clock, texts)]
 
         async def bring_up(altitude: float, takeoff: bool) -> None:
-            # MAVSDK asks for no streams by itself (DESIGN.md): ask, as the pymavlink backend does.
+            # MAVSDK asks for no streams by itself (docs/design.md, "MAVSDK and streams"): ask,
+            # as the pymavlink backend does.
             for setter, hz in ((tel.set_rate_position, opts.position_hz),
                                (tel.set_rate_unix_epoch_time, opts.clock_hz)):
                 with contextlib.suppress(Exception):

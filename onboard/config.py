@@ -1,9 +1,9 @@
 """The agent's configuration file (TOML), read and checked completely before anything connects.
 
 A bad file fails with :class:`ConfigError` naming the file, the key and what was expected.
-Positions are metres east/north of the swarm's shared geodetic ``origin`` (DESIGN.md,
-"Frames"); times are seconds; gains are dB above the receiving radio's noise floor
-(``onboard.rssi``).  ``onboard/examples/agent.toml`` has every key with its default.
+Positions are metres east/north of the swarm's shared geodetic ``origin`` (docs/design.md,
+"Frames and the shared origin"); times are seconds; gains are dB above the receiving radio's noise
+floor (``onboard.rssi``).  ``onboard/examples/agent.toml`` has every key with its default.
 
 Only ``id`` and ``[origin]`` are required::
 

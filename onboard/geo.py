@@ -1,13 +1,14 @@
 """Flat-earth (local tangent plane) conversion between geodetic and NED coordinates.
 
-Agents put every vehicle in one frame, metres from the swarm's shared geodetic origin (DESIGN.md,
-"Frames"); the simulated vehicle keeps its state in metres north/east/down of its own EKF
-origin, as ArduPilot's EKF does.  Both convert to latitude/longitude with ArduPilot's own flat-earth
-approximation (``Location::get_distance_NE`` / ``offset``): one 1e-7 degree of latitude is
-``LOCATION_SCALING_FACTOR`` metres (WGS-84 equatorial radius), and east distances are scaled by
-the cosine of the *origin's* latitude.  ArduPilot uses the mean latitude of the two points; using
-the origin's keeps the conversion exactly invertible, and the two differ by less than 0.2 m at
-1 km from the origin.  Altitudes are metres above mean sea level; down = origin altitude - alt.
+Agents put every vehicle in one frame, metres from the swarm's shared geodetic origin
+(docs/design.md, "Frames and the shared origin"); the simulated vehicle keeps its state in
+metres north/east/down of its own EKF origin, as ArduPilot's EKF does.  Both convert to
+latitude/longitude with ArduPilot's own flat-earth approximation (``Location::get_distance_NE``
+/ ``offset``): one 1e-7 degree of latitude is ``LOCATION_SCALING_FACTOR`` metres (WGS-84
+equatorial radius), and east distances are scaled by the cosine of the *origin's* latitude.
+ArduPilot uses the mean latitude of the two points; using the origin's keeps the conversion
+exactly invertible, and the two differ by less than 0.2 m at 1 km from the origin.  Altitudes
+are metres above mean sea level; down = origin altitude - alt.
 """
 
 from __future__ import annotations

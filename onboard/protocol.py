@@ -43,7 +43,8 @@ duplicates by it); ``hop seq`` numbers the packets on one radio link, and the ne
 acknowledges each with DATA_ACK (SiK does not retransmit, so the data plane does, per hop).
 ``created ms`` is the shared clock (Unix ms, modulo 2^32) when the source made the packet.
 
-Positions are metres east/north of the swarm's shared geodetic origin (DESIGN.md, "Frames").
+Positions are metres east/north of the swarm's shared geodetic origin (docs/design.md, "Frames
+and the shared origin").
 """
 
 from __future__ import annotations

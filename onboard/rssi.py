@@ -1,6 +1,6 @@
 """RSSI pipeline: SiK ``RADIO_STATUS`` in, filtered channel gains per link and direction out.
 
-Each neighbour link has its own radio and its own serial port (DESIGN.md, "Radio surface"), so
+Each neighbour link has its own radio and its own serial port (docs/design.md, "Radio surface"), so
 everything here is per port.  The steps, in order:
 
 1. **Source.** Only reports built by the radio itself (system 51, component 68) are used.

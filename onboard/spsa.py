@@ -2,7 +2,7 @@
 
 Pure functions and small value objects, no I/O, so each equation can be checked on its own.
 
-Signs (DESIGN.md, "Section IV as printed"): the gain ``h^1`` is measured at ``x - eps Delta``
+Signs (docs/design.md, "Section IV as printed"): the gain ``h^1`` is measured at ``x - eps Delta``
 and ``h^2`` at ``x + eps Delta``, so (16) ``g = (h^1 - h^2) / (2 eps Delta)`` estimates
 ``-dl/dx_i``.  The penalty of (13), ``kappa_1 sum(-l + h_1)``, has gradient
 ``-kappa_1 sum dl/dx_i``; descending it gives ``u_2 = +gamma kappa_1 sum dl/dx_i``

@@ -7,7 +7,8 @@ fading (``fading``, independent per band and per direction).  Gains are power ga
 received dBm = transmit dBm + gain.  The diagonal (a node to itself) is ``-inf``.
 
 This is what the simulator believes is physically true.  The ground-station planner only ever
-sees its own exponential model (19); the gap between the two is deliberate (DESIGN.md).
+sees its own exponential model (19); the gap between the two is deliberate (docs/design.md,
+"The channel truth and the planner's model").
 """
 
 from __future__ import annotations

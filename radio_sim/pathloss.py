@@ -5,9 +5,10 @@ link): received power [dBm] = transmit power [dBm] + gain [dB].  Models are smal
 dataclasses with a vectorised ``gain_db(d)`` so the channel can evaluate all pairs at once.
 
 Defaults are chosen for a 915 MHz SiK link near the ground and checked against the reference
-flights in ``../shared/data/radio-status`` (local rssi falls 55-75 raw units, about 30-40 dB, per
-decade of distance, i.e. a path-loss exponent of 3-4): exponent 3.5 and the free-space gain at
-1 m, ``20 log10(c / (4 pi f d0))`` = -31.7 dB at 915 MHz.
+flights' SiK RADIO_STATUS logs (``tests/conftest.py`` says where the tests find them; local rssi
+falls 55-75 raw units, about 30-40 dB, per decade of distance, i.e. a path-loss exponent of 3-4;
+docs/design.md, "Radio surface"): exponent 3.5 and the free-space gain at 1 m,
+``20 log10(c / (4 pi f d0))`` = -31.7 dB at 915 MHz.
 """
 
 from __future__ import annotations

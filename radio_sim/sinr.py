@@ -1,6 +1,6 @@
 """SINR (22) and capacity (21) of a set of simultaneously active links.
 
-Three interference models (DESIGN.md, "Interference"):
+Three interference models (docs/design.md, "Interference"):
 
 - ``"none"``: distinct bands per pair, as in Section IV; SINR = SNR.
 - ``"paper"``: eq. (22) as printed, interference at link (i, j) = sum over the other active

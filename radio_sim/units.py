@@ -3,8 +3,8 @@
 The Si1000-based SiK radios report ``rssi``, ``remrssi``, ``noise`` and ``remnoise`` as bytes on
 the radio's own scale.  The usual conversion (SiK documentation, ArduPilot wiki "SiK Radio --
 Advanced Configuration") is ``dBm ~= raw / 1.9 - 127``; it is an approximation, not a
-calibration.  255 is never reported by real radios (``../shared/data/radio-status``), so values
-are clipped to 0..254.
+calibration.  255 is never reported by real radios (the reference flights' SiK RADIO_STATUS
+logs; ``tests/conftest.py`` says where the tests find them), so values are clipped to 0..254.
 """
 
 from __future__ import annotations

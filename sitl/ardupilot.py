@@ -1,7 +1,7 @@
 """Real ArduPilot SITL behind the harness: ``mavswarm sitl --autopilot arducopter``.
 
 Each mobile vehicle of the scenario is one ``arducopter`` process, started as sim_vehicle.py
-starts it (DESIGN.md, "Real ArduCopter SITL, as measured")::
+starts it (docs/design.md, "Real ArduCopter SITL, as measured")::
 
     arducopter -w --model + --speedup S -I k --home LAT,LON,ALT,0 --sysid N \\
         --defaults copter.parm[,more.parm] [--base-port P]

@@ -1,4 +1,4 @@
-"""Writers shared by every run directory (DESIGN.md, "Outputs of a run")."""
+"""Writers shared by every run directory (docs/design.md, "Outputs of a run")."""
 
 from __future__ import annotations
 

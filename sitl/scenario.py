@@ -3,9 +3,9 @@
 A scenario is read and checked completely before anything starts: a bad file fails with the
 file, the key and what was expected (:class:`ScenarioError`), never halfway through a run.
 
-Coordinates are metres east and north of the shared geodetic ``origin`` (DESIGN.md, "Frames and
-coordinates"); each vehicle's home is the origin offset by its start position, so simulated
-vehicles, like separate ArduPilot instances, each have their own EKF origin.
+Coordinates are metres east and north of the shared geodetic ``origin`` (docs/design.md,
+"Frames and the shared origin"); each vehicle's home is the origin offset by its start position, so
+simulated vehicles, like separate ArduPilot instances, each have their own EKF origin.
 
 Example (every table but ``vehicles`` is optional)::
 

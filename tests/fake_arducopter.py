@@ -1,12 +1,13 @@
 """A stand-in for ArduPilot's ``arducopter`` SITL binary, for tests on machines without one.
 
 It takes the flags the harness passes (``-w --model M --speedup S -I N --home LAT,LON,ALT,YAW
---defaults a.parm[,b.parm] --sysid N [--base-port P]``) and behaves as DESIGN.md says real SITL
-does where a client can tell: MAVLink 2 on TCP ``base + 10 N`` (SERIAL0) and ``+2``/``+3``
-(SERIAL1/2), one client per port, the simulation (a ``sitl.vehicle.SimVehicle``) boots only
-when the first client connects to SERIAL0, nothing but HEARTBEAT is streamed until asked,
-``eeprom.bin`` and ``logs/`` appear in the working directory, SITL-like lines on stdout.
-Unknown flags print a usage and exit 1, as SITL does.  It binds 127.0.0.1 only.
+--defaults a.parm[,b.parm] --sysid N [--base-port P]``) and behaves as real SITL does where a
+client can tell (docs/design.md, "Real ArduCopter SITL, as measured"): MAVLink 2 on TCP
+``base + 10 N`` (SERIAL0) and ``+2``/``+3`` (SERIAL1/2), one client per port, the simulation (a
+``sitl.vehicle.SimVehicle``) boots only when the first client connects to SERIAL0, nothing but
+HEARTBEAT is streamed until asked, ``eeprom.bin`` and ``logs/`` appear in the working directory,
+SITL-like lines on stdout.  Unknown flags print a usage and exit 1, as SITL does.  It binds
+127.0.0.1 only.
 
 ``FAKE_ARDUCOPTER_EXIT=N`` makes it exit with status N right after parsing (a broken build).
 """

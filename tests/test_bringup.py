@@ -1,4 +1,5 @@
-"""The agent's bring-up follows what real ArduCopter SITL does (DESIGN.md, "as measured").
+"""The agent's bring-up follows real ArduCopter SITL (docs/design.md, "Real ArduCopter SITL,
+as measured").
 
 Against the simulated vehicle in its realistic warm-up (first HEARTBEAT at 2 s, GPS at 11 s,
 EKF origin at 21 s, arming possible from 43 s) on the fast simulator: no stream until the
@@ -192,8 +193,8 @@ def _bringup_via_arducopter_backend(tmp_path, binary, speedup, timeout):
                     reason=f"no ArduPilot SITL binary: set {ENV_BIN} to build/sitl/bin/"
                            f"arducopter of an ArduPilot checkout to run this test")
 def test_bringup_against_real_arducopter(tmp_path):
-    # speedup 5: the EKF is ready after about 9 s wall (DESIGN.md); the agent retries on wall
-    # time, about every 1-1.5 s
+    # speedup 5: the EKF is ready after about 9 s wall (docs/design.md, "Real ArduCopter SITL,
+    # as measured"); the agent retries on wall time, about every 1-1.5 s
     st, kinds = _bringup_via_arducopter_backend(tmp_path, real_ardupilot_bin(), 5.0, 120)
     assert st["counters"]["refused"] >= 1   # real SITL refuses arming while the EKF warms up
     assert any(s.startswith("PreArm") for s in st["autopilot_texts"])

@@ -238,7 +238,8 @@ def test_sinr_no_interference_and_bands():
 
 
 def test_paper_model_at_most_one_link_above_unit_sinr():
-    # DESIGN.md: under (22) as printed, two links with SINR >= 1 would need 2T >= 2 sigma + 2T.
+    # docs/design.md, "Interference": under (22) as printed, two links with SINR >= 1 would
+    # need 2T >= 2 sigma + 2T.
     rng = np.random.default_rng(1)
     for _ in range(200):
         n = 8

@@ -45,10 +45,9 @@ def test_perturbation_is_rademacher():
 
 
 def test_estimate_16_is_minus_the_gradient_with_the_documented_bias():
-    # DESIGN.md's check: a 15 m link (exponent 3, so dl/dx = +0.869), eps = 5 m, both ends
-    # perturbed.  The exact mean of (16) over every combination of Delta_i, Delta_j is -0.811:
-    # the sign is that of -dl/dx and the second-order bias is 6.7%, DESIGN.md's "about 7%"
-    # (its quoted -0.853 would be a 2% bias; the enumeration here is exact).
+    # docs/design.md, "Section IV as printed": a 15 m link (exponent 3, so dl/dx = +0.869),
+    # eps = 5 m, both ends perturbed.  The exact mean of (16) over every combination of
+    # Delta_i, Delta_j is -0.811: the sign is that of -dl/dx and the second-order bias is 6.7%.
     xi, xj, eps = np.array([0.0, 0.0]), np.array([15.0, 0.0]), 5.0
     dl_dx = 30.0 / (math.log(10) * 15.0)
     assert dl_dx == pytest.approx(0.869, abs=1e-3)
