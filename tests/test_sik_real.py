@@ -1,4 +1,4 @@
-"""The SiK emulation against the two real flights in shared/data/radio-status.
+"""The SiK emulation against the two real reference flights' RADIO_STATUS logs (conftest.py).
 
 Endpoint B flies the real flight's distance profile (``dist_3d_m`` of each CSV row, at the
 CSV's times); the channel is ``radio_sim.channel.ChannelModel`` with its defaults (log-distance
