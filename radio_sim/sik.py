@@ -239,8 +239,8 @@ class SikParams:
 
 #: Empirical calibrations of radio pairs.  "ubc-2018": the reference flights' SiK RADIO_STATUS
 #: logs (A = ground radio, B = vehicle radio; tests/conftest.py says where the tests find them):
-#: B's RSSI register reads low and
-#: compressed (remrssi 20-50, a few raw units per decade) while A reads normally.
+#: B's RSSI register reads low and compressed (remrssi 20-50, a few raw units per decade) while
+#: A reads normally.
 PRESETS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
     "ubc-2018": (
         {"noise_floor_dbm": -117.5},
