@@ -401,11 +401,12 @@ def test_the_guard_holds_weak_unmeasured_links_and_only_with_a_known_neighbour()
                       algorithm=alg, workspace=np.array([[-500.0, -500.0], [500.0, -500.0],
                                                          [500.0, 500.0], [-500.0, 500.0]]))
     a = Agent(cfg)
-    assert alg.guard_level_db == 17.0
+    assert alg.guard_level_db == 18.0
     a.x = np.array([0.0, 0.0])
     a.neighbour_pos = {2: np.array([-100.0, 0.0]), 3: np.array([0.0, -100.0]),
                        4: np.array([100.0, 100.0])}
-    # 2: 16.5 dB over two pairs (weak); 3: never measured; 4: 18 dB; 5: weak, position unknown
+    # 2: 16.5 dB over two pairs (weak); 3: never measured; 4: 18 dB (at the level, not below);
+    # 5: weak, position unknown
     a._levels = {2: [16.0, 17.0], 3: [None, None], 4: [18.0], 5: [10.0]}
     assert a._weak_links() == [2, 3]
     # Desired: 10 m east and north; the guard allows no move away from 2 (west) or 3 (south).
