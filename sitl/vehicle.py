@@ -2,9 +2,9 @@
 
 ``SimVehicle`` imitates the MAVLink surface of one ArduCopter 4.x SITL instance closely enough
 that a client (pymavlink, MAVSDK, the onboard agent) cannot tell it from the real one in the
-ways DESIGN.md lists.  Like h11 for HTTP it owns no socket and reads no clock: the caller hands
-it the bytes that arrived on one of its serial ports with the current time, and asks it for the
-bytes due out of each port up to a time.
+ways docs/design.md lists ("Real ArduCopter SITL, as measured").  Like h11 for HTTP it owns
+no socket and reads no clock: the caller hands it the bytes that arrived on one of its serial
+ports with the current time, and asks it for the bytes due out of each port up to a time.
 
 Driving it::
 
@@ -120,7 +120,7 @@ class Warmup:
     ready: float = 3.0   #: EKF using GPS; pre-arm checks pass
 
 
-#: Real ArduCopter SITL at speedup 1 (DESIGN.md, "Real ArduCopter SITL, as measured").
+#: Real ArduCopter SITL at speedup 1 (docs/design.md, "Real ArduCopter SITL, as measured").
 REALISTIC_WARMUP = Warmup(boot=2.0, gps=11.0, origin=21.0, ready=43.0)
 
 
