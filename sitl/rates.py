@@ -315,9 +315,11 @@ class RatesReport:
                          f"link-loss failsafes {sum(d['link_lost'].values())}, periods sat "
                          f"out {sum(d['sat_out'].values())}")
         if d.get("link_range_m"):
+            c = d["constraints"]
             lines.append(f"  radio links planned within {d['link_range_m']:.0f} m (their radios"
                          f" hear each other at the floor); longest flown "
-                         f"{d['constraints'].get('longest_radio_link_m', 0.0):.0f} m; Floodmin"
+                         f"{c.get('longest_radio_link_settled_m', 0.0):.0f} m at the waypoints, "
+                         f"{c.get('longest_radio_link_m', 0.0):.0f} m on the way; Floodmin"
                          f" complete in {100 * d['floodmin_complete']:.1f}% of agent-periods")
         lines.append(f"  coverage cost (windowed): {d['cost_first']:.0f} -> {d['cost_last']:.0f}"
                      f"; flight time {d['flight_s'] / 60:.1f} min; simulated in "
@@ -401,15 +403,20 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
         FailingProjections(gcs, failing)
     mobile = np.array([not v.fixed for v in sc.vehicles])
     checks = {"samples": 0, "outside_fence": 0, "too_close": 0, "min_separation_m": math.inf,
-              "longest_radio_link_m": 0.0}
+              "longest_radio_link_m": 0.0, "longest_radio_link_settled_m": 0.0}
     radio_ij = np.array([(sc.index(a), sc.index(b)) for a, b in sc.links], int).reshape(-1, 2)
+
+    def longest_link() -> float:
+        pos = sim.positions()
+        return float(np.linalg.norm(pos[radio_ij[:, 0], :2] - pos[radio_ij[:, 1], :2],
+                                    axis=1).max()) if len(radio_ij) else 0.0
 
     def check(now: float) -> None:
         pos = sim.positions()
         o, c, sep = constraint_violations(pos, mobile, sc.workspace, setup.min_separation_m)
-        if len(radio_ij):
-            checks["longest_radio_link_m"] = max(checks["longest_radio_link_m"], float(
-                np.linalg.norm(pos[radio_ij[:, 0], :2] - pos[radio_ij[:, 1], :2], axis=1).max()))
+        # in flight: the ends of a link arrive at different times, so it can be up to a
+        # step longer than planned on the way
+        checks["longest_radio_link_m"] = max(checks["longest_radio_link_m"], longest_link())
         checks["samples"] += 1
         checks["outside_fence"] += o
         checks["too_close"] += c
@@ -420,6 +427,9 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
     samples: list[dict[int, int]] = []
 
     def sample(now: float) -> None:
+        # a period's start: every vehicle has flown the last period's move to its waypoint
+        checks["longest_radio_link_settled_m"] = max(checks["longest_radio_link_settled_m"],
+                                                    longest_link())
         dp = agents[setup.dest].data
         samples.append(dict(dp.delivered(setup.dest)) if dp is not None else {})
         if progress is not None and len(samples) > 1:
@@ -516,7 +526,7 @@ def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
                         "max_solve_s": float(np.max(solve)) if solve else math.nan,
                         "all_acked": sum(r.get("ack_latency_s") is not None
                                          for r in projections)},
-        "link_range_m": setup.link_range(sc),
+        "link_range_m": setup.link_range(sc), "max_step_m": setup.max_step_m,
         "floodmin_complete": sum(r["floodmin_complete"] for r in rows)
         / max(1, sum(r["agents_in_period"] for r in rows)),
         "floor": {"dbm": setup.min_level_dbm,

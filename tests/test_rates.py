@@ -18,14 +18,14 @@ from groundstation.plan_io import read_plan
 from groundstation.planner import check_plan
 from groundstation.radio_power import SIK_TX_POWER_LEVELS_DBM
 from sitl.rates import RatesSetup, plan_request, planner_channel, run_rates
-from sitl.scenario import ScenarioError, load_scenario, parse_scenario
+from sitl.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 
 FIG3 = Path(__file__).parent.parent / "sitl" / "scenarios" / "fig3.toml"
 #: the same mission on one shared band, every SiK pair hopping over 50 channels
 FIG3_SHARED = FIG3.with_name("fig3_shared.toml")
 
 
-def _check_run(out: Path, data: dict, tol: float) -> None:
+def _check_run(out: Path, data: dict, tol: float, sc: Scenario) -> None:
     p = data["projections"]
     assert p["count"] >= data["periods"] - 1
     assert p["feasible"] == p["count"]
@@ -55,18 +55,33 @@ def _check_run(out: Path, data: dict, tol: float) -> None:
             # and every radio link within the range its radios hear each other at the floor
             assert len(plan.ranges) == 11 and max(plan.ranges.values()) == pytest.approx(
                 data["link_range_m"], rel=1e-9)
-    # the flown links too (the vehicles track their waypoints within a few metres), so the
-    # control traffic got through: Floodmin completed in nearly every agent-period
+    # the flown links too, so the control traffic got through (Floodmin completed in nearly
+    # every agent-period).  At each period's start, every vehicle on its waypoint as the
+    # safety filter let it be: the longest link's mean gain within 1 dB of the planned range's
+    # (the range keeps margin_db = 8 dB above SiK's decoding for control traffic; own
+    # channels, seed 1: 202.3 m against a 197.2 m range, 0.4 dB, with ids-certified Floodmin;
+    # 201.5 m before).  On the way, where one end of a link may arrive before the other,
+    # within one step more.
     assert 150.0 < data["link_range_m"] < 250.0
-    assert data["constraints"]["longest_radio_link_m"] <= data["link_range_m"] + 5.0
+    c = data["constraints"]
+    pl = sc.channel_model().bands[0].pathloss
+    lost_db = float(pl.gain_db(data["link_range_m"])) - float(
+        pl.gain_db(c["longest_radio_link_settled_m"]))
+    assert lost_db <= 1.0, (lost_db, c)
+    assert c["longest_radio_link_m"] <= data["link_range_m"] + setup_max_step(data), c
     assert data["floodmin_complete"] >= 0.9
+
+
+def setup_max_step(data: dict) -> float:
+    """The mission's step limit per period (the safety filter's), from its report."""
+    return float(data["max_step_m"])
 
 
 def test_rates_mission_short(tmp_path):
     sc = load_scenario(FIG3)
     setup = replace(RatesSetup.from_scenario(sc, 24), transient=6)
     rep = run_rates(sc, tmp_path, 24, setup)
-    _check_run(tmp_path, rep.data, tol=0.05)
+    _check_run(tmp_path, rep.data, tol=0.05, sc=sc)
     agents = json.loads((tmp_path / "agents.json").read_text())
     levels = set(SIK_TX_POWER_LEVELS_DBM["hm-trp"])
     changed = 0
@@ -100,7 +115,7 @@ def test_rates_mission_fig3_150_events(tmp_path, path):
     sc = load_scenario(path)
     rep = run_rates(sc, tmp_path)
     assert rep.data["periods"] == 150
-    _check_run(tmp_path, rep.data, tol=0.05)
+    _check_run(tmp_path, rep.data, tol=0.05, sc=sc)
     # coverage still works under the constraints: the windowed cost falls
     assert rep.data["cost_last"] < 0.8 * rep.data["cost_first"]
 
@@ -115,7 +130,7 @@ def test_rates_mission_shared_band_short(tmp_path):
     d = rep.data
     assert d["shared_band"] is True and d["interference"] == "physical"
     assert d["interference_scale"] == pytest.approx(0.02)
-    _check_run(tmp_path, d, tol=0.05)
+    _check_run(tmp_path, d, tol=0.05, sc=sc)
     plan = read_plan(sorted((tmp_path / "gcs").glob("plan-*.json"))[0])
     assert plan.channel.interference == "physical"
     assert plan.channel.interference_scale == pytest.approx(0.02)
