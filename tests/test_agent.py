@@ -214,6 +214,20 @@ def test_a_spare_round_makes_up_for_a_lost_floodmin_message(diameter):
         assert all(np.linalg.norm(r.u1) > 0 for r in agents[3].records)
 
 
+def _deaf_to_floodmin(agent: Agent) -> None:
+    """``agent`` hears no Floodmin message from now on (its neighbours hear it)."""
+    from onboard.protocol import Floodmin
+
+    orig = agent._tunnel
+
+    def deaf(m, now, port):
+        if m.get_type() == "TUNNEL" and m.payload_type == Floodmin.TYPE:
+            return
+        orig(m, now, port)
+
+    agent._tunnel = deaf
+
+
 def test_floodmin_ids_certify_what_reach_cannot():
     """The chain of 3 with vehicle 1 deaf to Floodmin, as above, but the agents know the
     team: the middle agent has folded in 1's, 3's and its own values, so it and vehicle 3
@@ -221,7 +235,6 @@ def test_floodmin_ids_certify_what_reach_cannot():
     neither the middle nor, without a diameter, vehicle 3; vehicle 1, which heard nobody,
     still never completes.  And a spare round is not needed: the ids lost in round 1 arrive in
     round 2."""
-    from onboard.protocol import Floodmin
 
     sc = line_scenario(3, spacing_m=40.0, seed=2)
     team = (1, 2, 3)
@@ -229,14 +242,7 @@ def test_floodmin_ids_certify_what_reach_cannot():
                                                 floodmin_lost_periods=0))
     P = _announce(sim, agents, [np.array([150.0, 10.0])] * 4)
     end = agents[1]
-    orig = end._tunnel
-
-    def deaf(m, now, port):
-        if m.get_type() == "TUNNEL" and m.payload_type == Floodmin.TYPE:
-            return
-        orig(m, now, port)
-
-    end._tunnel = deaf
+    _deaf_to_floodmin(end)
     sim.run_until(START + 3 * P + 1.0)
     assert len(end.records) == 3
     assert not any(r.floodmin_complete for r in end.records)
@@ -301,21 +307,13 @@ def test_floodmin_diameter_must_fit_the_rounds():
 def test_floodmin_reach_never_certifies_what_was_not_heard():
     """Reach is 1 + the least reach among the neighbours: a neighbour that only ever sent
     reach 0 (it heard nobody) caps this agent at 1 hop, whatever else arrives."""
-    from onboard.protocol import Floodmin
 
     sc = line_scenario(3, spacing_m=40.0, seed=2)
     sim, agents = _team(sc, alg=AlgorithmParams(floodmin_copies=1, floodmin_diameter=2))
     P = _announce(sim, agents, [np.array([150.0, 10.0])] * 4)
     # vehicle 1 hears nothing from the middle: its messages all say reach 0
     end = agents[1]
-    orig = end._tunnel
-
-    def deaf(m, now, port):
-        if m.get_type() == "TUNNEL" and m.payload_type == Floodmin.TYPE:
-            return
-        orig(m, now, port)
-
-    end._tunnel = deaf
+    _deaf_to_floodmin(end)
     sim.run_until(START + 3 * P + 1.0)
     assert not any(r.floodmin_complete for r in end.records)
     # the middle agent's reach: 1 + min(reach of 1 = 0, reach of 3) = 1 < 2

@@ -29,6 +29,14 @@ def _mission(out: Path, *args: str) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+def _flown(out: Path, *args: str, timeout: float) -> tuple[str, dict]:
+    """A whole mission's output and its report, after checking it ended well."""
+    p = _mission(out, *args)
+    text, _ = p.communicate(timeout=timeout)
+    assert p.returncode == 0, text
+    return text, json.loads((out / "report.json").read_text())
+
+
 def _pids(out: Path) -> dict[str, int]:
     """Every process the mission started, by the PIDs their own files give."""
     pids = {"sitl": json.loads((out / "sitl" / "endpoints.json").read_text())["pid"],
@@ -56,10 +64,7 @@ def _records(out: Path, vid: int) -> list[dict]:
 
 def test_mission_small_at_speedup_5(tmp_path):
     out = tmp_path / "m"
-    p = _mission(out, "--speedup", "5", "--lead", "30")
-    text, _ = p.communicate(timeout=240)
-    assert p.returncode == 0, text
-    rep = json.loads((out / "report.json").read_text())
+    text, rep = _flown(out, "--speedup", "5", "--lead", "30", timeout=240)
     assert rep["periods_run"] == 6 and rep["speedup"] == 5
     for vid, a in rep["per_agent"].items():
         assert a["periods"] == 6, (vid, text)
@@ -133,9 +138,7 @@ def test_speedup_1_and_5_give_the_same_decisions(tmp_path):
     runs = {}
     for s in ("1", "5"):
         out = tmp_path / f"s{s}"
-        p = _mission(out, "--speedup", s, "--lead", "20", "--periods", "4")
-        text, _ = p.communicate(timeout=400)
-        assert p.returncode == 0, text
+        _flown(out, "--speedup", s, "--lead", "20", "--periods", "4", timeout=400)
         runs[s] = {vid: _records(out, vid) for vid in (2, 3, 4)}
     for vid in (2, 3, 4):
         a, b = runs["1"][vid], runs["5"][vid]
@@ -149,11 +152,7 @@ def test_speedup_1_and_5_give_the_same_decisions(tmp_path):
 @pytest.mark.skipif(not os.environ.get("MAVSWARM_ARDUPILOT_BIN"),
                     reason="needs a real arducopter SITL binary ($MAVSWARM_ARDUPILOT_BIN)")
 def test_mission_small_on_real_arducopter(tmp_path):
-    out = tmp_path / "m"
-    p = _mission(out, "--autopilot", "arducopter", "--lead", "60")
-    text, _ = p.communicate(timeout=900)
-    assert p.returncode == 0, text
-    rep = json.loads((out / "report.json").read_text())
+    _, rep = _flown(tmp_path / "m", "--autopilot", "arducopter", "--lead", "60", timeout=900)
     assert rep["periods_run"] == 6
     for vid, a in rep["per_agent"].items():
         assert a["periods"] == 6 and a["floodmin_complete"] == 1.0, vid
