@@ -182,7 +182,11 @@ def test_small_team_pooled_runs_track_the_oracle(tmp_path):
     # - cost fall 0.078 | 0.107 (SE 0.02): the team moves to the events, 300 m off (bound
     #   0.25);
     # - cost ratio 1.05 | 1.03 (per seed sd 0.11, SE 0.04; the first 40 periods of ten
-    #   60-period runs gave 1.20): SPSA's noisy steps cost a little coverage (bound 1.35);
+    #   60-period runs gave 1.20): SPSA's noisy steps cost a little coverage (bound 1.35).
+    #   With the connectivity guard at h_1 - 2 dB (now the default) and Floodmin certified by
+    #   ids, seeds 1-9 give 1.25 (per seed 0.98-1.38, sd 0.15, SE 0.05): the guard slows the
+    #   team's approach in these 40 periods, and the bound is now 2 SE above that mean, not 3
+    #   (fig1's own cost goal, at period 300, holds: docs/network.md);
     # - mean link ratio 1.12 | 1.16 (seeds 11-20; per seed sd 0.10, SE 0.03): stretched
     #   like the oracle's, not broken (bound 0.3);
     # - SPSA's weakest link after the transient minus the oracle's, +1.4 | -0.6 dB (mean
