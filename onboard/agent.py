@@ -1109,7 +1109,7 @@ class Agent:
         if reach:
             self._reach = max(self._reach, 1 + min(reach))
 
-    def _note_seen(self) -> None:
+    def _note_seen(self, now: float) -> None:
         """After a flood: which robots' ids came, and which are presumed lost (none of their
         ids reached this agent for ``floodmin_lost_periods`` periods)."""
         alg, k = self.cfg.algorithm, self._k
@@ -1119,7 +1119,7 @@ class Agent:
             self._seen_k[i] = k
             if i in self.presumed_lost:
                 self.presumed_lost.discard(i)
-                self._event(self._phase_now, "robot back", f"{i} in Floodmin again")
+                self._event(now, "robot back", f"{i} in Floodmin again")
         if alg.floodmin_team is None or alg.floodmin_lost_periods <= 0:
             return
         for i in alg.floodmin_team:
@@ -1127,10 +1127,8 @@ class Agent:
             if i not in self.presumed_lost and k - last >= alg.floodmin_lost_periods:
                 self.presumed_lost.add(i)
                 self.counters["presumed_lost"] += 1
-                self._event(self._phase_now, "robot presumed lost",
+                self._event(now, "robot presumed lost",
                             f"{i}: not in Floodmin for {k - last} periods")
-
-    _phase_now = 0.0
 
     def _flood_certified(self) -> bool:
         """Whether this period's best is the team's: its folded-in ids cover the team (less
@@ -1168,11 +1166,10 @@ class Agent:
                 self._send_xhat(now)
 
     def _leave_phase(self, now: float, phase: str) -> None:
-        self._phase_now = now
         kind, pair = self._split(phase)
         if kind == "flood":
             self._fold()
-            self._note_seen()
+            self._note_seen(now)
             if not self._flood_certified():
                 self._flood_complete = False
         elif kind == "dwell1":
