@@ -489,6 +489,9 @@ def report_text(d: dict[str, Any]) -> str:
         fs = ", ".join(f"{e['kind']} ({e.get('detail', '')})" for e in a["failsafes"]) or "none"
         lines.append(f"  agent {vid}: {a['periods']} periods, Floodmin "
                      f"{100 * a['floodmin_complete']:.0f}%, failsafes: {fs}; exit {a['exit']}")
+    if d.get("landed"):
+        lines.append("  landed (LAND, disarmed): " + ", ".join(
+            f"{vid} {'yes' if ok else 'NO'}" for vid, ok in d["landed"].items()))
     for vid, dd in d["exited_early"].items():
         lines.append(f"  agent {vid} EXITED EARLY (status {dd['returncode']}) after period "
                      f"{dd['last_period']}")

@@ -92,9 +92,10 @@ def test_mission_small_at_speedup_5(tmp_path):
 @pytest.mark.slow
 def test_one_agent_killed_mid_mission(tmp_path):
     """Robot 4's agent is killed in period 2.  The others fly on: its neighbours log it
-    silent, Floodmin presumes it lost and completes again, and the report names it."""
+    silent, Floodmin presumes it lost and completes again, and the report names it.  At the
+    end every robot is landed (``--at-end land``), the one without its agent too."""
     out = tmp_path / "m"
-    p = _mission(out, "--speedup", "5", "--lead", "30")
+    p = _mission(out, "--speedup", "5", "--lead", "30", "--at-end", "land")
     try:
         deadline = time.monotonic() + 120
         while True:
@@ -114,6 +115,7 @@ def test_one_agent_killed_mid_mission(tmp_path):
     assert p.returncode == 1, text            # an agent exited early
     rep = json.loads((out / "report.json").read_text())
     assert "4" in rep["exited_early"], text
+    assert rep["landed"] == {"2": True, "3": True, "4": True}, text
     assert "agent 4 EXITED EARLY" in text
     for vid in (1, 2, 3):
         recs = _records(out, vid)
