@@ -269,18 +269,7 @@ def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
     sim.run_until(t_end)
     sim.close()
     wall = time.perf_counter() - wall0
-    n = len(sc.vehicles)
-    traj = np.full((len(events) + 1, n, 2), np.nan)
-    for idx, spec in enumerate(sc.vehicles):
-        a = agents[spec.id]
-        traj[0, idx] = spec.position
-        if spec.fixed:
-            traj[:, idx] = spec.position
-            continue
-        for r in a.records:
-            if 0 <= r.k < len(events):
-                traj[r.k + 1, idx] = r.new_x
-    hold_missing(traj)
+    traj = trajectory(sc, agents, len(events))
     info = {"wall_s": wall, "simulated_s": t_end, "realtime_factor": t_end / wall,
             "period_s": period, "flight_s": len(events) * period}
     return traj, agents, info
@@ -301,6 +290,22 @@ def floodmin_complete(agents: dict[int, Agent]) -> float:
 def guard_share(agents: dict[int, Agent]) -> float:
     """Share of the mobile agents' periods in which the connectivity guard held a link."""
     return _share_of_periods(agents, lambda r: r.guarded)
+
+
+def trajectory(sc: Scenario, agents: dict[int, Any], periods: int) -> np.ndarray:
+    """``x^k`` (K+1, n, 2) from the agents' period records (``new_x`` of period k is
+    ``x^{k+1}``); fixed nodes at their positions, periods a robot did not run held."""
+    traj = np.full((periods + 1, len(sc.vehicles), 2), np.nan)
+    for idx, spec in enumerate(sc.vehicles):
+        traj[0, idx] = spec.position
+        if spec.fixed:
+            traj[:, idx] = spec.position
+            continue
+        for r in agents[spec.id].records:
+            if 0 <= r.k < periods:
+                traj[r.k + 1, idx] = r.new_x
+    hold_missing(traj)
+    return traj
 
 
 def hold_missing(traj: np.ndarray) -> None:

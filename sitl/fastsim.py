@@ -223,10 +223,7 @@ class FastSim:
         self._nodes: list[_Node] = []
         self._heap: list[tuple[float, int, int]] = []
 
-        ports: dict[int, dict[str, int]] = {v.id: {} for v in scenario.vehicles}
-        for a, b in scenario.links:
-            ports[a][f"link{a}-{b}"] = b
-            ports[b][f"link{a}-{b}"] = a
+        ports = scenario.radio_ports()
         tlog_dir = self.run_dir
         if tlog_dir is not None:
             tlog_dir.mkdir(parents=True, exist_ok=True)

@@ -86,21 +86,11 @@ class Kit:
     period_s: float
 
 
-def radio_ports(sc: Scenario) -> dict[int, dict[str, int]]:
-    """Each node's radio ports, ``link<a>-<b>`` -> neighbour, in the scenario's link order
-    (the fast simulator's names and order)."""
-    ports: dict[int, dict[str, int]] = {v.id: {} for v in sc.vehicles}
-    for a, b in sc.links:
-        ports[a][f"link{a}-{b}"] = b
-        ports[b][f"link{a}-{b}"] = a
-    return ports
-
-
 def kit_configs(sc: Scenario, setup: ConnectivitySetup, mission_start: float,
                 key: bytes | None) -> dict[int, AgentConfig]:
     """Every node's agent configuration, as the fast simulator builds it, for a mission
     whose period 0 starts at ``mission_start`` (Unix time)."""
-    ports = radio_ports(sc)
+    ports = sc.radio_ports()
     return {v.id: sim_agent_config(sc, v, ports[v.id], mission_start - MISSION_START_S, setup,
                                    key) for v in sc.vehicles}
 

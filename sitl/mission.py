@@ -54,9 +54,9 @@ from sitl.connectivity import (
     _seed_result,
     _worst_plots,
     draw_events,
-    hold_missing,
     run_oracle,
     seed_figures,
+    trajectory,
 )
 from sitl.kit import Kit, agent_command, write_kit
 from sitl.scenario import Scenario, load_scenario
@@ -255,6 +255,11 @@ def launch(sc_path: Path, out: Path, opts: MissionOptions) -> Mission:
         raise
 
 
+def _failsafes(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """An agent's logged state changes into a failsafe state."""
+    return [e for e in events if any(f"-> {s}" in e.get("kind", "") for s in FAILSAFE_STATES)]
+
+
 def _rows(m: Mission) -> list[dict[str, Any]]:
     """What the live view shows of each agent (from its status.json and metrics.json)."""
     rows = []
@@ -273,8 +278,7 @@ def _rows(m: Mission) -> list[dict[str, Any]]:
             "position": st.get("position"), "rel_alt": st.get("rel_alt"),
             "min_gain_db": min(gains) if gains else None,
             "floodmin": None if last is None else last["floodmin_complete"],
-            "failsafes": sum(1 for e in evs if any(f"-> {s}" in e.get("kind", "")
-                                                   for s in FAILSAFE_STATES)),
+            "failsafes": len(_failsafes(evs)),
         })
     return rows
 
@@ -403,26 +407,13 @@ def report(m: Mission, codes: dict[str, int | None]) -> dict[str, Any]:
     n_periods = max(ks) + 1 if ks else 0
     n_periods = min(n_periods, setup.periods)
     events = draw_events(sc, setup.periods, sc.seed)[:max(n_periods, 1)]
-    traj = np.full((len(events) + 1, len(sc.vehicles), 2), np.nan)
-    for idx, v in enumerate(sc.vehicles):
-        traj[0, idx] = v.position
-        if v.fixed:
-            traj[:, idx] = v.position
-            continue
-        for r in agents[v.id].records:
-            if 0 <= r.k < len(events):
-                traj[r.k + 1, idx] = r.new_x
-    hold_missing(traj)
+    traj = trajectory(sc, agents, len(events))
     st = replace(setup, periods=len(events), window=min(setup.window, len(events)))
     otraj = run_oracle(sc, events, st)
     info = {"wall_s": 0.0, "flight_s": n_periods * kit.period_s}
     result = _seed_result(sc, events, traj, otraj, agents, info, st)
     figs = seed_figures(sc, result, st, m.opts.transient)
-    failsafes = {}
-    for vid in m.agent_ids:
-        evs = m.read(vid, "events.json") or []
-        failsafes[vid] = [e for e in evs if any(f"-> {s}" in e.get("kind", "")
-                                                 for s in FAILSAFE_STATES)]
+    failsafes = {vid: _failsafes(m.read(vid, "events.json") or []) for vid in m.agent_ids}
     own_gains = [g for a in agents.values() if not a.cfg.fixed for r in a.records
                  for lk in r.links.values() for g in lk.values()
                  if isinstance(g, int | float)]

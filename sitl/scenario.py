@@ -153,6 +153,15 @@ class Scenario:
                 return i
         raise KeyError(f"no vehicle with id {vehicle_id}")
 
+    def radio_ports(self) -> dict[int, dict[str, int]]:
+        """Each node's radio ports, ``link<a>-<b>`` -> neighbour, in the scenario's link
+        order (the fast simulator's port names; the order of an agent's ``--radio``s)."""
+        ports: dict[int, dict[str, int]] = {v.id: {} for v in self.vehicles}
+        for a, b in self.links:
+            ports[a][f"link{a}-{b}"] = b
+            ports[b][f"link{a}-{b}"] = a
+        return ports
+
     def positions(self) -> np.ndarray:
         """Start positions, n x 3 (east, north, up) in the shared frame."""
         return np.array([[v.east_m, v.north_m, v.altitude_m] for v in self.vehicles])
