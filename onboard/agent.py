@@ -28,7 +28,8 @@ autopilot's GPS-derived ``SYSTEM_TIME``; period ``k`` starts at ``mission_start 
 ======= ===================================================================================
 flood   Floodmin over the radio links (``floodmin_rounds`` rounds) to agree on ``i*`` (6)
 move1   fly to ``x - eps Delta``
-dwell1  filters reset; after their settle time, collect RSSI; snapshot ``h^1`` at the end
+dwell1  once arrived (below), filters reset; after their settle time, collect RSSI;
+        snapshot ``h^1`` at the end
 move2   fly to ``x + eps Delta``
 dwell2  same, snapshot ``h^2``; compute (16)-(18), add (5) if ``i*``, safety filter, set
         the new ``x``
@@ -56,6 +57,20 @@ SPSA connectivity step is added as well.  On the ground port the agent also send
 
 With ``PeriodTiming.pairs = m > 1`` the four phases move1..dwell2 repeat ``m`` times with a
 fresh ``Delta`` each (``move1#2`` ...), and the update uses the mean of the ``m`` estimates.
+
+Arrival: a dwell measures only where the vehicle has arrived, never en route.  Its settling
+(the filters' reset, after which ``FilterParams.settle_s`` of readings are ignored) starts
+when the vehicle is within ``ARRIVAL_TOLERANCE_M`` of the setpoint and slower than
+``ARRIVAL_SPEED_MPS`` (the speed from its positions, ``SPEED_WINDOW_S`` apart): at the dwell's
+start if the move took less than ``move_s``, later if it took more (``moves_slow``).  A
+vehicle that has not arrived when the rest of the dwell could no longer give
+``MIN_DWELL_READINGS`` reports after the settle (at ``radio_heartbeat_hz``) has its dwell's
+measurement dropped: the event ``move late``, ``moves_late`` counted, and that perturbation
+pair gives no estimate this period (``PeriodRecord.late``).  The update then averages the other
+pairs' estimates, or has no connectivity step; the coverage step is taken as ever, and the
+guard treats a link measured in no pair as unmeasured.  A fixed node has always arrived.  (A
+neighbour's own late arrival is not known here: its link's readings in this agent's dwell may
+still include its last metre.)
 
 Floodmin: every round's message carries the sender's best ``(dist, id)``, its *reach*, the
 number of hops around the sender that best is known to cover, and the ids it has folded in.
@@ -164,6 +179,20 @@ MAX_EVENTS = 64
 FLOOD_COPY_GAP = 0.3
 #: A change of the autopilot clock's offset larger than this needs a second reading.
 CLOCK_JUMP_S = 5.0
+#: Arrival at a dwell's setpoint (module docstring): within this distance, m.  The settle time
+#: that follows (2 s) covers the last metre of a braking copter, and 1 m is small beside the
+#: perturbations (2-5 m, sqrt(2) eps from x).
+ARRIVAL_TOLERANCE_M = 1.0
+#: ... and slower than this, m/s (horizontal): braking, no longer passing through.
+ARRIVAL_SPEED_MPS = 0.5
+#: The speed is taken over positions at least this far apart (s): GLOBAL_POSITION_INT comes
+#: at 4 Hz and is quantised to ~1 cm, so one interval alone would be noisy.
+SPEED_WINDOW_S = 0.4
+#: Positions older than this say nothing about arrival (s): no arrival without telemetry.
+POSITION_STALE_S = 2.0
+#: Reports a dwell must still have time for after its settle (1 s at the dwell's 4 Hz): a
+#: later arrival drops the dwell's measurement.
+MIN_DWELL_READINGS = 4
 
 #: On a radio port the agent reads only the radio's reports, neighbours' positions and TUNNEL
 #: payloads: neighbours' heartbeats are framed and logged but not decoded, and the legacy
@@ -373,6 +402,9 @@ class PeriodRecord:
     plan: str | None = None
     #: neighbours whose weak links the connectivity guard held this period
     guarded: list[int] = field(default_factory=list)
+    #: perturbation pairs (1-based, as the phase names count them) whose estimate was dropped
+    #: because a move arrived too late to measure (module docstring, Arrival)
+    late: list[int] = field(default_factory=list)
 
 
 class Agent:
@@ -420,6 +452,7 @@ class Agent:
             [[-1e4, -1e4], [1e4, -1e4], [1e4, 1e4], [-1e4, 1e4]])
         self.safety = SafetyFilter(ws, cfg.max_step_m, cfg.min_separation_m)
         self.position: np.ndarray | None = None     # east, north (true, from telemetry)
+        self._track: list[tuple[float, float, float]] = []   # recent (now, east, north)
         self.rel_alt: float | None = None
         self.x: np.ndarray | None = None             # the iterate x_i^k
         self.neighbour_pos: dict[int, np.ndarray] = {}
@@ -455,7 +488,7 @@ class Agent:
         self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0, "refused": 0,
                          "foreign_source": 0, "not_for_us": 0, "bad_position": 0,
                          "event_out_of_range": 0, "clock_jumps": 0, "neighbour_silent": 0,
-                         "presumed_lost": 0}
+                         "presumed_lost": 0, "moves_slow": 0, "moves_late": 0}
         # rate mode (Section V)
         self.data: DataPlane | None = None
         self.powers_dbm: dict[int, float] = {}     # planned ATS4 level per neighbour
@@ -580,6 +613,11 @@ class Agent:
         elif isinstance(ev, Position):
             self.position = np.array([ev.east, ev.north])
             self.rel_alt = ev.rel_alt
+            tr = self._track
+            tr.append((now, ev.east, ev.north))
+            while len(tr) > 2 and now - tr[1][0] > POSITION_STALE_S + SPEED_WINDOW_S:
+                del tr[0]
+            self._arrival(now)
         elif isinstance(ev, Clock):
             off = ev.unix_s - now
             if self.unix_offset is not None and abs(off - self.unix_offset) > CLOCK_JUMP_S:
@@ -857,6 +895,8 @@ class Agent:
             return self._now   # a reply queued while handling input (e.g. the next command)
         t = min(self._next_radio_hb, self.autopilot.deadline(), self._next_setpoint,
                 self._phase_deadline, self._next_xhat, self._next_ground_hb)
+        if self._dwell == "wait" and self._dwelling():
+            t = min(t, self._arrive_by)   # to drop the dwell even if no position comes
         if self.data is not None:
             t = min(t, self.data.deadline())
         for pc in self._at.values():
@@ -913,6 +953,7 @@ class Agent:
                 self._check_links(now)
             if self.state in ("ready", "period"):
                 self._periods(now)
+                self._arrival(now)
         elif self.state == "link_lost":
             self._link_lost(now)
         if self._commanding() and now >= self._next_setpoint and self._setpoint is not None:
@@ -931,7 +972,7 @@ class Agent:
             return
         # SiK reports once per heartbeat it forwards; reports are only needed fast while
         # measuring, and every heartbeat costs airtime on every radio.
-        hz = self.cfg.radio_heartbeat_hz if self._measuring() else \
+        hz = self.cfg.radio_heartbeat_hz if self._dwelling() else \
             self.cfg.radio_idle_heartbeat_hz
         self._next_radio_hb = now + 1.0 / hz
         hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
@@ -953,8 +994,61 @@ class Agent:
             int(now * 1000) & 0xFFFFFFFF, round(g.lat * 1e7), round(g.lon * 1e7), 0,
             round((self.rel_alt or 0.0) * 1000), 0, 0, 0, 65535)
 
-    def _measuring(self) -> bool:
+    def _dwelling(self) -> bool:
         return self.state == "period" and self._phase.startswith("dwell")
+
+    def _measuring(self) -> bool:
+        """In a dwell, arrived: the filters take the readings (after their settle)."""
+        return self._dwell == "settle" and self._dwelling()
+
+    # A dwell's arrival: "" (not in a dwell), "wait" (not arrived yet), "settle" (arrived, the
+    # filters reset then), "late" (not arrived in time: the dwell's measurement is dropped).
+    _dwell = ""
+    _dwell_t0 = 0.0
+    _arrive_by = math.inf
+
+    def speed(self, now: float) -> float | None:
+        """Horizontal speed (m/s) from the vehicle's recent positions (None: unknown)."""
+        tr = self._track
+        if len(tr) < 2 or now - tr[-1][0] > POSITION_STALE_S:
+            return None
+        t1, e1, n1 = tr[-1]
+        for t0, e0, n0 in reversed(tr):
+            if t1 - t0 >= SPEED_WINDOW_S:
+                return math.hypot(e1 - e0, n1 - n0) / (t1 - t0)
+        return None
+
+    def _arrived(self, now: float) -> tuple[bool, float | None, float | None]:
+        """Whether the vehicle is at its setpoint (module docstring); its distance and speed."""
+        if self.cfg.fixed:
+            return True, 0.0, 0.0
+        if self.position is None or self._setpoint is None:
+            return False, None, None
+        d = float(np.linalg.norm(self.position - self._setpoint))
+        v = self.speed(now)
+        ok = v is not None and d <= ARRIVAL_TOLERANCE_M and v < ARRIVAL_SPEED_MPS
+        return ok, d, v
+
+    def _arrival(self, now: float) -> None:
+        """While a dwell waits: start its settling on arrival, or drop it once too late."""
+        if self._dwell != "wait" or not self._dwelling():
+            return
+        ok, d, v = self._arrived(now)
+        if ok:
+            for link in self.links.values():
+                link.reset(now)
+            self._dwell = "settle"
+            if now > self._dwell_t0 + 1e-6:
+                self.counters["moves_slow"] += 1
+        elif now >= self._arrive_by - 1e-9:
+            self._dwell = "late"
+            _, pair = self._split(self._phase)
+            self._late.add(pair)
+            self.counters["moves_late"] += 1
+            where = "no position" if d is None else \
+                f"{d:.1f} m from the setpoint at " + ("?" if v is None else f"{v:.1f}") + " m/s"
+            self._event(now, "move late", f"period {self._k} {self._phase}: {where}; pair "
+                                          f"{pair + 1} gives no estimate")
 
     def _to_start(self, now: float) -> None:
         if self.position is None or self.rel_alt is None:
@@ -1048,6 +1142,8 @@ class Agent:
         self._deltas = [spsa.perturbation(self.rng) for _ in range(self.cfg.timing.pairs)]
         self._delta = self._deltas[0] if self._deltas else np.zeros(2)
         self._u2s: list[np.ndarray] = []
+        self._late: set[int] = set()    # pairs (0-based) with a dwell dropped as late
+        self._dwell = ""
         self._levels: dict[int, list[float | None]] = {}
         self._link_log: dict[int, dict[str, float | None]] = {}
         self._eps = alg.eps(k)
@@ -1156,9 +1252,14 @@ class Agent:
         elif kind == "move2":
             self._setpoint_to(now, self.safety.filter(x + eps * self._delta, here).x)
         elif kind in ("dwell1", "dwell2"):
-            for link in self.links.values():
-                link.reset(now)
+            # the settling starts on arrival (_arrival), at once if the vehicle is there
+            _, into = self._period_of(self.shared_time(now))
+            end = next(e for n, _s, e in self._phases if n == phase)
+            self._dwell, self._dwell_t0 = "wait", now
+            self._arrive_by = now + (end - into) - self.cfg.filter.settle_s \
+                - MIN_DWELL_READINGS / self.cfg.radio_heartbeat_hz
             self._next_radio_hb = min(self._next_radio_hb, now)   # fast reports from now
+            self._arrival(now)
         elif kind == "plan":
             if self.cfg.timing.pairs == 0:
                 self._update(now)
@@ -1173,10 +1274,13 @@ class Agent:
             if not self._flood_certified():
                 self._flood_complete = False
         elif kind == "dwell1":
-            self._h1 = {p: self._snapshot(link) for p, link in self.links.items()}
+            self._h1 = self._dwell_gains()
         elif kind == "dwell2":
-            self._pair_estimate({p: self._snapshot(link) for p, link in self.links.items()},
-                                pair == 0)
+            h2 = self._dwell_gains()
+            if pair not in self._late:
+                self._pair_estimate(h2, pair == 0)
+            elif pair == 0:
+                self._log_links(h2)   # what was measured, None where a dwell was dropped
             if pair == self.cfg.timing.pairs - 1:
                 self._update(now)
         elif kind == "plan":
@@ -1195,6 +1299,19 @@ class Agent:
                     self._event(now, "plan timeout", f"period {self._k}: holding position")
             self._pending = None
 
+    def _dwell_gains(self) -> dict[str, tuple[float | None, float | None]]:
+        """The ending dwell's snapshot of each link (None both ways if it was dropped)."""
+        late = self._dwell != "settle"
+        self._dwell = ""
+        return {p: (None, None) if late else self._snapshot(link)
+                for p, link in self.links.items()}
+
+    def _log_links(self, h2: dict[str, tuple[float | None, float | None]]) -> None:
+        for port, (h2_out, h2_in) in h2.items():
+            h1_out, h1_in = self._h1.get(port, (None, None))
+            self._link_log[self.cfg.radios[port]] = {"h1_out": h1_out, "h2_out": h2_out,
+                                                     "h1_in": h1_in, "h2_in": h2_in}
+
     @staticmethod
     def _snapshot(link: LinkGains) -> tuple[float | None, float | None]:
         e_out, e_in = link.h_out.estimate, link.h_in.estimate
@@ -1209,9 +1326,8 @@ class Agent:
             h1_out, h1_in = self._h1.get(port, (None, None))
             meas.append(spsa.LinkMeasurement(h1_out, h2_out, h1_in, h2_in))
             self._levels.setdefault(self.cfg.radios[port], []).append(meas[-1].level())
-            if log_links:
-                self._link_log[self.cfg.radios[port]] = {"h1_out": h1_out, "h2_out": h2_out,
-                                                         "h1_in": h1_in, "h2_in": h2_in}
+        if log_links:
+            self._log_links(h2)
         self._u2s.append(spsa.connectivity_step(meas, self._eps, self._delta,
                                                 alg.gamma(self._k), alg.kappa_1, alg.h_1,
                                                 alg.penalty, alg.softness_db))
@@ -1221,8 +1337,10 @@ class Agent:
         k, x = self._k, self.x
         gamma = alg.gamma(k)
         link_log = self._link_log
-        # The pairs' estimates averaged: same expectation, variance over the number of pairs.
+        # The pairs' estimates averaged: same expectation, variance over the number of pairs
+        # (a pair dropped as late has none: the others' mean, or no connectivity step).
         u2 = np.mean(self._u2s, axis=0) if self._u2s else np.zeros(2)
+        late = sorted(p + 1 for p in self._late)
         z = self.event_z.get(k)
         i_star = self._best[1] if self._flood_complete else None
         u1 = np.zeros(2)
@@ -1237,7 +1355,7 @@ class Agent:
             self._pending = PeriodRecord(
                 k, x.tolist(), None if z is None else z.tolist(), i_star,
                 self._flood_complete, u1.tolist(), u2.tolist(), x.tolist(), "held", link_log,
-                x_hat=desired.tolist())
+                x_hat=desired.tolist(), late=late)
             self.records.append(self._pending)
         else:
             guard = self._weak_links()
@@ -1245,7 +1363,7 @@ class Agent:
             self.records.append(PeriodRecord(
                 k, x.tolist(), None if z is None else z.tolist(), i_star, self._flood_complete,
                 u1.tolist(), u2.tolist(), res.x.tolist(), res.status, link_log,
-                guarded=guard))
+                guarded=guard, late=late))
         self.event_z.pop(k, None)
         for old in [kk for kk in self.event_z if kk < k]:
             del self.event_z[old]

@@ -49,8 +49,10 @@ Behaviour (ArduCopter sources followed: ``ArduCopter/GCS_MAVLink_Copter.cpp``,
   flies home, loiters RTL_LOIT_TIME and lands; landed and armed without a takeoff, the vehicle
   disarms after DISARM_DELAY.  STABILIZE and ALT_HOLD without RC input descend, as SITL does
   with its throttle stick low.
-* Kinematics: see ``sitl.vehicle_physics`` (point mass, speed/acceleration limits from WPNAV_*,
-  ArduPilot's sqrt controller, fixed physics step ``physics_hz``).  The physics only runs while
+* Kinematics: see ``sitl.vehicle_physics`` (point mass; horizontal position control is
+  ArduCopter 4.7's GUIDED position controller, from WPNAV_SPEED, WPNAV_ACCEL, PSC_JERK_XY,
+  PSC_POSXY_P, PSC_VELXY_*, ATC_INPUT_TC, with a rotor-drag airframe, so that moves of 5-50 m
+  take real ArduCopter's time; fixed physics step ``physics_hz``).  The physics only runs while
   something moves: a vehicle at rest (on the ground, or hovering exactly at its target without
   noise or gusts) costs nothing between its telemetry messages.  Everything happens on the
   physics tick grid, streams included (a message due between ticks goes out at the next one).
@@ -200,12 +202,34 @@ _I32_MIN, _I32_MAX = -(2 ** 31), 2 ** 31 - 1
 #: What a multirotor's motors can reach, m/s.  ArduPilot takes any WPNAV_* or LAND_* speed a
 #: PARAM_SET gives it and asks for it; the airframe, not the autopilot, is what stops short.
 AIRFRAME_SPEED_MAX = 30.0
+#: The same for a horizontal acceleration, m/s^2 (an absurd WPNAV_ACCEL would also make the
+#: shaping's gain PSC_JERK_XY / WPNAV_ACCEL vanish, and the vehicle never start).
+AIRFRAME_ACCEL_MAX = 20.0
+#: Position controller parameters the physics reads, each held to the range ArduPilot documents
+#: (a PARAM_SET beyond it is stored and reported, but a point mass with, say, a negative gain
+#: would fly off to infinity where a real copter would crash): name -> (least, most, scale).
+_PSC_RANGES: dict[str, tuple[float, float, float]] = {
+    "PSC_JERK_XY": (1.0, 20.0, 1.0),
+    "PSC_POSXY_P": (0.5, 2.0, 1.0),
+    "PSC_VELXY_P": (0.1, 6.0, 1.0),
+    "PSC_VELXY_I": (0.02, 1.0, 1.0),
+    "PSC_VELXY_D": (0.0, 1.0, 1.0),
+    "PSC_VELXY_IMAX": (0.0, 4500.0, 0.01),   # cm/s/s
+    "PSC_VELXY_FLTE": (0.0, 100.0, 1.0),
+    "PSC_VELXY_FLTD": (0.0, 100.0, 1.0),
+    "ATC_INPUT_TC": (0.0, 1.0, 1.0),
+}
 
 
 def _airframe(speed: float, least: float) -> float:
     """A commanded speed (m/s) as the airframe flies it: at least ``least``, at most
     :data:`AIRFRAME_SPEED_MAX` (NaN as ``least``)."""
     return min(max(speed, least), AIRFRAME_SPEED_MAX) if speed == speed else least
+
+
+def _within(x: float, least: float, most: float) -> float:
+    """``x`` held to [least, most] (NaN as ``least``)."""
+    return min(max(x, least), most) if x == x else least
 
 
 def _i(x: float, scale: float = 1.0, rounding: bool = False) -> int:
@@ -675,10 +699,16 @@ class SimVehicle(Telemetry):
             speed_dn = self._guided_speeds.get("dn", speed_dn)
         elif self.mode == vp.RTL and p["RTL_SPEED"] > 0:
             speed_xy = p["RTL_SPEED"] / 100.0
+        g = {name: _within(p[name], lo, hi) * scale
+             for name, (lo, hi, scale) in _PSC_RANGES.items()}
         return Limits(speed_xy=_airframe(speed_xy, 0.2),
-                      accel_xy=max(p["WPNAV_ACCEL"], 50.0) / 100.0,
+                      accel_xy=_within(p["WPNAV_ACCEL"] / 100.0, 0.5, AIRFRAME_ACCEL_MAX),
                       speed_up=_airframe(speed_up, 0.1), speed_down=_airframe(speed_dn, 0.1),
-                      accel_z=max(p["WPNAV_ACCEL_Z"], 50.0) / 100.0)
+                      accel_z=max(p["WPNAV_ACCEL_Z"], 50.0) / 100.0,
+                      kp_xy=g["PSC_POSXY_P"], jerk_xy=g["PSC_JERK_XY"], vel_p=g["PSC_VELXY_P"],
+                      vel_i=g["PSC_VELXY_I"], vel_d=g["PSC_VELXY_D"],
+                      vel_imax=g["PSC_VELXY_IMAX"], vel_flte_hz=g["PSC_VELXY_FLTE"],
+                      vel_fltd_hz=g["PSC_VELXY_FLTD"], input_tc=g["ATC_INPUT_TC"])
 
     def _land_speed(self, alt: float) -> float:
         p = self._params
@@ -695,6 +725,7 @@ class SimVehicle(Telemetry):
 
     def _hold_here(self) -> None:
         self._target = self._stopping_point() if not self._landed else self._est()
+        self.body.reset_xy()   # a mode's init starts the position controller afresh
         self._submode = "pos"
         self._settled = False
 

@@ -95,6 +95,17 @@ VEHICLE_PARAMS: tuple[ParamDef, ...] = (
     ParamDef("WPNAV_SPEED_DN", REAL32, 150.0),
     ParamDef("WPNAV_ACCEL", REAL32, 250.0),
     ParamDef("WPNAV_ACCEL_Z", REAL32, 100.0),
+    # the horizontal position controller (AC_PosControl) and the attitude controller's input
+    # time constant: the GUIDED moves' shaping, tracking and lag (sitl.vehicle_physics)
+    ParamDef("PSC_JERK_XY", REAL32, 5.0),
+    ParamDef("PSC_POSXY_P", REAL32, 1.0),
+    ParamDef("PSC_VELXY_P", REAL32, 2.0),
+    ParamDef("PSC_VELXY_I", REAL32, 1.0),
+    ParamDef("PSC_VELXY_D", REAL32, 0.5),
+    ParamDef("PSC_VELXY_IMAX", REAL32, 1000.0),
+    ParamDef("PSC_VELXY_FLTE", REAL32, 5.0),
+    ParamDef("PSC_VELXY_FLTD", REAL32, 5.0),
+    ParamDef("ATC_INPUT_TC", REAL32, 0.15),
     ParamDef("PILOT_SPEED_UP", INT16, 250),
     ParamDef("PILOT_SPEED_DN", INT16, 0),
     ParamDef("LAND_SPEED", INT16, 50),

@@ -2,14 +2,40 @@
 
 The vehicle is a point mass integrated at a fixed physics step (semi-implicit Euler).  Each axis
 group (horizontal as a 2-D vector, vertical as a scalar) is driven either towards a position or
-towards a velocity:
+towards a velocity.
 
-* position: the desired velocity comes from ArduPilot's ``sqrt_controller`` (linear with gain
-  ``kp`` near the target, ``sqrt(2 a d)`` further out, so the vehicle brakes at exactly its
-  acceleration limit), clipped to the speed limit; the velocity then moves towards it at most
-  ``accel * dt`` per step.  Far from the target this is the time-optimal trapezoid (triangle) of
-  ArduPilot's waypoint navigator; the last decimetres are a first-order (exponential) approach.
-* velocity: the velocity moves towards the commanded one, acceleration-limited.
+Horizontal position control is ArduCopter 4.7's GUIDED position controller (``GUID_OPTIONS`` 0:
+``AC_PosControl::input_pos_xyz`` + ``update_xy_controller``, not WPNav's S-curves, so
+``WPNAV_JERK`` plays no part), in three stages, all functions of the vehicle's parameters:
+
+1. **Shaping** (``AP_Math/control.cpp``, ``shape_pos_vel_accel_xy`` and
+   ``shape_vel_accel_xy``): a kinematic target (position, velocity, acceleration) moves
+   towards the destination.  Its velocity demand is a sqrt controller of gain
+   ``0.5 PSC_JERK_XY / WPNAV_ACCEL`` braking at *half* ``WPNAV_ACCEL`` (ArduPilot keeps the
+   other half for corners), capped at ``WPNAV_SPEED``; its acceleration follows with gain
+   ``PSC_JERK_XY / WPNAV_ACCEL``, at most ``WPNAV_ACCEL``, changing at most ``PSC_JERK_XY``.
+   This alone sets the peak speeds of the measured moves (8.5 m/s on 50 m, not 10) and most of
+   their time.
+2. **Tracking**: the position P (``PSC_POSXY_P``, a sqrt controller limited by
+   ``WPNAV_ACCEL``) adds a velocity correction to the target's velocity; the velocity PID
+   (``PSC_VELXY_P/I/D``, ``_IMAX``, error and derivative filters ``_FLTE``/``_FLTD``) adds its
+   acceleration to the target's.
+3. **Airframe**: the tilt follows the demanded acceleration with the attitude controller's
+   time constant ``ATC_INPUT_TC``, and rotor drag (:data:`AIRFRAME_DRAG`, linear in ground
+   speed; mean wind is taken as compensated, gusts are not) takes its share.  The velocity
+   PID's integrator builds up against the drag during a move and carries the vehicle past the
+   destination when it brakes: that is the overshoot real ArduCopter shows (0.2 m on 5 m, 0.8 m
+   on 50 m), and the slow return after it is why a 20 m move settles 2 s after it first comes
+   within 0.5 m.
+
+Measured on real ArduCopter 4.7 SITL (defaults, 20 m hover) and reproduced within 6% for
+moves of 5-50 m in time to within 0.5 m, time to settled and peak speed (``tests/test_moves.py``
+has the table).  Horizontal velocity control (GUIDED velocity targets, ``vel_xy``) is the
+simpler model: the velocity moves towards the commanded one at most ``WPNAV_ACCEL``, no drag.
+
+Vertical position control is a sqrt controller (linear with gain ``kp`` near the target,
+``sqrt(2 a d)`` further out), clipped to the climb/descent speed, the velocity moving towards
+it at most ``accel * dt`` per step; velocity control likewise.
 
 Speeds and accelerations are in m/s and m/s^2 (the vehicle converts ArduPilot's cm/s
 parameters).  Positions are north/east/up of the EKF origin; up keeps the sign conventions of the
@@ -25,15 +51,26 @@ from dataclasses import dataclass
 
 GRAVITY = 9.80665
 
-#: Gain of the final, linear part of the approach (1/s).  2/s reproduces ArduCopter SITL's
-#: measured 20 m GUIDED move in about 5.6 s at the default WPNAV_SPEED/WPNAV_ACCEL.
-DEFAULT_KP_XY = 2.0
+#: Horizontal position P gain (1/s): ArduCopter's PSC_POSXY_P default.
+DEFAULT_KP_XY = 1.0
+#: Gain of the final, linear part of the vertical approach (1/s).
 DEFAULT_KP_Z = 2.0
+
+#: Linear rotor drag of the simulated airframe (1/s: m/s^2 per m/s of ground speed).  The one
+#: constant not an ArduPilot parameter: fitted to real ArduCopter 4.7 SITL's GUIDED moves of
+#: 5-50 m (their overshoot, 0.23-0.80 m, and the settling it costs).  0.45 /s is 4.5 m/s^2 at
+#: 10 m/s, a 25 degree tilt to hold that speed.
+AIRFRAME_DRAG = 0.45
 
 
 @dataclass
 class Limits:
-    """Speed and acceleration limits of one control step (m/s, m/s^2)."""
+    """Limits and gains of one control step (m/s, m/s^2, m/s^3, 1/s, Hz, s).
+
+    The horizontal ones are ArduCopter's: ``speed_xy``/``accel_xy`` from WPNAV_SPEED and
+    WPNAV_ACCEL, ``jerk_xy`` PSC_JERK_XY, ``kp_xy`` PSC_POSXY_P, ``vel_*`` PSC_VELXY_*,
+    ``input_tc`` ATC_INPUT_TC (defaults: ArduCopter's).
+    """
 
     speed_xy: float
     accel_xy: float
@@ -42,14 +79,24 @@ class Limits:
     accel_z: float
     kp_xy: float = DEFAULT_KP_XY
     kp_z: float = DEFAULT_KP_Z
+    jerk_xy: float = 5.0
+    vel_p: float = 2.0
+    vel_i: float = 1.0
+    vel_d: float = 0.5
+    vel_imax: float = 10.0
+    vel_flte_hz: float = 5.0
+    vel_fltd_hz: float = 5.0
+    input_tc: float = 0.15
 
 
 def sqrt_controller(error: float, kp: float, accel: float, dt: float) -> float:
-    """Speed (>= 0) towards a target ``error`` metres away, as ArduPilot's sqrt_controller."""
+    """Rate (>= 0) towards a target ``error`` away, as ArduPilot's sqrt_controller."""
     if error <= 0.0:
         return 0.0
     if accel <= 0.0:
         rate = error * kp
+    elif kp <= 0.0:
+        rate = math.sqrt(2.0 * accel * error)
     else:
         linear_dist = accel / (kp * kp)
         if error > linear_dist:
@@ -58,6 +105,27 @@ def sqrt_controller(error: float, kp: float, accel: float, dt: float) -> float:
             rate = error * kp
     # never ask for more than closes the gap in one step: no overshoot from discretisation
     return min(rate, error / dt) if dt > 0 else rate
+
+
+def _toward(x: float, y: float, length: float) -> tuple[float, float]:
+    """The vector (x, y) scaled to ``length`` (zero stays zero)."""
+    d = math.hypot(x, y)
+    if d <= 0.0:
+        return 0.0, 0.0
+    return x / d * length, y / d * length
+
+
+def _limit(x: float, y: float, length: float) -> tuple[float, float]:
+    """The vector (x, y), shortened to at most ``length``."""
+    d = math.hypot(x, y)
+    if d > length:
+        return (x / d * length, y / d * length) if length > 0.0 else (0.0, 0.0)
+    return x, y
+
+
+def _alpha(dt: float, hz: float) -> float:
+    """Step of ArduPilot's first-order low-pass at ``hz`` (0: no filter)."""
+    return dt / (dt + 1.0 / (2.0 * math.pi * hz)) if hz > 0.0 else 1.0
 
 
 class GaussMarkov:
@@ -108,6 +176,29 @@ class PointMass:
         self.an = 0.0
         self.ae = 0.0
         self.au = 0.0
+        self.reset_xy()
+
+    def reset_xy(self) -> None:
+        """Disengage the horizontal position controller: the next position step starts it
+        afresh from the vehicle's state (``AC_PosControl::init_xy_controller``)."""
+        self._xy_on = False
+        # shaped target (estimate frame): position, velocity, acceleration
+        self._tn = self._te = self._tvn = self._tve = self._tan = self._tae = 0.0
+        # velocity PID: integrator, filtered error, filtered derivative
+        self._in = self._ie = self._efn = self._efe = self._dfn = self._dfe = 0.0
+        # acceleration the tilt produces (before drag)
+        self._ln = self._le = 0.0
+
+    def _init_xy(self, on: float, oe: float) -> None:
+        # the target starts where the vehicle is, as it moves; the integrator and the tilt
+        # hold the present acceleration against the drag, so nothing jumps
+        self._xy_on = True
+        self._tn, self._te = self.n + on, self.e + oe
+        self._tvn, self._tve = self.vn, self.ve
+        self._tan, self._tae = self.an, self.ae
+        self._in, self._ie = self.vn * AIRFRAME_DRAG, self.ve * AIRFRAME_DRAG
+        self._efn = self._efe = self._dfn = self._dfe = 0.0
+        self._ln, self._le = self.an + self._in, self.ae + self._ie
 
     def speed(self) -> float:
         """3-D speed in m/s."""
@@ -137,21 +228,11 @@ class PointMass:
         on, oe, ou = est_offset
         # horizontal
         if pos_xy is not None:
-            en = pos_xy[0] - (self.n + on)
-            ee = pos_xy[1] - (self.e + oe)
-            dist = math.hypot(en, ee)
-            if dist > 0.0:
-                sp = min(sqrt_controller(dist, lim.kp_xy, lim.accel_xy, dt), lim.speed_xy)
-                dvn, dve = en / dist * sp, ee / dist * sp
-            else:
-                dvn = dve = 0.0
+            cn, ce = self._position_xy(dt, lim, pos_xy, on, oe)
         else:
+            self._xy_on = False
             dvn, dve = vel_xy
-        cn, ce = dvn - self.vn, dve - self.ve
-        cmag = math.hypot(cn, ce)
-        amax = lim.accel_xy * dt
-        if cmag > amax > 0.0:
-            cn, ce = cn / cmag * amax, ce / cmag * amax
+            cn, ce = _limit(dvn - self.vn, dve - self.ve, lim.accel_xy * dt)
         # vertical
         if pos_z is not None:
             ez = pos_z - (self.u + ou)
@@ -165,8 +246,52 @@ class PointMass:
             cu = math.copysign(azmax, cu)
         self._integrate(dt, cn, ce, cu, disturbance)
 
+    def _position_xy(self, dt: float, lim: Limits, dest: tuple[float, float], on: float,
+                     oe: float) -> tuple[float, float]:
+        """One step of ArduCopter's horizontal position controller towards ``dest``
+        (estimate frame; the module docstring has the stages): the velocity change."""
+        if not self._xy_on:
+            self._init_xy(on, oe)
+        accel, jerk = lim.accel_xy, lim.jerk_xy
+        # 1. shaping: advance the target, then steer its acceleration (jerk-limited)
+        half = 0.5 * dt * dt
+        self._tn += self._tvn * dt + self._tan * half
+        self._te += self._tve * dt + self._tae * half
+        self._tvn += self._tan * dt
+        self._tve += self._tae * dt
+        k_v = jerk / accel
+        dn, de = dest[0] - self._tn, dest[1] - self._te
+        sp = min(sqrt_controller(math.hypot(dn, de), 0.5 * k_v, 0.5 * accel, dt), lim.speed_xy)
+        vtn, vte = _toward(dn, de, sp)
+        wn, we = vtn - self._tvn, vte - self._tve
+        atn, ate = _toward(wn, we, sqrt_controller(math.hypot(wn, we), k_v, jerk, dt))
+        atn, ate = _limit(atn, ate, accel)
+        jn, je = _limit(atn - self._tan, ate - self._tae, jerk * dt)
+        self._tan += jn
+        self._tae += je
+        # 2. tracking: position P on the estimate, velocity PID, the target's feed-forward
+        pn, pe = self._tn - (self.n + on), self._te - (self.e + oe)
+        pn, pe = _toward(pn, pe, sqrt_controller(math.hypot(pn, pe), lim.kp_xy, accel, dt))
+        a_e, a_d = _alpha(dt, lim.vel_flte_hz), _alpha(dt, lim.vel_fltd_hz)
+        efn = self._efn + a_e * (self._tvn + pn - self.vn - self._efn)
+        efe = self._efe + a_e * (self._tve + pe - self.ve - self._efe)
+        self._dfn += a_d * ((efn - self._efn) / dt - self._dfn)
+        self._dfe += a_d * ((efe - self._efe) / dt - self._dfe)
+        self._efn, self._efe = efn, efe
+        self._in, self._ie = _limit(self._in + lim.vel_i * efn * dt,
+                                    self._ie + lim.vel_i * efe * dt, lim.vel_imax)
+        cmd_n = lim.vel_p * efn + self._in + lim.vel_d * self._dfn + self._tan
+        cmd_e = lim.vel_p * efe + self._ie + lim.vel_d * self._dfe + self._tae
+        # 3. airframe: the tilt lags the demand; rotor drag takes its share
+        a_t = dt / (dt + lim.input_tc)
+        self._ln += a_t * (cmd_n - self._ln)
+        self._le += a_t * (cmd_e - self._le)
+        return ((self._ln - AIRFRAME_DRAG * self.vn) * dt,
+                (self._le - AIRFRAME_DRAG * self.ve) * dt)
+
     def step_free(self, dt: float, drag: float = 0.5) -> None:
         """Unpowered: fall under gravity, horizontal speed decaying with a linear drag (1/s)."""
+        self._xy_on = False
         decay = math.exp(-drag * dt)
         self._integrate(dt, self.vn * (decay - 1.0), self.ve * (decay - 1.0), -GRAVITY * dt,
                         (0.0, 0.0))
@@ -191,6 +316,7 @@ class PointMass:
         self.n, self.e, self.u = n, e, max(u, 0.0)
         self.vn = self.ve = self.vu = 0.0
         self.an = self.ae = self.au = 0.0
+        self.reset_xy()
 
     def stop(self) -> None:
         """Zero velocity and acceleration where the vehicle is."""

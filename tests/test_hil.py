@@ -10,8 +10,8 @@ the harness's SERIAL0 TCP port.  Events ``Z^k`` are announced by the test on eac
 
 Timing: the harness runs at speed-up 3; every agent's timers follow its vehicle's clock
 (``onboard.clock``), the period clock is the vehicles' SYSTEM_TIME, and the mission start is
-on that clock.  Short periods (2 + 3 x 2.5 + 2 x 3 = 15.5 vehicle seconds) keep the test
-near 20 s.
+on that clock.  Short periods (2 + 3 x 4.5 + 2 x 3 = 21.5 vehicle seconds: moves as long as
+ArduCopter's take) keep the test near 30 s.
 """
 
 from __future__ import annotations
@@ -42,9 +42,13 @@ pytest.importorskip("serial", reason="serial radio ports need pyserial (pip inst
 M = mavlink2
 EVENT = (100.0, 0.0)          # east of vehicle 3 (at 60 m): vehicle 3 serves every event
 ALTITUDES = {1: 8.0, 2: 10.0, 3: 12.0}
-TIMING = {"flood_s": 2.0, "move_s": 2.5, "dwell_s": 3.0}
+# move_s: the 5.7 m move2 (2 sqrt(2) eps) takes ArduCopter's time, about 4.3 s to arrive
+# (within 1 m, below 0.5 m/s; tests/test_moves.py); a dwell measures only once its vehicle has
+# arrived, at most 1 s into the dwell here (dwell_s - settle_s - 4 reports), so the 2.5 s of
+# mission_small's timing would drop every dwell2
+TIMING = {"flood_s": 2.0, "move_s": 4.5, "dwell_s": 3.0}
 TIMING_EPS = 2.0   # the perturbation eps, m
-PERIOD_S = 15.5
+PERIOD_S = 21.5
 PERIODS = 2                   # periods every agent must have run together
 LEAD_S = 15.0                 # from launching the agents to period 0 (bring-up takes ~11 s)
 SPEEDUP = 3.0
@@ -254,8 +258,8 @@ def test_three_agents_on_serial_radio_ports_fly_two_periods(tmp_path):
             n_agent = _count_radio_status(a.out / f"agent{vid}-{port}.tlog")
             lo, hi = sorted((vid, nb))
             n_radio = _count_radio_status(tmp_path / "sitl" / f"link{lo}-{hi}-end{vid}.tlog")
-            # one report per agent heartbeat: 4 Hz in the dwells (6 s of each 15.5 s period),
-            # 1 Hz otherwise, for ~44 s: about 80 seen here
+            # one report per agent heartbeat: 4 Hz in the dwells (6 s of each 21.5 s period),
+            # 1 Hz otherwise: well over 50 seen here
             assert n_agent >= 50, (vid, port, n_agent)
             assert n_radio - 5 <= n_agent <= n_radio, (vid, port, n_agent, n_radio)
             assert st["radios"][port]["accepted"] >= 0.95 * n_agent
@@ -267,7 +271,9 @@ def test_three_agents_on_serial_radio_ports_fly_two_periods(tmp_path):
         view = views[vid]
         last = a.json("metrics.json")[-1]["new_x"]
         assert math.dist(view["en"], st["setpoint"]) < 0.5, (vid, view, st["setpoint"])
-        assert math.dist(st["setpoint"], last) < TIMING_EPS * math.sqrt(2) + 1e-6
+        # (both perturbed points are exactly that far: 1e-3 for the safety filter's QP, which
+        # solves to ~1e-5 m; where the stop falls in the period depends on its length)
+        assert math.dist(st["setpoint"], last) < TIMING_EPS * math.sqrt(2) + 1e-3
         assert view["armed"] and view["mode"] == 4 and abs(view["alt"] - ALTITUDES[vid]) < 0.5
 
     # vehicle 3 moved towards the event, the others did not take coverage steps

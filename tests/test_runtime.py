@@ -270,8 +270,19 @@ def test_agent_over_udp_flies_to_start_and_stops_cleanly_on_sigterm(tmp_path):
         try:
             a.wait_for(lambda: "state to_start -> ready" in a.kinds(), 40, "start position")
             t_ready = time.monotonic() - t0
-            a.wait_for(lambda: math.dist(a.json("status.json")["position"], (8.0, -6.0)) < 0.2,
-                       15, "arrival")
+            # ArduCopter overshoots a 10 m move by ~0.35 m and comes back over seconds
+            # (tests/test_moves.py): wait until the vehicle holds the start, not for the
+            # moment it passes through it
+            near: list[float] = []
+
+            def holding() -> bool:
+                if math.dist(a.json("status.json")["position"], (8.0, -6.0)) >= 0.1:
+                    near.clear()
+                    return False
+                near.append(time.monotonic())
+                return near[-1] - near[0] >= 2.0
+
+            a.wait_for(holding, 30, "holding the start")
             assert a.stop(signal.SIGTERM) == 0
             time.sleep(1.0)
         finally:

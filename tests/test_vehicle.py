@@ -368,7 +368,9 @@ def test_full_guided_flight_with_real_timings():
 
     move = g.run_until(lambda: north()[0] >= 19.7, 15)
     assert 4.5 <= move <= 7.0  # real SITL: 5.6 s
-    g.run_for(5.0)
+    # ArduCopter overshoots a 20 m move by about 0.55 m and comes back slowly (its velocity
+    # integrator unwinds; tests/test_moves.py): within 5 cm some 12 s after the setpoint
+    g.run_for(8.0)
     n_, e_, d_ = north()
     assert abs(n_ - 20.0) < 1.0 and abs(e_) < 1.0 and abs(d_ + 10.0) < 1.0
     tn, te, td = v.position_ned
@@ -453,18 +455,20 @@ def test_local_ned_frames_and_velocity_targets():
         g.send(g.tx.set_position_target_local_ned_encode(0, 1, 1, frame, mask, x, y, z,
                                                          vx, vy, vz, 0, 0, 0, 0, 0))
 
+    # (each move is given the time ArduCopter's slow return after its overshoot takes to
+    # come within 5 cm: tests/test_moves.py)
     local(5.0, -3.0, -12.0)
-    g.run_for(8.0)
+    g.run_for(10.0)
     assert math.dist(v.position_ned, (5.0, -3.0, -12.0)) < 0.05
     local(2.0, 0.0, 1.0, frame=M.MAV_FRAME_LOCAL_OFFSET_NED)
-    g.run_for(6.0)
+    g.run_for(8.0)
     assert math.dist(v.position_ned, (7.0, -3.0, -11.0)) < 0.05
     # body frame: turn to face east first
     assert g.command(M.MAV_CMD_CONDITION_YAW, 90, 0, 1, 0) == M.MAV_RESULT_ACCEPTED
     g.run_for(5.0)
     assert v.yaw_deg == pytest.approx(90.0, abs=0.01)
     local(4.0, 0.0, 0.0, frame=M.MAV_FRAME_BODY_OFFSET_NED)
-    g.run_for(6.0)
+    g.run_for(8.0)
     assert math.dist(v.position_ned, (7.0, 1.0, -11.0)) < 0.05
     # velocity 1 m/s north for 3 s, then it stops by itself (GUID_TIMEOUT 3 s)
     local(0, 0, 0, mask=VEL_MASK, vx=1.0)
@@ -485,7 +489,8 @@ def test_rtl_returns_home_and_lands():
     fly_to_10m(g)
     g.send(g.tx.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, POS_MASK,
                                                      30, 40, -10, 0, 0, 0, 0, 0, 0, 0, 0))
-    g.run_for(12.0)
+    # 50 m: real ArduCopter settles (0.5 m, 0.3 m/s) after 12.2 s, within 0.1 m a little later
+    g.run_for(17.0)
     assert math.dist(v.position_ned, (30.0, 40.0, -10.0)) < 0.1
     assert g.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED
     g.run_for(4.0)
@@ -636,8 +641,10 @@ def test_gps_noise_moves_estimate_and_truth_apart():
     for _ in range(30):
         g.run_for(1.0)
         est, true = v.estimated_position_ned, v.position_ned
-        # the controller holds its estimate on the target, so the truth carries the error
-        assert math.dist(est, hold) < 0.4
+        # the controller holds its estimate on the target, so the truth carries the error; it
+        # follows the estimate's drift (up to ~0.3 m/s here) at ArduCopter's PSC_POSXY_P of
+        # 1/s, flying its true velocity (GPS Doppler), so the estimate strays up to ~0.8 m
+        assert math.dist(est, hold) < 1.0
         moved.append(math.dist(true, start))
         rel.append(g.last("GLOBAL_POSITION_INT").relative_alt / 1000.0)
     assert all(abs(r - 10.0) < 0.3 for r in rel)
