@@ -1,6 +1,6 @@
 """``mavswarm mission``: the whole swarm in real time, real processes, from one scenario file.
 
-The packaged ``mission_small`` (a fixed base and three robots, 15.5 s periods) on simulated
+The packaged ``mission_small`` (a fixed base and three robots, 21.5 s periods) on simulated
 vehicles at speed-up 5: about 40 s a run (the killed agent is ``slow``, the speed-up
 comparison ``campaign``).  Every agent's timers run on its vehicle's clock
 (``onboard.clock``), so the periods are the same as at speed-up 1.
