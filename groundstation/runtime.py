@@ -80,6 +80,9 @@ from rich.console import Group, RenderableType
 from rich.table import Table
 from rich.text import Text
 
+from onboard.clock import FollowClock
+from onboard.mavio import MavPort
+
 from .link import KEY_LEN
 from .plan_io import ConfigError, _Reader, parse_config
 from .radio_power import SIK_TX_POWER_LEVELS_DBM
@@ -118,10 +121,15 @@ FORWARD = "forward"
 #: ``onboard.agent.STATES`` (the ground station may import only ``onboard.protocol``).
 STATE_NAMES = ("bringup", "to_start", "ready", "period", "pilot", "no_autopilot", "link_lost")
 
-_TOP = {"channel", "planner", "nodes", "flows", "gcs", "agents"}
+_TOP = {"channel", "planner", "nodes", "flows", "gcs", "agents", "events"}
 GCS_KEYS = {"period_s", "board", "retry_s", "wait_s", "heartbeat_timeout_s", "key_file",
             "forward", "sysid", "min_level_dbm"}
 AGENT_KEYS = {"id", "sysid", "conn"}
+EVENT_KEYS = {"schedule", "mission_start_unix", "lead_s", "repeats", "repeat_gap_s", "periods"}
+#: the runtime's port to its clock source (``--clock``): listened to, never an agent
+CLOCK = "clock"
+#: the event source's record in the run directory (``[events]``)
+ANNOUNCED_FILE = "announced.json"
 #: The last record's fields the status adds to the core's ``plan`` summary.
 PROJECTION_KEYS = ("period", "feasible", "snapped_feasible", "solve_s", "iterations",
                    "agents_reported", "agents_lost", "retries", "ack_latency_s", "unmet")
@@ -181,6 +189,20 @@ def read_key_file(path: Path) -> bytes:
 
 
 @dataclass(frozen=True)
+class EventsPlan:
+    """``[events]``: the events ``Z^k`` the station announces to every agent
+    (``groundstation.events.EventSource``'s arguments; times on the swarm's clock)."""
+
+    schedule: dict[int, tuple[float, float]]
+    source: str                     # the schedule file's name
+    mission_start_unix: float
+    lead_s: float = 3.0
+    repeats: int = 3
+    repeat_gap_s: float = 0.5
+    periods: int | None = None
+
+
+@dataclass(frozen=True)
 class GcsFile:
     """A checked configuration file: the core's configuration and where each port connects."""
 
@@ -188,6 +210,7 @@ class GcsFile:
     config: GcsConfig
     conns: dict[str, str]           # port name -> connection string (agents, then forward)
     key_fingerprint: str | None = None
+    events: EventsPlan | None = None
 
 
 def parse_gcs_config(data: dict[str, Any], source: str = "<config>",
@@ -198,7 +221,8 @@ def parse_gcs_config(data: dict[str, Any], source: str = "<config>",
     """
     r = _Reader(source)
     r.keys(data, "", _TOP)
-    request = parse_config({k: v for k, v in data.items() if k not in ("gcs", "agents")},
+    request = parse_config({k: v for k, v in data.items()
+                            if k not in ("gcs", "agents", "events")},
                            source)
     if "gcs" not in data:
         raise r.err("gcs", "required table (period_s at least)")
@@ -285,7 +309,95 @@ def parse_gcs_config(data: dict[str, Any], source: str = "<config>",
         GroundStation(cfg)      # the core's own checks (flows, ids); opens nothing
     except ValueError as e:
         raise r.err("<config>", str(e)) from None
-    return GcsFile(source, cfg, conns, fingerprint)
+    events = _parse_events(r, data["events"], cfg.period_s, base_dir) \
+        if "events" in data else None
+    return GcsFile(source, cfg, conns, fingerprint, events)
+
+
+def _parse_events(r: _Reader, raw: Any, period_s: float, base_dir: Path | None) -> EventsPlan:
+    """``[events]``: a schedule file (as ``mavswarm events --schedule`` reads it) and when."""
+    # (imported here: groundstation.events imports this module)
+    from .events import EventsError, read_schedule
+
+    e = r.keys(raw, "events", EVENT_KEYS)
+    name = e.get("schedule")
+    if not isinstance(name, str) or not name:
+        raise r.err("events.schedule", f"expected a schedule file name, got {name!r}")
+    path = Path(name).expanduser()
+    if not path.is_absolute():
+        path = (base_dir or Path.cwd()) / path
+    try:
+        schedule = read_schedule(path, period_s)
+    except EventsError as err:
+        raise r.err("events.schedule", str(err)) from None
+    if "mission_start_unix" not in e:
+        raise r.err("events.mission_start_unix", "required: period 0's start (Unix time), as "
+                                                 "in the agents' [timing]")
+    start = r.number(e, "mission_start_unix", "events.mission_start_unix", positive=True)
+    lead = r.number(e, "lead_s", "events.lead_s", 3.0, positive=True)
+    if lead >= 8 * period_s:
+        raise r.err("events.lead_s", f"expected less than 8 periods ({8 * period_s:g} s)")
+    periods = r.integer(e, "periods", "events.periods", lo=1) if "periods" in e else None
+    return EventsPlan(schedule, path.name, start, lead,
+                      r.integer(e, "repeats", "events.repeats", 3, lo=1),
+                      r.number(e, "repeat_gap_s", "events.repeat_gap_s", 0.5, positive=True),
+                      periods)
+
+
+def gcs_document(cfg: GcsConfig, conns: Mapping[str, str], key_file: str | None = None,
+                 events: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The TOML document (a dict for ``tomli_w``) that :func:`parse_gcs_config` reads back as
+    ``cfg``: the inverse of the reader, for ``mavswarm configs``.
+
+    ``conns``: each agent port's connection string (``agent<id>``), ``key_file``: where the
+    signing key is (relative to the file), ``events``: the ``[events]`` table, if any.  Raises
+    ValueError for what no file can hold (a key without a key file, the station's
+    ``charge_solve_time``, which only a virtual clock uses)."""
+    req, st = cfg.request, cfg.request.settings
+    if (cfg.signing_key is None) != (key_file is None):
+        raise ValueError("a signing key goes with a key file, and only with one")
+    if cfg.charge_solve_time or cfg.compid != GcsConfig.compid:
+        raise ValueError("charge_solve_time and compid are not configuration keys")
+    ch = req.channel
+    channel: dict[str, Any] = {"K": ch.K, "interference": ch.interference}
+    bands = [{"c1_db": b.c1_db, "c2_db_per_m": b.c2_db_per_m, "noise_w": b.noise_w}
+             for b in ch.bands]
+    if len(bands) == 1:
+        channel.update(bands[0])
+    else:
+        channel["bands"] = bands
+    if ch.interference_scale != 1.0:
+        channel["interference_scale"] = ch.interference_scale
+    planner: dict[str, Any] = {}
+    for f in fields(st):
+        v = getattr(st, f.name)
+        if v is None or (f.name == "min_gain_db" and not math.isfinite(v)):
+            continue      # the reader's default
+        if f.name == "links":
+            v = [list(lk) for lk in v]
+        elif f.name == "node_p_min_w":
+            v = {str(i): w for i, w in v}
+        planner[f.name] = v
+    doc: dict[str, Any] = {
+        "channel": channel, "planner": planner,
+        "nodes": [{"id": nd.id, "position": [float(nd.position[0]), float(nd.position[1])],
+                   "fixed": nd.fixed, "p_max": nd.p_max} for nd in req.nodes],
+        "flows": [{"dest": fl.dest, "demand": {str(i): a for i, a in fl.demand.items()}}
+                  for fl in req.flows]}
+    g: dict[str, Any] = {"period_s": cfg.period_s, "board": cfg.board, "retry_s": cfg.retry_s,
+                         "wait_s": cfg.wait_s, "heartbeat_timeout_s": cfg.heartbeat_timeout_s,
+                         "sysid": cfg.sysid}
+    if cfg.min_level_dbm is not None:
+        g["min_level_dbm"] = cfg.min_level_dbm
+    if key_file is not None:
+        g["key_file"] = key_file
+    if cfg.forward_port is not None:
+        g["forward"] = conns[cfg.forward_port]
+    doc["gcs"] = g
+    if events is not None:
+        doc["events"] = dict(events)
+    doc["agents"] = [{"id": a.id, "sysid": a.sysid, "conn": conns[a.port]} for a in cfg.agents]
+    return doc
 
 
 def load_gcs_config(path: str | Path) -> GcsFile:
@@ -428,17 +540,44 @@ class GcsRuntime:
     """The ground station on real connections; :meth:`serve` runs it until stopped."""
 
     def __init__(self, gf: GcsFile, out: str | Path, view: bool = False,
-                 duration_s: float | None = None) -> None:
+                 duration_s: float | None = None, clock: str | None = None) -> None:
         self.gf = gf
         self.out = Path(out)
         self.view = view
         self.duration_s = duration_s
         self.t0 = time.monotonic()
         self.epoch = time.time() - self.t0
+        #: the core's clock: the host's monotonic time, or with ``clock`` the clock source's
+        #: boot time followed at its rate (``onboard.clock``), as a fixed agent follows it
+        self.clock = FollowClock()
         cfg = gf.config
         self.gs = GroundStation(cfg, run_dir=self.out, epoch_s=self.epoch)
+        for link in self.gs.links.values():
+            self._host_stamped(link)
         self.ports = {name: Endpoint(name, conn, cfg.sysid, cfg.compid)
                       for name, conn in gf.conns.items()}
+        #: the clock source: its own port, parsed here, never handed to the core
+        self.clock_port: MavPort | None = None
+        self._clock_src: tuple[int, int] | None = None
+        self._clock_last = -math.inf
+        self._next_keepalive = -math.inf
+        #: the swarm's Unix time minus the core's clock (SYSTEM_TIME's time_unix_usec against
+        #: its boot time); None until the clock source gave a Unix time
+        self.unix_offset: float | None = None
+        if clock is not None:
+            if CLOCK in self.ports:
+                raise ValueError(f"port name {CLOCK!r} is taken")
+            self.ports[CLOCK] = Endpoint(CLOCK, clock, cfg.sysid, cfg.compid)
+            self.clock_port = MavPort(cfg.sysid, cfg.compid, epoch_s=self.epoch)
+        self.announcer: Any = None
+        if gf.events is not None:
+            from .events import EventSource
+
+            ev = gf.events
+            self.announcer = EventSource(ev.mission_start_unix, cfg.period_s, ev.schedule,
+                                         source=ev.source, lead_s=ev.lead_s,
+                                         repeats=ev.repeats, repeat_gap_s=ev.repeat_gap_s,
+                                         periods=ev.periods)
         self.events: list[dict[str, Any]] = []
         # an earlier run in this directory (a restart after a kill or a crash): its events
         # stay in front of this run's, and the core takes up its records, plan and clock
@@ -456,10 +595,77 @@ class GcsRuntime:
         self._records_seen = 0
         self._write_failed = False
 
+    # ---- the clock -------------------------------------------------------------------------
+    def now(self, mono: float | None = None) -> float:
+        """The core's time (see :attr:`clock`) at host monotonic time ``mono`` (default now)."""
+        return self.clock.now(time.monotonic() if mono is None else mono)
+
+    def unix_of(self, t: float) -> float:
+        """This computer's Unix time when the core's clock read ``t``."""
+        return self.epoch + self.clock.mono_at(t)
+
+    def swarm_unix(self, now: float) -> float | None:
+        """The swarm's Unix time (the agents' period clock) at core time ``now``: the clock
+        source's, once it sent one; without a clock source this computer's."""
+        if self.clock_port is None:
+            return self.unix_of(now)
+        return None if self.unix_offset is None else now + self.unix_offset
+
+    def _host_stamped(self, link: Any) -> None:
+        # tlogs are stamped in this computer's Unix time (as the agents' are), whatever rate
+        # the core's clock runs at: the link stamps epoch + t, so it is given the t for that
+        write = link.write_frame
+        link.write_frame = lambda frame, now: write(frame, self.unix_of(now) - link.epoch_s)
+
+    def _on_clock(self, data: bytes, mono: float) -> None:
+        assert self.clock_port is not None
+        now = self.now(mono)
+        for m in self.clock_port.feed(data, now):
+            src = (m.get_srcSystem(), m.get_srcComponent())
+            if m.get_type() == "HEARTBEAT" and self._clock_src is None and src[1] == 1:
+                self._clock_src = src
+                self.event(now, "clock_source", f"system {src[0]}")
+            elif m.get_type() == "SYSTEM_TIME" and src == self._clock_src:
+                self.clock.sample(mono, m.time_boot_ms * 1e-3)
+                now = self.now(mono)
+                self._clock_last = now
+                if m.time_unix_usec > 0:      # 0 until the GPS has given a time
+                    self.unix_offset = m.time_unix_usec * 1e-6 - now
+
+    def _clock_keepalive(self, now: float) -> None:
+        """Heartbeat to the clock source, and ask it for SYSTEM_TIME until it comes."""
+        cp, p = self.clock_port, self.ports.get(CLOCK)
+        if cp is None or p is None or not p.is_open or now < self._next_keepalive:
+            return
+        self._next_keepalive = now + 1.0
+        cp.send(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_GCS,
+                                                   mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                   mavlink2.MAV_STATE_ACTIVE, 3), now)
+        if self._clock_src is not None and now - self._clock_last > 3.0:
+            cp.send(mavlink2.MAVLink_command_long_message(
+                *self._clock_src, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6, 0, 0, 0, 0, 0), now)
+        try:
+            p.write(cp.take())
+        except Exception as e:   # as for any port: logged, reopened
+            self._failed(p, e, now)
+
+    def _announce(self, now: float) -> None:
+        """The events due (``[events]``), to every agent port, through the core's links (so
+        they are signed and tlogged like the rest)."""
+        if self.announcer is None:
+            return
+        unix = self.swarm_unix(now)
+        if unix is None:
+            return        # no swarm time yet: nothing can be timed against the periods
+        for ev in self.announcer.poll(unix):
+            for link in self.gs.links.values():
+                link.send(ev.to_tunnel(), now)
+
     # ---- events and outputs ----------------------------------------------------------------
     def event(self, now: float, kind: str, detail: str = "") -> None:
         """Record an event (events.json, status view)."""
-        self.events.append({"t_unix": round(now + self.epoch, 3), "t": round(now - self.t0, 3),
+        self.events.append({"t_unix": round(time.time(), 3), "t": round(now - self.t0, 3),
                             "kind": kind, "detail": detail})
 
     def status(self) -> dict[str, Any]:
@@ -471,6 +677,12 @@ class GcsRuntime:
         rec = self.gs.records[-1] if self.gs.records else None
         st["projection"] = None if rec is None else {k: rec[k] for k in PROJECTION_KEYS}
         st.update(t_unix=time.time(), uptime_s=time.monotonic() - self.t0,
+                  clock=None if self.clock_port is None else {
+                      "conn": self.ports[CLOCK].conn_str, "rate": round(self.clock.rate, 4),
+                      "samples": self.clock.samples, "reboots": self.clock.reboots,
+                      "unix_offset": self.unix_offset},
+                  announced=None if self.announcer is None else sum(
+                      bool(a.sent) for a in self.announcer.events.values()),
                   config=self.gf.source, pid=os.getpid(),
                   ports={n: p.describe() for n, p in self.ports.items()},
                   events=self.events[-EVENTS_SHOWN:], resumed=self.resumed)
@@ -493,6 +705,8 @@ class GcsRuntime:
             if len(self.events) != self._events_written:
                 write_json_atomic(self.out / EVENTS_FILE, self.previous_events + self.events)
                 self._events_written = len(self.events)
+            if self.announcer is not None:
+                write_json_atomic(self.out / ANNOUNCED_FILE, self.announcer.record())
             self._write_failed = False
         except (OSError, ValueError) as e:
             if not self._write_failed:     # once per streak: a full disk must not flood
@@ -594,7 +808,7 @@ class GcsRuntime:
                 try:
                     fds[p.fileno()] = p
                 except Exception as e:
-                    self._failed(p, e, time.monotonic())
+                    self._failed(p, e, self.now())
         if not fds:
             time.sleep(timeout)
             return []
@@ -606,7 +820,7 @@ class GcsRuntime:
                 try:
                     select.select([fd], [], [], 0)
                 except (OSError, ValueError) as e:
-                    self._failed(p, e, time.monotonic())
+                    self._failed(p, e, self.now())
             return []
         return [fds[fd] for fd in ready]
 
@@ -615,36 +829,44 @@ class GcsRuntime:
         for p in self.ports.values():
             if not p.is_open and now >= p.next_open:
                 self._open(p, now)
+        self._clock_keepalive(now)
+        self._announce(now)
         self._send(self.gs.run(now), now)
         self._watch(now)
 
     def _loop(self, refresh: Any = None) -> None:
+        # (--duration, outputs and the view are in host seconds; the core runs on self.now)
         end = math.inf if self.duration_s is None else self.t0 + self.duration_s
         next_output = next_view = 0.0
         while self.stop_reason is None:
-            now = time.monotonic()
-            if now >= end:
+            mono = time.monotonic()
+            if mono >= end:
                 self.stop_reason = "duration"
                 break
-            self._step(now)
-            if now >= next_output:
-                next_output = now + OUTPUT_S
+            self._step(self.now(mono))
+            if mono >= next_output:
+                next_output = mono + OUTPUT_S
                 self.write_outputs()
-            if refresh is not None and now >= next_view:
-                next_view = now + VIEW_S
+            if refresh is not None and mono >= next_view:
+                next_view = mono + VIEW_S
                 refresh(render_status(self.status()))
-            due = self.gs.deadline() - time.monotonic()
-            timeout = max(0.0, min(due, MAX_SLEEP_S, end - now))
+            # the core's deadline is on its clock: the host time it takes to get there
+            due = self.clock.mono_at(self.gs.deadline()) - time.monotonic()
+            timeout = max(0.0, min(due, MAX_SLEEP_S, end - mono))
             ready = self._wait(timeout)
-            now = time.monotonic()
+            mono = time.monotonic()
             for p in ready:
                 try:
                     data = p.read()
                 except Exception as e:   # a failing port is logged and reopened
-                    self._failed(p, e, now)
+                    self._failed(p, e, self.now(mono))
                     continue
-                if data:
-                    self.gs.deliver(p.name, data, now)
+                if not data:
+                    continue
+                if p.name == CLOCK and self.clock_port is not None:
+                    self._on_clock(data, mono)
+                else:
+                    self.gs.deliver(p.name, data, self.now(mono))
 
     def serve(self) -> int:
         """Open the ports, run until SIGINT/SIGTERM or the duration, close; exit status."""
@@ -657,7 +879,7 @@ class GcsRuntime:
             with contextlib.suppress(ValueError):     # not the main thread: no handlers
                 installed[sig] = signal.signal(sig, on_signal)
         try:
-            now = time.monotonic()
+            now = self.now()
             self.event(now, "started", self.gf.source)
             resumed = self._note_resumed(now)
             for p in self.ports.values():
@@ -667,7 +889,11 @@ class GcsRuntime:
             cfg = self.gf.config
             signed = "signed" if cfg.signing_key is not None else "unsigned"
             print(f"mavswarm gcs: {len(cfg.agents)} agent port(s), {signed}, forward "
-                  f"{self.gf.conns.get(FORWARD, 'off')}; run directory {self.out}", flush=True)
+                  f"{self.gf.conns.get(FORWARD, 'off')}, clock "
+                  f"{self.ports[CLOCK].conn_str if CLOCK in self.ports else 'this computer'}"
+                  + (f", {len(self.announcer.events)} events to announce"
+                     if self.announcer is not None else "")
+                  + f"; run directory {self.out}", flush=True)
             if resumed is not None:
                 print(f"mavswarm gcs: {resumed}", flush=True)
             if self.view:
@@ -699,7 +925,7 @@ class GcsRuntime:
 
     def close(self) -> None:
         """Close the ports, flush and close the core's files, write the last outputs."""
-        now = time.monotonic()
+        now = self.now()
         self.event(now, "stopped", self.stop_reason or "error")
         for p in self.ports.values():
             p.close()
@@ -847,7 +1073,8 @@ def run_cli(args: Any) -> int:
         return 2
     view = sys.stdout.isatty() if args.status is None else args.status
     try:
-        rt = GcsRuntime(gf, args.out, view=view, duration_s=args.duration)
+        rt = GcsRuntime(gf, args.out, view=view, duration_s=args.duration,
+                        clock=getattr(args, "clock", None))
     except OSError as e:
         print(f"mavswarm gcs: run directory {args.out}: {e.strerror or e}", file=sys.stderr)
         return 2
