@@ -57,8 +57,11 @@ from typing import Any
 import tomli_w
 
 from groundstation.events import write_schedule
-from onboard.agent import AgentConfig
+from groundstation.runtime import gcs_document
+from groundstation.service import AgentEntry, GcsConfig
+from onboard.agent import AgentConfig, RateMode
 from onboard.config import agent_document
+from onboard.dataplane import DataParams
 from onboard.signing import passphrase_key
 from sitl.connectivity import (
     MISSION_START_S,
@@ -66,10 +69,22 @@ from sitl.connectivity import (
     draw_events,
     sim_agent_config,
 )
+from sitl.rates import RatesSetup, plan_request
 from sitl.scenario import Scenario
 
 #: the kit's signing key file (mode 0600), beside the agent files
 KEY_FILE = "swarm.key"
+GCS_FILE = "gcs.toml"
+#: the field kit's ground links: agent i (the scenario's i-th vehicle) to the station's port
+#: GROUND_PORT + i (the example gcs.toml's numbering)
+GROUND_PORT = 14650
+#: an event is announced this long before its period (vehicle seconds; at most half a period)
+EVENT_LEAD_S = 3.0
+
+
+def is_rates(sc: Scenario) -> bool:
+    """A rate scenario (Section V): it has a ``[rates]`` table (``sitl.rates``)."""
+    return bool(sc.rates)
 
 
 @dataclass
@@ -84,15 +99,71 @@ class Kit:
     key: Path
     mission_start: float
     period_s: float
+    #: rate mode: the ground station's configuration and its clock source (``--clock``)
+    gcs: Path | None = None
+    gcs_config: GcsConfig | None = None
+    gcs_clock: str | None = None
 
 
-def kit_configs(sc: Scenario, setup: ConnectivitySetup, mission_start: float,
+def kit_configs(sc: Scenario, setup: ConnectivitySetup | RatesSetup, mission_start: float,
                 key: bytes | None) -> dict[int, AgentConfig]:
     """Every node's agent configuration, as the fast simulator builds it, for a mission
-    whose period 0 starts at ``mission_start`` (Unix time)."""
+    whose period 0 starts at ``mission_start`` (Unix time); in rate mode with the rate mode
+    ``sitl.rates.run_rates`` gives each agent (its demand to the flows' destination)."""
     ports = sc.radio_ports()
-    return {v.id: sim_agent_config(sc, v, ports[v.id], mission_start - MISSION_START_S, setup,
-                                   key) for v in sc.vehicles}
+    epoch = mission_start - MISSION_START_S
+    if not isinstance(setup, RatesSetup):
+        return {v.id: sim_agent_config(sc, v, ports[v.id], epoch, setup, key)
+                for v in sc.vehicles}
+    demand = plan_request(sc, setup).flows[0].demand
+    data = DataParams(bytes_per_unit=setup.bytes_per_unit)
+    return {v.id: sim_agent_config(
+        sc, v, ports[v.id], epoch, setup, key,
+        rates=RateMode(demand={setup.dest: demand[v.id]} if v.id in demand else {}, data=data,
+                       on_ground_loss=setup.on_ground_loss))
+        for v in sc.vehicles}
+
+
+def gcs_config(sc: Scenario, setup: RatesSetup, key: bytes | None) -> GcsConfig:
+    """The ground station's configuration, as the fast simulator builds it (the planner's
+    request, every node's agent, the period, board and control floor); the station's other
+    timers at their defaults, as there."""
+    return GcsConfig(request=plan_request(sc, setup),
+                     agents=tuple(AgentEntry(v.id, v.sysid, f"agent{v.id}") for v in sc.vehicles),
+                     period_s=setup.timing.period_s, board=setup.board, signing_key=key,
+                     min_level_dbm=setup.min_level_dbm)
+
+
+def ground_links(sc: Scenario) -> dict[int, tuple[str, str]]:
+    """The field kit's ground links, ``(agent's --events, station's conn)`` per node: the
+    station listens on one UDP port per agent and each agent sends to it."""
+    return {v.id: (f"udpout:GROUND_STATION:{GROUND_PORT + i}",
+                   f"udpin:0.0.0.0:{GROUND_PORT + i}") for i, v in enumerate(sc.vehicles)}
+
+
+def gcs_clock(endpoints: dict[str, Any] | None, rows: list[dict[str, Any]]) -> str | None:
+    """The station's clock source under the harness: a serial port no agent uses (a mast's
+    SERIAL2, else a robot's SERIAL1; TCP serves one client at a time)."""
+    if endpoints is None:
+        return None
+    used = {r["clock"] for r in rows} | {r["autopilot"] for r in rows}
+    vs = endpoints.get("vehicles", [])
+    for c in [v.get("serial2") for v in vs if v.get("fixed")] + \
+            [v.get("serial1") for v in vs if not v.get("fixed")]:
+        if c and c not in used:
+            return c
+    return None
+
+
+def gcs_command(kit: Kit, out: Path | None = None) -> list[str]:
+    """The ``mavswarm gcs`` arguments of a rate-mode kit."""
+    assert kit.gcs is not None
+    cmd = ["gcs", "--config", str(kit.gcs), "--no-status"]
+    if kit.gcs_clock:
+        cmd += ["--clock", kit.gcs_clock]
+    if out is not None:
+        cmd += ["--out", str(out)]
+    return cmd
 
 
 def _conn(endpoints: dict[str, Any] | None, vid: int, nb: int) -> str:
@@ -156,7 +227,7 @@ def agent_command(row: dict[str, Any], config: Path, out: Path | None = None) ->
     return cmd
 
 
-def _markdown(rows: list[dict[str, Any]], kit: Path) -> str:
+def _markdown(rows: list[dict[str, Any]], kit: Path, gcs: list[str] | None = None) -> str:
     lines = ["# Wiring", "",
              "One `mavswarm agent` per node; give its radios in this order.  Without a "
              "harness's endpoints the connections are placeholders: `AUTOPILOT` is the "
@@ -172,6 +243,10 @@ def _markdown(rows: list[dict[str, Any]], kit: Path) -> str:
         ap = r["autopilot"] or "none (fixed node)"
         lines.append(f"| {r['id']} | {r['sysid']} | {ap} | {radios} | {r['events']} |")
     lines += ["", "Commands:", ""]
+    if gcs is not None:
+        lines += ["    mavswarm " + " ".join(gcs),
+                  "", "(the ground station first: in rate mode each agent's events link is "
+                  "its ground link, `GROUND_STATION` the station's computer)", ""]
     for r in rows:
         cmd = agent_command(r, kit / f"agent{r['id']}.toml")
         lines.append("    mavswarm " + " ".join(cmd))
@@ -179,11 +254,24 @@ def _markdown(rows: list[dict[str, Any]], kit: Path) -> str:
 
 
 def write_kit(sc: Scenario, out: Path, mission_start: float, periods: int | None = None,
-              setup: ConnectivitySetup | None = None, endpoints: dict[str, Any] | None = None,
-              events: dict[int, str] | None = None) -> Kit:
-    """Write the kit of ``sc`` into ``out`` (see the module docstring)."""
-    setup = setup or ConnectivitySetup.from_scenario(sc, periods)
+              setup: ConnectivitySetup | RatesSetup | None = None,
+              endpoints: dict[str, Any] | None = None,
+              events: dict[int, str] | None = None,
+              ground: dict[int, str] | None = None) -> Kit:
+    """Write the kit of ``sc`` into ``out`` (see the module docstring).
+
+    ``events``: each agent's ``--events`` connection; in rate mode (a ``[rates]`` scenario, or
+    a :class:`sitl.rates.RatesSetup`) ``ground``: the station's connection to each agent
+    (default for both: :func:`ground_links`, the field's)."""
+    if setup is None:
+        setup = RatesSetup.from_scenario(sc, periods) if is_rates(sc) else \
+            ConnectivitySetup.from_scenario(sc, periods)
+    rates = isinstance(setup, RatesSetup)
     periods = periods or setup.periods
+    if rates:
+        field_links = ground_links(sc)
+        events = events or {vid: a for vid, (a, _) in field_links.items()}
+        ground = ground or {vid: g for vid, (_, g) in field_links.items()}
     out.mkdir(parents=True, exist_ok=True)
     key_bytes = passphrase_key(f"mavswarm-sim-{sc.seed}")   # the fast simulator's key
     key = out / KEY_FILE
@@ -194,16 +282,39 @@ def write_kit(sc: Scenario, out: Path, mission_start: float, periods: int | None
     paths = {}
     for vid, cfg in configs.items():
         doc = agent_document(cfg, key_file=KEY_FILE)
+        if cfg.timing.pairs == 0 and cfg.timing.dwell_s == 0 and "dwell_s" in doc["timing"]:
+            # without perturbation pairs there is no dwell (rate mode's default, 0 s): the
+            # agent's reader wants a positive dwell_s, so the file leaves it to its default,
+            # which no phase uses (the period is the same)
+            del doc["timing"]["dwell_s"]
         paths[vid] = out / f"agent{vid}.toml"
         header = (f"# agent {vid} of scenario {sc.name!r} (mavswarm configs; "
                   f"period {setup.timing.period_s:g} s)\n")
         paths[vid].write_text(header + tomli_w.dumps(doc))
     rows = wiring(sc, configs, endpoints, events)
-    (out / "wiring.json").write_text(json.dumps(rows, indent=1) + "\n")
-    (out / "wiring.md").write_text(_markdown(rows, out))
     ev = out / "events.csv"
     write_schedule(ev, draw_events(sc, periods, sc.seed))
-    return Kit(out, paths, configs, rows, ev, key, mission_start, setup.timing.period_s)
+    kit = Kit(out, paths, configs, rows, ev, key, mission_start, setup.timing.period_s)
+    if rates:
+        assert isinstance(setup, RatesSetup) and ground is not None
+        kit.gcs_config = gcs_config(sc, setup, key_bytes)
+        kit.gcs = out / GCS_FILE
+        kit.gcs_clock = gcs_clock(endpoints, rows)
+        period = setup.timing.period_s
+        # the station announces the events on the ground links (an agent has one events
+        # port, and in rate mode it is the station's), on the swarm's clock
+        doc = gcs_document(kit.gcs_config, {f"agent{vid}": c for vid, c in ground.items()},
+                           key_file=KEY_FILE,
+                           events={"schedule": ev.name, "mission_start_unix": mission_start,
+                                   "lead_s": min(EVENT_LEAD_S, 0.5 * period),
+                                   "periods": periods})
+        kit.gcs.write_text(f"# the ground station of scenario {sc.name!r} (mavswarm configs; "
+                           f"mavswarm gcs --config {GCS_FILE})\n" + tomli_w.dumps(doc))
+        for r in rows:
+            r["ground"] = ground[r["id"]]
+    (out / "wiring.json").write_text(json.dumps(rows, indent=1) + "\n")
+    (out / "wiring.md").write_text(_markdown(rows, out, gcs_command(kit) if rates else None))
+    return kit
 
 
 def mission_setup(sc: Scenario, periods: int | None = None, **timing: float
