@@ -40,6 +40,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import SimpleNamespace
@@ -54,11 +55,14 @@ from sitl.connectivity import (
     _seed_result,
     _worst_plots,
     draw_events,
+    hold_missing,
     run_oracle,
     seed_figures,
     trajectory,
 )
-from sitl.kit import Kit, agent_command, write_kit
+from sitl.kit import Kit, agent_command, gcs_command, is_rates, write_kit
+from sitl.rates import RatesSetup
+from sitl.rates import _report as rates_report
 from sitl.scenario import Scenario, load_scenario
 
 log = logging.getLogger(__name__)
@@ -126,7 +130,7 @@ class Mission:
     """A running mission: its processes and files."""
 
     sc: Scenario
-    setup: ConnectivitySetup
+    setup: ConnectivitySetup | RatesSetup
     out: Path
     opts: MissionOptions
     procs: dict[str, Proc] = field(default_factory=dict)
@@ -137,6 +141,23 @@ class Mission:
     #: host Unix time of period 0's start, and a period in host seconds
     host_start: float = 0.0
     period_wall: float = 0.0
+    #: rate mode: (host time, bytes delivered at the destination per source), as the live
+    #: view sampled the destination agent's status.json
+    flow_samples: list[tuple[float, dict[int, int]]] = field(default_factory=list)
+    #: host times: launched, and every agent told to stop
+    launched_at: float = field(default_factory=time.time)
+    stopped_at: float | None = None
+    #: the ground station's exit status, if it exited before the end
+    gcs_exit: dict[str, int | None] = field(default_factory=dict)
+
+    def wall_s(self) -> float:
+        """Host seconds from the launch to the stop."""
+        return (self.stopped_at or time.time()) - self.launched_at
+
+    @property
+    def rates(self) -> bool:
+        """A rate mission (Section V): the ground station plans, the agents carry flows."""
+        return isinstance(self.setup, RatesSetup)
 
     def sim_unix(self, timeout_s: float = 90.0) -> tuple[float, float]:
         """(the vehicles' Unix time, host Unix time) at one moment: from the harness's clock
@@ -213,7 +234,8 @@ def launch(sc_path: Path, out: Path, opts: MissionOptions) -> Mission:
     if not opts.speedup > 0:
         raise MissionError("the speed-up must be positive")
     sc = load_scenario(sc_path)
-    setup = ConnectivitySetup.from_scenario(sc, opts.periods)
+    setup: ConnectivitySetup | RatesSetup = RatesSetup.from_scenario(sc, opts.periods) \
+        if is_rates(sc) else ConnectivitySetup.from_scenario(sc, opts.periods)
     out.mkdir(parents=True, exist_ok=True)
     m = Mission(sc, setup, out, opts)
     try:
@@ -233,19 +255,10 @@ def launch(sc_path: Path, out: Path, opts: MissionOptions) -> Mission:
         m.host_start = host_now + lead / opts.speedup
         m.period_wall = period_s / opts.speedup
         kit_dir.mkdir(parents=True, exist_ok=True)
-        # The event source needs the key and the schedule before the agents' wiring can name
-        # its port: the kit is written once without it, then again with it.
-        kit = write_kit(sc, kit_dir, mission_start, setup.periods, setup, m.endpoints)
-        ev = m.start("events", [
-            "events", "--schedule", str(kit.events), "--mission-start", repr(m.host_start),
-            "--period", repr(m.period_wall), "--periods", str(setup.periods),
-            "--listen", "udpin:127.0.0.1:0", "--key", str(kit.key),
-            "--lead", f"{min(3.0, 0.5 * period_s) / opts.speedup:g}",
-            "--out", str(out / "events")])
-        addr = m.wait_file(ev, out / "events" / "events_service.json", 30.0)["agents"]
-        events_conn = "udpout:" + addr.split(":", 1)[1]
-        m.kit = write_kit(sc, kit_dir, mission_start, setup.periods, setup, m.endpoints,
-                          events={vid: events_conn for vid in m.agent_ids})
+        if m.rates:
+            m.kit = _start_gcs(m, kit_dir, mission_start)
+        else:
+            m.kit = _start_events(m, kit_dir, mission_start)
         for row in m.kit.wiring:
             vid = row["id"]
             m.start(f"agent{vid}", agent_command(row, m.kit.agents[vid], m.agent_dir(vid)))
@@ -253,6 +266,45 @@ def launch(sc_path: Path, out: Path, opts: MissionOptions) -> Mission:
     except BaseException:
         shutdown(m)
         raise
+
+
+def _start_gcs(m: Mission, kit_dir: Path, mission_start: float) -> Kit:
+    """Rate mode: the ground station, on free loopback ports, one per agent; it announces
+    the events too (an agent has one events port, and in rate mode that is its ground
+    link).  The kit is written once with port 0 everywhere, then again with the ports the
+    station got (its ``gcs.json``)."""
+    sc, setup = m.sc, m.setup
+    ids = m.agent_ids
+    kit = write_kit(sc, kit_dir, mission_start, setup.periods, setup, m.endpoints,
+                    events={vid: "udpout:127.0.0.1:0" for vid in ids},
+                    ground={vid: "udpin:127.0.0.1:0" for vid in ids})
+    g = m.start("gcs", gcs_command(kit, m.out / "gcs"))
+    ports = m.wait_file(g, m.out / "gcs" / "gcs.json", 30.0)["ports"]
+    local = {vid: ports[f"agent{vid}"]["local"] for vid in ids}
+    if not all(local.values()):
+        raise MissionError(f"gcs: a ground port did not open: {ports}\n{g.tail()}")
+    return write_kit(sc, kit_dir, mission_start, setup.periods, setup, m.endpoints,
+                     events={vid: f"udpout:{a}" for vid, a in local.items()},
+                     ground={vid: f"udpin:{a}" for vid, a in local.items()})
+
+
+def _start_events(m: Mission, kit_dir: Path, mission_start: float) -> Kit:
+    """Connectivity mode: the event source (``mavswarm events``) on this computer's clock."""
+    sc, setup, opts, out = m.sc, m.setup, m.opts, m.out
+    period_s = setup.timing.period_s
+    # The event source needs the key and the schedule before the agents' wiring can name
+    # its port: the kit is written once without it, then again with it.
+    kit = write_kit(sc, kit_dir, mission_start, setup.periods, setup, m.endpoints)
+    ev = m.start("events", [
+        "events", "--schedule", str(kit.events), "--mission-start", repr(m.host_start),
+        "--period", repr(m.period_wall), "--periods", str(setup.periods),
+        "--listen", "udpin:127.0.0.1:0", "--key", str(kit.key),
+        "--lead", f"{min(3.0, 0.5 * period_s) / opts.speedup:g}",
+        "--out", str(out / "events")])
+    addr = m.wait_file(ev, out / "events" / "events_service.json", 30.0)["agents"]
+    events_conn = "udpout:" + addr.split(":", 1)[1]
+    return write_kit(sc, kit_dir, mission_start, setup.periods, setup, m.endpoints,
+                     events={vid: events_conn for vid in m.agent_ids})
 
 
 def _failsafes(events: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -295,7 +347,8 @@ def _view(m: Mission, now: float) -> Any:
     for col in ("agent", "state", "periods", "east, north (m)", "alt (m)", "min gain (dB)",
                 "Floodmin", "failsafes"):
         t.add_column(col)
-    for r in _rows(m):
+    rows = _rows(m)
+    for r in rows:
         pos = r["position"]
         t.add_row(str(r["id"]) + ("" if r["alive"] else " (exited)"), r["state"],
                   str(r["periods"]),
@@ -304,7 +357,60 @@ def _view(m: Mission, now: float) -> Any:
                   "-" if r["min_gain_db"] is None else f"{r['min_gain_db']:.1f}",
                   "-" if r["floodmin"] is None else ("complete" if r["floodmin"] else "no"),
                   str(r["failsafes"]))
-    return t
+    if not m.rates:
+        return t
+    from rich.console import Group
+
+    f = Table(title=f"flows to node {m.setup.dest}, over the last period (rate units)")
+    for col in ("from", "demanded", "delivered", "planned (station)"):
+        f.add_column(col)
+    planned = _planned(m)
+    got = flow_rates(m)
+    for src, a in sorted(_demand(m).items()):
+        d = got.get(src)
+        f.add_row(str(src), f"{a:g}", "-" if d is None else f"{d:.2f}",
+                  "-" if planned is None else f"{planned:.2f} (all)")
+    return Group(t, f)
+
+
+def _demand(m: Mission) -> dict[int, float]:
+    """Each source's a_i (rate mode)."""
+    assert m.kit is not None and m.kit.gcs_config is not None
+    return dict(m.kit.gcs_config.request.flows[0].demand)
+
+
+def _planned(m: Mission) -> float | None:
+    """The flow the station's last projection planned into the destination (gcs status)."""
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError, IndexError):
+        st = json.loads((m.out / "gcs" / "status.json").read_text())
+        return float(st["plan"]["flows"][0]["planned_in"])
+    return None
+
+
+def sample_flows(m: Mission, now: float) -> None:
+    """Note what the destination agent's data plane has delivered so far (its status.json)."""
+    assert isinstance(m.setup, RatesSetup)
+    dest = m.setup.dest
+    st = m.read(dest, "status.json") or {}
+    here = ((st.get("data") or {}).get("delivered") or {}).get(str(dest), {})
+    m.flow_samples.append((now, {int(s): int(v["bytes"]) for s, v in here.items()}))
+    # an hour of samples at most (the view looks one period back)
+    del m.flow_samples[:-7200]
+
+
+def flow_rates(m: Mission) -> dict[int, float]:
+    """Delivered rate units per source over the last period (host time), from the samples."""
+    assert isinstance(m.setup, RatesSetup)
+    if len(m.flow_samples) < 2:
+        return {}
+    t1, b1 = m.flow_samples[-1]
+    t0, b0 = next(((t, b) for t, b in reversed(m.flow_samples) if t1 - t >= m.period_wall),
+                  m.flow_samples[0])
+    if t1 <= t0:
+        return {}
+    vehicle_s = (t1 - t0) * m.opts.speedup
+    unit = m.setup.bytes_per_unit
+    return {src: (b1.get(src, 0) - b0.get(src, 0)) / vehicle_s / unit for src in _demand(m)}
 
 
 def watch(m: Mission, stop: list[int] | None = None) -> None:
@@ -332,9 +438,18 @@ def watch(m: Mission, stop: list[int] | None = None) -> None:
             if not m.procs["sitl"].alive():
                 log.error("mission: the harness exited:\n%s", m.procs["sitl"].tail())
                 break
+            g = m.procs.get("gcs")
+            if g is not None and not g.alive() and "gcs" not in m.gcs_exit:
+                m.gcs_exit["gcs"] = g.popen.returncode
+                log.error("mission: the ground station exited (%s):\n%s", g.popen.returncode,
+                          g.tail())
+            if m.rates:
+                sample_flows(m, now)
             done = all(len(m.read(vid, "metrics.json") or []) >= m.setup.periods
                        for vid in m.agent_ids if vid not in m.deaths)
-            if now >= t_end or (done and now >= m.host_start):
+            # (rate mode: the flows of the last period are counted to its end)
+            if now >= t_end or (done and now >= m.host_start and
+                                (not m.rates or now >= t_end - 2.0)):
                 break
             if view is not None:
                 view.update(_view(m, now))
@@ -375,11 +490,13 @@ def shutdown(m: Mission) -> dict[str, int | None]:
     """Stop every process: agents first (they stop commanding), then the event source, the
     landing if asked, and the harness last.  Exit codes by process name."""
     codes: dict[str, int | None] = {}
+    m.stopped_at = time.time()
     for name, p in m.procs.items():
         if name.startswith("agent"):
             codes[name] = p.stop()
-    if "events" in m.procs:
-        codes["events"] = m.procs["events"].stop()
+    for name in ("gcs", "events"):
+        if name in m.procs:
+            codes[name] = m.procs[name].stop()
     if m.opts.at_end == "land" and "sitl" in m.procs and m.procs["sitl"].alive():
         m.landed = land(m)
     if "sitl" in m.procs:
@@ -398,10 +515,164 @@ def _recorded(m: Mission) -> dict[int, Any]:
     return out
 
 
+def delivered_at(tlogs: list[Path], dest: int, dest_sysid: int, times: list[float]
+                 ) -> tuple[list[dict[int, int]], dict[int, int]]:
+    """From the destination agent's radio tlogs: per source, the unique payload bytes that
+    had arrived for ``dest`` by each of ``times`` (host Unix), and in all.
+
+    A payload is one flow packet, ``(source, seq)``: a copy re-sent by a hop whose ack was
+    lost counts once, as the agent's data plane counts it."""
+    from pymavlink import mavutil
+
+    from onboard.protocol import Data, ProtocolError, decode_tunnel
+
+    first: dict[tuple[int, int], tuple[float, int]] = {}
+    for path in tlogs:
+        mlog = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+        try:
+            while (msg := mlog.recv_match(type="TUNNEL")) is not None:
+                if msg.get_srcSystem() == dest_sysid:
+                    continue          # its own frames (acks) are in the same log
+                try:
+                    p = decode_tunnel(msg)
+                except ProtocolError:
+                    continue
+                if isinstance(p, Data) and p.dest == dest:
+                    key = (p.source, p.seq)
+                    t = float(msg._timestamp)
+                    if key not in first or t < first[key][0]:
+                        first[key] = (t, len(p.body))
+        finally:
+            mlog.close()
+    samples = [{} for _ in times]
+    total: dict[int, int] = {}
+    for (src, _), (t, n) in first.items():
+        total[src] = total.get(src, 0) + n
+        for i, b in enumerate(times):
+            if t <= b:
+                samples[i][src] = samples[i].get(src, 0) + n
+    return samples, total
+
+
+def _agent_record(m: Mission, vid: int, fixed: bool, periods: int) -> Any:
+    """An agent as the fast simulator's rate report reads it, from the files it wrote."""
+    rows = m.read(vid, "metrics.json") or []
+    st = m.read(vid, "status.json") or {}
+    data = st.get("data")
+    return SimpleNamespace(
+        cfg=SimpleNamespace(fixed=fixed),
+        records=[PeriodRecord(**r) for r in rows if 0 <= r["k"] < periods],
+        events=[(e.get("t"), e.get("kind", ""), e.get("detail", ""))
+                for e in m.read(vid, "events.json") or []],
+        counters=Counter(st.get("counters") or {}),
+        data=None if data is None else SimpleNamespace(stats=lambda d=data: d))
+
+
+def _station_record(m: Mission) -> Any:
+    """The ground station as the rate report reads it: its projection records, the last
+    feasible plan it made (the plan in force), its counters."""
+    from groundstation.plan_io import read_plan
+
+    d = m.out / "gcs"
+    recs: list[dict[str, Any]] = []
+    with contextlib.suppress(OSError, ValueError):
+        recs = json.loads((d / "gcs-metrics.json").read_text())
+    st: dict[str, Any] = {}
+    with contextlib.suppress(OSError, ValueError):
+        st = json.loads((d / "status.json").read_text())
+    plans = sorted(d.glob("plan-*.json"), key=lambda f: int(f.stem.split("-")[1]))
+    last = next((p for f in reversed(plans) if (p := read_plan(f)).feasible), None)
+    return SimpleNamespace(records=recs, counters=st.get("counters") or {},
+                           in_force=None if last is None else SimpleNamespace(plan=last))
+
+
+def _settled_links(m: Mission, agents: dict[int, Any], periods: int) -> float:
+    """The longest radio link at the waypoints (each period's start), from the records."""
+    sc = m.sc
+    traj = np.full((max(periods, 1), len(sc.vehicles), 2), np.nan)
+    for i, v in enumerate(sc.vehicles):
+        traj[0, i] = v.position
+        for r in agents[v.id].records:
+            if 0 <= r.k < periods:
+                traj[r.k, i] = r.x
+    hold_missing(traj)
+    ij = [(sc.index(a), sc.index(b)) for a, b in sc.links]
+    return float(max((np.linalg.norm(traj[:, a] - traj[:, b], axis=1).max() for a, b in ij),
+                     default=0.0))
+
+
+def report_rates(m: Mission, codes: dict[str, int | None]) -> dict[str, Any]:
+    """Rate mode's report: ``mavswarm sim rates``'s (``sitl.rates``), from the agents' and
+    the station's own records; delivered at the destination from its radio tlogs."""
+    sc, setup, kit = m.sc, m.setup, m.kit
+    assert kit is not None and isinstance(setup, RatesSetup)
+    specs = {v.id: v for v in sc.vehicles}
+    ids = m.agent_ids
+    probe = {vid: _agent_record(m, vid, specs[vid].fixed, setup.periods) for vid in ids}
+    ks = sorted({r.k for a in probe.values() for r in a.records})
+    n = min(max(ks) + 1 if ks else 0, setup.periods)
+    # periods that ended before the stop: the last one counts only if it ran to its end
+    ended = math.floor((min(time.time(), m.stopped_at or time.time()) - m.host_start)
+                       / m.period_wall + 1e-6)
+    n = max(0, min(n, ended))
+    agents = {vid: _agent_record(m, vid, specs[vid].fixed, n) for vid in ids}
+    dest = setup.dest
+    tlogs = sorted(m.agent_dir(dest).glob(f"agent{dest}-radio*.tlog"))
+    times = [m.host_start + k * m.period_wall for k in range(n + 1)]
+    samples, total = delivered_at(tlogs, dest, specs[dest].sysid, times)
+    gcs = _station_record(m)
+    st = replace(setup, periods=max(n, 1), transient=min(setup.transient, max(n - 1, 0)))
+    events = draw_events(sc, st.periods, sc.seed)
+    checks = {"longest_radio_link_settled_m": _settled_links(m, agents, n)}
+    if n == 0:
+        data: dict[str, Any] = {"scenario": sc.name, "periods": 0, "files": []}
+    else:
+        data = rates_report(sc, st, m.out, events, agents, gcs, samples, m.wall_s(),
+                            n * kit.period_s, (), checks).data
+    own = ((m.read(dest, "status.json") or {}).get("data") or {}).get("delivered", {})
+    own = {int(s_): int(v["bytes"]) for s_, v in own.get(str(dest), {}).items()}
+    files = [f for f in data.get("files", []) if f not in ("tlogs/", "gcs/")]
+    data.update({
+        "mode": "rates", "autopilot": m.opts.autopilot, "speedup": m.opts.speedup,
+        "periods": setup.periods, "periods_run": n, "period_s": kit.period_s,
+        "mission_start_unix": kit.mission_start,
+        # the radio tlogs' count against the destination's data plane's own, in all
+        "delivered_bytes": {"tlog": {str(k): v for k, v in sorted(total.items())},
+                            "data_plane": {str(k): v for k, v in sorted(own.items())}},
+        "per_agent": {vid: {"periods": len(agents[vid].records),
+                            "floodmin_complete": (sum(r.floodmin_complete
+                                                      for r in agents[vid].records)
+                                                  / max(len(agents[vid].records), 1)),
+                            "plans_applied": sum(r.plan == "applied"
+                                                 for r in agents[vid].records),
+                            "failsafes": _failsafes(m.read(vid, "events.json") or []),
+                            "exit": codes.get(f"agent{vid}")}
+                      for vid in ids},
+        "ground_station": {"exit": codes.get("gcs"), "exited_early": "gcs" in m.gcs_exit,
+                           "announced": _announced(m)},
+        "exited_early": {str(k): v for k, v in m.deaths.items()},
+        "exit_codes": codes, "landed": m.landed,
+        "files": ["report.txt", *files, "gcs/", "sitl/", "kit/",
+                  *(f"agent{vid}/" for vid in ids)]})
+    (m.out / "report.json").write_text(json.dumps(data, indent=1, default=_json))
+    (m.out / "report.txt").write_text(report_text(data) + "\n")
+    return data
+
+
+def _announced(m: Mission) -> int | None:
+    """Events the station announced (at least one copy sent)."""
+    with contextlib.suppress(OSError, ValueError):
+        rec = json.loads((m.out / "gcs" / "announced.json").read_text())
+        return sum(1 for e in rec if any(t is not None for t in e["sent_unix"]))
+    return None
+
+
 def report(m: Mission, codes: dict[str, int | None]) -> dict[str, Any]:
     """The mission's report (see the module docstring); writes it beside the processes'."""
+    if m.rates:
+        return report_rates(m, codes)
     sc, setup, kit = m.sc, m.setup, m.kit
-    assert kit is not None
+    assert kit is not None and isinstance(setup, ConnectivitySetup)
     agents = _recorded(m)
     ks = sorted({r.k for a in agents.values() for r in a.records if r.k >= 0})
     n_periods = max(ks) + 1 if ks else 0
@@ -458,12 +729,52 @@ def _json(o: Any) -> Any:
     return str(o)
 
 
+def _rates_lines(d: dict[str, Any]) -> list[str]:
+    """Rate mode's lines of the report: flows, projections, floor, links, cost."""
+    lines = []
+    if d["periods_run"]:
+        s = d["delivered"]
+        lines.append(f"  flows to node {d['dest']}: delivered after period {d['transient']} "
+                     f"{s['total']:.3f} of {s['demanded']:.3f} units demanded "
+                     f"({100 * s['ratio']:.1f}%); per source "
+                     + ", ".join(f"{k}: {v:.3f} of {d['demand']:g}"
+                                 for k, v in s["per_source"].items()))
+        p = d["projections"]
+        lines.append(f"  ground station: {p['feasible']}/{p['count']} projections feasible, "
+                     f"solve {p['mean_solve_s']:.3f} s mean, {p['max_solve_s']:.3f} s max; "
+                     f"plan acknowledged by every agent in {p['all_acked']}/{p['count']}")
+        fl = d.get("floor") or {}
+        if fl.get("dbm") is not None:
+            lines.append(f"  control floor {fl['dbm']:g} dBm: kept in {fl['kept']}/"
+                         f"{p['count']} projections; link-loss failsafes "
+                         f"{sum(d['link_lost'].values())}, periods sat out "
+                         f"{sum(d['sat_out'].values())}")
+        c = d.get("constraints") or {}
+        if d.get("link_range_m"):
+            lines.append(f"  radio links planned within {d['link_range_m']:.0f} m; longest at "
+                         f"the waypoints {c.get('longest_radio_link_settled_m', 0.0):.0f} m")
+        lines.append(f"  coverage cost (windowed): {d['cost_first']:.0f} -> "
+                     f"{d['cost_last']:.0f}; Floodmin complete in "
+                     f"{100 * d['floodmin_complete']:.0f}% of agent-periods")
+    g = d["ground_station"]
+    lines.append(f"  ground station: events announced {g['announced']}, exit {g['exit']}"
+                 + (" (EXITED EARLY)" if g["exited_early"] else ""))
+    for vid, a in d["per_agent"].items():
+        fs = ", ".join(f"{e['kind']} ({e.get('detail', '')})" for e in a["failsafes"]) or "none"
+        lines.append(f"  agent {vid}: {a['periods']} periods, plans applied "
+                     f"{a['plans_applied']}, Floodmin {100 * a['floodmin_complete']:.0f}%, "
+                     f"failsafes: {fs}; exit {a['exit']}")
+    return lines
+
+
 def report_text(d: dict[str, Any]) -> str:
     """What ``mavswarm mission`` prints at the end."""
     lines = [f"mavswarm mission: {d['scenario']}, {d['periods_run']} of {d['periods']} periods "
              f"({d['period_s']:g} s each), autopilot {d['autopilot']}, speed-up "
-             f"{d['speedup']:g}"]
-    if d["periods_run"]:
+             f"{d['speedup']:g}" + (", rate mode" if d.get("mode") == "rates" else "")]
+    if d.get("mode") == "rates":
+        lines += _rates_lines(d)
+    elif d["periods_run"]:
         wc, oc = d["windowed_cost"], d["oracle_windowed_cost"]
         lines.append(f"  cost (windowed): first {wc[0]:.0f}, last {wc[-1]:.0f}; oracle on the "
                      f"same events {oc[-1]:.0f}")
@@ -475,11 +786,15 @@ def report_text(d: dict[str, Any]) -> str:
         if d["agents_min_filtered_gain_db"] is not None:
             lines.append(f"  agents' own filtered gains: lowest "
                          f"{d['agents_min_filtered_gain_db']:.1f} dB")
-    lines.append(f"  Floodmin complete in {100 * d['floodmin_complete']:.0f}% of agent-periods")
-    for vid, a in d["per_agent"].items():
-        fs = ", ".join(f"{e['kind']} ({e.get('detail', '')})" for e in a["failsafes"]) or "none"
-        lines.append(f"  agent {vid}: {a['periods']} periods, Floodmin "
-                     f"{100 * a['floodmin_complete']:.0f}%, failsafes: {fs}; exit {a['exit']}")
+    if d.get("mode") != "rates":
+        lines.append(f"  Floodmin complete in {100 * d['floodmin_complete']:.0f}% of "
+                     f"agent-periods")
+        for vid, a in d["per_agent"].items():
+            fs = ", ".join(f"{e['kind']} ({e.get('detail', '')})"
+                           for e in a["failsafes"]) or "none"
+            lines.append(f"  agent {vid}: {a['periods']} periods, Floodmin "
+                         f"{100 * a['floodmin_complete']:.0f}%, failsafes: {fs}; "
+                         f"exit {a['exit']}")
     if d.get("landed"):
         lines.append("  landed (LAND, disarmed): " + ", ".join(
             f"{vid} {'yes' if ok else 'NO'}" for vid, ok in d["landed"].items()))
