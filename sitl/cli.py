@@ -352,6 +352,10 @@ def _add_gcs_parser(sub: argparse._SubParsersAction) -> None:
     view.add_argument("--no-status", dest="status", action="store_false",
                       help="no live view: one line per projection on stdout")
     g.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    g.add_argument("--clock", metavar="CONN",
+                   help="follow this MAVLink system's SYSTEM_TIME (e.g. a simulated mast's or "
+                        "an SITL's spare serial port): the station's timers run on the "
+                        "swarm's clock, at SITL's --speedup too (default: this computer's)")
     g.set_defaults(func=_cmd_gcs)
 
 
@@ -360,9 +364,15 @@ def _cmd_configs(args: argparse.Namespace) -> int:
     import time
 
     from .connectivity import ConnectivitySetup
-    from .kit import write_kit
+    from .kit import is_rates, write_kit
+    from .rates import RatesSetup
 
-    got = _sim_scenario(args, "configs", "fig1.toml", ConnectivitySetup)
+    class _Setup:   # a [rates] scenario is flown in rate mode, with the ground station
+        @staticmethod
+        def from_scenario(sc: Any, periods: int | None) -> Any:
+            return (RatesSetup if is_rates(sc) else ConnectivitySetup).from_scenario(sc, periods)
+
+    got = _sim_scenario(args, "configs", "fig1.toml", _Setup)
     if got is None:
         return 2
     sc, setup = got
@@ -380,18 +390,23 @@ def _cmd_configs(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"mavswarm configs: {e}", file=sys.stderr)
         return 2
-    print(f"configs: {len(kit.agents)} agent files, {kit.key.name}, events.csv, wiring.md in "
-          f"{kit.dir}; period {kit.period_s:g} s, mission start {kit.mission_start:.0f} (Unix)")
+    print(f"configs: {len(kit.agents)} agent files, "
+          + (f"{kit.gcs.name} (the ground station), " if kit.gcs is not None else "")
+          + f"{kit.key.name}, events.csv, wiring.md in {kit.dir}; period {kit.period_s:g} s, "
+          f"mission start {kit.mission_start:.0f} (Unix)")
     return 0
 
 
 def _add_configs_parser(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser(
-        "configs", help="the field kit of a scenario: one agent.toml per vehicle, the swarm "
-                        "key, the seeded events and a wiring table",
+        "configs", help="the field kit of a scenario: one agent.toml per vehicle, the ground "
+                        "station's gcs.toml (rate scenarios), the swarm key, the seeded events "
+                        "and a wiring table",
         description="Writes agent<id>.toml (the fast simulator's agents, read back by "
-                    "mavswarm agent), swarm.key, events.csv (the scenario's seeded draw), "
-                    "wiring.json and wiring.md (ports in --radio order, commands). Where each "
+                    "mavswarm agent), for a scenario with [rates] gcs.toml (the fast "
+                    "simulator's ground station, read back by mavswarm gcs --config), "
+                    "swarm.key, events.csv (the scenario's seeded draw), wiring.json and "
+                    "wiring.md (ports in --radio order, ground links, commands). Where each "
                     "scenario key goes: sitl/kit.py.")
     c.add_argument("scenario", nargs="?", help="scenario file (default: the packaged fig1)")
     c.add_argument("--out", required=True, metavar="DIR", help="where to write the kit")
@@ -422,18 +437,21 @@ def _cmd_mission(args: argparse.Namespace) -> int:
         print(f"mavswarm mission: {e}", file=sys.stderr)
         return 2
     print(report_text(data))
-    return 1 if data["exited_early"] else 0
+    return 1 if data["exited_early"] or (data.get("ground_station") or {}).get("exited_early") \
+        else 0
 
 
 def _add_mission_parser(sub: argparse._SubParsersAction) -> None:
     m = sub.add_parser(
         "mission", help="the whole swarm in real time from one scenario file: harness, event "
-                        "source and one agent process per node, then the report",
+                        "source (or, for a [rates] scenario, the ground station) and one "
+                        "agent process per node, then the report",
         description="Starts mavswarm sitl, writes the field kit (mavswarm configs) into the "
-                    "run directory, starts mavswarm events and one mavswarm agent per node, "
-                    "waits for them and runs the periods; Ctrl-C stops everything cleanly. "
-                    "Exit status 0, 1 if an agent exited early, 2 if the mission could not "
-                    "start.")
+                    "run directory, starts mavswarm events (a scenario with [rates]: mavswarm "
+                    "gcs, which plans and announces the events on the ground links) and one "
+                    "mavswarm agent per node, waits for them and runs the periods; Ctrl-C "
+                    "stops everything cleanly. Exit status 0, 1 if an agent (or the ground "
+                    "station) exited early, 2 if the mission could not start.")
     m.add_argument("scenario", nargs="?",
                    help="scenario file (default: the packaged mission_small, a base and "
                         "three robots)")
