@@ -192,3 +192,70 @@ def test_event_service_sends_signed_events_to_every_agent_it_hears(tmp_path):
     assert max(p["unsigned_rejected"] for p in st["peers"].values()) == 1
     assert list(tmp_path.glob("events-*.tlog"))
     assert not math.isnan(rec[0]["sent_unix"][0])
+
+
+class _BuiltError(Exception):
+    """Raised once the fast simulator has built its agents and its ground station."""
+
+
+def _fast_simulators_rate_configs(sc, tmp, monkeypatch, periods):
+    """The agent and ground-station configurations ``sitl.rates.run_rates`` builds for
+    ``sc`` (caught as it builds them; nothing is flown)."""
+    from sitl import rates
+
+    agents, station = {}, {}
+    build = rates.sim_agent_config
+
+    def agent_config(sc_, spec, *a, **kw):
+        agents[spec.id] = cfg = build(sc_, spec, *a, **kw)
+        return cfg
+
+    def ground_station(cfg, **kw):
+        station["cfg"] = cfg
+        raise _BuiltError
+
+    monkeypatch.setattr(rates, "sim_agent_config", agent_config)
+    monkeypatch.setattr(rates, "GroundStation", ground_station)
+    with pytest.raises(_BuiltError):
+        rates.run_rates(sc, tmp, periods=periods)
+    return agents, station["cfg"]
+
+
+@pytest.mark.parametrize("name", ["mission_rates_small", "fig3"])
+def test_rate_kit_reads_back_as_the_fast_simulators_agents_and_station(tmp_path, monkeypatch,
+                                                                       name):
+    from dataclasses import replace
+
+    from groundstation.runtime import load_gcs_config
+
+    sc = load_scenario(SCENARIOS / f"{name}.toml")
+    kit = write_kit(sc, tmp_path / "kit", mission_start=1.8e9, periods=12)
+    fast, station = _fast_simulators_rate_configs(sc, tmp_path / "fast", monkeypatch, 12)
+    assert sorted(kit.agents) == sorted(fast)
+    for vid, path in kit.agents.items():
+        got = load_agent_config(path).config
+        want = fast[vid]
+        assert got.rates is not None and got.rates == want.rates, vid
+        # the fast simulator's epoch is its own; without perturbation pairs the dwell is no
+        # phase (the agent file leaves it to its reader's default: the period is the same)
+        assert got.mission_start_unix == 1.8e9
+        if want.timing.pairs == 0:
+            assert got.timing.period_s == want.timing.period_s
+            got = replace(got, timing=replace(got.timing, dwell_s=want.timing.dwell_s))
+        got = replace(got, mission_start_unix=want.mission_start_unix)
+        assert _same_config(got, want) == [], vid
+    gf = load_gcs_config(kit.gcs)
+    # the station: the fast simulator's, but for charging the solve time to a virtual clock
+    assert gf.config == replace(station, charge_solve_time=False)
+    assert gf.config.signing_key == kit.configs[sc.vehicles[0].id].signing_key
+    # each agent's ground link: its --events port is the station's [[agents]] conn
+    rows = json.loads((tmp_path / "kit" / "wiring.json").read_text())
+    for i, row in enumerate(rows):
+        port = 14650 + i
+        assert row["events"] == f"udpout:GROUND_STATION:{port}"
+        assert row["ground"] == gf.conns[f"agent{row['id']}"] == f"udpin:0.0.0.0:{port}"
+    # the station announces the kit's events (the fast simulator's draw) on the ground links
+    assert gf.events is not None and gf.events.mission_start_unix == 1.8e9
+    assert np.array_equal(np.array([gf.events.schedule[k] for k in range(12)]),
+                          draw_events(sc, 12, sc.seed))
+    assert "mavswarm gcs --config" in (tmp_path / "kit" / "wiring.md").read_text()

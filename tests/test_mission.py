@@ -21,26 +21,35 @@ import pytest
 from tests.conftest import REPO
 
 SCENARIO = REPO / "sitl" / "scenarios" / "mission_small.toml"
+RATES = REPO / "sitl" / "scenarios" / "mission_rates_small.toml"
 
 
-def _mission(out: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "sitl.cli", "mission", str(SCENARIO),
+def _mission(out: Path, *args: str, scenario: Path = SCENARIO) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "sitl.cli", "mission", str(scenario),
                              "--no-live", "--out", str(out), *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def _flown(out: Path, *args: str, timeout: float) -> tuple[str, dict]:
+def _flown(out: Path, *args: str, timeout: float, scenario: Path = SCENARIO
+           ) -> tuple[str, dict]:
     """A whole mission's output and its report, after checking it ended well."""
-    p = _mission(out, *args)
-    text, _ = p.communicate(timeout=timeout)
+    p = _mission(out, *args, scenario=scenario)
+    try:
+        text, _ = p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:      # timed out: stop it (it stops its own processes)
+            p.send_signal(signal.SIGINT)
+            p.communicate(timeout=60)
     assert p.returncode == 0, text
     return text, json.loads((out / "report.json").read_text())
 
 
 def _pids(out: Path) -> dict[str, int]:
     """Every process the mission started, by the PIDs their own files give."""
-    pids = {"sitl": json.loads((out / "sitl" / "endpoints.json").read_text())["pid"],
-            "events": json.loads((out / "events" / "events_service.json").read_text())["pid"]}
+    pids = {"sitl": json.loads((out / "sitl" / "endpoints.json").read_text())["pid"]}
+    for name, f in (("events", "events/events_service.json"), ("gcs", "gcs/gcs.json")):
+        if (out / f).exists():
+            pids[name] = json.loads((out / f).read_text())["pid"]
     for d in out.glob("agent*/agent.json"):
         pids[d.parent.name] = json.loads(d.read_text())["pid"]
     return pids
@@ -85,6 +94,47 @@ def test_mission_small_at_speedup_5(tmp_path):
     assert list((out / "agent2").glob("*.tlog")) and list((out / "sitl").glob("*.tlog"))
     assert "mavswarm mission: mission_small, 6 of 6 periods" in text
     # no process left
+    for name, pid in _pids(out).items():
+        assert _gone(pid), name
+
+
+def test_the_same_in_rate_mode_with_the_ground_station(tmp_path):
+    """``mission_rates_small`` (a base and three robots, each sending 1 rate unit to the base)
+    at speed-up 5: the ground station plans every period on the vehicles' clock and
+    announces the events; the flows are delivered (>= 90% of demand after the transient)."""
+    out = tmp_path / "m"
+    t0 = time.monotonic()
+    text, rep = _flown(out, "--speedup", "5", "--lead", "30", timeout=240, scenario=RATES)
+    assert time.monotonic() - t0 < 120, "a rate mission of 8 short periods"
+    assert rep["mode"] == "rates" and rep["periods_run"] == 8 and rep["speedup"] == 5, text
+    d = rep["delivered"]
+    assert d["ratio"] >= 0.9, text
+    assert all(v >= 0.9 * rep["demand"] for v in d["per_source"].values()), text
+    # delivered as counted from the base's radio tlogs is what its data plane counted
+    assert rep["delivered_bytes"]["tlog"] == rep["delivered_bytes"]["data_plane"], text
+    assert sorted(d["per_source"]) == ["2", "3", "4"]
+    p = rep["projections"]
+    assert p["count"] >= 8 and p["feasible"] == p["count"], text
+    for vid, a in rep["per_agent"].items():
+        assert a["periods"] == 8 and a["exit"] == 0 and a["failsafes"] == [], (vid, text)
+        assert a["plans_applied"] >= 7, (vid, text)
+    assert rep["ground_station"] == {"exit": 0, "exited_early": False, "announced": 8}, text
+    assert rep["exited_early"] == {}
+    # the station ran on the vehicles' clock (the mast's spare port), five times the host's
+    ep = json.loads((out / "sitl" / "endpoints.json").read_text())
+    mast = next(v for v in ep["vehicles"] if v["fixed"])
+    st = json.loads((out / "gcs" / "status.json").read_text())
+    assert st["clock"]["conn"] == mast["serial2"] and abs(st["clock"]["rate"] - 5) < 0.2, st
+    # the kit it flew with: the station's file, each agent's events port its ground link
+    assert (out / "kit" / "gcs.toml").exists()
+    wiring = json.loads((out / "kit" / "wiring.json").read_text())
+    gcs = json.loads((out / "gcs" / "gcs.json").read_text())
+    for row in wiring:
+        local = gcs["ports"][f"agent{row['id']}"]["local"]
+        assert row["events"] == f"udpout:{local}" and row["ground"] == f"udpin:{local}"
+    for f in ("report.txt", "rates.png", "fig3a.png", "fig3b.png", "metrics.json"):
+        assert (out / f).stat().st_size > 0, f
+    assert "rate mode" in text and "flows to node 1" in text
     for name, pid in _pids(out).items():
         assert _gone(pid), name
 
