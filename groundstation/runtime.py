@@ -6,7 +6,19 @@ GroundStation`: whatever a port reads goes to ``GroundStation.deliver(port, data
 once, ``GroundStation.run(now)`` is called after every wake-up and its output written to the
 ports; the loop sleeps until ``GroundStation.deadline()``, at most :data:`MAX_SLEEP_S`.  ``now``
 is ``time.monotonic()``; ``epoch_s = time.time() - time.monotonic()`` taken at start is the
-core's clock base (tlog stamps, signing timestamps).
+core's clock base (signing timestamps).
+
+With ``--clock CONN`` ``now`` is the swarm's clock instead, as a fixed agent's is
+(``onboard.runtime``): the station listens to that MAVLink system's ``SYSTEM_TIME`` (asking
+for it, never commanding) and follows its boot time at its rate (``onboard.clock.
+FollowClock``), so ``wait_s``, ``retry_s`` and ``heartbeat_timeout_s`` are seconds of the
+vehicles' clock, SITL's ``--speedup`` included.  Tlogs and ``t_unix`` stay in host Unix time.
+
+With an ``[events]`` table the station is also the event source (``groundstation.events.
+EventSource``): each period's ``Z^k`` from the schedule file is announced ``lead_s`` before
+``mission_start_unix + k period_s`` on the swarm's Unix time (the clock source's
+``SYSTEM_TIME``; without ``--clock`` this computer's) to every agent port, signed like the
+rest; rate-mode agents take their events from their ground link.
 
 The configuration file (TOML) is the planner's (``[channel]``, ``[planner]``, ``[[nodes]]``
 with ``position`` = start or fixed position, ``[[flows]]``; see :mod:`groundstation.plan_io`)
@@ -34,6 +46,7 @@ Run directory (``--out``):
 ``status.json``       :meth:`GcsRuntime.status`: the core's status plus the last projection's
                       solve time and iterations, the ports and the latest events
 ``events.json``       agents heard, lost and back, infeasible projections, port failures
+``announced.json``    with ``[events]``: each event and the Unix times its copies went out
 ===================== =========================================================================
 
 Outputs are rewritten atomically and tlogs flushed every :data:`OUTPUT_S`, so a killed process
@@ -118,7 +131,8 @@ EVENTS_SHOWN = 8
 EVENTS_FILE = "events.json"
 FORWARD = "forward"
 #: The agent's top-level states, the index being HEARTBEAT.custom_mode: a copy of
-#: ``onboard.agent.STATES`` (the ground station may import only ``onboard.protocol``).
+#: ``onboard.agent.STATES`` (the ground station imports onboard's wire-level modules only:
+#: protocol, mavio, signing, clock).
 STATE_NAMES = ("bringup", "to_start", "ready", "period", "pilot", "no_autopilot", "link_lost")
 
 _TOP = {"channel", "planner", "nodes", "flows", "gcs", "agents", "events"}

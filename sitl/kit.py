@@ -7,9 +7,21 @@ which neighbour, in the order the agent's ``--radio`` options must be given, whi
 link.  ``mavswarm mission`` writes the same kit into its run directory and starts the
 processes from it; on vehicles the table says which cable goes where.
 
-The agents' configurations are the fast simulator's (``sitl.connectivity.sim_agent_config``),
-written out by ``onboard.config.agent_document``, so a scenario flies with the same
-constants in both; a test reads every file back and compares.  Where each scenario key goes:
+A scenario with a ``[rates]`` table is flown in rate mode (Section V, ``sitl.rates``): every
+agent gets its ``[rates]`` (its demand to the flows' destination) and the kit has the ground
+station's ``gcs.toml`` as well, which ``mavswarm gcs --config`` reads.  Each agent's events
+link is then its ground link: the station listens on one port per agent (``[[agents]] conn``,
+``udpin:0.0.0.0:14650 + i`` in the field kit, the wiring's ``ground``) and the agent sends to
+it (``--events udpout:GROUND_STATION:14650 + i``).  The station announces the events too (its
+``[events]`` table, ``events.csv``): an agent has one events port.  Under the harness the
+station follows the vehicles' clock through a serial port no agent uses (``Kit.gcs_clock``,
+``mavswarm gcs --clock``).
+
+The agents' configurations are the fast simulator's (``sitl.connectivity.sim_agent_config``,
+with the rate mode ``sitl.rates.run_rates`` gives them), written out by
+``onboard.config.agent_document``, and the station's is the one ``run_rates`` builds, written
+out by ``groundstation.runtime.gcs_document``, so a scenario flies with the same constants in
+all of them; tests read every file back and compare.  Where each scenario key goes:
 
 ==================================  =========================================================
 scenario                            agent file (or elsewhere)
@@ -39,6 +51,25 @@ tx_power_dbm
 ``periods``                         ``mavswarm mission --periods`` default
 ``[channel]``, ``[radio]``          the simulated radios only (``mavswarm sitl``); on
                                     vehicles the real channel
+``[rates]`` dest, demand            each robot's ``[rates] demand = {dest = a_i}``; gcs.toml's
+                                    ``[[flows]]``
+``[rates]`` bytes_per_unit,         ``[rates]`` bytes_per_unit, on_ground_loss
+on_ground_loss
+``[rates] timing``                  ``[timing]`` (``plan_s`` > 0; without pairs no
+                                    ``dwell_s``); gcs.toml ``[gcs] period_s``
+``[rates]`` K, gap_db, margin_db,   gcs.toml ``[channel]``: (19) fitted to the truth's mean
+fit_distance_m, interference,       path loss, noise + gap + margin
+interference_scale, ``[channel]``
+``[rates]`` board, min_level_dbm    gcs.toml ``[gcs]`` board, min_level_dbm
+``[rates]`` p_max_dbm (or the       gcs.toml ``[[nodes]]`` p_max, ``[planner]``
+board's maximum x radios),          link_p_max_w, interference_headroom
+the links
+``[rates]`` trust_region_m,         gcs.toml ``[planner]`` trust_region_m, link_range_m
+link_range_m, control_snr_db
+(the vehicles)                      gcs.toml ``[[nodes]]`` (start or fixed position) and one
+                                    ``[[agents]]`` per node (id, sysid, ground link)
+``[events]``, ``periods``           gcs.toml ``[events]`` (``events.csv``, the mission start)
+``[rates]`` transient               the report only
 ==================================  =========================================================
 
 The mission start (``mission_start``, Unix time) is the kit's one choice that is not in the

@@ -9,6 +9,18 @@ radio link ends, waits until every agent is ready, and lets the mission run its 
 Each agent stays its own process, as on vehicles; this module only starts, watches and stops
 them (by PID) and reads what they write.
 
+Rate mode (a scenario with ``[rates]``, Section V, e.g. ``mission_rates_small``): the kit has
+the ground station's ``gcs.toml`` too, and one ``mavswarm gcs`` process takes the event
+source's place: every agent's events port is its ground link to the station (one loopback
+port per agent), which collects the robots' ``x_hat``, projects them (25), sends plans and
+routes, and announces the events on the same links.  The station follows the vehicles'
+clock (``--clock``, the mast's spare port: its ``wait_s``, ``retry_s`` and heartbeat timeout
+are the mission's seconds at any ``--speedup``).  The live view adds the flows, delivered
+against demanded over the last period (the destination agent's data plane); the report is
+``mavswarm sim rates``'s (``sitl.rates``' own report functions), from the agents' and the
+station's records, the delivered rate per flow counted from the destination agent's radio
+tlogs (each flow packet once) and checked against its data plane's own count.
+
 Timeline: the kit's ``mission_start`` is on the vehicles' clock (SITL's ``--speedup`` runs it
 faster than the host's), ``lead_s`` vehicle seconds for the bring-up (warm-up, arming,
 takeoff, the flight to the start) plus ``start_wall_s`` host seconds for the processes to
@@ -25,8 +37,11 @@ failsafes each agent logged, and the oracle on the same events for reference.  A
 that exits before the end is named, with its last period.
 
 Run directory: ``sitl/`` (the harness: its tlogs, ``endpoints.json``, ``harness.json``),
-``kit/`` (the field kit), ``events/`` (the event source), ``agent<id>/`` (each agent's
-tlogs, metrics, events, status), ``*.log`` (each process's output), and the report.
+``kit/`` (the field kit), ``events/`` (the event source) or, in rate mode, ``gcs/`` (the
+ground station's run directory: plans, records, tlogs, ``announced.json``), ``agent<id>/``
+(each agent's tlogs, metrics, events, status), ``*.log`` (each process's output), and the
+report (in rate mode also ``metrics.json``/``.csv``, ``agents.json``, ``rates.png``,
+``fig3a.png``, ``fig3b.png``).
 """
 
 from __future__ import annotations
