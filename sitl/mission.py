@@ -70,7 +70,6 @@ from sitl.connectivity import (
     _seed_result,
     _worst_plots,
     draw_events,
-    hold_missing,
     run_oracle,
     seed_figures,
     trajectory,
@@ -602,15 +601,10 @@ def _station_record(m: Mission) -> Any:
 
 
 def _settled_links(m: Mission, agents: dict[int, Any], periods: int) -> float:
-    """The longest radio link at the waypoints (each period's start), from the records."""
+    """The longest radio link at the waypoints (each period's start and the end), from the
+    records (``new_x`` of period k is where the vehicle flew for period k + 1)."""
     sc = m.sc
-    traj = np.full((max(periods, 1), len(sc.vehicles), 2), np.nan)
-    for i, v in enumerate(sc.vehicles):
-        traj[0, i] = v.position
-        for r in agents[v.id].records:
-            if 0 <= r.k < periods:
-                traj[r.k, i] = r.x
-    hold_missing(traj)
+    traj = trajectory(sc, agents, periods)
     ij = [(sc.index(a), sc.index(b)) for a, b in sc.links]
     return float(max((np.linalg.norm(traj[:, a] - traj[:, b], axis=1).max() for a, b in ij),
                      default=0.0))
