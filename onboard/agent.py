@@ -134,6 +134,7 @@ from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import MavPort, worth_logging
 from onboard.protocol import (
     AGENT_COMPID,
+    ClockInfo,
     Data,
     DataAck,
     Event,
@@ -148,6 +149,7 @@ from onboard.protocol import (
 from onboard.rssi import FilterParams, LinkGains
 from onboard.safety import SafetyFilter
 from onboard.signing import Signing
+from onboard.timesync import ClockParams, ClockSync
 from onboard.tlog import TlogWriter
 from onboard.txpower import PowerChange, worth_changing
 
@@ -208,7 +210,10 @@ class PeriodTiming:
     """Lengths of a period's phases in seconds (see the module docstring)."""
 
     flood_s: float = 2.0
-    move_s: float = 5.0
+    #: ArduCopter 4.7 at its default WPNAV_SPEED/ACCEL and PSC_JERK_XY settles a 14.1 m move
+    #: (the default eps 5 m's x - eps Delta to x + eps Delta) within 1 m and below 0.5 m/s in
+    #: about 6.0 s (sitl.vehicle_physics, fitted to real SITL within 6%); 6.5 s leaves margin
+    move_s: float = 6.5
     dwell_s: float = 6.0   # includes the filters' settle time
     #: perturbation pairs per period: their gradient estimates are averaged (less noise per
     #: step, for 2 moves and 2 dwells more flight each); 0 in rate mode without SPSA
@@ -380,6 +385,8 @@ class AgentConfig:
     fixed: bool = False
     #: rate mode (Section V); needs ``timing.plan_s > 0``
     rates: RateMode | None = None
+    #: the period clock agreed over the radio links (``onboard.timesync``)
+    clock: ClockParams = field(default_factory=ClockParams)
 
 
 @dataclass
@@ -489,6 +496,10 @@ class Agent:
                          "foreign_source": 0, "not_for_us": 0, "bad_position": 0,
                          "event_out_of_range": 0, "clock_jumps": 0, "neighbour_silent": 0,
                          "presumed_lost": 0, "moves_slow": 0, "moves_late": 0}
+        self.sync = ClockSync(cfg.id, cfg.clock, cfg.radios)
+        self.counters.update(self.sync.counters)
+        self.sync.counters = self.counters   # one set of counters in the agent's records
+        self._sync_since: float | None = None   # raw time the clock exchange began
         # rate mode (Section V)
         self.data: DataPlane | None = None
         self.powers_dbm: dict[int, float] = {}     # planned ATS4 level per neighbour
@@ -539,8 +550,12 @@ class Agent:
         self.state = state
 
     def shared_time(self, now: float) -> float | None:
-        """Unix time on the shared clock, once the autopilot has told it."""
-        return None if self.unix_offset is None else now + self.unix_offset
+        """Unix time on the shared clock, once the autopilot has told it: the time source's
+        (``unix_offset``) corrected to the swarm's reference (``onboard.timesync``)."""
+        if self.unix_offset is None:
+            return None
+        raw = now + self.unix_offset
+        return raw + self.sync.correction(raw)
 
     def _period_of(self, unix: float) -> tuple[int, float]:
         p = self.cfg.timing.period_s
@@ -632,6 +647,8 @@ class Agent:
                                 off - self.unix_offset)
                     return
                 self._event(now, "clock jump", f"{off - self.unix_offset:+.1f} s")
+                self.unix_offset = off
+                self.sync.reset(now + off)   # the exchanges so far measured the old clock
             self._clock_candidate = None
             self.unix_offset = off
         elif isinstance(ev, Bringup):
@@ -684,6 +701,10 @@ class Agent:
                 self.neighbour_pos[nb] = np.array([e, n])
         elif kind == "TUNNEL":
             self._tunnel(m, now, port)
+        elif kind == "TIMESYNC" and self.unix_offset is not None:
+            reply = self.sync.timesync(port, int(m.tc1), int(m.ts1), now + self.unix_offset)
+            if reply is not None:
+                self.ports[port].send(reply, now)
 
     def _refuse(self, now: float, counter: str, port: str, m: Any) -> None:
         self.counters[counter] += 1
@@ -718,6 +739,9 @@ class Agent:
         elif isinstance(p, Floodmin) and port in self.cfg.radios \
                 and p.sender == self.cfg.radios[port]:
             self._flood.setdefault(p.round, {})[port] = p
+        elif isinstance(p, ClockInfo) and port in self.cfg.radios:
+            if self.unix_offset is not None:
+                self.sync.clock_announced(port, p, now + self.unix_offset)
         elif isinstance(p, (Data, DataAck)) and port in self.cfg.radios:
             if self.data is not None:
                 self.data.deliver(port, p, now)
@@ -895,6 +919,8 @@ class Agent:
             return self._now   # a reply queued while handling input (e.g. the next command)
         t = min(self._next_radio_hb, self.autopilot.deadline(), self._next_setpoint,
                 self._phase_deadline, self._next_xhat, self._next_ground_hb)
+        if self.unix_offset is not None:
+            t = min(t, self.sync.deadline() - self.unix_offset)
         if self._dwell == "wait" and self._dwelling():
             t = min(t, self._arrive_by)   # to drop the dwell even if no position comes
         if self.data is not None:
@@ -941,6 +967,7 @@ class Agent:
             self._next_setpoint = math.inf
         self.autopilot.poll(now)
         self._radio_chatter(now)
+        self._clock_exchange(now)
         if self.cfg.rates is not None:
             self._ground_chatter(now)
             if now >= self._next_xhat:
@@ -966,6 +993,39 @@ class Agent:
             self._at_exchanges(now)
         self._phase_deadline = self._next_phase_time()
         return {n: d for n, p in self.ports.items() if (d := p.take())}
+
+    def _clock_exchange(self, now: float) -> None:
+        """The period clock's exchange with the neighbours (``onboard.timesync``)."""
+        if self.unix_offset is None or not self.sync.enabled:
+            return
+        raw = now + self.unix_offset
+        if self._sync_since is None:
+            self._sync_since = raw
+        for port, msgs in self.sync.requests(raw).items():
+            for m in msgs:
+                self.ports[port].send(m, now)
+        step = self.sync.update(raw, may_step=self.state != "period")
+        if step is not None:
+            self._event(now, "clock stepped", f"{step:+.3f} s to follow {self._clock_parent()}")
+        elif self.sync.step_wanted:
+            err = self.sync.error(raw)
+            self._go(now, "ready", f"period {self._k} cut short: the period clock is "
+                     f"{err:+.2f} s off {self._clock_parent()}'s")
+
+    def clock_status(self, now: float) -> dict[str, Any]:
+        """The period clock's state for status views: whom it follows and how far off."""
+        s = self.sync
+        raw = None if self.unix_offset is None else now + self.unix_offset
+        err = None if raw is None else s.error(raw)
+        return {"reference": self.cfg.clock.reference, "stratum": s.stratum,
+                "parent": None if s.parent is None else self.cfg.radios[s.parent],
+                "correction_s": None if raw is None else round(s.correction(raw), 4),
+                "error_s": None if err is None else round(err, 4), "synced": s.synced}
+
+    def _clock_parent(self) -> str:
+        p = self.sync.parent
+        return "no one" if p is None else f"node {self.cfg.radios[p]} (stratum " \
+            f"{self.sync.stratum - 1})"
 
     def _radio_chatter(self, now: float) -> None:
         if now < self._next_radio_hb:
@@ -1110,8 +1170,10 @@ class Agent:
             return
         k, into = self._period_of(unix)
         if self.state == "ready":
-            if k < 0 or k == self._k or into > self.cfg.timing.flood_s * 0.5:
+            if k < 0 or k <= self._k or into > self.cfg.timing.flood_s * 0.5:
                 return   # the mission has begun; join at a new period's start, never halfway
+            if not self._clock_ready(unix - self.sync.correction(unix)):
+                return
             self._go(now, "period", f"period {k}")
             self._begin_period(now, k)
         if k != self._k:
@@ -1128,6 +1190,22 @@ class Agent:
             self._enter_phase(now, phase)
         if phase == "flood":
             self._flood_round(now, into)
+
+    def _clock_ready(self, raw: float) -> bool:
+        """A robot runs periods on the swarm's clock: before its first, it waits until it
+        follows the reference (or ``sync_wait_s``, then goes on its own time source)."""
+        if self.sync.synced:
+            return True
+        if self._sync_since is not None and raw - self._sync_since > self.cfg.clock.sync_wait_s:
+            if not self._sync_gave_up:
+                self._sync_gave_up = True
+                self._event(self._now, "clock unsynchronised", f"no path to reference "
+                            f"{self.cfg.clock.reference} in {self.cfg.clock.sync_wait_s:g} s: "
+                            "periods on the own time source")
+            return True
+        return False
+
+    _sync_gave_up = False
 
     def _begin_period(self, now: float, k: int) -> None:
         if self.data is not None and not self._sending:

@@ -36,7 +36,7 @@ Only ``id`` and ``[origin]`` are required::
 
     [timing]                     # onboard.agent.PeriodTiming
     flood_s = 2.0
-    move_s = 5.0
+    move_s = 6.5
     dwell_s = 6.0
     pairs = 1                    # perturbation pairs per period, estimates averaged
                                  # (0: none; rate mode with plan_s only)
@@ -76,6 +76,15 @@ Only ``id`` and ``[origin]`` are required::
     on_ground_loss = "hold"      # no plan for ground_loss_periods periods: "hold", or
     ground_loss_periods = 2      # "connectivity" (Algorithm 1 on its own; needs pairs >= 1)
 
+    [clock]                      # the period clock over the radios (onboard.timesync)
+    reference = 1                # the node the swarm's clock follows (absent: every agent
+                                 # on its own time source, e.g. all on GPS)
+    interval_s = 2.0             # TIMESYNC exchange per radio link
+    timeout_s = 8.0              # a neighbour unheard this long is no parent
+    step_s = 0.25                # errors above this are stepped (between periods), below
+    slew = 0.01                  # slewed at most this many seconds per second
+    sync_wait_s = 60.0           # a robot waits this long for its first sync before periods
+
     [signing]                    # MAVLink 2 signing (onboard.signing); absent: unsigned
     key_file = "swarm.key"       # from `mavswarm keygen`; relative to this file; mode 0600
     autopilot = false            # sign the autopilot link too (the autopilot has the key)
@@ -107,10 +116,12 @@ from onboard.dataplane import DataParams
 from onboard.geo import Geodetic
 from onboard.rssi import FilterParams
 from onboard.signing import SigningKeyError, load_key
+from onboard.timesync import ClockParams
 
 _TOP = {"signing", "id", "sysid", "seed", "mission_start", "origin", "flight", "workspace",
         "radios",
-        "timing", "algorithm", "filter", "safety", "failsafe", "autopilot", "rates"}
+        "timing", "algorithm", "filter", "safety", "failsafe", "autopilot", "rates",
+        "clock"}
 
 
 class ConfigError(ValueError):
@@ -415,6 +426,17 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
             raise r.err("rates.on_ground_loss", "\"connectivity\" needs perturbation pairs "
                                                 "(timing.pairs >= 1)")
 
+    ck = r.table(data, "clock", {f.name for f in fields(ClockParams)})
+    ref = ck.get("reference")
+    if ref is not None:
+        ref = r.integer(ck, "reference", "clock.reference", lo=0, hi=255)
+    clock_kw = {f.name: r.number(ck, f.name, f"clock.{f.name}", f.default, positive=True)
+                for f in fields(ClockParams) if f.name != "reference"}
+    try:
+        clock = ClockParams(reference=ref, **clock_kw)
+    except ValueError as e:
+        raise r.err("clock", str(e)) from None
+
     ap = r.table(data, "autopilot", {"backend"})
     backend = ap.get("backend", "mavlink")
     if backend not in BACKENDS:
@@ -428,7 +450,7 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
         radio_heartbeat_hz=hb_hz, radio_idle_heartbeat_hz=idle_hz, heartbeat_timeout_s=hb_to,
         link_timeout_s=link_to,
         takeoff=takeoff and not fixed, seed=seed, signing_key=key, sign_autopilot=sign_ap,
-        fixed=fixed, rates=rates)
+        fixed=fixed, rates=rates, clock=clock)
     return AgentFile(cfg, backend, ports, source)
 
 
@@ -494,6 +516,10 @@ def agent_document(cfg: AgentConfig, backend: str = "mavlink", key_file: str | N
     doc["failsafe"] = {"heartbeat_timeout_s": cfg.heartbeat_timeout_s,
                        "link_timeout_s": cfg.link_timeout_s}
     doc["autopilot"] = {"backend": backend}
+    ck = {f.name: getattr(cfg.clock, f.name) for f in fields(cfg.clock)}
+    if ck["reference"] is None:
+        del ck["reference"]
+    doc["clock"] = ck
     if key_file is not None:
         doc["signing"] = {"key_file": key_file, "autopilot": cfg.sign_autopilot}
     if cfg.rates is not None:

@@ -26,7 +26,8 @@ type   name     direction              layout (after the u32 period)
                                        n x (next hop id u8, rate f32)
 ====== ======== ====================== ==================================================
 
-The data plane (payload traffic of the flows, Section V) has no period field:
+The data plane (payload traffic of the flows, Section V) and the clock exchange have no period
+field:
 
 ====== ======== ====================== ==================================================
 type   name     direction              layout
@@ -34,7 +35,13 @@ type   name     direction              layout
 0x8D07 DATA     agent -> next hop      flow dest u8, source u8, hop seq u16, seq u32,
                                        created ms u32, n u8, n bytes of payload
 0x8D08 DATA_ACK next hop -> agent      n u8, n x hop seq u16
+0x8D09 CLOCK    agent -> neighbours    stratum u8, reference id u8, epoch u8
 ====== ======== ====================== ==================================================
+
+The period clock is agreed over the radio links with the standard ``TIMESYNC`` (request
+``tc1 = 0, ts1 =`` the sender's time; reply ``tc1 =`` the responder's shared time, ``ts1``
+echoed; nanoseconds), each request sent with a ``CLOCK`` saying which reference the sender
+follows and how many hops from it it is (``onboard.timesync``).
 
 A ROUTE gives, for one flow, the rates ``r^phi_ij`` (rate units of the plan, (11)) on the
 agent's outgoing links; one ROUTE per flow follows each PLAN, and the PLAN_ACK covers them.
@@ -330,8 +337,23 @@ class DataAck(_Payload):
         return cls(tuple(struct.unpack(f"<{data[0]}H", data[1:])))
 
 
+@dataclass(frozen=True)
+class ClockInfo(_Payload):
+    """Sent with every ``TIMESYNC`` request on a radio link: the sender's stratum (0: it is the
+    reference; 16: it follows no one), the id of the reference it follows, and its clock's
+    epoch, one more at each step of its shared clock (modulo 256), so that a neighbour drops
+    the samples it took of the clock before the step (``onboard.timesync``)."""
+
+    TYPE: ClassVar[int] = 0x8D09
+    FMT: ClassVar[str] = "<BBB"
+    stratum: int
+    reference: int
+    epoch: int = 0
+
+
 PAYLOADS: dict[int, type[_Payload]] = {c.TYPE: c for c in (Floodmin, Event, XHat, Plan,
-                                                           PlanAck, Route, Data, DataAck)}
+                                                           PlanAck, Route, Data, DataAck,
+                                                           ClockInfo)}
 
 
 def decode_tunnel(msg: Any) -> _Payload | None:

@@ -436,6 +436,7 @@ class AgentRuntime:
             "shared_time": a.shared_time(self.now()), "periods": len(a.records),
             "clock": {"rate": round(self.clock.rate, 4), "samples": self.clock.samples,
                       "reboots": self.clock.reboots},
+            "period_clock": a.clock_status(self.now()),
             "counters": dict(a.counters), "loop_runs": self.loop_runs,
             "silent_neighbours": sorted(a.silent), "presumed_lost": sorted(a.presumed_lost),
             "autopilot_texts": list(getattr(ap, "texts", [])),

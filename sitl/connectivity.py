@@ -36,6 +36,7 @@ from onboard import spsa
 from onboard.agent import Agent, AgentConfig, AlgorithmParams, PeriodTiming
 from onboard.safety import SafetyFilter
 from onboard.signing import passphrase_key
+from onboard.timesync import ClockParams
 from radio_sim.pathloss import LogDistancePathLoss
 from sitl.fastsim import FastSim
 from sitl.outputs import write_metrics
@@ -122,6 +123,8 @@ class ConnectivitySetup:
     tx_power_dbm: float = 20.0
     algorithm: AlgorithmParams = field(default_factory=AlgorithmParams)
     timing: PeriodTiming = field(default_factory=PeriodTiming)
+    #: the period clock agreed over the radios (False: each agent on its own time source)
+    clock_sync: bool = True
 
     @classmethod
     def from_scenario(cls, sc: Scenario, periods: int | None = None) -> ConnectivitySetup:
@@ -232,10 +235,21 @@ def _grad_l(pl: Any, dvec: np.ndarray, d: float) -> np.ndarray:
     return g
 
 
+def clock_reference(sc: Scenario) -> int:
+    """The node whose clock the swarm follows (``onboard.timesync``): the first base station
+    (its host clock is GPS- or NTP-disciplined, and the ground station beside it keeps the same
+    time), else the lowest id."""
+    fixed = [v.id for v in sc.vehicles if v.fixed]
+    return min(fixed) if fixed else min(v.id for v in sc.vehicles)
+
+
 def sim_agent_config(sc: Scenario, spec: Any, radios: dict[str, int], epoch: float, setup: Any,
                      key: bytes | None, **extra: Any) -> AgentConfig:
     """The configuration of one simulated vehicle's agent: the scenario's team, frame and
-    workspace, the setup's limits, timing and algorithm (``extra``: e.g. rate mode)."""
+    workspace, the setup's limits, timing and algorithm, the period clock following
+    :func:`clock_reference` (``extra``: e.g. rate mode)."""
+    extra.setdefault("clock", ClockParams(
+        reference=clock_reference(sc) if getattr(setup, "clock_sync", True) else None))
     return AgentConfig(id=spec.id, sysid=spec.sysid, origin=sc.origin, radios=radios,
                        neighbour_sysids={v.id: v.sysid for v in sc.vehicles},
                        altitude_m=spec.altitude_m, start=spec.position,

@@ -13,7 +13,8 @@ periods (a lost vehicle stays lost):
                     nothing, then resumes with the state it had
 ``solver_failure``  every projection in the window raises (a solver crash)
 ``clock_offset``    the autopilot clock (``SYSTEM_TIME``) of ``node`` runs ``offset_s`` ahead
-                    for the whole run (GPS time wrong or a companion clock drifting)
+                    for the whole run, and ``drift_ppm`` fast (GPS time wrong, a companion
+                    clock without GPS or NTP); a fixed node's own clock only takes an offset
 ==================  ==========================================================================
 
 :func:`score` turns a run into what ``bench/faults.py`` reports: when the system noticed and
@@ -46,6 +47,7 @@ class Fault:
     node: int | None = None
     link: tuple[int, int] | None = None
     offset_s: float = 0.0
+    drift_ppm: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in FAULT_KINDS:
@@ -56,8 +58,8 @@ class Fault:
             raise ValueError(f"{self.kind} needs a node")
         if self.kind == "link_outage" and self.link is None:
             raise ValueError("link_outage needs a link")
-        if not math.isfinite(self.offset_s):
-            raise ValueError("offset_s must be finite")
+        if not (math.isfinite(self.offset_s) and math.isfinite(self.drift_ppm)):
+            raise ValueError("offset_s and drift_ppm must be finite")
 
     def window(self, start_s: float, period_s: float) -> tuple[float, float]:
         """(from, to) virtual time of the fault."""

@@ -99,7 +99,7 @@ from groundstation.service import (
     GroundStation,
 )
 from onboard import protocol as proto
-from onboard.agent import AUTOPILOT, EVENT_HORIZON, EVENTS, Agent, AgentConfig
+from onboard.agent import AUTOPILOT, EVENT_HORIZON, EVENTS, Agent, AgentConfig, PeriodTiming
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.rssi import SIK_COMPID, SIK_SYSID
 from onboard.signing import RADIO_REPORT_IDS
@@ -898,7 +898,9 @@ class AgentRig:
         # the autopilot link stays unsigned (sign_autopilot off), as ArduPilot's by default
         self.cfg = AgentConfig(id=1, sysid=1, origin=HOME, radios=dict(self.RADIOS),
                                start=(0.0, 0.0), mission_start_unix=EPOCH + 20.0, seed=seed,
-                               altitude_m=10.0, signing_key=self.KEY if signed else None)
+                               altitude_m=10.0, signing_key=self.KEY if signed else None,
+                               # the 29 s periods the rig's run lengths were set for
+                               timing=PeriodTiming(move_s=5.0))
         self.agent = Agent(self.cfg, epoch_s=EPOCH)   # signature timestamps: the shared clock
         self.neighbours = {"link1-2": _Neighbour(2, (40.0, 0.0), seed + 2, "link1-2",
                                                  self.peers),

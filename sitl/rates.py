@@ -125,6 +125,8 @@ class RatesSetup:
     max_step_m: float = 20.0
     min_separation_m: float = 5.0
     window: int = 50
+    #: the period clock agreed over the radios (False: each agent on its own time source)
+    clock_sync: bool = True
 
     @classmethod
     def from_scenario(cls, sc: Scenario, periods: int | None = None) -> RatesSetup:
@@ -393,6 +395,10 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
         elif f.kind == "clock_offset":
             if f.node in sim.vehicles:
                 sim.vehicles[f.node].config.epoch_unix += f.offset_s
+                sim.vehicles[f.node].config.clock_drift_ppm += f.drift_ppm
+            elif f.drift_ppm:
+                raise ValueError(f"fault clock_offset: node {f.node} is fixed (its clock is "
+                                 "the host's): an offset only, no drift")
             else:   # a fixed node keeps its own clock
                 agents[f.node].unix_offset = (agents[f.node].unix_offset or 0.0) + f.offset_s
     if cuts:

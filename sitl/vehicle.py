@@ -138,6 +138,8 @@ class VehicleConfig:
     boot_time: float = 0.0
     #: Unix time (s) at caller time 0: SYSTEM_TIME.time_unix_usec = epoch + now, once GPS is up.
     epoch_unix: float = 1_704_067_200.0
+    #: SYSTEM_TIME's Unix time runs this much fast (ppm): a clock whose crystal drifts
+    clock_drift_ppm: float = 0.0
     physics_hz: float = 50.0
     #: Longest run of physics ticks ``next_deadline`` lets pass unobserved while nothing is due
     #: (0: wake the caller every tick). Callers reading the true state in between must

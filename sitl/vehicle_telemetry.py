@@ -82,7 +82,8 @@ class Telemetry:
                                      0, 0, 0, 0, 0, 0)
 
     def _b_system_time(self, mav: Any, t: float) -> Any:
-        unix_us = round((self.config.epoch_unix + t) * 1e6) if self._gps_ok() else 0
+        unix = self.config.epoch_unix + t * (1.0 + 1e-6 * self.config.clock_drift_ppm)
+        unix_us = round(unix * 1e6) if self._gps_ok() else 0
         return mav.system_time_encode(unix_us, self._boot_ms(t))
 
     def _b_gps_raw_int(self, mav: Any, t: float) -> Any:

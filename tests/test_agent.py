@@ -86,7 +86,7 @@ def test_two_perturbation_pairs_average_their_estimates():
     # The same stretched pair with two perturbation pairs per period: four dwells, two Deltas,
     # and the update is the mean of the two pairs' estimates of (16)-(18).
     timing = PeriodTiming(pairs=2)
-    assert timing.period_s == 2.0 + 5 * 5.0 + 4 * 6.0
+    assert timing.period_s == 2.0 + 5 * 6.5 + 4 * 6.0
     assert [n for n, _, _ in timing.phases()] == [
         "flood", "move1", "dwell1", "move2", "dwell2", "move1#2", "dwell1#2", "move2#2",
         "dwell2#2", "move3"]

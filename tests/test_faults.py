@@ -20,16 +20,17 @@ FIG3 = Path(__file__).parent.parent / "sitl" / "scenarios" / "fig3.toml"
 PERIODS = 22
 
 
-def _run(tmp_path: Path, fault: Fault) -> dict:
+def _run(tmp_path: Path, fault: Fault | list[Fault], **setup_kw) -> dict:
     sc = load_scenario(FIG3)
-    setup = replace(RatesSetup.from_scenario(sc, PERIODS), transient=4)
-    rep = run_rates(sc, tmp_path, PERIODS, setup, faults=[fault])
+    setup = replace(RatesSetup.from_scenario(sc, PERIODS), transient=4, **setup_kw)
+    faults = fault if isinstance(fault, list) else [fault]
+    rep = run_rates(sc, tmp_path, PERIODS, setup, faults=faults)
     d = rep.data
     c = d["constraints"]
     assert c["samples"] > 250
     assert c["outside_fence"] == 0 and c["too_close"] == 0
     assert c["min_separation_m"] >= setup.min_separation_m - 1.0
-    (s,) = d["faults"]
+    s = d["faults"][0]
     return {"data": d, "score": s, "dir": tmp_path}
 
 
@@ -91,13 +92,32 @@ def test_solver_failure_keeps_the_last_feasible_plan(tmp_path):
 
 
 @pytest.mark.parametrize(("offset", "lo", "hi"), [(0.3, 0.9, 1.0), (1.0, 0.5, 0.88)])
-def test_clock_offset_at_and_beyond_the_tolerance(tmp_path, offset, lo, hi):
-    r = _run(tmp_path, Fault("clock_offset", node=3, offset_s=offset))
+def test_clock_offset_without_the_clock_exchange(tmp_path, offset, lo, hi):
+    """Each agent on its own time source: a clock off by more than a Floodmin round loses
+    coverage steps (the tolerance documented in onboard.agent)."""
+    r = _run(tmp_path, [Fault("clock_offset", node=3, offset_s=offset)], clock_sync=False)
     s, d = r["score"], r["data"]
     assert lo <= s["floodmin_complete_fraction"] <= hi
     # the plan phase is seconds long: plans still land; flows unaffected; nothing unsafe
     assert s["plans_applied_fraction"] >= 0.95
     assert abs(d["delivered"]["ratio"] - 1.0) <= 0.05
+
+
+def test_clocks_2_s_apart_and_drifting_agree_over_the_radios(tmp_path):
+    """Issue 13's clocks: two robots' SYSTEM_TIME 2 s ahead and 2 s behind, drifting
+    +-50 ppm; the period clock follows the base station over TIMESYNC and Floodmin completes
+    in at least 98% of agent-periods."""
+    r = _run(tmp_path, [Fault("clock_offset", node=3, offset_s=2.0, drift_ppm=50.0),
+                        Fault("clock_offset", node=5, offset_s=-2.0, drift_ppm=-50.0)])
+    s, d = r["score"], r["data"]
+    assert s["floodmin_complete_fraction"] >= 0.98
+    assert s["plans_applied_fraction"] >= 0.98
+    assert abs(d["delivered"]["ratio"] - 1.0) <= 0.05
+    agents = json.loads((tmp_path / "agents.json").read_text())
+    for i in (3, 5):
+        c = agents[str(i)]["counters"]
+        # one step to the reference's time before the first period, slews after
+        assert c["clock_steps"] == 1 and c["timesync_samples"] > 100, (i, c)
 
 
 def test_bad_faults_fail_before_flight(tmp_path):

@@ -179,9 +179,10 @@ def _finite(r) -> bool:
 def test_a_slow_move_settles_from_its_arrival_not_from_the_dwell_start(monkeypatch):
     # Vehicle 2 at WPNAV_SPEED 250 cm/s takes ~7 s for its 14 m move2 (the phase is 5 s): its
     # dwell2 settles from its arrival, 2-3 s into the dwell, and no reading before it is
-    # filtered; the others' moves arrive within about a second of the dwell's start.
+    # filtered; the others' moves arrive within about a second of the dwell's start.  (5 s
+    # moves: the default before it was raised to fit ArduCopter's 6 s for this move.)
     sc = line_scenario(3, spacing_m=40.0, seed=2)
-    sim, agents = _team(sc)
+    sim, agents = _team(sc, timing=PeriodTiming(move_s=5.0))
     spy = _Spy(monkeypatch, agents)
     sim.at(START - 3.0, _param_set(sim, 2, "WPNAV_SPEED", 250.0))
     _announce(sim, agents, [np.array([150.0, 10.0])] * 3)

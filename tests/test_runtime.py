@@ -118,7 +118,8 @@ def test_example_config_loads_with_documented_values():
     assert (c.id, c.sysid, af.backend) == (2, 2, "mavlink")
     assert af.radio_ports == ("radio1", "radio3")
     assert dict(c.radios) == {"radio1": 1, "radio3": 3}
-    assert c.timing.period_s == pytest.approx(29.0)
+    assert c.timing.period_s == pytest.approx(33.5)
+    assert (c.clock.reference, c.clock.interval_s, c.clock.step_s) == (1, 2.0, 0.25)
     assert c.mission_start_unix == pytest.approx(1780308000.0)   # 2026-06-01T10:00:00Z
     assert c.algorithm.gamma(0) == pytest.approx(0.15) and c.algorithm.eps(7) == 5.0
     assert c.algorithm.guard and c.algorithm.guard_level_db == c.algorithm.h_1 - 2.0
@@ -172,6 +173,10 @@ def test_example_config_loads_with_documented_values():
      "true or false"),
     ({"id": 1, "origin": ORIGIN, "algorithm": {"guard_db": float("nan")}}, "algorithm.guard_db",
      "finite"),
+    ({"id": 1, "origin": ORIGIN, "clock": {"reference": "base"}}, "clock.reference", "integer"),
+    ({"id": 1, "origin": ORIGIN, "clock": {"reference": 1, "slew": 2.0}}, "clock", "(0, 1)"),
+    ({"id": 1, "origin": ORIGIN, "clock": {"interval_s": 0}}, "clock.interval_s", "positive"),
+    ({"id": 1, "origin": ORIGIN, "clock": {"leader": 1}}, "clock.leader", "unknown key"),
 ])
 def test_config_errors_name_file_key_and_expectation(doc, key, words):
     with pytest.raises(ConfigError) as e:
