@@ -15,7 +15,8 @@ without a fault, same seed, is the baseline.  Per fault:
 - ``held_during``: agents holding their position (no plan or an infeasible one) per period of
   the fault (``gcs_outage_connectivity``: agents with SPSA perturbations that fly Algorithm 1
   on their own from the second period without a plan); ``floodmin_complete_fraction`` (clock
-  offsets);
+  offsets: a robot's ``SYSTEM_TIME`` off, with the period clock exchanged over the radios
+  (``onboard.timesync``, the default) and, ``_own_clocks``, without);
 - ``frames_refused``: what the agents and the station counted as refused (foreign sources,
   not for them, bad payloads, stale plans) and the station's counters;
 - ``violations``: samples (every second, true positions) outside the workspace or closer than
@@ -58,8 +59,15 @@ def faults(at: int) -> dict[str, object]:
         "gcs_outage": Fault("gcs_outage", at, 3),
         "gcs_outage_connectivity": Fault("gcs_outage", at, 3),
         "solver_failure": Fault("solver_failure", at, 3),
-        "clock_offset_0.3s": Fault("clock_offset", node=3, offset_s=0.3),
+        # each agent on its own time source (no clock exchange): the tolerance
+        "clock_offset_0.3s_own_clocks": Fault("clock_offset", node=3, offset_s=0.3),
+        "clock_offset_1.0s_own_clocks": Fault("clock_offset", node=3, offset_s=1.0),
+        # the period clock over the radios (the default)
         "clock_offset_1.0s": Fault("clock_offset", node=3, offset_s=1.0),
+        "clock_offsets_2s_50ppm": [
+            Fault("clock_offset", node=3, offset_s=2.0, drift_ppm=50.0),
+            Fault("clock_offset", node=5, offset_s=-2.0, drift_ppm=-50.0),
+            Fault("clock_offset", node=6, offset_s=1.2, drift_ppm=-50.0)],
     }
 
 
@@ -82,10 +90,13 @@ def one(name: str, periods: int, at: int, seed: int) -> dict[str, object]:
                                             plan_s=3.0),
                         algorithm=replace(setup.algorithm, kappa_1=200.0, h_1=20.0,
                                           eps=StepSchedule("constant", 5.0)))
+    if name.endswith("_own_clocks"):
+        setup = replace(setup, clock_sync=False)
     f = faults(at)[name]
+    fs = [] if f is None else f if isinstance(f, list) else [f]
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as out:
-        rep = run_rates(sc, Path(out), periods, setup, faults=[f] if f is not None else [])
+        rep = run_rates(sc, Path(out), periods, setup, faults=fs)
     d = rep.data
     refused = {"agents": sum(sum(v.values()) for v in d["refused"]["agents"].values()),
                "ground_station": {k: v for k, v in d["refused"]["ground_station"].items()

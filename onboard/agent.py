@@ -90,16 +90,28 @@ rounds on one link).  If Floodmin does not complete, the agent does not take the
 this period, whatever it believes ``i*`` is: two robots moving for one event is worse than
 none.
 
-Clock offsets between vehicles (their ``SYSTEM_TIME``): a neighbour's message for round ``r``
-must arrive before the receiver folds round ``r`` in, at the start of its round ``r + 1``
-(messages that come before the receiver's period has begun are kept).  The tolerance is about
-one round (``flood_s / floodmin_rounds``) less the radio's latency (0.1-0.3 s on SiK) and, with
-copies, less the copies' spacing: about 0.3 s with the defaults of ``sitl.rates``.  A spare
-round (``floodmin_diameter`` below the rounds) makes up for some of the messages a larger
-offset makes late.  Measured there (fig3, 30 periods, one vehicle's clock off): Floodmin
-complete in 100% of agent-periods at 0.3 s, 98% at 0.45 s, 96% at 0.6 s and 82% at 1.0 s
-(``bench/faults.py``, ``tests/test_faults.py``).  Beyond the tolerance only coverage steps are
-lost; the plan phase (seconds long) and the safety filter are unaffected.
+The period clock: every agent runs its periods on its shared clock, its time source
+(``SYSTEM_TIME``'s Unix time; a fixed node's host clock) corrected to follow one reference
+node's over the radio links (``onboard.timesync``: ``TIMESYNC`` exchanges, NTP's strata;
+``AgentConfig.clock``).  A robot joins its first period only once it follows the reference
+(or after ``sync_wait_s``, then on its own time source, logged); a correction beyond
+``step_s`` is stepped outside a period, and one that comes up during a period cuts that period
+short (state ``ready``, the next period joined on the corrected clock); smaller ones are
+slewed.  What is left between neighbours is half the difference of their link's delays in the
+two directions (tens of ms on SiK).  Measured in the fast simulator (fig3, 22 periods, robots'
+clocks 2 s ahead and 2 s behind, drifting +-50 ppm): Floodmin complete in 100% of
+agent-periods (``tests/test_faults.py``, ``bench/faults.py``).
+
+Without the exchange (no ``[clock] reference``, e.g. every vehicle on GPS time), a
+neighbour's message for round ``r`` must arrive before the receiver folds round ``r`` in, at
+the start of its round ``r + 1`` (messages that come before the receiver's period has begun
+are kept).  The tolerance is about one round (``flood_s / floodmin_rounds``) less the radio's
+latency (0.1-0.3 s on SiK) and, with copies, less the copies' spacing: about 0.3 s with the
+defaults of ``sitl.rates``.  A spare round (``floodmin_diameter`` below the rounds) makes up
+for some of the messages a larger offset makes late.  Measured there (fig3, 30 periods, one
+vehicle's clock off): Floodmin complete in 100% of agent-periods at 0.3 s, 98% at 0.45 s, 96%
+at 0.6 s and 82% at 1.0 s.  Beyond the tolerance only coverage steps are lost; the plan phase
+(seconds long) and the safety filter are unaffected.
 """
 
 from __future__ import annotations

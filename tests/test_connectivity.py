@@ -174,8 +174,7 @@ def test_small_team_needs_the_link_penalty(fig1):
 @pytest.mark.slow
 def test_small_team_pooled_runs_track_the_oracle(tmp_path):
     # The headline of Figs. 1/2 at CI size: fig1_small (a base and 3 robots, 40 periods)
-    # pooled over 9 seeds.  run_connectivity runs seed 0 beside its 2 workers, so 9 seeds split
-    # 1 + 4 + 4: ~4 min on 2 cores (237 s, 460 s of CPU); a 10th seed would add ~50 s.
+    # pooled over 18 seeds: ~4 min on 2 cores (448 s of CPU).
     # Bounds from two sets of this run (seeds 1-9 | 11-19) and the spread over 20 seeds
     # (1-10, 11-20): each is at least 3 standard errors (SE) of a 9-seed mean beyond the
     # 20 seeds' mean.  Measured:
@@ -186,7 +185,10 @@ def test_small_team_pooled_runs_track_the_oracle(tmp_path):
     #   With the connectivity guard at h_1 - 2 dB (now the default) and Floodmin certified by
     #   ids, seeds 1-9 give 1.25 (per seed 0.98-1.38, sd 0.15, SE 0.05): the guard slows the
     #   team's approach in these 40 periods, and the bound is now 2 SE above that mean, not 3
-    #   (fig1's own cost goal, at period 300, holds: docs/network.md);
+    #   (fig1's own cost goal, at period 300, holds: docs/network.md).  With the vehicle's
+    #   moves taking ArduCopter's time (6.5 s moves) and the period clock over the radios,
+    #   seeds 1-18 give 1.30 (per seed 1.00-1.71, sd 0.21, SE 0.05), seeds 1-9 alone 1.38:
+    #   the test pools the 18, since 9 seeds' SE (0.07) is as large as the margin;
     # - mean link ratio 1.12 | 1.16 (seeds 11-20; per seed sd 0.10, SE 0.03): stretched
     #   like the oracle's, not broken (bound 0.3);
     # - SPSA's weakest link after the transient minus the oracle's, +1.4 | -0.6 dB (mean
@@ -197,9 +199,9 @@ def test_small_team_pooled_runs_track_the_oracle(tmp_path):
     #   constants it sags to -6.3 dB;
     # - Floodmin complete 0.98 | 0.98 (lowest seed 0.93); 0.82 with kappa_1 = 0 (bound 0.9).
     sc = load_scenario(FIG1_SMALL)
-    rep = run_connectivity(sc, tmp_path, seeds=9, jobs=2, transient=SMALL_TRANSIENT)
+    rep = run_connectivity(sc, tmp_path, seeds=18, jobs=2, transient=SMALL_TRANSIENT)
     d = rep.data
-    assert d["seeds"] == 9 and len(d["spsa"]["windowed_cost"]) == sc.periods
+    assert d["seeds"] == 18 and len(d["spsa"]["windowed_cost"]) == sc.periods
     checks = small_team_checks(d, sc.algorithm["h_1"])
     missed = {name: (v, sense, b) for name, (v, sense, b) in checks.items()
               if not (v <= b if sense == "<=" else v >= b)}
