@@ -288,9 +288,13 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
     tk = {f.name: (r.integer(t, f.name, f"timing.{f.name}", f.default, lo=0, hi=20)
                    if f.name == "pairs" else
                    r.number(t, f.name, f"timing.{f.name}", f.default, lo=0.0, hi=3600.0)
-                   if f.name == "plan_s" else
+                   if f.name in ("plan_s", "dwell_s") else
                    r.number(t, f.name, f"timing.{f.name}", f.default, positive=True))
           for f in fields(PeriodTiming)}
+    if tk["pairs"] > 0 and tk["dwell_s"] <= 0:
+        # a dwell is where the RSSI is measured; without perturbation pairs there is none
+        raise r.err("timing.dwell_s", f"expected a positive number with perturbation pairs "
+                                      f"(0 only with pairs = 0), got {tk['dwell_s']!r}")
     try:
         timing = PeriodTiming(**tk)
     except ValueError as e:

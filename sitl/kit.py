@@ -55,8 +55,8 @@ tx_power_dbm
                                     ``[[flows]]``
 ``[rates]`` bytes_per_unit,         ``[rates]`` bytes_per_unit, on_ground_loss
 on_ground_loss
-``[rates] timing``                  ``[timing]`` (``plan_s`` > 0; without pairs no
-                                    ``dwell_s``); gcs.toml ``[gcs] period_s``
+``[rates] timing``                  ``[timing]`` (``plan_s`` > 0; without pairs
+                                    ``dwell_s`` = 0); gcs.toml ``[gcs] period_s``
 ``[rates]`` K, gap_db, margin_db,   gcs.toml ``[channel]``: (19) fitted to the truth's mean
 fit_distance_m, interference,       path loss, noise + gap + margin
 interference_scale, ``[channel]``
@@ -313,11 +313,6 @@ def write_kit(sc: Scenario, out: Path, mission_start: float, periods: int | None
     paths = {}
     for vid, cfg in configs.items():
         doc = agent_document(cfg, key_file=KEY_FILE)
-        if cfg.timing.pairs == 0 and cfg.timing.dwell_s == 0 and "dwell_s" in doc["timing"]:
-            # without perturbation pairs there is no dwell (rate mode's default, 0 s): the
-            # agent's reader wants a positive dwell_s, so the file leaves it to its default,
-            # which no phase uses (the period is the same)
-            del doc["timing"]["dwell_s"]
         paths[vid] = out / f"agent{vid}.toml"
         header = (f"# agent {vid} of scenario {sc.name!r} (mavswarm configs; "
                   f"period {setup.timing.period_s:g} s)\n")

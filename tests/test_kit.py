@@ -236,12 +236,8 @@ def test_rate_kit_reads_back_as_the_fast_simulators_agents_and_station(tmp_path,
         got = load_agent_config(path).config
         want = fast[vid]
         assert got.rates is not None and got.rates == want.rates, vid
-        # the fast simulator's epoch is its own; without perturbation pairs the dwell is no
-        # phase (the agent file leaves it to its reader's default: the period is the same)
+        # the fast simulator's epoch is its own
         assert got.mission_start_unix == 1.8e9
-        if want.timing.pairs == 0:
-            assert got.timing.period_s == want.timing.period_s
-            got = replace(got, timing=replace(got.timing, dwell_s=want.timing.dwell_s))
         got = replace(got, mission_start_unix=want.mission_start_unix)
         assert _same_config(got, want) == [], vid
     gf = load_gcs_config(kit.gcs)

@@ -136,6 +136,8 @@ def test_example_config_loads_with_documented_values():
     ({"id": 1, "origin": ORIGIN, "radios": {"neighbours": [2], "sysids": [2, 3]}},
      "radios.sysids", "1 system ids"),
     ({"id": 1, "origin": ORIGIN, "timing": {"dwell_s": 0}}, "timing.dwell_s", "positive"),
+    ({"id": 1, "origin": ORIGIN, "timing": {"dwell_s": -1, "pairs": 0, "plan_s": 3}},
+     "timing.dwell_s", "[0, 3600]"),
     ({"id": 1, "origin": ORIGIN, "algorithm": {"penalty": "square"}}, "algorithm.penalty",
      "hinge"),
     ({"id": 1, "origin": ORIGIN, "algorithm": {"eps": {"kind": "wild"}}}, "algorithm.eps",
