@@ -89,10 +89,9 @@ import tomli_w
 
 from groundstation.events import write_schedule
 from groundstation.runtime import gcs_document
-from groundstation.service import AgentEntry, GcsConfig
-from onboard.agent import AgentConfig, RateMode
+from groundstation.service import GcsConfig
+from onboard.agent import AgentConfig
 from onboard.config import agent_document
-from onboard.dataplane import DataParams
 from onboard.signing import passphrase_key
 from sitl.connectivity import (
     MISSION_START_S,
@@ -100,7 +99,7 @@ from sitl.connectivity import (
     draw_events,
     sim_agent_config,
 )
-from sitl.rates import RatesSetup, plan_request
+from sitl.rates import RatesSetup, gcs_config, rate_mode
 from sitl.scenario import Scenario
 
 #: the kit's signing key file (mode 0600), beside the agent files
@@ -146,23 +145,9 @@ def kit_configs(sc: Scenario, setup: ConnectivitySetup | RatesSetup, mission_sta
     if not isinstance(setup, RatesSetup):
         return {v.id: sim_agent_config(sc, v, ports[v.id], epoch, setup, key)
                 for v in sc.vehicles}
-    demand = plan_request(sc, setup).flows[0].demand
-    data = DataParams(bytes_per_unit=setup.bytes_per_unit)
-    return {v.id: sim_agent_config(
-        sc, v, ports[v.id], epoch, setup, key,
-        rates=RateMode(demand={setup.dest: demand[v.id]} if v.id in demand else {}, data=data,
-                       on_ground_loss=setup.on_ground_loss))
-        for v in sc.vehicles}
-
-
-def gcs_config(sc: Scenario, setup: RatesSetup, key: bytes | None) -> GcsConfig:
-    """The ground station's configuration, as the fast simulator builds it (the planner's
-    request, every node's agent, the period, board and control floor); the station's other
-    timers at their defaults, as there."""
-    return GcsConfig(request=plan_request(sc, setup),
-                     agents=tuple(AgentEntry(v.id, v.sysid, f"agent{v.id}") for v in sc.vehicles),
-                     period_s=setup.timing.period_s, board=setup.board, signing_key=key,
-                     min_level_dbm=setup.min_level_dbm)
+    return {v.id: sim_agent_config(sc, v, ports[v.id], epoch, setup, key,
+                                   rates=rate_mode(sc, setup, v.id))
+            for v in sc.vehicles}
 
 
 def ground_links(sc: Scenario) -> dict[int, tuple[str, str]]:

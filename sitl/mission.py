@@ -75,8 +75,7 @@ from sitl.connectivity import (
     trajectory,
 )
 from sitl.kit import Kit, agent_command, gcs_command, is_rates, write_kit
-from sitl.rates import RatesSetup
-from sitl.rates import _report as rates_report
+from sitl.rates import RatesSetup, rates_report
 from sitl.scenario import Scenario, load_scenario
 
 log = logging.getLogger(__name__)

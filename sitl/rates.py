@@ -330,6 +330,25 @@ class RatesReport:
         return "\n".join(lines)
 
 
+def rate_mode(sc: Scenario, setup: RatesSetup, vid: int) -> RateMode:
+    """Node ``vid``'s rate mode: its demand ``a_i`` to the flows' destination (none for a node
+    without one), the data plane's bytes per rate unit, what it does without plans."""
+    demand = plan_request(sc, setup).flows[0].demand
+    return RateMode(demand={setup.dest: demand[vid]} if vid in demand else {},
+                    data=DataParams(bytes_per_unit=setup.bytes_per_unit),
+                    on_ground_loss=setup.on_ground_loss)
+
+
+def gcs_config(sc: Scenario, setup: RatesSetup, key: bytes | None, **extra: Any) -> GcsConfig:
+    """The ground station's configuration: the planner's request, every node's agent, the
+    period, board and control floor; the station's other timers at their defaults
+    (``extra``: e.g. ``charge_solve_time`` on a virtual clock)."""
+    return GcsConfig(request=plan_request(sc, setup),
+                     agents=tuple(AgentEntry(v.id, v.sysid, f"agent{v.id}") for v in sc.vehicles),
+                     period_s=setup.timing.period_s, board=setup.board, signing_key=key,
+                     min_level_dbm=setup.min_level_dbm, **extra)
+
+
 def run_rates(sc: Scenario, out: Path, periods: int | None = None,
               setup: RatesSetup | None = None,
               progress: Callable[[int, int], None] | None = None,
@@ -343,17 +362,12 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
         setup = replace(setup, periods=periods)
     out.mkdir(parents=True, exist_ok=True)
     events = draw_events(sc, setup.periods, sc.seed)
-    request = plan_request(sc, setup)
     key = passphrase_key(f"mavswarm-sim-{sc.seed}")
-    data_params = DataParams(bytes_per_unit=setup.bytes_per_unit)
     agents: dict[int, Agent] = {}
-    demand = request.flows[0].demand
 
     def factory(spec: Any, radios: dict[str, int], tlog_dir: Path | None, epoch: float) -> Agent:
-        mine = {setup.dest: demand[spec.id]} if spec.id in demand else {}
         cfg = sim_agent_config(sc, spec, radios, epoch, setup, key,
-                               rates=RateMode(demand=mine, data=data_params,
-                                              on_ground_loss=setup.on_ground_loss))
+                               rates=rate_mode(sc, setup, spec.id))
         agent = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
         agents[spec.id] = agent
         if any(f.kind == "vehicle_lost" and f.node == spec.id for f in faults):
@@ -372,12 +386,8 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
             raise ValueError(f"fault {f.kind}: no radio link {f.link}")
     wall0 = time.perf_counter()
     sim = FastSim(sc, run_dir=out / "tlogs", companion=factory)
-    gcs = GroundStation(GcsConfig(
-        request=request,
-        agents=tuple(AgentEntry(v.id, v.sysid, f"agent{v.id}") for v in sc.vehicles),
-        period_s=setup.timing.period_s, board=setup.board, signing_key=key,
-        charge_solve_time=True, min_level_dbm=setup.min_level_dbm), run_dir=out / "gcs",
-        epoch_s=sim.epoch_s)
+    gcs = GroundStation(gcs_config(sc, setup, key, charge_solve_time=True),
+                        run_dir=out / "gcs", epoch_s=sim.epoch_s)
     station: Any = gcs
     if any(f.kind == "gcs_outage" for f in faults):
         station = Switchable(gcs)
@@ -450,10 +460,11 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
     sim.run_until(t_end + 0.5)
     sim.close()
     wall = time.perf_counter() - wall0
-    return _report(sc, setup, out, events, agents, gcs, samples, wall, t_end, faults, checks)
+    return rates_report(sc, setup, out, events, agents, gcs, samples, wall, t_end, faults,
+                        checks)
 
 
-def _report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
+def rates_report(sc: Scenario, setup: RatesSetup, out: Path, events: np.ndarray,
             agents: dict[int, Agent], gcs: GroundStation, samples: list[dict[int, int]],
             wall: float, t_end: float, faults: Sequence[Fault] = (),
             checks: dict[str, Any] | None = None) -> RatesReport:
