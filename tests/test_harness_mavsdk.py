@@ -87,7 +87,9 @@ async def mavsdk_flight(url: str, home: Geodetic) -> dict:
         await act.goto_location(target.lat, target.lon, target.alt, 0.0)
         p = await _first(tel.subscribe_position(),
                          lambda p: math.dist(ned(p)[:2], (20.0, 0.0)) < 0.3, 30)
-        await asyncio.sleep(2.0 / SPEEDUP)
+        # ArduCopter's position controller overshoots a 20 m move by about half a metre and
+        # comes back within a few seconds (sitl.vehicle_physics): read it once settled
+        await asyncio.sleep(6.0 / SPEEDUP)
         res["reached"] = ned(await tel.position())
         await act.land()
         await _first(tel.subscribe_armed(), lambda a: not a, 60)
