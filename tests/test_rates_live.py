@@ -245,6 +245,9 @@ def delivered_at_base(path: Path) -> dict[int, dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------------------------
+# ~50 s in real time: with CI's slow tests (the default run has the rate-mode mission at
+# speed-up 5, tests/test_mission.py)
+@pytest.mark.slow
 def test_rate_mission_with_real_processes_in_real_time(tmp_path):
     t_start = time.monotonic()
     key_file = tmp_path / "swarm.key"
