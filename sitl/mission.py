@@ -654,6 +654,7 @@ def report_rates(m: Mission, codes: dict[str, int | None]) -> dict[str, Any]:
                             "plans_applied": sum(r.plan == "applied"
                                                  for r in agents[vid].records),
                             "failsafes": _failsafes(m.read(vid, "events.json") or []),
+                            "period_clock": _period_clock(m, vid),
                             "exit": codes.get(f"agent{vid}")}
                       for vid in ids},
         "ground_station": {"exit": codes.get("gcs"), "exited_early": "gcs" in m.gcs_exit,
@@ -705,6 +706,7 @@ def report(m: Mission, codes: dict[str, int | None]) -> dict[str, Any]:
                                                       for r in agents[vid].records)
                                                   / max(len(agents[vid].records), 1)),
                             "failsafes": failsafes[vid],
+                            "period_clock": _period_clock(m, vid),
                             "exit": codes.get(f"agent{vid}")}
                       for vid in m.agent_ids},
         "exited_early": {str(k): v for k, v in m.deaths.items()},
@@ -727,6 +729,30 @@ def report(m: Mission, codes: dict[str, int | None]) -> dict[str, Any]:
     (m.out / "report.json").write_text(json.dumps(data, indent=1, default=_json))
     (m.out / "report.txt").write_text(report_text(data) + "\n")
     return data
+
+
+def _period_clock(m: Mission, vid: int) -> dict[str, Any] | None:
+    """The agent's period clock at its last status: whom it followed, how far off
+    (``onboard.timesync``)."""
+    return (m.read(vid, "status.json") or {}).get("period_clock")
+
+
+def _clock_line(d: dict[str, Any]) -> str | None:
+    clocks = {vid: a.get("period_clock") for vid, a in d["per_agent"].items()}
+    if not any(clocks.values()):
+        return None
+    parts = []
+    for vid, c in clocks.items():
+        if not c:
+            parts.append(f"{vid} ?")
+        elif c["stratum"] == 0:
+            parts.append(f"{vid} reference")
+        elif c["parent"] is None:
+            parts.append(f"{vid} UNSYNCHRONISED")
+        else:
+            parts.append(f"{vid} via {c['parent']} {1000 * (c['correction_s'] or 0):+.0f} ms")
+    return "  period clock (each agent: whom it follows, its correction to its own time source): " \
+        + ", ".join(parts)
 
 
 def _json(o: Any) -> Any:
@@ -803,6 +829,9 @@ def report_text(d: dict[str, Any]) -> str:
             lines.append(f"  agent {vid}: {a['periods']} periods, Floodmin "
                          f"{100 * a['floodmin_complete']:.0f}%, failsafes: {fs}; "
                          f"exit {a['exit']}")
+    clock = _clock_line(d)
+    if clock:
+        lines.append(clock)
     if d.get("landed"):
         lines.append("  landed (LAND, disarmed): " + ", ".join(
             f"{vid} {'yes' if ok else 'NO'}" for vid, ok in d["landed"].items()))

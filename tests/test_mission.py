@@ -81,6 +81,12 @@ def test_mission_small_at_speedup_5(tmp_path):
         assert a["failsafes"] == [] and a["exit"] == 0, vid
         assert [r["k"] for r in _records(out, int(vid))][:6] == list(range(6))
     assert rep["exited_early"] == {}
+    # one period clock: the base station's (the kit's reference), the robots on it hop by hop
+    clocks = {int(v): a["period_clock"] for v, a in rep["per_agent"].items()}
+    assert clocks[1]["stratum"] == 0 and clocks[1]["reference"] == 1
+    assert {v: c["stratum"] for v, c in clocks.items() if v != 1} == {2: 1, 3: 1, 4: 2}
+    assert all(c["synced"] and abs(c["error_s"]) < 0.1 for v, c in clocks.items() if v != 1)
+    assert "period clock" in text and "4 via 2" in text
     # the cost falls: the robots reach the events
     wc = rep["windowed_cost"]
     assert wc[-1] < 0.5 * wc[0]
