@@ -398,7 +398,7 @@ def seed_figures(sc: Scenario, result: dict[str, Any], setup: ConnectivitySetup,
     """Issue 20's figures of one seed's SPSA and oracle runs and its goals evaluated.
 
     ``result`` holds both runs' ``metrics`` ("spsa", "oracle"), their end positions ("end"),
-    Floodmin's completeness and the flight time (see ``_seed_result``).  Gain figures are over
+    Floodmin's completeness and the flight time (see ``seed_result``).  Gain figures are over
     periods ``transient..K-1`` (``transient`` clipped to ``K - 1``).
     """
     h_1 = setup.algorithm.h_1
@@ -515,7 +515,7 @@ class ConnectivityReport:
         return lines
 
 
-def _seed_result(sc_s: Scenario, events: np.ndarray, traj: np.ndarray, otraj: np.ndarray,
+def seed_result(sc_s: Scenario, events: np.ndarray, traj: np.ndarray, otraj: np.ndarray,
                  agents: dict[int, Agent], info: dict[str, Any], setup: ConnectivitySetup
                  ) -> dict[str, Any]:
     """What the report keeps of one seed's runs (small: it crosses from worker processes)."""
@@ -528,12 +528,12 @@ def _seed_result(sc_s: Scenario, events: np.ndarray, traj: np.ndarray, otraj: np
 
 
 def _one_seed(sc: Scenario, s: int, setup: ConnectivitySetup) -> dict[str, Any]:
-    """``_seed_result`` of seed offset ``s`` (runs in a worker process)."""
+    """``seed_result`` of seed offset ``s`` (runs in a worker process)."""
     sc_s = replace(sc, seed=sc.seed + s)
     events = draw_events(sc_s, setup.periods, sc_s.seed)
     traj, agents, info = run_spsa(sc_s, events, setup)
     otraj = run_oracle(sc_s, events, setup)
-    return _seed_result(sc_s, events, traj, otraj, agents, info, setup)
+    return seed_result(sc_s, events, traj, otraj, agents, info, setup)
 
 
 def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds: int = 1,
@@ -566,7 +566,7 @@ def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds:
         otraj = run_oracle(sc0, events, setup)
         first = {"traj": traj, "oracle": otraj, "events": events, "info": info,
                  "agents": agents}
-        results = [_seed_result(sc0, events, traj, otraj, agents, info, setup)]
+        results = [seed_result(sc0, events, traj, otraj, agents, info, setup)]
         if pool is not None:
             results += [f.result() for f in futures]
         else:
@@ -582,7 +582,7 @@ def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds:
     per_seed = [seed_figures(replace(sc, seed=r["seed"]), r, setup, transient) for r in results]
     worst = worst_seed(per_seed)
     files = _write(out, sc, setup, mean, first, results)
-    wfiles = _worst_plots(out, replace(sc, seed=worst["seed"]), setup,
+    wfiles = worst_seed_plots(out, replace(sc, seed=worst["seed"]), setup,
                           next(r for r in results if r["seed"] == worst["seed"]), worst)
     files += wfiles
     data = {
@@ -633,12 +633,15 @@ def _write(out: Path, sc: Scenario, setup: ConnectivitySetup, mean: dict[str, An
                          for n, p in a.ports.items()}}
          for vid, a in agents.items()}, default=float))
     files = ["metrics.json", "metrics.csv", "agents.json", "report.json", "tlogs/"]
-    files += _plots(out, sc, setup, mean, first)
+    files += report_plots(out, sc, setup, mean, first)
     return files
 
 
-def _plots(out: Path, sc: Scenario, setup: ConnectivitySetup, mean: dict[str, Any],
-           first: dict[str, Any]) -> list[str]:
+def report_plots(out: Path, sc: Scenario, setup: ConnectivitySetup, mean: dict[str, Any],
+                 first: dict[str, Any]) -> list[str]:
+    """The report's figures: the first seed's start and end configurations with the oracle's
+    end (``fig1.png``, cf. Fig. 1) and the seeds' mean windowed cost and minimum link gain per
+    period beside the oracle's (``fig2.png``, cf. Fig. 2); the files written."""
     try:
         import matplotlib
 
@@ -690,8 +693,8 @@ def _plots(out: Path, sc: Scenario, setup: ConnectivitySetup, mean: dict[str, An
     return ["fig1.png", "fig2.png"]
 
 
-def _worst_plots(out: Path, sc: Scenario, setup: ConnectivitySetup, result: dict[str, Any],
-                 figs: dict[str, Any]) -> list[str]:
+def worst_seed_plots(out: Path, sc: Scenario, setup: ConnectivitySetup, result: dict[str, Any],
+                     figs: dict[str, Any]) -> list[str]:
     """The worst seed's end configuration (links coloured by true gain), SPSA beside the
     oracle, and its minimum gain per period."""
     try:

@@ -66,13 +66,13 @@ import numpy as np
 from onboard.agent import PeriodRecord
 from sitl.connectivity import (
     ConnectivitySetup,
-    _plots,
-    _seed_result,
-    _worst_plots,
     draw_events,
+    report_plots,
     run_oracle,
     seed_figures,
+    seed_result,
     trajectory,
+    worst_seed_plots,
 )
 from sitl.kit import Kit, agent_command, gcs_command, is_rates, write_kit
 from sitl.rates import RatesSetup, rates_report
@@ -691,7 +691,7 @@ def report(m: Mission, codes: dict[str, int | None]) -> dict[str, Any]:
     st = replace(setup, periods=len(events), window=min(setup.window, len(events)))
     otraj = run_oracle(sc, events, st)
     info = {"wall_s": 0.0, "flight_s": n_periods * kit.period_s}
-    result = _seed_result(sc, events, traj, otraj, agents, info, st)
+    result = seed_result(sc, events, traj, otraj, agents, info, st)
     figs = seed_figures(sc, result, st, m.opts.transient)
     failsafes = {vid: _failsafes(m.read(vid, "events.json") or []) for vid in m.agent_ids}
     own_gains = [g for a in agents.values() if not a.cfg.fixed for r in a.records
@@ -723,8 +723,8 @@ def report(m: Mission, codes: dict[str, int | None]) -> dict[str, Any]:
     if n_periods:
         first = {"traj": traj, "oracle": otraj, "events": events}
         mean = {"spsa": result["spsa"], "oracle": result["oracle"]}
-        files += _plots(m.out, sc, st, mean, first)
-        files += _worst_plots(m.out, sc, st, result, figs)
+        files += report_plots(m.out, sc, st, mean, first)
+        files += worst_seed_plots(m.out, sc, st, result, figs)
     data["files"] = files
     (m.out / "report.json").write_text(json.dumps(data, indent=1, default=_json))
     (m.out / "report.txt").write_text(report_text(data) + "\n")
