@@ -424,6 +424,8 @@ class PeriodRecord:
     #: perturbation pairs (1-based, as the phase names count them) whose estimate was dropped
     #: because a move arrived too late to measure (module docstring, Arrival)
     late: list[int] = field(default_factory=list)
+    #: the period clock at the update: whom it followed, its correction (Agent.clock_status)
+    clock: dict[str, Any] | None = None
 
 
 class Agent:
@@ -1445,7 +1447,7 @@ class Agent:
             self._pending = PeriodRecord(
                 k, x.tolist(), None if z is None else z.tolist(), i_star,
                 self._flood_complete, u1.tolist(), u2.tolist(), x.tolist(), "held", link_log,
-                x_hat=desired.tolist(), late=late)
+                x_hat=desired.tolist(), late=late, clock=self.clock_status(now))
             self.records.append(self._pending)
         else:
             guard = self._weak_links()
@@ -1453,7 +1455,7 @@ class Agent:
             self.records.append(PeriodRecord(
                 k, x.tolist(), None if z is None else z.tolist(), i_star, self._flood_complete,
                 u1.tolist(), u2.tolist(), res.x.tolist(), res.status, link_log,
-                guarded=guard, late=late))
+                guarded=guard, late=late, clock=self.clock_status(now)))
         self.event_z.pop(k, None)
         for old in [kk for kk in self.event_z if kk < k]:
             del self.event_z[old]

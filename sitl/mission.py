@@ -732,9 +732,10 @@ def report(m: Mission, codes: dict[str, int | None]) -> dict[str, Any]:
 
 
 def _period_clock(m: Mission, vid: int) -> dict[str, Any] | None:
-    """The agent's period clock at its last status: whom it followed, how far off
-    (``onboard.timesync``)."""
-    return (m.read(vid, "status.json") or {}).get("period_clock")
+    """The agent's period clock in its last period: whom it followed, how far off
+    (``onboard.timesync``; not its status at exit, when its neighbours may have stopped)."""
+    rows = m.read(vid, "metrics.json") or []
+    return rows[-1].get("clock") if rows else None
 
 
 def _clock_line(d: dict[str, Any]) -> str | None:
