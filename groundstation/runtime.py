@@ -93,7 +93,7 @@ from rich.console import Group, RenderableType
 from rich.table import Table
 from rich.text import Text
 
-from onboard.clock import FollowClock
+from onboard.clock import ClockSource, FollowClock
 from onboard.mavio import MavPort
 
 from .link import KEY_LEN
@@ -572,8 +572,7 @@ class GcsRuntime:
                       for name, conn in gf.conns.items()}
         #: the clock source: its own port, parsed here, never handed to the core
         self.clock_port: MavPort | None = None
-        self._clock_src: tuple[int, int] | None = None
-        self._clock_last = -math.inf
+        self.clock_source = ClockSource(self.clock, mavlink2.MAV_TYPE_GCS)
         self._next_keepalive = -math.inf
         #: the swarm's Unix time minus the core's clock (SYSTEM_TIME's time_unix_usec against
         #: its boot time); None until the clock source gave a Unix time
@@ -635,16 +634,11 @@ class GcsRuntime:
         assert self.clock_port is not None
         now = self.now(mono)
         for m in self.clock_port.feed(data, now):
-            src = (m.get_srcSystem(), m.get_srcComponent())
-            if m.get_type() == "HEARTBEAT" and self._clock_src is None and src[1] == 1:
-                self._clock_src = src
-                self.event(now, "clock_source", f"system {src[0]}")
-            elif m.get_type() == "SYSTEM_TIME" and src == self._clock_src:
-                self.clock.sample(mono, m.time_boot_ms * 1e-3)
-                now = self.now(mono)
-                self._clock_last = now
-                if m.time_unix_usec > 0:      # 0 until the GPS has given a time
-                    self.unix_offset = m.time_unix_usec * 1e-6 - now
+            got = self.clock_source.read(m, mono)
+            if got is not None and got[0] == "source":
+                self.event(now, "clock_source", f"system {got[1]}")
+            elif got is not None:
+                self.unix_offset = got[1] - self.now(mono)
 
     def _clock_keepalive(self, now: float) -> None:
         """Heartbeat to the clock source, and ask it for SYSTEM_TIME until it comes."""
@@ -652,13 +646,8 @@ class GcsRuntime:
         if cp is None or p is None or not p.is_open or now < self._next_keepalive:
             return
         self._next_keepalive = now + 1.0
-        cp.send(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_GCS,
-                                                   mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                   mavlink2.MAV_STATE_ACTIVE, 3), now)
-        if self._clock_src is not None and now - self._clock_last > 3.0:
-            cp.send(mavlink2.MAVLink_command_long_message(
-                *self._clock_src, mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6, 0, 0, 0, 0, 0), now)
+        for m in self.clock_source.keepalive(now):
+            cp.send(m, now)
         try:
             p.write(cp.take())
         except Exception as e:   # as for any port: logged, reopened

@@ -27,6 +27,11 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+M = mavlink2
 
 #: host seconds of samples the rate is fitted over
 WINDOW_S = 10.0
@@ -111,3 +116,50 @@ class FollowClock:
             return None
         slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys, strict=True)) / sxx
         return slope if RATE_MIN <= slope <= RATE_MAX else None
+
+
+class ClockSource:
+    """The MAVLink system a node without an autopilot of its own takes its time from
+    (``--clock CONN``: a base station's agent, the ground station).
+
+    Sans-IO: :meth:`read` takes a message read on the clock port and feeds the
+    :class:`FollowClock`; :meth:`keepalive` gives what to send there: a heartbeat every call
+    (so the source streams to this port) and, while no ``SYSTEM_TIME`` has come for 3 s, a
+    ``SET_MESSAGE_INTERVAL`` asking for it at 1 Hz.  The source is the first system whose
+    heartbeat comes from component 1 (an autopilot).
+    """
+
+    QUIET_S = 3.0
+
+    def __init__(self, clock: FollowClock, mav_type: int) -> None:
+        self.clock = clock
+        self.mav_type = mav_type
+        self.source: tuple[int, int] | None = None
+        self._last = -math.inf
+
+    def read(self, m: Any, mono: float) -> tuple[str, Any] | None:
+        """One message read at host time ``mono``: ``("source", sysid)`` when it names the
+        source, ``("unix", seconds)`` for a ``SYSTEM_TIME`` with a Unix time (0 until the
+        source's GPS has given one), else None.  Any ``SYSTEM_TIME`` of the source's is a
+        sample of its boot time."""
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        kind = m.get_type()
+        if kind == "HEARTBEAT" and self.source is None and src[1] == 1:
+            self.source = src
+            return "source", src[0]
+        if kind == "SYSTEM_TIME" and src == self.source:
+            self.clock.sample(mono, m.time_boot_ms * 1e-3)
+            self._last = self.clock.now(mono)
+            if m.time_unix_usec > 0:
+                return "unix", m.time_unix_usec * 1e-6
+        return None
+
+    def keepalive(self, now: float) -> list[Any]:
+        """The messages to send the source at clock time ``now`` (call about once a second)."""
+        out = [M.MAVLink_heartbeat_message(self.mav_type, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                           M.MAV_STATE_ACTIVE, 3)]
+        if self.source is not None and now - self._last > self.QUIET_S:
+            out.append(M.MAVLink_command_long_message(
+                *self.source, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                M.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6, 0, 0, 0, 0, 0))
+        return out

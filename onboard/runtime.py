@@ -66,7 +66,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.agent import AUTOPILOT, EVENTS, Agent
 from onboard.autopilot import Clock, MavsdkAutopilot, run_mavsdk
-from onboard.clock import FollowClock
+from onboard.clock import ClockSource, FollowClock
 from onboard.config import AgentFile
 from onboard.mavio import MavPort
 from onboard.mavsdk_relay import MavsdkRelay
@@ -264,8 +264,7 @@ class AgentRuntime:
             self.ports[name] = Port(name, conn, self.cfg.sysid)
         #: a fixed node's clock source: listened to for SYSTEM_TIME only, never commanded
         self.clock_port: MavPort | None = None
-        self._clock_src: tuple[int, int] | None = None
-        self._clock_last = -math.inf
+        self.clock_source = ClockSource(self.clock, M.MAV_TYPE_ONBOARD_CONTROLLER)
         if clock is not None:
             self.ports[CLOCK] = Port(CLOCK, clock, self.cfg.sysid)
             self.clock_port = MavPort(self.cfg.sysid, AGENT_COMPID, TlogWriter(
@@ -328,16 +327,11 @@ class AgentRuntime:
         assert self.clock_port is not None
         now = self.clock.now(mono)
         for m in self.clock_port.feed(data, now):
-            src = (m.get_srcSystem(), m.get_srcComponent())
-            if m.get_type() == "HEARTBEAT" and self._clock_src is None and src[1] == 1:
-                self._clock_src = src
-                self.agent.note(now, "clock source", f"system {src[0]}")
-            elif m.get_type() == "SYSTEM_TIME" and m.time_unix_usec > 0 and \
-                    src == self._clock_src:
-                self.clock.sample(mono, m.time_boot_ms * 1e-3)
-                now = self.clock.now(mono)
-                self._clock_last = now
-                self.agent.on_vehicle(Clock(m.time_unix_usec * 1e-6), now)
+            got = self.clock_source.read(m, mono)
+            if got is not None and got[0] == "source":
+                self.agent.note(now, "clock source", f"system {got[1]}")
+            elif got is not None:
+                self.agent.on_vehicle(Clock(got[1]), self.clock.now(mono))
         self._wake.set()
 
     def _clock_keepalive(self, now: float) -> None:
@@ -345,13 +339,8 @@ class AgentRuntime:
         cp, p = self.clock_port, self.ports.get(CLOCK)
         if cp is None or p is None or p.conn is None:
             return
-        cp.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER,
-                                            M.MAV_AUTOPILOT_INVALID, 0, 0,
-                                            M.MAV_STATE_ACTIVE, 3), now)
-        if self._clock_src is not None and now - self._clock_last > 3.0:
-            cp.send(M.MAVLink_command_long_message(
-                *self._clock_src, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                M.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6, 0, 0, 0, 0, 0), now)
+        for m in self.clock_source.keepalive(now):
+            cp.send(m, now)
         try:
             p.write(cp.take())
         except Exception as e:
