@@ -28,8 +28,9 @@ filter keeping the sample of least delay) cut down to point-to-point radio links
   ``MAX_STRATUM`` (unsynchronised) and keeps its correction (it free-runs: 50 ppm is 1 ms in
   20 s).  A parent that dies leaves a loop counting up to ``MAX_STRATUM`` within a few
   intervals, as in distance-vector routing; meanwhile the two follow each other and hold still.
-* **Correction**: the parent's filtered ``theta``.  An error above ``step_s`` is stepped (the
-  caller says when a step is allowed: not in the middle of a period); a smaller one is slewed
+* **Correction**: the parent's filtered ``theta``.  An error above ``step_s`` plus the
+  sample's uncertainty (half its delay) is stepped (the caller says when a step is allowed: not
+  in the middle of a period); a smaller one is slewed
   at most ``slew`` seconds per second, continuously, so the shared clock never runs back and a
   phase boundary never comes twice.
 
@@ -192,10 +193,16 @@ class ClockSync:
         return None
 
     # -- following the parent -------------------------------------------------------------
-    def _filtered(self, lk: _Link) -> float | None:
+    def _best(self, lk: _Link) -> tuple[float, float] | None:
+        """(theta, delay) of the link's sample of least delay (ties: the newest)."""
         if not lk.samples:
             return None
-        return min(lk.samples, key=lambda s: (s[2], -s[0]))[1]   # ties: the newest
+        _, theta, delay = min(lk.samples, key=lambda s: (s[2], -s[0]))
+        return theta, delay
+
+    def _filtered(self, lk: _Link) -> float | None:
+        best = self._best(lk)
+        return None if best is None else best[0]
 
     def update(self, raw: float, may_step: bool) -> float | None:
         """Choose the parent and steer the correction at raw time ``raw``.  Returns the step
@@ -218,10 +225,13 @@ class ClockSync:
         if best[2] != self.parent:
             self.counters["parent_changes"] += 1
         self.stratum, self.parent = best[0] + 1, best[2]
-        theta = self._filtered(self.links[self.parent])
+        theta, delay = self._best(self.links[self.parent])
         c = self.correction(raw)
         err = theta - c
-        if abs(err) > p.step_s:
+        # theta is uncertain by up to half its exchange's delay: only an error beyond that
+        # is stepped (a loaded computer or a queue in the radio must not make the clock jump
+        # back and forth); the rest is slewed
+        if abs(err) > p.step_s + delay / 2.0:
             if not may_step:
                 self.step_wanted = True
                 return None

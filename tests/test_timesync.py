@@ -159,3 +159,24 @@ def test_params_are_checked():
     # no reference: no exchange at all
     s = ClockSync(2, ClockParams(), {"r1": 1})
     assert s.synced and s.deadline() == math.inf and s.requests(5.0) == {}
+
+
+def test_a_spell_of_long_delays_one_way_moves_the_clock_little_and_steps_it_never():
+    # a loaded computer or a radio queue: for 20 s the replies take 1.2 s instead of 0.05 s
+    # (theta's error then 0.6 s): the filter keeps the fast exchanges, and what it cannot keep
+    # is within the samples' uncertainty, so slewed, not stepped
+    net = Net([(1, 2)], {1: 0.0, 2: 1.0})
+    net.run(30.0)
+    assert net.sync[2].counters["clock_steps"] == 1
+    net.delay[(1, 2)] = 1.2
+    worst = 0.0
+    while net.t < 50.0:
+        net.run(net.t + 0.5)
+        worst = max(worst, abs(net.shared(2) - net.shared(1)))
+    net.delay[(1, 2)] = 0.05
+    while net.t < 100.0:
+        net.run(net.t + 0.5)
+        worst = max(worst, abs(net.shared(2) - net.shared(1)))
+    assert net.sync[2].counters["clock_steps"] == 1
+    assert worst < 0.1, worst
+    assert abs(net.shared(2) - net.shared(1)) < 0.01
