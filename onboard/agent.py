@@ -95,9 +95,9 @@ The period clock: every agent runs its periods on its shared clock, its time sou
 node's over the radio links (``onboard.timesync``: ``TIMESYNC`` exchanges, NTP's strata;
 ``AgentConfig.clock``).  A robot joins its first period only once it follows the reference
 (or after ``sync_wait_s``, then on its own time source, logged); a correction beyond
-``step_s`` and the sample's uncertainty is stepped outside a period, and one that comes up during a period cuts that period
-short (state ``ready``, the next period joined on the corrected clock); smaller ones are
-slewed.  What is left between neighbours is half the difference of their link's delays in the
+``step_s`` and the sample's uncertainty is stepped outside a period, and one that comes up
+during a period cuts that period short (state ``ready``, the next period joined on the
+corrected clock); smaller ones are slewed.  What is left between neighbours is half the difference of their link's delays in the
 two directions (tens of ms on SiK).  Measured in the fast simulator (fig3, 22 periods, robots'
 clocks 2 s ahead and 2 s behind, drifting +-50 ppm): Floodmin complete in 100% of
 agent-periods (``tests/test_faults.py``, ``bench/faults.py``).
