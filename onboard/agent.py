@@ -93,14 +93,14 @@ none.
 The period clock: every agent runs its periods on its shared clock, its time source
 (``SYSTEM_TIME``'s Unix time; a fixed node's host clock) corrected to follow one reference
 node's over the radio links (``onboard.timesync``: ``TIMESYNC`` exchanges, NTP's strata;
-``AgentConfig.clock``).  A robot joins its first period only once it follows the reference
-(or after ``sync_wait_s``, then on its own time source, logged); a correction beyond
-``step_s`` and the sample's uncertainty is stepped outside a period, and one that comes up
-during a period cuts that period short (state ``ready``, the next period joined on the
-corrected clock); smaller ones are slewed.  What is left between neighbours is half the difference of their link's delays in the
-two directions (tens of ms on SiK).  Measured in the fast simulator (fig3, 22 periods, robots'
-clocks 2 s ahead and 2 s behind, drifting +-50 ppm): Floodmin complete in 100% of
-agent-periods (``tests/test_faults.py``, ``bench/faults.py``).
+``AgentConfig.clock``).  A robot joins its first period only once it follows the reference (or
+after ``sync_wait_s``, then on its own time source, logged); a correction beyond ``step_s`` and
+the sample's uncertainty is stepped outside a period, and one that comes up during a period
+cuts that period short (state ``ready``, the next period joined on the corrected clock);
+smaller ones are slewed.  What is left between neighbours is half the difference of their
+link's delays in the two directions (tens of ms on SiK).  Measured in the fast simulator (fig3,
+22 periods, robots' clocks 2 s ahead and 2 s behind, drifting +-50 ppm): Floodmin complete in
+100% of agent-periods (``tests/test_faults.py``, ``bench/faults.py``).
 
 Without the exchange (no ``[clock] reference``, e.g. every vehicle on GPS time), a
 neighbour's message for round ``r`` must arrive before the receiver folds round ``r`` in, at
