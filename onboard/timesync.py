@@ -112,6 +112,8 @@ class ClockSync:
         self._r_a = 0.0
         self._err = 0.0
         self._next = -math.inf
+        # a sample, a CLOCK or a request round since the last update (only those change it)
+        self._dirty = True
         self.synced = self.is_reference or not self.enabled
         self.counters = {"timesync_sent": 0, "timesync_answered": 0, "timesync_samples": 0,
                          "timesync_refused": 0, "clock_steps": 0, "parent_changes": 0}
@@ -135,6 +137,7 @@ class ClockSync:
             lk.samples.clear()
             lk.sent.clear()
         self._c_a, self._r_a, self._err = self.correction(raw), raw, 0.0
+        self._dirty = True
 
     # -- messages -------------------------------------------------------------------------
     def deadline(self) -> float:
@@ -146,6 +149,7 @@ class ClockSync:
         if raw < self.deadline():
             return {}
         self._next = raw + self.params.interval_s
+        self._dirty = True   # neighbours may have timed out since
         ts1 = int(raw * NS)
         out = {}
         clock = ClockInfo(min(self.stratum, 255), self.params.reference,
@@ -169,6 +173,7 @@ class ClockSync:
             lk.sent.clear()
         lk.stratum, lk.reference, lk.heard, lk.epoch = msg.stratum, msg.reference, raw, \
             msg.epoch
+        self._dirty = True
 
     def timesync(self, port: str, tc1: int, ts1: int, raw: float) -> Any | None:
         """A ``TIMESYNC`` read on ``port`` at raw time ``raw``: the reply to send to a
@@ -190,6 +195,7 @@ class ClockSync:
         lk.samples.append((raw, tc1 / NS - (t1 + raw) / 2.0, delay))
         lk.heard = raw
         self.counters["timesync_samples"] += 1
+        self._dirty = True
         return None
 
     # -- following the parent -------------------------------------------------------------
@@ -207,10 +213,13 @@ class ClockSync:
     def update(self, raw: float, may_step: bool) -> float | None:
         """Choose the parent and steer the correction at raw time ``raw``.  Returns the step
         taken (seconds), or None; with ``may_step`` False an error beyond ``step_s`` is left
-        for the caller (:attr:`step_wanted`)."""
-        self.step_wanted = False
-        if not self.enabled or self.is_reference:
+        for the caller (:attr:`step_wanted`).  Only a sample, a ``CLOCK`` or a request round
+        (timeouts) changes the outcome: between those it returns at once, unless a step is
+        wanted."""
+        if not self.enabled or self.is_reference or not (self._dirty or self.step_wanted):
             return None
+        self._dirty = False
+        self.step_wanted = False
         p = self.params
         best: tuple[int, int, str] | None = None
         for port, lk in self.links.items():
