@@ -202,6 +202,15 @@ def read_key_file(path: Path) -> bytes:
     return data
 
 
+def _config_file(r: _Reader, key: str, name: Any, what: str, base_dir: Path | None) -> Path:
+    """A file the configuration names: ``~`` expanded, relative to the file's own directory
+    (else the working directory)."""
+    if not isinstance(name, str) or not name:
+        raise r.err(key, f"expected {what}, got {name!r}")
+    path = Path(name).expanduser()
+    return path if path.is_absolute() else (base_dir or Path.cwd()) / path
+
+
 @dataclass(frozen=True)
 class EventsPlan:
     """``[events]``: the events ``Z^k`` the station announces to every agent
@@ -255,12 +264,7 @@ def parse_gcs_config(data: dict[str, Any], source: str = "<config>",
         raise r.err("gcs.sysid", f"expected a system id 1..255, got {sysid}")
     fingerprint = None
     if "key_file" in g:
-        name = g["key_file"]
-        if not isinstance(name, str) or not name:
-            raise r.err("gcs.key_file", f"expected a file name, got {name!r}")
-        path = Path(name).expanduser()
-        if not path.is_absolute():
-            path = (base_dir or Path.cwd()) / path
+        path = _config_file(r, "gcs.key_file", g["key_file"], "a file name", base_dir)
         try:
             kw["signing_key"] = read_key_file(path)
         except ValueError as e:
@@ -334,12 +338,8 @@ def _parse_events(r: _Reader, raw: Any, period_s: float, base_dir: Path | None) 
     from .events import EventsError, read_schedule
 
     e = r.keys(raw, "events", EVENT_KEYS)
-    name = e.get("schedule")
-    if not isinstance(name, str) or not name:
-        raise r.err("events.schedule", f"expected a schedule file name, got {name!r}")
-    path = Path(name).expanduser()
-    if not path.is_absolute():
-        path = (base_dir or Path.cwd()) / path
+    path = _config_file(r, "events.schedule", e.get("schedule"), "a schedule file name",
+                        base_dir)
     try:
         schedule = read_schedule(path, period_s)
     except EventsError as err:
