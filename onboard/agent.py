@@ -1186,7 +1186,7 @@ class Agent:
         if self.state == "ready":
             if k < 0 or k <= self._k or into > self.cfg.timing.flood_s * 0.5:
                 return   # the mission has begun; join at a new period's start, never halfway
-            if not self._clock_ready(unix - self.sync.correction(unix)):
+            if not self._clock_ready(now + self.unix_offset):
                 return
             self._go(now, "period", f"period {k}")
             self._begin_period(now, k)

@@ -128,8 +128,8 @@ class ClockSync:
         """The parent's clock less this shared clock now (None: no parent)."""
         if self.parent is None:
             return None
-        theta = self._filtered(self.links[self.parent])
-        return None if theta is None else theta - self.correction(raw)
+        best = self._best(self.links[self.parent])
+        return None if best is None else best[0] - self.correction(raw)
 
     def reset(self, raw: float) -> None:
         """The raw clock jumped (a confirmed ``SYSTEM_TIME`` jump): every sample is void."""
@@ -205,10 +205,6 @@ class ClockSync:
             return None
         _, theta, delay = min(lk.samples, key=lambda s: (s[2], -s[0]))
         return theta, delay
-
-    def _filtered(self, lk: _Link) -> float | None:
-        best = self._best(lk)
-        return None if best is None else best[0]
 
     def update(self, raw: float, may_step: bool) -> float | None:
         """Choose the parent and steer the correction at raw time ``raw``.  Returns the step
