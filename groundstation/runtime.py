@@ -95,6 +95,7 @@ from rich.text import Text
 
 from onboard.clock import ClockSource, FollowClock
 from onboard.mavio import MavPort
+from onboard.protocol import AGENT_STATES
 
 from .link import KEY_LEN
 from .plan_io import ConfigError, _Reader, parse_config
@@ -130,10 +131,8 @@ OPEN_TIMEOUT_S = 2.0
 EVENTS_SHOWN = 8
 EVENTS_FILE = "events.json"
 FORWARD = "forward"
-#: The agent's top-level states, the index being HEARTBEAT.custom_mode: a copy of
-#: ``onboard.agent.STATES`` (the ground station imports onboard's wire-level modules only:
-#: protocol, mavio, signing, clock).
-STATE_NAMES = ("bringup", "to_start", "ready", "period", "pilot", "no_autopilot", "link_lost")
+#: The agent's top-level states, the index being HEARTBEAT.custom_mode.
+STATE_NAMES = AGENT_STATES
 
 _TOP = {"channel", "planner", "nodes", "flows", "gcs", "agents", "events"}
 GCS_KEYS = {"period_s", "board", "retry_s", "wait_s", "heartbeat_timeout_s", "key_file",

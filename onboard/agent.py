@@ -20,7 +20,15 @@ pilot        the vehicle left GUIDED (a pilot took over): no setpoints until GUI
 no_autopilot no autopilot heartbeat for ``heartbeat_timeout_s``: no setpoints
 link_lost    a radio link had no valid reports for ``link_timeout_s``: retreat to where
              it was last good, hold there until it is back, then ``ready``
+stopped      the runtime stopped the agent (:meth:`Agent.stop`): nothing more is sent
 ============ =========================================================================
+
+Bring-up ends (``to_start``) when the autopilot accepts the takeoff; the agent then waits for
+the takeoff to be over by the autopilot's own state (``EXTENDED_SYS_STATE``: in the air, no
+longer taking off, and on PX4 out of AUTO.TAKEOFF, in two reports in a row; without that
+message, within a metre of the altitude in two position reports half a second apart) before it
+sends the start point, and is at the start when two position reports in a row are within 2 m
+of it and within ``ALTITUDE_TOLERANCE_M`` of the altitude.
 
 A period (``PeriodTiming``) has a fixed schedule on the clock all vehicles share (the
 autopilot's GPS-derived ``SYSTEM_TIME``; period ``k`` starts at ``mission_start + k P``):
@@ -135,6 +143,7 @@ from onboard.autopilot import (
     Bringup,
     Clock,
     Heartbeat,
+    Landed,
     MavlinkAutopilot,
     Position,
     Refused,
@@ -146,6 +155,7 @@ from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import MavPort, worth_logging
 from onboard.protocol import (
     AGENT_COMPID,
+    AGENT_STATES,
     ClockInfo,
     Data,
     DataAck,
@@ -169,15 +179,16 @@ log = logging.getLogger(__name__)
 M = mavlink2
 AUTOPILOT = "autopilot"
 EVENTS = "events"
-STATES = ("bringup", "to_start", "ready", "period", "pilot", "no_autopilot", "link_lost")
+STATES = AGENT_STATES
 _TRANSITIONS: dict[str, set[str]] = {
-    "bringup": {"to_start", "no_autopilot"},
-    "to_start": {"ready", "pilot", "no_autopilot"},
-    "ready": {"period", "pilot", "no_autopilot", "link_lost"},
-    "period": {"ready", "pilot", "no_autopilot", "link_lost"},
-    "pilot": {"ready", "no_autopilot"},
-    "no_autopilot": {"ready", "pilot", "bringup"},
-    "link_lost": {"ready", "pilot", "no_autopilot"},
+    "bringup": {"to_start", "no_autopilot", "stopped"},
+    "to_start": {"ready", "pilot", "no_autopilot", "stopped"},
+    "ready": {"period", "pilot", "no_autopilot", "link_lost", "stopped"},
+    "period": {"ready", "pilot", "no_autopilot", "link_lost", "stopped"},
+    "pilot": {"ready", "no_autopilot", "stopped"},
+    "no_autopilot": {"ready", "pilot", "bringup", "stopped"},
+    "link_lost": {"ready", "pilot", "no_autopilot", "stopped"},
+    "stopped": set(),
 }
 __all__ = ["AUTOPILOT", "EVENTS", "GUIDED", "STATES", "STREAMS", "Agent", "AgentConfig",
            "AlgorithmParams", "PeriodRecord", "PeriodTiming", "RateMode"]
@@ -191,6 +202,8 @@ MAX_EVENTS = 64
 #: Spacing of a Floodmin round's copies, as a fraction of the round (a copy must still arrive,
 #: after the radio's ~0.1-0.3 s of TDM latency, before the round ends).
 FLOOD_COPY_GAP = 0.3
+#: At the start point: the height above home within this of ``altitude_m`` (m).
+ALTITUDE_TOLERANCE_M = 0.5
 #: A change of the autopilot clock's offset larger than this needs a second reading.
 CLOCK_JUMP_S = 5.0
 #: Arrival at a dwell's setpoint (module docstring): within this distance, m.  The settle time
@@ -480,6 +493,13 @@ class Agent:
         self.event_z: dict[int, np.ndarray] = {}
         self.armed = False
         self.mode = -1
+        self.mode_name = ""
+        self.autopilot_type: int | None = None       # the heartbeat's MAV_AUTOPILOT
+        self.landed_state: int | None = None         # EXTENDED_SYS_STATE's, when it comes
+        self._landed_reports = 0
+        self._airborne_since: tuple[int, float] | None = None   # (reports, now) when first so
+        self._at_start = 0                            # position reports in a row at the start
+        self._n_positions = 0
         self.unix_offset: float | None = None        # shared clock = now + offset
         self.last_hb = -math.inf
         self.last_good_pos: dict[str, np.ndarray] = {}
@@ -555,6 +575,16 @@ class Agent:
         """Log an event of the runtime's (a port failing, a stop) with the agent's own."""
         self._event(now, kind, detail)
 
+    def stop(self, now: float, why: str = "stop requested") -> None:
+        """The runtime stops: the final state is ``stopped`` (logged, with why), and the agent
+        sends nothing more.  What the vehicle does then is the backend's and the autopilot's
+        (docs/design.md, "Autopilots")."""
+        if self.state == "stopped":
+            return
+        self._go(now, "stopped", why)
+        self._event(now, "stopped", why)
+        self._next_setpoint = math.inf
+
     def _go(self, now: float, state: str, why: str = "") -> None:
         if state == self.state:
             return
@@ -623,9 +653,13 @@ class Agent:
     def on_vehicle(self, ev: VehicleEvent, now: float) -> None:
         """An event from the autopilot backend (``onboard.autopilot``)."""
         if isinstance(ev, Heartbeat):
+            if self.state == "stopped":
+                return
             self.last_hb = now
             self.armed = ev.armed
             self.mode = ev.mode
+            self.mode_name = ev.name or f"mode {ev.mode}"
+            self.autopilot_type = ev.autopilot
             if self.state == "bringup" and not self._bringup_started:
                 self._start_bringup(now)
             elif self.state == "no_autopilot":
@@ -635,18 +669,22 @@ class Agent:
                 else:
                     self._go(now, "ready" if ev.guided else "pilot", "heartbeat back")
             if self._commanding() and not ev.guided:
-                self._go(now, "pilot", f"mode {self.mode}")
+                self._go(now, "pilot", f"mode {self.mode_name}")
             elif self.state == "pilot" and ev.guided and self.armed:
                 self.x = self.position.copy() if self.position is not None else self.x
-                self._go(now, "ready", "GUIDED again")
+                self._go(now, "ready", f"{self.mode_name} again")
         elif isinstance(ev, Position):
             self.position = np.array([ev.east, ev.north])
             self.rel_alt = ev.rel_alt
+            self._n_positions += 1
             tr = self._track
             tr.append((now, ev.east, ev.north))
             while len(tr) > 2 and now - tr[1][0] > POSITION_STALE_S + SPEED_WINDOW_S:
                 del tr[0]
             self._arrival(now)
+            if self.state == "to_start":
+                self._now = max(self._now, now)
+                self._check_start()
         elif isinstance(ev, Clock):
             off = ev.unix_s - now
             if self.unix_offset is not None and abs(off - self.unix_offset) > CLOCK_JUMP_S:
@@ -665,6 +703,9 @@ class Agent:
                 self.sync.reset(now + off)   # the exchanges so far measured the old clock
             self._clock_candidate = None
             self.unix_offset = off
+        elif isinstance(ev, Landed):
+            self.landed_state = ev.state
+            self._landed_reports += 1
         elif isinstance(ev, Bringup):
             if ev.step == "armed":
                 self._event(now, "armed")
@@ -975,6 +1016,8 @@ class Agent:
     def run(self, now: float) -> dict[str, bytes]:
         """Advance to ``now``; returns the bytes to send per port."""
         self._now = now
+        if self.state == "stopped":
+            return {}
         if self.last_hb > -math.inf and now - self.last_hb > self.cfg.heartbeat_timeout_s \
                 and self.state not in ("no_autopilot", "bringup"):
             self._go(now, "no_autopilot", f"no heartbeat for {now - self.last_hb:.1f} s")
@@ -1124,18 +1167,44 @@ class Agent:
             self._event(now, "move late", f"period {self._k} {self._phase}: {where}; pair "
                                           f"{pair + 1} gives no estimate")
 
+    def _airborne(self, now: float) -> bool:
+        """Whether the takeoff is over, by the autopilot's own state (module docstring)."""
+        if self.landed_state is not None:
+            ok = self.landed_state == M.MAV_LANDED_STATE_IN_AIR and \
+                self.mode_name != "AUTO.TAKEOFF"
+            mark, need = self._landed_reports, 1
+        else:
+            ok = self.rel_alt is not None and self.rel_alt >= self.cfg.altitude_m - 1.0
+            mark, need = self._n_positions, 1
+        if not ok:
+            self._airborne_since = None
+            return False
+        if self._airborne_since is None:
+            self._airborne_since = (mark, now)
+        first, t0 = self._airborne_since
+        return mark - first >= need and (self.landed_state is not None or now - t0 >= 0.5)
+
     def _to_start(self, now: float) -> None:
         if self.position is None or self.rel_alt is None:
             return
-        if self.rel_alt < self.cfg.altitude_m - 1.0:
+        if self._setpoint is None and not self._airborne(now):
             return
         target = np.asarray(self.cfg.start if self.cfg.start is not None else self.position,
                             dtype=float)
         if self._setpoint is None or not np.allclose(self._setpoint, target):
             self._setpoint_to(now, self.safety.filter(target, target).x)
-        if np.linalg.norm(self.position - self._setpoint) < 2.0:
+            self._at_start = 0
+
+    def _check_start(self) -> None:
+        """A position report in ``to_start``: at the start when two in a row are there."""
+        if self._setpoint is None or self.position is None or self.rel_alt is None:
+            return
+        there = np.linalg.norm(self.position - self._setpoint) < 2.0 and \
+            abs(self.rel_alt - self.cfg.altitude_m) <= ALTITUDE_TOLERANCE_M
+        self._at_start = self._at_start + 1 if there else 0
+        if self._at_start >= 2:
             self.x = self._setpoint.copy()
-            self._go(now, "ready", "at start position")
+            self._go(self._now, "ready", "at start position")
 
     def _check_links(self, now: float) -> None:
         for port, link in self.links.items():

@@ -60,6 +60,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import CommandQueue, MavPort
+from onboard.modes import is_commanded_mode, is_px4, mode_name
 
 log = logging.getLogger(__name__)
 M = mavlink2
@@ -67,7 +68,7 @@ M = mavlink2
 GUIDED = 4
 #: Streams the pymavlink backend asks for (message id -> Hz).
 STREAMS = {M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 4.0, M.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
-           M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0}
+           M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0, M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0}
 POS_MASK = 0b0000_1111_1111_1000  # SET_POSITION_TARGET: position only
 BACKENDS = ("mavlink", "mavsdk")
 
@@ -76,13 +77,18 @@ BACKENDS = ("mavlink", "mavsdk")
 class Heartbeat:
     """The autopilot's heartbeat: armed, mode, and whether the agent may command in it.
 
-    ``mode`` is the autopilot's custom mode (pymavlink backend; ArduCopter GUIDED = 4) or
-    MAVSDK's ``FlightMode`` value (MAVSDK backend; OFFBOARD = 7, which ArduCopter GUIDED reads as).
+    ``mode`` is the autopilot's ``custom_mode`` (ArduCopter GUIDED = 4; PX4 packs main and sub
+    mode, ``onboard.modes``) and ``name`` the autopilot's own name of it (``GUIDED``,
+    ``OFFBOARD``, ``AUTO.LOITER``).  ``guided`` is the backend's judgement
+    (:class:`ModeHandshake`): the commanded mode, or a mode the agent's own request is still
+    on its way out of.
     """
 
     armed: bool
     mode: int
     guided: bool
+    name: str = ""
+    autopilot: int = M.MAV_AUTOPILOT_ARDUPILOTMEGA
 
 
 @dataclass(frozen=True)
@@ -102,6 +108,13 @@ class Clock:
 
 
 @dataclass(frozen=True)
+class Landed:
+    """The autopilot's landed state (``EXTENDED_SYS_STATE``: ``MAV_LANDED_STATE_*``)."""
+
+    state: int
+
+
+@dataclass(frozen=True)
 class Bringup:
     """A bring-up step done: "armed", "takeoff accepted" or "no takeoff"."""
 
@@ -116,7 +129,7 @@ class Refused:
     result: int
 
 
-VehicleEvent = Heartbeat | Position | Clock | Bringup | Refused
+VehicleEvent = Heartbeat | Position | Clock | Landed | Bringup | Refused
 
 
 class Autopilot(Protocol):
@@ -143,6 +156,131 @@ def valid_latlon_e7(lat: int, lon: int) -> bool:
 _COMMAND_NAMES = {M.MAV_CMD_SET_MESSAGE_INTERVAL: "set_message_interval",
                   M.MAV_CMD_DO_SET_MODE: "set_mode", M.MAV_CMD_COMPONENT_ARM_DISARM: "arm",
                   M.MAV_CMD_NAV_TAKEOFF: "takeoff", M.MAV_CMD_REQUEST_MESSAGE: "request"}
+#: An own mode request not seen in a heartbeat after this long is no longer waited for.
+MODE_CONFIRM_S = 5.0
+
+
+class ModeHandshake:
+    """Whether a heartbeat's mode leaves the agent in command, or is a pilot's.
+
+    The commanded mode (ArduCopter GUIDED, PX4 OFFBOARD) always is.  Another mode is not (a
+    pilot took over), except while the agent's own bring-up is under way: from
+    :meth:`begin` (arming, takeoff: PX4 flies AUTO.TAKEOFF then AUTO.LOITER on its own) until
+    a heartbeat shows the commanded mode, or until ``MODE_CONFIRM_S`` after the agent asked
+    for it (:meth:`request`) without one.  A heartbeat sent before the switch took effect is
+    then not mistaken for a pilot's.
+    """
+
+    def __init__(self, confirm_s: float = MODE_CONFIRM_S) -> None:
+        self.confirm_s = confirm_s
+        self.pending = False
+        self.requested_at: float | None = None
+        self.confirmed = False          # the commanded mode has been seen
+
+    def begin(self) -> None:
+        """The agent's bring-up starts: its own mode changes follow."""
+        self.pending, self.requested_at = True, None
+
+    def request(self, now: float) -> None:
+        """The agent asked for the commanded mode at ``now``."""
+        self.pending = True
+        self.requested_at = now
+
+    def guided(self, commanded: bool, now: float) -> bool:
+        """Whether the agent may command, given a heartbeat (in the commanded mode or not)."""
+        if commanded:
+            self.pending, self.confirmed = False, True
+            return True
+        if self.pending and (self.requested_at is None
+                             or now - self.requested_at < self.confirm_s):
+            return True
+        self.pending = False
+        return False
+
+
+class VehicleReader:
+    """The autopilot's telemetry, read from its MAVLink messages: the events, and its state.
+
+    Both backends read the vehicle this way (with MAVSDK, from the relayed link), so positions,
+    modes and clock mean the same whichever flies it.
+    """
+
+    def __init__(self, sysid: int, origin: Geodetic) -> None:
+        self.sysid = sysid
+        self.origin = origin
+        self.handshake = ModeHandshake()
+        self.texts: deque[str] = deque(maxlen=100)   # the vehicle's last STATUSTEXTs
+        self.invalid = 0                               # positions no place on Earth has
+        #: the autopilot's latest boot time (``time_boot_ms`` of any message carrying it) and
+        #: how many came: the runtime follows this clock (``onboard.clock``)
+        self.boot_s: float | None = None
+        self.boot_samples = 0
+        self.autopilot: int | None = None              # HEARTBEAT's MAV_AUTOPILOT
+        self.custom_mode: int | None = None
+        self.armed = False
+        self.landed_state: int | None = None
+        self.landed_reports = 0
+        self.home: Geodetic | None = None              # HOME_POSITION (AMSL altitude)
+        self.global_pos: Geodetic | None = None        # latest GLOBAL_POSITION_INT (AMSL)
+        self.rel_alt: float | None = None
+
+    @property
+    def px4(self) -> bool:
+        """Whether the autopilot is PX4 (from its heartbeat)."""
+        return self.autopilot is not None and is_px4(self.autopilot)
+
+    @property
+    def mode_name(self) -> str:
+        """The autopilot's name of its current mode ("" before a heartbeat)."""
+        if self.autopilot is None or self.custom_mode is None:
+            return ""
+        return mode_name(self.autopilot, self.custom_mode)
+
+    def in_commanded_mode(self) -> bool:
+        """Whether the last heartbeat showed the mode the agent commands in."""
+        return self.autopilot is not None and self.custom_mode is not None and \
+            is_commanded_mode(self.autopilot, self.custom_mode)
+
+    def handle(self, m: Any, now: float) -> list[VehicleEvent]:
+        """One parsed message; the events it carries (none from another system/component)."""
+        if m.get_srcSystem() != self.sysid or m.get_srcComponent() != 1:
+            return []
+        tb = getattr(m, "time_boot_ms", None)
+        if tb is not None:
+            self.boot_s = tb * 1e-3
+            self.boot_samples += 1
+        kind = m.get_type()
+        if kind == "HEARTBEAT":
+            if m.autopilot == M.MAV_AUTOPILOT_INVALID:
+                return []   # (a gimbal or camera on the autopilot's component id)
+            self.autopilot, self.custom_mode = int(m.autopilot), int(m.custom_mode)
+            self.armed = bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+            guided = self.handshake.guided(self.in_commanded_mode(), now)
+            return [Heartbeat(self.armed, self.custom_mode, guided, self.mode_name,
+                              self.autopilot)]
+        if kind == "GLOBAL_POSITION_INT":
+            if m.lat == 0 and m.lon == 0:
+                return []   # ArduPilot sends 0/0 until its EKF has a position
+            if not valid_latlon_e7(m.lat, m.lon):
+                self.invalid += 1  # INT32_MIN is what a C autopilot sends for NaN
+                return []
+            n, e, _ = geodetic_to_ned(self.origin, m.lat * 1e-7, m.lon * 1e-7, 0.0)
+            if math.isfinite(n) and math.isfinite(e):
+                self.global_pos = Geodetic(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3)
+                self.rel_alt = m.relative_alt * 1e-3
+                return [Position(e, n, self.rel_alt)]
+        elif kind == "SYSTEM_TIME" and m.time_unix_usec > 0:
+            return [Clock(m.time_unix_usec * 1e-6)]
+        elif kind == "EXTENDED_SYS_STATE":
+            self.landed_state = int(m.landed_state)
+            self.landed_reports += 1
+            return [Landed(self.landed_state)]
+        elif kind == "HOME_POSITION":
+            if valid_latlon_e7(m.latitude, m.longitude) and (m.latitude or m.longitude):
+                self.home = Geodetic(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+        elif kind == "STATUSTEXT":
+            self.texts.append(m.text)
+        return []
 
 
 class MavlinkAutopilot:
@@ -157,13 +295,25 @@ class MavlinkAutopilot:
         self.sysid = sysid
         self.origin = origin
         self.commands = CommandQueue(port, sysid)
-        self.texts: deque[str] = deque(maxlen=100)   # the vehicle's last STATUSTEXTs
-        self.invalid = 0                               # positions no place on Earth has
-        #: the autopilot's latest boot time (``time_boot_ms`` of any message carrying it) and
-        #: how many came: the runtime follows this clock (``onboard.clock``)
-        self.boot_s: float | None = None
-        self.boot_samples = 0
+        self.reader = VehicleReader(sysid, origin)
+        self.texts = self.reader.texts
         self._out: list[VehicleEvent] = []
+        self._px4_warned = False
+
+    @property
+    def boot_s(self) -> float | None:
+        """The autopilot's latest boot time (the runtime's clock follows it)."""
+        return self.reader.boot_s
+
+    @property
+    def boot_samples(self) -> int:
+        """How many boot-time samples came."""
+        return self.reader.boot_samples
+
+    @property
+    def invalid(self) -> int:
+        """Positions no place on Earth has."""
+        return self.reader.invalid
 
     def feed(self, data: bytes, now: float) -> list[VehicleEvent]:
         """Bytes from the autopilot; the events they carry, in order."""
@@ -177,37 +327,23 @@ class MavlinkAutopilot:
         if m.get_srcSystem() != self.sysid or m.get_srcComponent() != 1:
             return []
         self._out = []
-        tb = getattr(m, "time_boot_ms", None)
-        if tb is not None:
-            self.boot_s = tb * 1e-3
-            self.boot_samples += 1
         n_refused = len(self.commands.refused)
         self.commands.handle(m, now)   # acks: on_done callbacks append Bringup events
         if len(self.commands.refused) > n_refused:
             cmd, result = self.commands.refused[-1]
             self._out.append(Refused(_COMMAND_NAMES.get(cmd, str(cmd)), result))
-        kind = m.get_type()
-        if kind == "HEARTBEAT":
-            mode = int(m.custom_mode)
-            self._out.append(Heartbeat(bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED), mode,
-                                       mode == GUIDED))
-        elif kind == "GLOBAL_POSITION_INT":
-            if m.lat == 0 and m.lon == 0:
-                return self._out   # ArduPilot sends 0/0 until its EKF has a position
-            if not valid_latlon_e7(m.lat, m.lon):
-                self.invalid += 1  # INT32_MIN is what a C autopilot sends for NaN
-                return self._out
-            n, e, _ = geodetic_to_ned(self.origin, m.lat * 1e-7, m.lon * 1e-7, 0.0)
-            if math.isfinite(n) and math.isfinite(e):
-                self._out.append(Position(e, n, m.relative_alt * 1e-3))
-        elif kind == "SYSTEM_TIME" and m.time_unix_usec > 0:
-            self._out.append(Clock(m.time_unix_usec * 1e-6))
-        elif kind == "STATUSTEXT":
-            self.texts.append(m.text)
+        self._out += self.reader.handle(m, now)
+        if self.reader.px4 and not self._px4_warned:
+            self._px4_warned = True
+            log.error("vehicle %d is PX4: the pymavlink backend flies ArduPilot; set "
+                      "[autopilot] backend = \"mavsdk\"", self.sysid)
         return self._out
 
     def _done(self, step: str) -> Callable[[float], None]:
         return lambda _t: self._out.append(Bringup(step))
+
+    def _mode_sent(self, now: float) -> None:
+        self.reader.handshake.request(now)
 
     def start_bringup(self, now: float, altitude_m: float, takeoff: bool) -> None:
         """Queue the bring-up commands (sent one at a time, each until acknowledged)."""
@@ -218,7 +354,9 @@ class MavlinkAutopilot:
             q.push(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_SYSTEM_TIME,
                    on_done=self._done("no takeoff"))
             return
-        q.push(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED)
+        self.reader.handshake.begin()
+        q.push(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED,
+               on_done=self._mode_sent)
         q.push(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, on_done=self._done("armed"))
         q.push(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m,
                on_done=self._done("takeoff accepted"))
@@ -267,20 +405,54 @@ class MavsdkOptions:
     arm_retry_s: float = 1.0
     position_hz: float = 4.0
     clock_hz: float = 1.0
+    landed_hz: float = 1.0
+    #: longest wait for the takeoff to end (the autopilot leaving its takeoff state)
+    takeoff_timeout_s: float = 120.0
+    #: PX4: how often a hold setpoint is sent while a pilot has the vehicle, so that a switch
+    #: back to OFFBOARD is accepted (PX4 needs the stream at 2 Hz or more)
+    hold_hz: float = 5.0
 
 
 class MavsdkAutopilot:
-    """The MAVSDK backend's sans-IO half: what the core asked for, read by :func:`run_mavsdk`."""
+    """The MAVSDK backend's sans-IO half: what the core asked for, and the vehicle as read from
+    the relayed link (:meth:`feed`); :func:`run_mavsdk` does the commanding."""
 
-    def __init__(self, options: MavsdkOptions | None = None) -> None:
+    def __init__(self, sysid: int, origin: Geodetic, options: MavsdkOptions | None = None
+                 ) -> None:
         self.options = options or MavsdkOptions()
+        self.sysid = sysid
+        self.origin = origin
+        self.reader = VehicleReader(sysid, origin)
+        self.texts = self.reader.texts
+        self._parser = M.MAVLink(None)
+        self._parser.robust_parsing = True
         self.bringup: tuple[float, bool] | None = None   # (altitude, takeoff) once asked
         self.target: tuple[float, float, float] | None = None
         self.target_seq = 0
-        self.texts: deque[str] = deque(maxlen=100)
-        self.counters = {"arm_refused": 0, "setpoints_sent": 0}
+        self.counters = {"arm_refused": 0, "setpoints_sent": 0, "hold_setpoints": 0,
+                         "offboard_refused": 0}
         self.offboard_started = False
+        #: autopilot parameters the backend changed and has not yet put back: name -> value
+        self.params_changed: dict[str, float] = {}
         self.wake = asyncio.Event()
+
+    @property
+    def boot_s(self) -> float | None:
+        """The autopilot's latest boot time (the runtime's clock follows it)."""
+        return self.reader.boot_s
+
+    @property
+    def boot_samples(self) -> int:
+        """How many boot-time samples came."""
+        return self.reader.boot_samples
+
+    def feed(self, data: bytes, now: float) -> list[VehicleEvent]:
+        """Bytes from the autopilot (the runtime relays them to MAVSDK too); their events."""
+        out: list[VehicleEvent] = []
+        for m in self._parser.parse_buffer(data) or []:
+            if m.get_type() != "BAD_DATA":
+                out += self.reader.handle(m, now)
+        return out
 
     def start_bringup(self, now: float, altitude_m: float, takeoff: bool) -> None:
         """Recorded; :func:`run_mavsdk` carries it out."""
@@ -310,19 +482,32 @@ class MavsdkAutopilot:
 EventSink = Callable[[VehicleEvent], None]
 
 
+def amsl_target(origin: Geodetic, home: Geodetic, east: float, north: float, alt: float
+                ) -> Geodetic:
+    """A target ``alt`` m above ``home`` as an AMSL point: the frame PX4 and ArduPilot both
+    convert right (PX4 gets a relative-altitude target wrong by twice the gap between home and
+    its estimator's reference altitude; docs/design.md, "Altitude frames")."""
+    g = ned_to_geodetic(origin, north, east, 0.0)
+    return Geodetic(g.lat, g.lon, home.alt + alt)
+
+
 async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink: EventSink,
                      stop: asyncio.Event) -> None:
     """Connect with MAVSDK and serve ``backend`` until ``stop`` is set.
 
-    Raises ``RuntimeError`` when no autopilot answers within ``connect_timeout_s``.
+    Telemetry reaches the core from the relayed link (:meth:`MavsdkAutopilot.feed`); this
+    task arms, takes off and streams the offboard setpoints.  Raises ``RuntimeError`` when no
+    autopilot answers within ``connect_timeout_s``.
     """
-    from mavsdk import Autopilot, ComponentType
+    from mavsdk import ComponentType
     from mavsdk.asyncio import Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, PositionGlobalYaw
-    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     opts = backend.options
+    r = backend.reader
+    hs = r.handshake
     cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
     async with Mavsdk(cfg) as mavsdk:
         await mavsdk.add_any_connection(mavsdk_url(conn))
@@ -330,56 +515,62 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
         if system is None:
             raise RuntimeError(f"MAVSDK: no autopilot on {mavsdk_url(conn)} within "
                                f"{opts.connect_timeout_s:g} s")
-        px4 = int(await system.autopilot_type()) == int(Autopilot.PX4)
         tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
-        state: dict[str, Any] = {"armed": False, "mode": FlightMode.UNKNOWN, "rel_alt": None}
-        own_modes = {FlightMode.OFFBOARD, FlightMode.TAKEOFF, FlightMode.HOLD}
+        t_hb = time.monotonic() + opts.connect_timeout_s
+        while r.autopilot is None and time.monotonic() < t_hb and not stop.is_set():
+            await asyncio.sleep(0.05)   # its first heartbeat, through the relay
+        px4 = r.px4
 
-        def guided(mode: Any) -> bool:
-            if backend.offboard_started:
-                return mode == FlightMode.OFFBOARD
-            return mode in own_modes
+        async def send(east: float, north: float, alt: float) -> bool:
+            home = r.home
+            if home is None:
+                with contextlib.suppress(Exception):
+                    h = await asyncio.wait_for(tel.home(), 5.0)
+                    home = Geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
+            if home is None:
+                log.warning("MAVSDK: no home position yet: setpoint held back")
+                return False
+            g = amsl_target(origin, home, east, north, alt)
+            await off.set_position_global(PositionGlobalYaw(
+                g.lat, g.lon, g.alt, 0.0, PositionGlobalYaw.AltitudeType.AMSL))
+            return True
 
-        async def heartbeats() -> None:
-            # Telemetry updates armed and flight mode on every HEARTBEAT: the liveness signal.
-            async for mode in tel.subscribe_flight_mode():
-                state["mode"] = mode
-                sink(Heartbeat(state["armed"], int(mode), guided(mode)))
-
-        async def armed() -> None:
-            async for a in tel.subscribe_armed():
-                state["armed"] = bool(a)
-
-        async def positions() -> None:
-            async for p in tel.subscribe_position():
-                if p.latitude_deg == 0.0 and p.longitude_deg == 0.0:
-                    continue   # no fix yet
-                n, e, _ = geodetic_to_ned(origin, p.latitude_deg, p.longitude_deg, 0.0)
-                state["rel_alt"] = float(p.relative_altitude_m)
-                if math.isfinite(n) and math.isfinite(e):
-                    sink(Position(e, n, state["rel_alt"]))
-
-        async def clock() -> None:
-            async for usec in tel.subscribe_unix_epoch_time():
-                if usec > 0:
-                    sink(Clock(usec * 1e-6))
-
-        async def texts() -> None:
-            async for s in tel.subscribe_status_text():
-                backend.texts.append(s.text)
-
-        tasks = [asyncio.create_task(c()) for c in (heartbeats, armed, positions, clock, texts)]
+        async def takeoff_done(altitude: float) -> None:
+            # The autopilot's own state, over two of its reports, never one: in the air and
+            # out of its takeoff (PX4 AUTO.TAKEOFF -> AUTO.LOITER; ArduCopter's landed state
+            # TAKEOFF -> IN_AIR); without EXTENDED_SYS_STATE, the height over a second.
+            t_end = time.monotonic() + opts.takeoff_timeout_s
+            first: int | None = None
+            while not stop.is_set() and time.monotonic() < t_end:
+                await asyncio.sleep(0.1)
+                if r.landed_state is None:
+                    ok = r.rel_alt is not None and r.rel_alt >= altitude - 1.0
+                    seen = int(time.monotonic() * 10)
+                    need = 10
+                else:
+                    ok = r.landed_state == M.MAV_LANDED_STATE_IN_AIR and \
+                        r.mode_name != "AUTO.TAKEOFF"
+                    seen, need = r.landed_reports, 1
+                if not ok:
+                    first = None
+                elif first is None:
+                    first = seen
+                elif seen - first >= need:
+                    return
+            log.warning("MAVSDK: takeoff not seen to end within %g s", opts.takeoff_timeout_s)
 
         async def bring_up(altitude: float, takeoff: bool) -> None:
             # MAVSDK asks for no streams by itself (docs/design.md, "MAVSDK and streams"): ask,
             # as the pymavlink backend does.
             for setter, hz in ((tel.set_rate_position, opts.position_hz),
-                               (tel.set_rate_unix_epoch_time, opts.clock_hz)):
+                               (tel.set_rate_unix_epoch_time, opts.clock_hz),
+                               (tel.set_rate_landed_state, opts.landed_hz)):
                 with contextlib.suppress(Exception):
                     await setter(hz)
             if not takeoff:
                 sink(Bringup("no takeoff"))
                 return
+            hs.begin()
             while not stop.is_set():
                 try:
                     await act.arm()
@@ -391,7 +582,16 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
             if stop.is_set():
                 return
             sink(Bringup("armed"))
-            await act.set_takeoff_altitude(altitude)
+            if r.landed_state == M.MAV_LANDED_STATE_IN_AIR:
+                sink(Bringup("takeoff accepted"))   # flying already (an agent restarted)
+                return
+            restore = None
+            if px4:
+                # PX4's takeoff climbs to MIS_TAKEOFF_ALT: set for this takeoff, put back after
+                with contextlib.suppress(Exception):
+                    restore = await act.get_takeoff_altitude()
+                    await act.set_takeoff_altitude(altitude)
+                    backend.params_changed["MIS_TAKEOFF_ALT"] = restore
             while not stop.is_set():
                 try:
                     await act.takeoff()
@@ -399,13 +599,23 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                 except ActionError:
                     sink(Refused("takeoff", M.MAV_RESULT_FAILED))
                     await _sleep_or(stop, opts.arm_retry_s)
-            # A heartbeat from before the takeoff's mode change must not read as a pilot's.
-            t_end = time.monotonic() + 5.0
-            while not guided(state["mode"]) and time.monotonic() < t_end and not stop.is_set():
-                await asyncio.sleep(0.05)
             sink(Bringup("takeoff accepted"))
+            await takeoff_done(altitude)
+            if restore is not None:
+                await put_back(act)
+
+        async def put_back(action: Any) -> None:
+            old = backend.params_changed.pop("MIS_TAKEOFF_ALT", None)
+            if old is not None:
+                try:
+                    await action.set_takeoff_altitude(old)
+                    log.info("MAVSDK: MIS_TAKEOFF_ALT put back to %g", old)
+                except Exception as e:   # kept in params_changed, reported in status.json
+                    backend.params_changed["MIS_TAKEOFF_ALT"] = old
+                    log.warning("MAVSDK: MIS_TAKEOFF_ALT not put back to %g: %s", old, e)
 
         sent_seq = 0
+        next_hold = 0.0
         try:
             while not stop.is_set():
                 if backend.bringup is not None:
@@ -414,30 +624,42 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                     await bring_up(alt, takeoff)
                 if backend.target is not None and backend.target_seq != sent_seq:
                     sent_seq = backend.target_seq
-                    east, north, alt = backend.target
-                    g = ned_to_geodetic(origin, north, east, 0.0)
-                    await off.set_position_global(PositionGlobalYaw(
-                        g.lat, g.lon, alt, 0.0, PositionGlobalYaw.AltitudeType.REL_HOME))
-                    backend.counters["setpoints_sent"] += 1
-                    if not backend.offboard_started:
-                        try:
-                            await off.start()
-                            backend.offboard_started = True
-                        except OffboardError as e:
-                            log.warning("MAVSDK: offboard start refused: %s", e)
-                            sent_seq = 0   # try again with the next wake-up
+                    if await send(*backend.target):
+                        backend.counters["setpoints_sent"] += 1
+                        if not backend.offboard_started:
+                            try:
+                                hs.request(time.monotonic())
+                                await off.start()
+                                backend.offboard_started = True
+                            except OffboardError as e:
+                                backend.counters["offboard_refused"] += 1
+                                log.warning("MAVSDK: offboard start refused: %s", e)
+                                sent_seq = 0   # try again with the next wake-up
+                    else:
+                        sent_seq = 0
+                elif px4 and hs.confirmed and not r.in_commanded_mode() and \
+                        r.global_pos is not None and time.monotonic() >= next_hold:
+                    # A pilot has it (HOLD, say): keep a hold setpoint where it is streaming,
+                    # so that a switch back to OFFBOARD is accepted (MAVSDK stops its own
+                    # stream when the vehicle leaves offboard).
+                    next_hold = time.monotonic() + 1.0 / opts.hold_hz
+                    g = r.global_pos
+                    with contextlib.suppress(Exception):
+                        await off.set_position_global(PositionGlobalYaw(
+                            g.lat, g.lon, g.alt, 0.0, PositionGlobalYaw.AltitudeType.AMSL))
+                        backend.counters["hold_setpoints"] += 1
                 backend.wake.clear()
+                wait = 0.5
+                if px4 and hs.confirmed and not r.in_commanded_mode():
+                    wait = 1.0 / opts.hold_hz
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(backend.wake.wait(), 0.5)
+                    await asyncio.wait_for(backend.wake.wait(), wait)
         finally:
             if px4 and backend.offboard_started:
                 with contextlib.suppress(Exception):
-                    await off.stop()
-            for t in tasks:
-                t.cancel()
-            for t in tasks:
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await t
+                    await off.stop()   # PX4 treats a setpoint stream that ends as a failsafe
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(put_back(act), 3.0)
 
 
 async def _sleep_or(stop: asyncio.Event, seconds: float) -> None:

@@ -66,6 +66,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 M = mavlink2
 #: Component id agents use on radio ports (MAV_COMP_ID_ONBOARD_COMPUTER).
 AGENT_COMPID = 191
+#: The agent's top-level states (``onboard.agent``); an agent's HEARTBEAT to the ground
+#: station carries the index of its state here as ``custom_mode``.
+AGENT_STATES = ("bringup", "to_start", "ready", "period", "pilot", "no_autopilot",
+                "link_lost", "stopped")
 #: TUNNEL payload capacity.
 TUNNEL_MAX = 128
 #: Largest finite float32.

@@ -238,8 +238,8 @@ class AgentRuntime:
         self.clock = FollowClock()
         self._boot_seen = 0
         # (a fixed node has no autopilot, so no backend to drive)
-        self.mavsdk = MavsdkAutopilot() if af.backend == "mavsdk" and autopilot is not None \
-            else None
+        self.mavsdk = MavsdkAutopilot(af.config.sysid, af.config.origin) \
+            if af.backend == "mavsdk" and autopilot is not None else None
         #: MAVSDK's autopilot link goes through this relay, so it is logged like any other
         self.relay: MavsdkRelay | None = None
         # What an earlier run in the same directory wrote (a restart after a crash or a kill):
@@ -307,14 +307,18 @@ class AgentRuntime:
             return
         if not data:
             return
-        if self.relay is not None and p.name == AUTOPILOT:
-            self.relay.to_mavsdk(data, time.monotonic())   # (host time: tlog stamps only)
-            return
         mono = time.monotonic()
-        if p.name == CLOCK:
+        if self.relay is not None and p.name == AUTOPILOT:
+            self.relay.to_mavsdk(data, mono)   # (host time: tlog stamps only)
+            # ... and read here too: the core's telemetry and clock come from the same frames
+            assert self.mavsdk is not None
+            for ev in self.mavsdk.feed(data, self.clock.now(mono)):
+                self.agent.on_vehicle(ev, self.clock.now(mono))
+        elif p.name == CLOCK:
             self._on_clock(data, mono)
             return
-        self.agent.deliver(p.name, data, self.clock.now(mono))
+        else:
+            self.agent.deliver(p.name, data, self.clock.now(mono))
         if p.name == AUTOPILOT:
             ap = self.agent.autopilot
             n = getattr(ap, "boot_samples", 0)
@@ -419,6 +423,7 @@ class AgentRuntime:
         ap = a.autopilot
         st: dict[str, Any] = {
             "t_unix": time.time(), "state": a.state, "armed": a.armed, "mode": a.mode,
+            "mode_name": a.mode_name, "autopilot_type": a.autopilot_type,
             "position": None if a.position is None else [float(v) for v in a.position],
             "rel_alt": a.rel_alt, "x": None if a.x is None else [float(v) for v in a.x],
             "setpoint": None if a._setpoint is None else [float(v) for v in a._setpoint],
@@ -447,7 +452,9 @@ class AgentRuntime:
         if a.data is not None:   # rate mode: the data plane (sent, delivered per source, ...)
             st["data"] = a.data.stats()
         if isinstance(ap, MavsdkAutopilot):
-            st["mavsdk"] = {**ap.counters, "offboard_started": ap.offboard_started}
+            st["mavsdk"] = {**ap.counters, "offboard_started": ap.offboard_started,
+                            "mode_confirmed": ap.reader.handshake.confirmed,
+                            "params_changed": dict(ap.params_changed)}
             if self.relay is not None:
                 st["mavsdk"]["relay"] = self.relay.counters()
         else:
@@ -560,8 +567,7 @@ class AgentRuntime:
                 waker.cancel()
         finally:
             stopper.cancel()
-            self.agent.note(self.now(), "stopped",
-                              self.stopped_by or "stop requested")
+            self.agent.stop(self.now(), self.stopped_by or "stop requested")
             if driver is not None:
                 stop.set()
                 with contextlib.suppress(Exception, asyncio.CancelledError):

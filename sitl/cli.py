@@ -248,8 +248,13 @@ def _add_sitl_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--tcp-base", "--base-port", dest="tcp_base", type=int, default=None,
                    help="SERIAL0 TCP port of the first vehicle (default 5760; 6760 for the "
                         "harness's proxies with --autopilot arducopter)")
-    s.add_argument("--udp-base", type=int, default=14600,
-                   help="UDP GCS port of the first vehicle (default 14600)")
+    s.add_argument("--udp-base", type=int, default=None,
+                   help="UDP port of the first vehicle (default 14600, the GCS port; with "
+                        "--personality px4 14580 + i, PX4 SITL's offboard link, which sends "
+                        "to 14540 + i until a client speaks)")
+    s.add_argument("--personality", choices=("arducopter", "px4"), default=None,
+                   help="what the simulated vehicles speak (default: the scenario's, else "
+                        "arducopter)")
     s.add_argument("--link-base", type=int, default=15600,
                    help="UDP port of the first radio link's first end (default 15600)")
     s.add_argument("--stream-rate", type=float, default=4.0,

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -72,6 +73,7 @@ from sitl.harness_net import Clock, PortInUseError, ServedPort, TcpPort, Timer, 
 from sitl.vehicle import REALISTIC_WARMUP, SimVehicle, VehicleConfig, Warmup
 from sitl.vehicle_geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from sitl.vehicle_params import STREAM_NAMES, stream_param_name
+from sitl.vehicle_px4 import PERSONALITIES, make_vehicle
 
 log = logging.getLogger("mavswarm.harness")
 
@@ -87,6 +89,9 @@ TCP_SERIAL_OFFSETS = (0, 2, 3)
 #: Serial port of the simulated vehicle behind the UDP GCS port.
 UDP_SERIAL = 3
 PORT_STRIDE = 10
+#: PX4 SITL's offboard link of instance i: local UDP port 14580 + i, partner 14540 + i.
+PX4_UDP_BASE = 14580
+PX4_REMOTE_BASE = 14540
 
 
 @dataclass
@@ -113,6 +118,12 @@ class HarnessConfig:
     ardupilot: Any = None
     #: extra VehicleConfig fields for every simulated vehicle (gps_noise_m, wind_speed, ...)
     vehicle_overrides: dict[str, Any] = field(default_factory=dict)
+    #: the simulated vehicles' personality: "arducopter" or "px4" (``sitl.vehicle_px4``);
+    #: None: the scenario's (``[vehicles] personality``, default arducopter)
+    personality: str | None = None
+    #: PX4 personality: where each vehicle's UDP port sends before a client speaks
+    #: (``px4_remote_base + k``, PX4 SITL's 14540 + i; 0: nowhere)
+    px4_remote_base: int = PX4_REMOTE_BASE
 
 
 class HarnessError(RuntimeError):
@@ -128,8 +139,10 @@ def port_layout(n_vehicles: int, n_links: int, cfg: HarnessConfig) -> dict[str, 
     def at(base: int, off: int) -> int:
         return 0 if base == 0 else base + off
 
+    # a PX4 instance's UDP ports are one apart (14580 + i), ArduPilot's ten (sim_vehicle.py)
+    stride = 1 if cfg.personality == "px4" else PORT_STRIDE
     vehicles = [[at(cfg.tcp_base, PORT_STRIDE * k + o) for o in TCP_SERIAL_OFFSETS]
-                + [at(cfg.udp_base, PORT_STRIDE * k)] for k in range(n_vehicles)]
+                + [at(cfg.udp_base, stride * k)] for k in range(n_vehicles)]
     links = [[at(cfg.link_base, 2 * j), at(cfg.link_base, 2 * j + 1)] for j in range(n_links)]
     tcp = [p for v in vehicles for p in v[:3] if p]
     udp = [v[3] for v in vehicles if v[3]] + [p for lk in links for p in lk if p]
@@ -227,26 +240,30 @@ class SimVehicleNode(VehicleNode):
         cfg = harness.config
         sc = harness.scenario
         self.home = sc.home_of(spec.id)
+        self.personality = harness.personality
         params: dict[str, float] = {}
         for serial in range(4):
             rate = cfg.stream_rate if serial == UDP_SERIAL else cfg.tcp_stream_rate
-            if rate > 0:
+            if rate > 0 and self.personality == "arducopter":   # (PX4 streams unasked)
                 for s in STREAM_NAMES:
                     params[stream_param_name("MAV", serial, s)] = rate
         vc = VehicleConfig(sysid=spec.sysid, home=self.home, ports=4,
                            warmup=REALISTIC_WARMUP if cfg.realistic_warmup else Warmup(),
                            epoch_unix=harness.clock.unix0, seed=sc.seed * 1000 + spec.id,
                            params=params, **cfg.vehicle_overrides)
-        self.vehicle = SimVehicle(vc)
+        self.vehicle: SimVehicle = make_vehicle(vc, self.personality)
         self.timer = Timer(harness.clock, self.service)
         names = ("serial0", "serial1", "serial2")
         self.ports = [TcpPort(f"vehicle{spec.id}-{names[s]}", cfg.host, ports[s], harness.clock,
                               cfg.out / f"vehicle{spec.id}-{names[s]}.tlog",
                               self._input(s), what=f"vehicle {spec.id} {names[s].upper()}")
                       for s in range(3)]
+        remote = None
+        if self.personality == "px4" and cfg.px4_remote_base and ports[3]:
+            remote = (cfg.host, cfg.px4_remote_base + index)
         self.ports.append(UdpPort(f"vehicle{spec.id}-udp", cfg.host, ports[3], harness.clock,
                                   cfg.out / f"vehicle{spec.id}-udp.tlog", self._input(3),
-                                  what=f"vehicle {spec.id} UDP"))
+                                  what=f"vehicle {spec.id} UDP", remote=remote))
 
     def _input(self, serial: int) -> Any:
         def on_bytes(data: bytes) -> None:
@@ -282,6 +299,9 @@ class SimVehicleNode(VehicleNode):
         return {"id": self.spec.id, "sysid": self.spec.sysid, "fixed": self.spec.fixed,
                 "instance": self.index, "tcp": self.ports[0].url(), "udp": self.ports[3].url(),
                 "serial1": self.ports[1].url(), "serial2": self.ports[2].url(),
+                "personality": self.personality,
+                "udp_remote": None if self.ports[3].remote is None else
+                f"udpin:{self.ports[3].remote[0]}:{self.ports[3].remote[1]}",
                 "home": {"lat": self.home.lat, "lon": self.home.lon, "alt": self.home.alt}}
 
     async def close(self) -> None:
@@ -377,8 +397,17 @@ class Harness:
             raise HarnessError(f"unknown autopilot {config.autopilot!r} (sim or arducopter)")
         if not config.speedup > 0:
             raise HarnessError(f"--speedup must be positive, got {config.speedup}")
+        self.personality = config.personality or getattr(scenario, "personality",
+                                                         "arducopter")
+        if self.personality not in PERSONALITIES:
+            raise HarnessError(f"unknown vehicle personality {self.personality!r} "
+                               f"(one of {', '.join(PERSONALITIES)})")
+        if self.personality != "arducopter" and config.autopilot != "sim":
+            raise HarnessError("--personality is for the simulated vehicles; real SITL "
+                               "processes are what they are")
         self.scenario = scenario
-        self.config = config
+        self.config = dataclasses.replace(config, personality=self.personality)
+        config = self.config
         self.layout = port_layout(len(scenario.vehicles), len(scenario.links), config)
         self.clock: Clock = None  # type: ignore[assignment]  # set in start(), on the loop
         self.vehicles: list[VehicleNode] = []
@@ -576,7 +605,8 @@ async def serve(scenario: Any, config: HarnessConfig, handle_signals: bool = Tru
 
 def _announce(h: Harness) -> None:
     ep = h.endpoints()
-    lines = [f"mavswarm sitl: {len(ep['vehicles'])} vehicle(s) ({h.config.autopilot}), "
+    kind = h.config.autopilot if h.config.autopilot != "sim" else f"sim, {h.personality}"
+    lines = [f"mavswarm sitl: {len(ep['vehicles'])} vehicle(s) ({kind}), "
              f"{len(ep['links'])} radio link(s), speedup {h.config.speedup:g}; "
              f"run directory {h.config.out}"]
     for v in ep["vehicles"]:
@@ -592,8 +622,9 @@ def _announce(h: Harness) -> None:
     print("\n".join(lines), flush=True)
 
 
-def config_from_args(args: Any) -> HarnessConfig:
-    """A ``HarnessConfig`` from the parsed ``mavswarm sitl`` arguments."""
+def config_from_args(args: Any, scenario: Any = None) -> HarnessConfig:
+    """A ``HarnessConfig`` from the parsed ``mavswarm sitl`` arguments (and the scenario,
+    whose ``personality`` is the default of ``--personality``)."""
     from sitl.cli import default_run_dir
 
     out = Path(args.out) if args.out else default_run_dir("sitl")
@@ -608,7 +639,12 @@ def config_from_args(args: Any) -> HarnessConfig:
     if tcp_base is None:
         # real instances own 5760 + 10k themselves; the harness's proxies sit 1000 above
         tcp_base = DEFAULT_TCP_BASE + (1000 if args.autopilot == "arducopter" else 0)
-    return HarnessConfig(out=out, host=args.host, tcp_base=tcp_base, udp_base=args.udp_base,
+    personality = getattr(args, "personality", None) or getattr(scenario, "personality", None)
+    udp_base = args.udp_base
+    if udp_base is None:
+        udp_base = PX4_UDP_BASE if personality == "px4" else DEFAULT_UDP_BASE
+    return HarnessConfig(out=out, host=args.host, tcp_base=tcp_base, udp_base=udp_base,
+                         personality=personality,
                          link_base=args.link_base, speedup=args.speedup,
                          duration=args.duration, realistic_warmup=args.realistic_warmup,
                          stream_rate=args.stream_rate, tcp_stream_rate=args.tcp_stream_rate,
@@ -629,7 +665,7 @@ def run_cli(args: Any) -> int:
             sc = load_scenario(args.scenario)
         else:
             sc = line_scenario(args.vehicles or 1, spacing_m=args.spacing, seed=args.seed)
-        cfg = config_from_args(args)
+        cfg = config_from_args(args, sc)
         summary = asyncio.run(serve(sc, cfg, announce=_announce))
     except (HarnessError, ScenarioError) as e:
         print(f"mavswarm sitl: {e}", file=sys.stderr)

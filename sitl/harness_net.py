@@ -460,14 +460,20 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
 
 class UdpPort(ServedPort):
-    """UDP server that replies to the address that last sent to it."""
+    """UDP server that replies to the address that last sent to it.
+
+    With ``remote`` (host, port) it sends there until someone sends to it, as a PX4 SITL
+    MAVLink instance sends to its partner port (14540 + i) before any client has spoken.
+    """
 
     kind = "udp"
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, remote: tuple[str, int] | None = None,
+                 **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._transport: asyncio.DatagramTransport | None = None
-        self.peer: Any = None
+        self.remote = remote
+        self.peer: Any = remote
 
     @property
     def connected(self) -> bool:

@@ -12,6 +12,7 @@ Example (every table but ``vehicles`` is optional)::
     name = "fig1"
     seed = 1
     periods = 500
+    personality = "arducopter"   # or "px4": what the simulated vehicles speak (sitl.vehicle_px4)
 
     [origin]            # default: 49.2574 N, 123.2432 W, 80 m
     lat = 49.2574
@@ -63,6 +64,7 @@ import numpy as np
 from radio_sim.channel import ChannelModel
 from radio_sim.sik import PRESETS, SikParams
 from sitl.vehicle_geo import Geodetic, ned_to_geodetic
+from sitl.vehicle_px4 import PERSONALITIES
 
 DEFAULT_ORIGIN = Geodetic(49.2574, -123.2432, 80.0)
 DEFAULT_ALTITUDE_M = 20.0
@@ -71,8 +73,8 @@ EVENT_KINDS = ("gaussian_mixture", "uniform")
 #: keys of ``[channel]`` read here rather than by ``ChannelModel`` (how radios use the bands,
 #: not the gains between nodes)
 CHANNEL_SCENARIO_KEYS = ("shared_band",)
-_TOP_KEYS = {"name", "seed", "periods", "origin", "workspace", "vehicles", "topology", "events",
-             "channel", "radio", "algorithm", "rates"}
+_TOP_KEYS = {"name", "seed", "periods", "personality", "origin", "workspace", "vehicles",
+             "topology", "events", "channel", "radio", "algorithm", "rates"}
 
 
 class ScenarioError(ValueError):
@@ -145,6 +147,8 @@ class Scenario:
     periods: int = 100
     seed: int = 0
     source: str = "<scenario>"
+    #: what the simulated vehicles speak: "arducopter" or "px4"
+    personality: str = "arducopter"
 
     def index(self, vehicle_id: int) -> int:
         """Node index (0-based, channel order) of a vehicle id."""
@@ -303,6 +307,9 @@ def parse_scenario(raw: dict[str, Any], source: str = "<scenario>") -> Scenario:
         raise fail(unknown[0], f"not a scenario key (expected one of {sorted(_TOP_KEYS)})")
     seed = _int(raw.get("seed", 0), "seed", fail, lo=0)
     periods = _int(raw.get("periods", 100), "periods", fail, lo=1)
+    personality = raw.get("personality", "arducopter")
+    if personality not in PERSONALITIES:
+        raise fail("personality", f"one of {list(PERSONALITIES)}")
 
     o = _table(raw.get("origin", {}), "origin", fail, {"lat", "lon", "alt"})
     origin = Geodetic(_num(o.get("lat", DEFAULT_ORIGIN.lat), "origin.lat", fail, -90, 90),
@@ -389,7 +396,8 @@ def parse_scenario(raw: dict[str, Any], source: str = "<scenario>") -> Scenario:
                   channel=channel, radio=radio, algorithm=_table(raw.get("algorithm", {}),
                                                                  "algorithm", fail),
                   rates=_table(raw.get("rates", {}), "rates", fail),
-                  topology=kind, periods=periods, seed=seed, source=source)
+                  topology=kind, periods=periods, seed=seed, source=source,
+                  personality=personality)
     if "preset" in radio and radio["preset"] not in PRESETS:
         raise fail("radio.preset", f"one of {sorted(PRESETS)}")
     try:

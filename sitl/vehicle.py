@@ -1131,7 +1131,7 @@ class SimVehicle(Telemetry):
             return
         pos = None
         if not msg.type_mask & 0x7:
-            up = self._alt_to_up(msg.coordinate_frame, msg.alt)
+            up = self._setpoint_alt_to_up(msg.coordinate_frame, msg.alt)
             if abs(msg.lat_int) > 90 * 10 ** 7 or abs(msg.lon_int) > 180 * 10 ** 7 or up is None:
                 self.stats["invalid"] += 1
                 self._guided_hold()
@@ -1155,6 +1155,11 @@ class SimVehicle(Telemetry):
         if frame in (M.MAV_FRAME_GLOBAL_TERRAIN_ALT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT):
             return alt  # flat terrain at the origin's altitude
         return None
+
+    def _setpoint_alt_to_up(self, frame: int, alt: float) -> float | None:
+        """A position target's altitude as height above the EKF origin (a personality may
+        convert it its own way)."""
+        return self._alt_to_up(frame, alt)
 
     def _guided_hold(self) -> None:
         # ModeGuided::init(true): stop where the vehicle can

@@ -51,7 +51,8 @@ class Telemetry:
     def build(self, mav: Any, msgid: int, t: float) -> Any:
         """The message ``msgid`` as it stands at time ``t``, encoded with ``mav`` (or None)."""
         fn = _BUILDERS.get(msgid)
-        return None if fn is None else fn(self, mav, t)
+        # (by name, so that a personality's override of a builder is the one called)
+        return None if fn is None else getattr(self, fn.__name__)(mav, t)
 
     def _b_heartbeat(self, mav: Any, t: float) -> Any:
         base = M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | \

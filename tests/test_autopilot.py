@@ -25,10 +25,13 @@ from onboard.autopilot import (
     Bringup,
     Clock,
     Heartbeat,
+    Landed,
     MavlinkAutopilot,
     MavsdkAutopilot,
+    ModeHandshake,
     Position,
     Refused,
+    VehicleReader,
 )
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import MavPort
@@ -99,7 +102,7 @@ def test_mavlink_backend_brings_a_vehicle_up_and_flies_it_to_a_point():
 
 
 def test_core_on_a_mavsdk_style_backend():
-    ap = MavsdkAutopilot()
+    ap = MavsdkAutopilot(1, ORIGIN)
     cfg = AgentConfig(id=1, sysid=1, origin=ORIGIN, radios={}, altitude_m=9.0,
                       start=(5.0, 5.0))
     a = Agent(cfg, autopilot=ap)
@@ -108,22 +111,65 @@ def test_core_on_a_mavsdk_style_backend():
     assert ap.bringup == (9.0, True) and a.state == "bringup"
     a.on_vehicle(Refused("arm", M.MAV_RESULT_FAILED), 0.5)
     a.on_vehicle(Bringup("armed"), 1.0)
-    a.on_vehicle(Heartbeat(True, 7, True), 1.1)       # OFFBOARD / GUIDED
+    a.on_vehicle(Heartbeat(True, 4, True, "GUIDED"), 1.1)
     a.on_vehicle(Bringup("takeoff accepted"), 1.2)
     a.on_vehicle(Clock(1.7e9), 1.2)
     assert a.state == "to_start" and a.counters["refused"] == 1
     assert a.shared_time(2.2) == pytest.approx(1.7e9 + 1.0)
+    # the takeoff is over by the autopilot's landed state, in two reports, never one
+    a.on_vehicle(Landed(M.MAV_LANDED_STATE_TAKEOFF), 1.5)
     a.on_vehicle(Position(0.0, 0.0, 9.0), 2.0)
+    a.on_vehicle(Landed(M.MAV_LANDED_STATE_IN_AIR), 2.0)
     a.run(2.0)
+    assert ap.target is None
+    a.on_vehicle(Landed(M.MAV_LANDED_STATE_IN_AIR), 2.1)
+    a.run(2.1)
     assert ap.target == pytest.approx((5.0, 5.0, 9.0)) and ap.target_seq == 1
     a.run(3.5)   # re-sent each second by the core; the backend sends only changes
     assert a.counters["setpoints"] == 2 and ap.target_seq == 1
-    a.on_vehicle(Position(5.0, 5.0, 9.0), 4.0)
-    a.run(4.0)
+    # at the start: two position reports in a row within 2 m and 0.5 m of the altitude
+    a.on_vehicle(Position(5.0, 5.0, 8.2), 4.0)
+    a.on_vehicle(Position(5.0, 5.0, 8.9), 4.2)
+    assert a.state == "to_start"
+    a.on_vehicle(Position(5.0, 5.0, 9.0), 4.4)
     assert a.state == "ready"
-    a.on_vehicle(Heartbeat(True, 3, False), 5.0)      # a pilot switched to HOLD/LOITER
-    assert a.state == "pilot"
+    a.on_vehicle(Heartbeat(True, 5, False, "LOITER"), 5.0)   # a pilot switched to LOITER
+    assert a.state == "pilot" and a.mode_name == "LOITER"
     assert a.run(5.1) == {}                            # nothing on any port (none exist)
+    a.on_vehicle(Heartbeat(True, 4, True, "GUIDED"), 6.0)   # ... and gave it back
+    assert a.state == "ready"
+    a.stop(7.0, "SIGINT")
+    assert a.state == "stopped" and a.run(8.0) == {}
+    assert [e[1] for e in a.events[-2:]] == ["state ready -> stopped", "stopped"]
+
+
+def test_mode_handshake_a_stale_heartbeat_is_not_a_pilot():
+    hs = ModeHandshake(confirm_s=5.0)
+    assert not hs.guided(False, 0.0)          # nothing asked for: another mode is a pilot's
+    hs.begin()
+    assert hs.guided(False, 1.0)              # bring-up: PX4's own TAKEOFF, LOITER
+    hs.request(10.0)                          # offboard asked for ...
+    assert hs.guided(False, 10.3)             # ... a heartbeat from before the switch
+    assert hs.guided(True, 10.8) and hs.confirmed
+    assert not hs.guided(False, 20.0)         # after the switch: a pilot's
+    assert hs.guided(True, 30.0)              # given back
+    hs.request(40.0)
+    assert not hs.guided(False, 45.5)         # asked, never seen in 5 s: not waited for
+
+
+def test_reader_names_modes_of_both_autopilots():
+    from onboard.modes import PX4_AUTO, PX4_AUTO_LOITER, px4_custom_mode
+    r = VehicleReader(2, ORIGIN)
+    mav = M.MAVLink(None, srcSystem=2, srcComponent=1)
+
+    def hb(autopilot, custom):
+        m = M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, autopilot, 0, custom, 3, 3)
+        m.pack(mav)
+        return r.handle(mav.decode(bytearray(m.pack(mav))), 0.0)[0]
+
+    assert hb(M.MAV_AUTOPILOT_ARDUPILOTMEGA, 4).name == "GUIDED"
+    ev = hb(M.MAV_AUTOPILOT_PX4, px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER))
+    assert ev.name == "AUTO.LOITER" and not ev.guided and r.px4
 
 
 # ---------------------------------------------------------------------------------------------
@@ -199,12 +245,13 @@ def test_backend_brings_up_flies_to_start_and_through_a_period(flights, vid):
               "state to_start -> ready", "state ready -> period"):
         assert k in kinds, (BACKEND[vid], kinds, r["log"][-2000:])
     assert "state period -> pilot" not in kinds and "state to_start -> pilot" not in kinds
-    assert st["armed"] and st["state"] == "period"
+    # the final state is written at the stop, with the state it stopped in
+    assert st["armed"] and st["state"] == "stopped" and "state period -> stopped" in kinds
     if BACKEND[vid] == "mavsdk":
         assert st["mavsdk"]["offboard_started"] and st["mavsdk"]["setpoints_sent"] >= 4
-        assert st["mode"] == 7   # MAVSDK's FlightMode.OFFBOARD: ArduCopter GUIDED
-    else:
-        assert st["mode"] == 4
+        assert st["mavsdk"]["mode_confirmed"] and st["mavsdk"]["params_changed"] == {}
+    # both backends give the autopilot's own mode, by number and name
+    assert st["mode"] == 4 and st["mode_name"] == "GUIDED"
     rec = r["records"][0]
     assert rec["x"] == pytest.approx(list(START[vid]), abs=1e-6)
     track = _track(flights["dir"] / "sitl" / f"vehicle{vid}-serial0.tlog", vid,

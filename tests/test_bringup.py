@@ -117,7 +117,7 @@ def test_bringup_through_realistic_warmup_on_the_fast_simulator(tmp_path):
 def test_default_warmup_arms_at_once():
     """The short default warm-up (ready at 3 s) is what the other tests fly with."""
     sim, a = _fast_bringup(None, None)
-    sim.run_until(20.0)
+    sim.run_until(25.0)   # (the climb to 15 m ends at 15 s, then the 11 m to the start)
     t = {kind: tt for tt, kind, _ in reversed(a.events)}
     assert t["armed"] < 4.0 and a.state == "ready"
 

@@ -297,7 +297,9 @@ def test_agent_over_udp_flies_to_start_and_stops_cleanly_on_sigterm(tmp_path):
         st = a.json("status.json")
         ev = a.json("events.json")
         assert [e["kind"] for e in ev][-1] == "stopped" and ev[-1]["detail"] == "SIGTERM"
-        assert st["state"] == "ready" and st["armed"] is True and st["mode"] == 4
+        # the final state at the stop, and what it stopped in
+        assert st["state"] == "stopped" and "state ready -> stopped" in [e["kind"] for e in ev]
+        assert st["armed"] is True and st["mode"] == 4 and st["mode_name"] == "GUIDED"
         assert math.dist(st["position"], (8.0, -6.0)) < 0.2
         assert abs(st["rel_alt"] - 6.0) < 0.5
         assert st["ports"]["autopilot"]["bytes_in"] > 1000
