@@ -166,9 +166,11 @@ class ModeHandshake:
     The commanded mode (ArduCopter GUIDED, PX4 OFFBOARD) always is.  Another mode is not (a
     pilot took over), except while the agent's own bring-up is under way: from
     :meth:`begin` (arming, takeoff: PX4 flies AUTO.TAKEOFF then AUTO.LOITER on its own) until
-    a heartbeat shows the commanded mode, or until ``MODE_CONFIRM_S`` after the agent asked
-    for it (:meth:`request`) without one.  A heartbeat sent before the switch took effect is
-    then not mistaken for a pilot's.
+    a heartbeat shows the commanded mode.  A heartbeat sent before the switch took effect is
+    then not mistaken for a pilot's.  PX4 acknowledges every DO_SET_MODE ACCEPTED at once and
+    only then gives commander's real answer, so an acknowledged request proves nothing: one
+    not seen in a heartbeat ``confirm_s`` after it was made is :meth:`overdue`, and the
+    backend asks again.
     """
 
     def __init__(self, confirm_s: float = MODE_CONFIRM_S) -> None:
@@ -191,11 +193,12 @@ class ModeHandshake:
         if commanded:
             self.pending, self.confirmed = False, True
             return True
-        if self.pending and (self.requested_at is None
-                             or now - self.requested_at < self.confirm_s):
-            return True
-        self.pending = False
-        return False
+        return self.pending
+
+    def overdue(self, now: float) -> bool:
+        """The agent's request has not shown in a heartbeat within ``confirm_s``."""
+        return self.pending and self.requested_at is not None and \
+            now - self.requested_at >= self.confirm_s
 
 
 class VehicleReader:
@@ -221,8 +224,16 @@ class VehicleReader:
         self.landed_state: int | None = None
         self.landed_reports = 0
         self.home: Geodetic | None = None              # HOME_POSITION (AMSL altitude)
+        self.home_latched: Geodetic | None = None      # the one setpoints refer to
         self.global_pos: Geodetic | None = None        # latest GLOBAL_POSITION_INT (AMSL)
         self.rel_alt: float | None = None
+
+    def latch_home(self) -> Geodetic | None:
+        """The home setpoints are given from, fixed at the first call after arming (None while
+        there is no home).  AMSL setpoints stay put where PX4 corrects its home in flight."""
+        if self.home_latched is None and self.armed and self.home is not None:
+            self.home_latched = self.home
+        return self.home_latched if self.home_latched is not None else self.home
 
     @property
     def px4(self) -> bool:
@@ -267,7 +278,10 @@ class VehicleReader:
             n, e, _ = geodetic_to_ned(self.origin, m.lat * 1e-7, m.lon * 1e-7, 0.0)
             if math.isfinite(n) and math.isfinite(e):
                 self.global_pos = Geodetic(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3)
-                self.rel_alt = m.relative_alt * 1e-3
+                # above the home the setpoints refer to, once latched (PX4 moves its home's
+                # altitude for two minutes after takeoff, and relative_alt with it)
+                h = self.home_latched
+                self.rel_alt = m.relative_alt * 1e-3 if h is None else m.alt * 1e-3 - h.alt
                 return [Position(e, n, self.rel_alt)]
         elif kind == "SYSTEM_TIME" and m.time_unix_usec > 0:
             return [Clock(m.time_unix_usec * 1e-6)]
@@ -522,11 +536,11 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
         px4 = r.px4
 
         async def send(east: float, north: float, alt: float) -> bool:
-            home = r.home
-            if home is None:
+            if r.home is None:
                 with contextlib.suppress(Exception):
                     h = await asyncio.wait_for(tel.home(), 5.0)
-                    home = Geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
+                    r.home = Geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
+            home = r.latch_home()
             if home is None:
                 log.warning("MAVSDK: no home position yet: setpoint held back")
                 return False
@@ -637,6 +651,14 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                                 sent_seq = 0   # try again with the next wake-up
                     else:
                         sent_seq = 0
+                elif backend.offboard_started and hs.overdue(time.monotonic()):
+                    # asked, acknowledged, never seen: ask again (PX4 acks ACCEPTED first)
+                    backend.counters["offboard_retries"] = \
+                        backend.counters.get("offboard_retries", 0) + 1
+                    hs.request(time.monotonic())
+                    if backend.target is not None and await send(*backend.target):
+                        with contextlib.suppress(OffboardError):
+                            await off.start()
                 elif px4 and hs.confirmed and not r.in_commanded_mode() and \
                         r.global_pos is not None and time.monotonic() >= next_hold:
                     # A pilot has it (HOLD, say): keep a hold setpoint where it is streaming,

@@ -242,6 +242,7 @@ class AgentRuntime:
             if af.backend == "mavsdk" and autopilot is not None else None
         #: MAVSDK's autopilot link goes through this relay, so it is logged like any other
         self.relay: MavsdkRelay | None = None
+        self._hello = M.MAVLink(None, srcSystem=af.config.sysid, srcComponent=AGENT_COMPID)
         # What an earlier run in the same directory wrote (a restart after a crash or a kill):
         # kept in front of this run's rows, so a restart never loses them.
         self._prev_events: list[Any] = []
@@ -405,6 +406,17 @@ class AgentRuntime:
             p = self.ports.get(name)
             if p is not None and p.udpout and name in self.agent.ports:
                 self.agent.ports[name].send(hb, now)
+        p = self.ports.get(AUTOPILOT)
+        if self.relay is not None and p is not None and p.udpout and p.bytes_in == 0 \
+                and p.conn is not None:
+            # MAVSDK listens on its relay and speaks only once it hears the autopilot, which
+            # on udpout hears no one until someone sends: the runtime says hello (logged)
+            data = hb.pack(self._hello)
+            self.relay.log.seen("to_autopilot", data, time.monotonic())
+            try:
+                p.write(data)
+            except Exception as e:
+                self._port_failed(p, e)
 
     # ---- outputs -----------------------------------------------------------------------------
     def describe(self) -> dict[str, Any]:

@@ -255,6 +255,9 @@ def _add_sitl_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--personality", choices=("arducopter", "px4"), default=None,
                    help="what the simulated vehicles speak (default: the scenario's, else "
                         "arducopter)")
+    s.add_argument("--px4-mode-delay", type=float, default=0.0, metavar="S",
+                   help="PX4 personality: a commanded mode change takes effect S seconds "
+                        "after its ack (default 0)")
     s.add_argument("--link-base", type=int, default=15600,
                    help="UDP port of the first radio link's first end (default 15600)")
     s.add_argument("--stream-rate", type=float, default=4.0,

@@ -124,6 +124,8 @@ class HarnessConfig:
     #: PX4 personality: where each vehicle's UDP port sends before a client speaks
     #: (``px4_remote_base + k``, PX4 SITL's 14540 + i; 0: nowhere)
     px4_remote_base: int = PX4_REMOTE_BASE
+    #: PX4 personality: what sets the simulated PX4 apart (``sitl.vehicle_px4.Px4Options``)
+    px4: Any = None
 
 
 class HarnessError(RuntimeError):
@@ -251,7 +253,7 @@ class SimVehicleNode(VehicleNode):
                            warmup=REALISTIC_WARMUP if cfg.realistic_warmup else Warmup(),
                            epoch_unix=harness.clock.unix0, seed=sc.seed * 1000 + spec.id,
                            params=params, **cfg.vehicle_overrides)
-        self.vehicle: SimVehicle = make_vehicle(vc, self.personality)
+        self.vehicle: SimVehicle = make_vehicle(vc, self.personality, cfg.px4)
         self.timer = Timer(harness.clock, self.service)
         names = ("serial0", "serial1", "serial2")
         self.ports = [TcpPort(f"vehicle{spec.id}-{names[s]}", cfg.host, ports[s], harness.clock,
@@ -643,8 +645,13 @@ def config_from_args(args: Any, scenario: Any = None) -> HarnessConfig:
     udp_base = args.udp_base
     if udp_base is None:
         udp_base = PX4_UDP_BASE if personality == "px4" else DEFAULT_UDP_BASE
+    px4 = None
+    if getattr(args, "px4_mode_delay", None):
+        from sitl.vehicle_px4 import Px4Options
+
+        px4 = Px4Options(mode_delay_s=args.px4_mode_delay)
     return HarnessConfig(out=out, host=args.host, tcp_base=tcp_base, udp_base=udp_base,
-                         personality=personality,
+                         personality=personality, px4=px4,
                          link_base=args.link_base, speedup=args.speedup,
                          duration=args.duration, realistic_warmup=args.realistic_warmup,
                          stream_rate=args.stream_rate, tcp_stream_rate=args.tcp_stream_rate,

@@ -105,8 +105,9 @@ _INTERNAL = {"MAV_SYS_ID": ("SYSID_THISMAV", 1.0), "MPC_XY_CRUISE": ("WPNAV_SPEE
              "MPC_LAND_SPEED": ("LAND_SPEED", 100.0), "RTL_RETURN_ALT": ("RTL_ALT", 100.0),
              "COM_DISARM_PRFLT": ("DISARM_DELAY", 1.0)}
 
-#: What a refused mode change is answered with.
-MODE_REFUSED = M.MAV_RESULT_DENIED
+#: What a refused mode change is answered with (commander's second ack; the first is always
+#: ACCEPTED, sent by PX4's MAVLink receiver as it passes the command on).
+MODE_REFUSED = M.MAV_RESULT_TEMPORARILY_REJECTED
 #: COM_OBL_RC_ACT -> PX4 mode on offboard loss (0-2 need a remote control: RTL instead).
 _OBL_ACTION = {0: (PX4_AUTO, PX4_AUTO_RTL), 1: (PX4_AUTO, PX4_AUTO_RTL),
                2: (PX4_AUTO, PX4_AUTO_RTL), 3: (PX4_AUTO, PX4_AUTO_RTL),
@@ -132,6 +133,9 @@ class Px4Options:
     ref_alt_gap_m: float = 0.965
     #: convert relative-altitude targets with that gap's sign wrong, as PX4 main does
     rel_alt_sign_bug: bool = True
+    #: a commanded mode change takes effect this long after its COMMAND_ACK (PX4's
+    #: commander and navigator run after the ack; a heartbeat in between shows the old mode)
+    mode_delay_s: float = 0.0
 
 
 def _int_as_float(v: int) -> float:
@@ -166,6 +170,8 @@ class Px4Vehicle(SimVehicle):
         self._obc_seen = -math.inf       # the latest companion-computer heartbeat
         self._obc_lost = False
         self.px4_stats = {"offboard_refused": 0, "offboard_losses": 0}
+        self._pending: tuple[tuple[int, int], float] | None = None   # a delayed mode change
+        self._applying = False
         for i in range(self.ports):
             for msgid, hz in PX4_STREAMS.items():
                 self._set_interval(i, msgid, 1.0 / hz)
@@ -217,7 +223,7 @@ class Px4Vehicle(SimVehicle):
             self._text(M.MAV_SEVERITY_CRITICAL, f"Switching to {name} is currently not "
                        "available")
             return MODE_REFUSED
-        if main == PX4_OFFBOARD and not self._offboard_signal():
+        if main == PX4_OFFBOARD and self.armed and not self._offboard_signal():
             self.px4_stats["offboard_refused"] += 1
             self._text(M.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not "
                        "available: no offboard signal")
@@ -227,6 +233,9 @@ class Px4Vehicle(SimVehicle):
                 return MODE_REFUSED
             self._enter_px4(key)
             self._start_takeoff(self._px_params["MIS_TAKEOFF_ALT"])
+            return M.MAV_RESULT_ACCEPTED
+        if self.px4.mode_delay_s > 0.0 and not self._applying:
+            self._pending = (key, self._now + self.px4.mode_delay_s)
             return M.MAV_RESULT_ACCEPTED
         self._enter_px4(key)
         if main == PX4_OFFBOARD and self._sp_last is not None and self.armed \
@@ -251,9 +260,22 @@ class Px4Vehicle(SimVehicle):
             self._spool_until = self._now + self.config.takeoff_delay_s
 
     def _cmd_do_set_mode(self, port: int, c: _Cmd) -> int:
+        # PX4 answers DO_SET_MODE twice: ACCEPTED at once from its MAVLink receiver, then
+        # commander's own result (measured on PX4 SIH, main 2026)
+        p = self._ports[port]
+        self._queue(port, p.mav.command_ack_encode(M.MAV_CMD_DO_SET_MODE,
+                                                   M.MAV_RESULT_ACCEPTED, 0, 0, 0, 0))
         if not int(c.param1) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return M.MAV_RESULT_DENIED
         return self._px4_set_mode(int(c.param2), int(c.param3) if c.param3 == c.param3 else 0)
+
+    def _cmd_arm_disarm(self, port: int, c: _Cmd) -> int:
+        result = super()._cmd_arm_disarm(port, c)
+        if result == M.MAV_RESULT_FAILED and c.param1 == 1.0:
+            self._text(M.MAV_SEVERITY_CRITICAL, "Arming denied: Resolve system health "
+                       "failures first")
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
+        return result
 
     def _on_set_mode(self, port: int, msg: Any) -> None:
         if not self._for_me(msg, with_component=False):
@@ -282,6 +304,8 @@ class Px4Vehicle(SimVehicle):
     # ---- flight logic
     def _timer(self) -> float:
         t = super()._timer()
+        if self._pending is not None:
+            t = min(t, self._pending[1])
         if self.px4_mode[0] == PX4_OFFBOARD and self._sp_time > -math.inf:
             t = min(t, self._sp_time + self._px_params["COM_OF_LOSS_T"] + 1e-6)
         if self._obc_seen > -math.inf and not self._obc_lost:
@@ -290,6 +314,14 @@ class Px4Vehicle(SimVehicle):
 
     def _flight_logic(self, t: float) -> None:
         super()._flight_logic(t)
+        if self._pending is not None and t + 1e-9 >= self._pending[1]:
+            (main, sub), _ = self._pending
+            self._pending = None
+            self._applying = True
+            try:
+                self._px4_set_mode(main, sub)   # (checked again: the signal may be gone)
+            finally:
+                self._applying = False
         if self.px4_mode[0] == PX4_OFFBOARD and not self._offboard_signal():
             self.px4_stats["offboard_losses"] += 1
             action = int(self._px_params["COM_OBL_RC_ACT"])
@@ -400,6 +432,8 @@ class Px4Vehicle(SimVehicle):
         name = mode_name(M.MAV_AUTOPILOT_PX4, self.custom_mode)
         flags = mavutil.px4_map.get(name.removeprefix("AUTO."),
                                     (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,))[0]
+        if self.px4_mode[0] == PX4_OFFBOARD:   # (PX4 main: custom mode + stabilize, 0x11)
+            flags = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
         if self.armed:
             flags |= M.MAV_MODE_FLAG_SAFETY_ARMED
         if self._failsafe:
@@ -436,10 +470,11 @@ class Px4Vehicle(SimVehicle):
                                             0x5058_3400 + self.sysid)
 
 
-def make_vehicle(config: VehicleConfig, personality: str = "arducopter") -> SimVehicle:
+def make_vehicle(config: VehicleConfig, personality: str = "arducopter",
+                 px4: Px4Options | None = None) -> SimVehicle:
     """A simulated vehicle of the given personality ("arducopter" or "px4")."""
     if personality == "px4":
-        return Px4Vehicle(config)
+        return Px4Vehicle(config, px4)
     if personality == "arducopter":
         return SimVehicle(config)
     raise ValueError(f"unknown vehicle personality {personality!r}: 'arducopter' or 'px4'")

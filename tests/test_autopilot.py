@@ -153,8 +153,11 @@ def test_mode_handshake_a_stale_heartbeat_is_not_a_pilot():
     assert hs.guided(True, 10.8) and hs.confirmed
     assert not hs.guided(False, 20.0)         # after the switch: a pilot's
     assert hs.guided(True, 30.0)              # given back
-    hs.request(40.0)
-    assert not hs.guided(False, 45.5)         # asked, never seen in 5 s: not waited for
+    hs2 = ModeHandshake(confirm_s=5.0)
+    hs2.begin()
+    hs2.request(40.0)                         # asked and acked (PX4 acks ACCEPTED first) ...
+    assert hs2.guided(False, 45.5) and not hs2.overdue(44.0)
+    assert hs2.overdue(45.5)                  # ... never seen in 5 s: the backend asks again
 
 
 def test_reader_names_modes_of_both_autopilots():

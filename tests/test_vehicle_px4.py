@@ -106,7 +106,10 @@ def test_heartbeat_modes_time_and_streams_are_px4s():
     st = c.last("SYSTEM_TIME")
     assert st.time_unix_usec * 1e-6 == pytest.approx(1.75e9 + st.time_boot_ms * 1e-3, abs=1e-3)
     # a manual mode needs a remote control, which there is none of
-    assert c.set_mode(3) == M.MAV_RESULT_DENIED
+    assert c.set_mode(3) == M.MAV_RESULT_TEMPORARILY_REJECTED
+    # (PX4 acks DO_SET_MODE twice: ACCEPTED at once, then commander's answer)
+    assert c.acks(M.MAV_CMD_DO_SET_MODE)[-2:] == [M.MAV_RESULT_ACCEPTED,
+                                                  M.MAV_RESULT_TEMPORARILY_REJECTED]
     assert any("not available" in t for t in c.texts())
 
 
@@ -124,7 +127,7 @@ def test_takeoff_climbs_to_mis_takeoff_alt_then_holds_in_loiter():
 
 def test_offboard_needs_a_setpoint_stream_and_leaves_when_it_stops():
     c = airborne()
-    assert c.set_mode(PX4_OFFBOARD) == M.MAV_RESULT_DENIED
+    assert c.set_mode(PX4_OFFBOARD) == M.MAV_RESULT_TEMPORARILY_REJECTED
     assert c.v.mode_name == "AUTO.LOITER" and c.v.px4_stats["offboard_refused"] == 1
 
     def stream(cl):
@@ -230,3 +233,34 @@ def test_companion_heartbeat_loss_is_reported_and_nothing_else():
     c.run(7.0)
     assert "Connection to mission computer lost" in c.texts()
     assert c.v.mode_name == "AUTO.LOITER" and c.v.armed
+
+
+def test_a_stale_heartbeat_after_the_offboard_request_is_no_pilot_for_the_backend():
+    """The MAVSDK backend's reader, fed the frames of a PX4 that switches 1.2 s after acking
+    (a heartbeat of the old mode always comes between): not a pilot's, then confirmed."""
+    from onboard.autopilot import Heartbeat, MavsdkAutopilot
+
+    c = airborne(mode_delay_s=1.2)
+    ap = MavsdkAutopilot(2, HOME)
+    ap.reader.handshake.begin()
+    got = []
+
+    def relay(cl):
+        cl.setpoint(0.0, 0.0, 2.5)
+        for port, data in cl.v.poll(cl.t).items():
+            if port == 1:
+                got.extend(e for e in ap.feed(data, cl.t) if isinstance(e, Heartbeat))
+    c.run(0.5, each=relay)
+    ap.reader.handshake.request(c.t)
+    assert c.set_mode(PX4_OFFBOARD) == M.MAV_RESULT_ACCEPTED
+    n = len(got)
+    c.run(3.0, each=relay)
+    after = got[n:]
+    assert after[0].name == "AUTO.LOITER" and after[0].guided   # stale, and not a pilot's
+    assert after[-1].name == "OFFBOARD" and after[-1].guided
+    assert ap.reader.handshake.confirmed
+
+
+def test_px4_mode_numbers():
+    assert px4_custom_mode(PX4_OFFBOARD) == 0x0006_0000
+    assert mode_name(M.MAV_AUTOPILOT_PX4, 0x0304_0000) == "AUTO.LOITER"
