@@ -112,7 +112,8 @@ class HarnessConfig:
     #: stream-rate parameters of the TCP serial ports at boot, Hz (SITL's default 0)
     tcp_stream_rate: float = 0.0
     endpoints: Path | None = None
-    #: "sim" (simulated vehicles) or "arducopter" (real SITL processes, ``sitl.ardupilot``)
+    #: "sim" (simulated vehicles), "arducopter" or "px4" (real SITL processes,
+    #: ``sitl.ardupilot``, ``sitl.px4``)
     autopilot: str = "sim"
     #: options of the ArduPilot backend (``sitl.ardupilot.ArduPilotOptions``)
     ardupilot: Any = None
@@ -126,6 +127,8 @@ class HarnessConfig:
     px4_remote_base: int = PX4_REMOTE_BASE
     #: PX4 personality: what sets the simulated PX4 apart (``sitl.vehicle_px4.Px4Options``)
     px4: Any = None
+    #: options of the real PX4 SITL backend (``sitl.px4.Px4SitlOptions``)
+    px4_sitl: Any = None
 
 
 class HarnessError(RuntimeError):
@@ -253,7 +256,12 @@ class SimVehicleNode(VehicleNode):
                            warmup=REALISTIC_WARMUP if cfg.realistic_warmup else Warmup(),
                            epoch_unix=harness.clock.unix0, seed=sc.seed * 1000 + spec.id,
                            params=params, **cfg.vehicle_overrides)
-        self.vehicle: SimVehicle = make_vehicle(vc, self.personality, cfg.px4)
+        px4 = cfg.px4
+        if self.personality == "px4":
+            from sitl.vehicle_px4 import Px4Options
+
+            px4 = dataclasses.replace(px4 or Px4Options(), speed_factor=cfg.speedup)
+        self.vehicle: SimVehicle = make_vehicle(vc, self.personality, px4)
         self.timer = Timer(harness.clock, self.service)
         names = ("serial0", "serial1", "serial2")
         self.ports = [TcpPort(f"vehicle{spec.id}-{names[s]}", cfg.host, ports[s], harness.clock,
@@ -395,8 +403,9 @@ class Harness:
     """The running harness: ``await start()``, then ``await run(stop)`` or ``await close()``."""
 
     def __init__(self, scenario: Any, config: HarnessConfig) -> None:
-        if config.autopilot not in ("sim", "arducopter"):
-            raise HarnessError(f"unknown autopilot {config.autopilot!r} (sim or arducopter)")
+        if config.autopilot not in ("sim", "arducopter", "px4"):
+            raise HarnessError(f"unknown autopilot {config.autopilot!r} (sim, arducopter or "
+                               f"px4)")
         if not config.speedup > 0:
             raise HarnessError(f"--speedup must be positive, got {config.speedup}")
         self.personality = config.personality or getattr(scenario, "personality",
@@ -439,6 +448,10 @@ class Harness:
                                  for k, spec in enumerate(sc.vehicles)]
                 for v in self.vehicles:
                     await v.start()
+            elif cfg.autopilot == "px4":
+                from sitl.px4 import start_px4_nodes
+
+                self.vehicles = await start_px4_nodes(self)
             else:
                 from sitl.ardupilot import start_ardupilot_nodes
 
@@ -637,6 +650,11 @@ def config_from_args(args: Any, scenario: Any = None) -> HarnessConfig:
         ap = ArduPilotOptions(binary=find_ardupilot_bin(args.ardupilot_bin), model=args.model,
                               defaults=[Path(p) for p in args.defaults or []],
                               sitl_base_port=args.sitl_base_port)
+    px4_sitl = None
+    if args.autopilot == "px4":
+        from sitl.px4 import Px4SitlOptions, find_px4_dir
+
+        px4_sitl = Px4SitlOptions(build_dir=find_px4_dir(getattr(args, "px4_dir", None)))
     tcp_base = args.tcp_base
     if tcp_base is None:
         # real instances own 5760 + 10k themselves; the harness's proxies sit 1000 above
@@ -656,7 +674,7 @@ def config_from_args(args: Any, scenario: Any = None) -> HarnessConfig:
                          duration=args.duration, realistic_warmup=args.realistic_warmup,
                          stream_rate=args.stream_rate, tcp_stream_rate=args.tcp_stream_rate,
                          endpoints=Path(args.endpoints) if args.endpoints else None,
-                         autopilot=args.autopilot, ardupilot=ap)
+                         autopilot=args.autopilot, ardupilot=ap, px4_sitl=px4_sitl)
 
 
 def run_cli(args: Any) -> int:

@@ -135,6 +135,9 @@ class Kit:
     gcs_clock: str | None = None
 
 
+#: The agent backend each vehicle personality is flown with.
+BACKEND_OF = {"arducopter": "mavlink", "px4": "mavsdk"}
+
 def kit_configs(sc: Scenario, setup: ConnectivitySetup | RatesSetup, mission_start: float,
                 key: bytes | None) -> dict[int, AgentConfig]:
     """Every node's agent configuration, as the fast simulator builds it, for a mission
@@ -209,7 +212,9 @@ def wiring(sc: Scenario, configs: dict[int, AgentConfig],
         if v.fixed:
             ap = None
         elif endpoints is not None:
-            ap = vehicles[v.id]["tcp"]
+            # a PX4 vehicle's companion link is its UDP offboard port (14540 + i on PX4 SITL)
+            ev = vehicles[v.id]
+            ap = ev["udp"] if ev.get("personality") == "px4" else ev["tcp"]
         else:
             ap = "AUTOPILOT:921600"   # the companion's serial port to the flight controller
         clock = None
@@ -297,7 +302,8 @@ def write_kit(sc: Scenario, out: Path, mission_start: float, periods: int | None
     configs = kit_configs(sc, setup, mission_start, key_bytes)
     paths = {}
     for vid, cfg in configs.items():
-        doc = agent_document(cfg, key_file=KEY_FILE)
+        # PX4 is flown through MAVSDK (offboard), ArduPilot through pymavlink (GUIDED)
+        doc = agent_document(cfg, backend=BACKEND_OF[sc.personality], key_file=KEY_FILE)
         paths[vid] = out / f"agent{vid}.toml"
         header = (f"# agent {vid} of scenario {sc.name!r} (mavswarm configs; "
                   f"period {setup.timing.period_s:g} s)\n")

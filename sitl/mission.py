@@ -47,6 +47,7 @@ report (in rate mode also ``metrics.json``/``.csv``, ``agents.json``, ``rates.pn
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -95,6 +96,7 @@ class MissionOptions:
 
     autopilot: str = "sim"                 # "sim" or "arducopter"
     ardupilot_bin: str | None = None
+    personality: str | None = None         # the simulated vehicles' (None: the scenario's)
     speedup: float = 1.0
     periods: int | None = None             # default: the scenario's
     lead_s: float = 30.0                   # bring-up: agents started -> period 0 (vehicle s)
@@ -237,6 +239,8 @@ def _harness_args(sc_path: Path, m: Mission) -> list[str]:
             "--link-base", "0", "--speedup", f"{o.speedup:g}", "--autopilot", o.autopilot]
     if o.autopilot == "arducopter" and o.ardupilot_bin:
         args += ["--ardupilot-bin", o.ardupilot_bin]
+    if o.personality:
+        args += ["--personality", o.personality]
     return args
 
 
@@ -247,6 +251,8 @@ def launch(sc_path: Path, out: Path, opts: MissionOptions) -> Mission:
     if not opts.speedup > 0:
         raise MissionError("the speed-up must be positive")
     sc = load_scenario(sc_path)
+    if opts.personality:
+        sc = dataclasses.replace(sc, personality=opts.personality)
     setup: ConnectivitySetup | RatesSetup = RatesSetup.from_scenario(sc, opts.periods) \
         if is_rates(sc) else ConnectivitySetup.from_scenario(sc, opts.periods)
     out.mkdir(parents=True, exist_ok=True)
@@ -470,16 +476,20 @@ def watch(m: Mission, stop: list[int] | None = None) -> None:
 
 
 def land(m: Mission, timeout_s: float = 60.0) -> dict[int, bool]:
-    """Land every robot through the harness's GCS port (LAND mode); whether each disarmed."""
+    """Land every robot through a port the agents do not use (ArduCopter: the harness's GCS
+    port, LAND mode; PX4: SERIAL1, MAV_CMD_NAV_LAND, since its UDP port is the agent's);
+    whether each disarmed."""
     from pymavlink import mavutil
 
     from sitl.vehicle_params import LAND
 
     landed: dict[int, bool] = {}
     for v in m.endpoints.get("vehicles", []):
-        if v.get("fixed") or not v.get("udp"):
+        px4 = v.get("personality") == "px4"
+        conn = v.get("serial1") if px4 else v.get("udp")
+        if v.get("fixed") or not conn:
             continue
-        c = mavutil.mavlink_connection(v["udp"], source_system=255, source_component=190)
+        c = mavutil.mavlink_connection(conn, source_system=255, source_component=190)
         try:
             deadline = time.monotonic() + timeout_s / m.opts.speedup
             sent = 0.0
@@ -487,11 +497,16 @@ def land(m: Mission, timeout_s: float = 60.0) -> dict[int, bool]:
             while time.monotonic() < deadline:
                 if time.monotonic() - sent > 1.0:
                     c.mav.heartbeat_send(6, 8, 0, 0, 0)
-                    c.mav.set_mode_send(v["sysid"], 1, LAND)
+                    if px4:
+                        c.mav.command_long_send(v["sysid"], 1, mavutil.mavlink.MAV_CMD_NAV_LAND,
+                                                0, 0, 0, 0, 0, 0, 0, 0)
+                    else:
+                        c.mav.set_mode_send(v["sysid"], 1, LAND)
                     sent = time.monotonic()
                 hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
                 if hb is not None and hb.get_srcSystem() == v["sysid"] and \
-                        hb.custom_mode == LAND and not hb.base_mode & 128:
+                        (px4 or hb.custom_mode == LAND) and not hb.base_mode & 128 \
+                        and sent > 0:
                     landed[v["id"]] = True
                     break
         finally:

@@ -136,6 +136,9 @@ class Px4Options:
     #: a commanded mode change takes effect this long after its COMMAND_ACK (PX4's
     #: commander and navigator run after the ack; a heartbeat in between shows the old mode)
     mode_delay_s: float = 0.0
+    #: the simulation's speed-up: PX4 SITL multiplies its link-loss timeouts (COM_OF_LOSS_T,
+    #: COM_OBC_LOSS_T) by PX4_SIM_SPEED_FACTOR, since its clients stream on host time
+    speed_factor: float = 1.0
 
 
 def _int_as_float(v: int) -> float:
@@ -251,8 +254,11 @@ class Px4Vehicle(SimVehicle):
         self._failsafe = False
         self._enter_mode(_FLOWN[key])
 
+    def _loss_t(self, name: str) -> float:
+        return self._px_params[name] * max(self.px4.speed_factor, 1.0)
+
     def _offboard_signal(self) -> bool:
-        return self._now - self._sp_time <= self._px_params["COM_OF_LOSS_T"]
+        return self._now - self._sp_time <= self._loss_t("COM_OF_LOSS_T")
 
     def _start_takeoff(self, alt: float) -> None:
         self._takeoff_alt = alt
@@ -307,9 +313,9 @@ class Px4Vehicle(SimVehicle):
         if self._pending is not None:
             t = min(t, self._pending[1])
         if self.px4_mode[0] == PX4_OFFBOARD and self._sp_time > -math.inf:
-            t = min(t, self._sp_time + self._px_params["COM_OF_LOSS_T"] + 1e-6)
+            t = min(t, self._sp_time + self._loss_t("COM_OF_LOSS_T") + 1e-6)
         if self._obc_seen > -math.inf and not self._obc_lost:
-            t = min(t, self._obc_seen + self._px_params["COM_OBC_LOSS_T"] + 1e-6)
+            t = min(t, self._obc_seen + self._loss_t("COM_OBC_LOSS_T") + 1e-6)
         return t
 
     def _flight_logic(self, t: float) -> None:
@@ -336,7 +342,7 @@ class Px4Vehicle(SimVehicle):
             else:
                 self._enter_px4((PX4_AUTO, PX4_AUTO_LOITER))
         if not self._obc_lost and self._obc_seen > -math.inf and \
-                t - self._obc_seen > self._px_params["COM_OBC_LOSS_T"]:
+                t - self._obc_seen > self._loss_t("COM_OBC_LOSS_T"):
             self._obc_lost = True
             self._text(M.MAV_SEVERITY_CRITICAL, "Connection to mission computer lost")
 

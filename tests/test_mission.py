@@ -146,6 +146,29 @@ def test_the_same_in_rate_mode_with_the_ground_station(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_px4_team(tmp_path):
+    # the same mission with the vehicles speaking PX4: the kit flies them with MAVSDK (offboard)
+    out = tmp_path / "m"
+    text, rep = _flown(out, "--personality", "px4", "--speedup", "5", "--periods", "3",
+                       "--lead", "30", "--at-end", "land", timeout=300)
+    assert rep["periods_run"] == 3, text
+    for vid, a in rep["per_agent"].items():
+        assert a["periods"] == 3 and a["floodmin_complete"] == 1.0, (vid, text)
+        assert a["failsafes"] == [] and a["exit"] == 0, vid
+    doc = (out / "kit" / "agent2.toml").read_text()
+    assert 'backend = "mavsdk"' in doc
+    for vid in (2, 3, 4):
+        st = json.loads((out / f"agent{vid}" / "status.json").read_text())
+        assert st["autopilot_type"] == 12 and st["mode_name"] == "OFFBOARD", st
+        assert st["mavsdk"]["params_changed"] == {}
+        ev = json.loads((out / f"agent{vid}" / "events.json").read_text())
+        assert not [e for e in ev if e["kind"] == "move late"], vid
+    assert rep["landed"] == {"2": True, "3": True, "4": True}, rep["landed"]
+    for name, pid in _pids(out).items():
+        assert _gone(pid), name
+
+
+@pytest.mark.slow
 def test_one_agent_killed_mid_mission(tmp_path):
     """Robot 4's agent is killed in period 2.  The others fly on: its neighbours log it
     silent, Floodmin presumes it lost and completes again, and the report names it.  At the
