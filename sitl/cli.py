@@ -265,10 +265,13 @@ def _add_sitl_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--tcp-stream-rate", type=float, default=0.0,
                    help="stream rate of the TCP serial ports at boot, Hz (default 0: "
                         "nothing until asked, like SITL)")
-    s.add_argument("--autopilot", choices=("sim", "arducopter"), default="sim",
-                   help="simulated vehicles (default) or real ArduCopter SITL processes")
+    s.add_argument("--autopilot", choices=("sim", "arducopter", "px4"), default="sim",
+                   help="simulated vehicles (default) or real ArduCopter / PX4 SIH SITL "
+                        "processes")
     s.add_argument("--ardupilot-bin",
                    help="arducopter binary (default $MAVSWARM_ARDUPILOT_BIN)")
+    s.add_argument("--px4-dir", metavar="DIR",
+                   help="PX4 SITL build directory, with bin/px4 (default $MAVSWARM_PX4_DIR)")
     s.add_argument("--model", default="+", help="SITL frame model (default +)")
     s.add_argument("--defaults", action="append",
                    help="SITL parameter defaults file (repeatable; default copter.parm "
