@@ -54,6 +54,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
@@ -61,6 +62,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import CommandQueue, MavPort
 from onboard.modes import is_commanded_mode, is_px4, mode_name
+from onboard.preflight import AutopilotSafety, px4_apply, px4_check, table_text
 
 log = logging.getLogger(__name__)
 M = mavlink2
@@ -431,9 +433,15 @@ class MavsdkAutopilot:
     """The MAVSDK backend's sans-IO half: what the core asked for, and the vehicle as read from
     the relayed link (:meth:`feed`); :func:`run_mavsdk` does the commanding."""
 
-    def __init__(self, sysid: int, origin: Geodetic, options: MavsdkOptions | None = None
-                 ) -> None:
+    def __init__(self, sysid: int, origin: Geodetic, options: MavsdkOptions | None = None,
+                 safety: AutopilotSafety | None = None,
+                 fence: list[tuple[float, float]] | None = None) -> None:
         self.options = options or MavsdkOptions()
+        #: PX4: the geofence and failsafe set and read back before arming (onboard.preflight)
+        self.safety = safety
+        self.fence = fence
+        #: the last pre-flight table (CheckRow dicts), for status.json
+        self.preflight: list[dict[str, Any]] = []
         self.sysid = sysid
         self.origin = origin
         self.reader = VehicleReader(sysid, origin)
@@ -516,7 +524,9 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
     from mavsdk import ComponentType
     from mavsdk.asyncio import Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+    from mavsdk.asyncio.plugins.geofence import GeofenceAsync
     from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, PositionGlobalYaw
+    from mavsdk.asyncio.plugins.param import ParamAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     opts = backend.options
@@ -573,6 +583,26 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                     return
             log.warning("MAVSDK: takeoff not seen to end within %g s", opts.takeoff_timeout_s)
 
+        async def autopilot_safety() -> None:
+            # PX4's own geofence and offboard-loss failsafe, set and read back; no arming
+            # until every row passes (retried: a parameter refused now may be taken later)
+            assert backend.safety is not None
+            plugins = SimpleNamespace(param=ParamAsync(system), geofence=GeofenceAsync(system))
+            while not stop.is_set():
+                try:
+                    await px4_apply(plugins, backend.safety, backend.fence)
+                except Exception as e:   # reported in the table's rows below
+                    log.warning("MAVSDK: setting PX4's fence and failsafe: %s", e)
+                rows = await px4_check(plugins, backend.safety, backend.fence)
+                backend.preflight = [r.as_dict() for r in rows]
+                if all(r.ok for r in rows):
+                    log.info("PX4 fence and failsafe set and read back:\n%s", table_text(rows))
+                    return
+                log.error("PX4 fence and failsafe not as set; not arming:\n%s",
+                          table_text(rows))
+                sink(Refused("preflight", M.MAV_RESULT_FAILED))
+                await _sleep_or(stop, 5.0)
+
         async def bring_up(altitude: float, takeoff: bool) -> None:
             # MAVSDK asks for no streams by itself (docs/design.md, "MAVSDK and streams"): ask,
             # as the pymavlink backend does.
@@ -585,6 +615,8 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                 sink(Bringup("no takeoff"))
                 return
             hs.begin()
+            if px4 and backend.safety is not None:
+                await autopilot_safety()
             while not stop.is_set():
                 try:
                     await act.arm()

@@ -64,6 +64,12 @@ Only ``id`` and ``[origin]`` are required::
 
     [autopilot]
     backend = "mavlink"          # "mavlink" (pymavlink, ArduPilot) or "mavsdk" (PX4 style)
+    # PX4 (MAVSDK backend) only, set and read back before arming (onboard.preflight):
+    fence = true                 # the workspace as the autopilot's inclusion geofence
+    fence_margin_m = 10.0        # ... widened by this beyond the agent's own
+    fence_action = "rtl"         # GF_ACTION: "warn", "hold", "rtl", "land"
+    offboard_loss_s = 1.0        # COM_OF_LOSS_T
+    offboard_loss_action = "hold"  # COM_OBL_RC_ACT: "hold", "rtl", "land"
 
     [rates]                      # rate mode (Section V, onboard.agent.RateMode); needs
                                  # timing.plan_s > 0 and --events (the ground station link)
@@ -96,7 +102,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -114,6 +120,7 @@ from onboard.agent import (
 from onboard.autopilot import BACKENDS
 from onboard.dataplane import DataParams
 from onboard.geo import Geodetic
+from onboard.preflight import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, AutopilotSafety
 from onboard.rssi import FilterParams
 from onboard.signing import SigningKeyError, load_key
 from onboard.timesync import ClockParams
@@ -141,6 +148,8 @@ class AgentFile:
     #: agent port name of each --radio, in command-line order
     radio_ports: tuple[str, ...]
     source: str
+    #: what the agent sets on the autopilot before arming (``onboard.preflight``)
+    safety: AutopilotSafety = field(default_factory=AutopilotSafety)
 
 
 def radio_port_name(neighbour: int) -> str:
@@ -441,10 +450,27 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
     except ValueError as e:
         raise r.err("clock", str(e)) from None
 
-    ap = r.table(data, "autopilot", {"backend"})
+    ap = r.table(data, "autopilot", {"backend", *(f.name for f in fields(AutopilotSafety))})
     backend = ap.get("backend", "mavlink")
     if backend not in BACKENDS:
         raise r.err("autopilot.backend", f"expected one of {list(BACKENDS)}, got {backend!r}")
+    sd = AutopilotSafety()
+    fence_on = ap.get("fence", sd.fence)
+    if not isinstance(fence_on, bool):
+        raise r.err("autopilot.fence", f"expected true or false, got {fence_on!r}")
+    for name, names in (("fence_action", FENCE_ACTIONS),
+                        ("offboard_loss_action", OFFBOARD_LOSS_ACTIONS)):
+        if ap.get(name, getattr(sd, name)) not in names:
+            raise r.err(f"autopilot.{name}", f"expected one of {list(names)}, got "
+                                             f"{ap.get(name)!r}")
+    safety = AutopilotSafety(
+        fence=fence_on,
+        fence_margin_m=r.number(ap, "fence_margin_m", "autopilot.fence_margin_m",
+                                sd.fence_margin_m, lo=0.0, hi=1000.0),
+        fence_action=ap.get("fence_action", sd.fence_action),
+        offboard_loss_s=r.number(ap, "offboard_loss_s", "autopilot.offboard_loss_s",
+                                 sd.offboard_loss_s, lo=0.1, hi=60.0),
+        offboard_loss_action=ap.get("offboard_loss_action", sd.offboard_loss_action))
 
     cfg = AgentConfig(
         id=aid, sysid=sysid, origin=origin, radios=dict(zip(ports, nbs, strict=True)),
@@ -455,7 +481,7 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
         link_timeout_s=link_to,
         takeoff=takeoff and not fixed, seed=seed, signing_key=key, sign_autopilot=sign_ap,
         fixed=fixed, rates=rates, clock=clock)
-    return AgentFile(cfg, backend, ports, source)
+    return AgentFile(cfg, backend, ports, source, safety)
 
 
 def load_agent_config(path: str | Path) -> AgentFile:

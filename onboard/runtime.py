@@ -70,6 +70,7 @@ from onboard.clock import ClockSource, FollowClock
 from onboard.config import AgentFile
 from onboard.mavio import MavPort
 from onboard.mavsdk_relay import MavsdkRelay
+from onboard.preflight import fence_points
 from onboard.protocol import AGENT_COMPID
 from onboard.tlog import TlogWriter
 
@@ -238,7 +239,10 @@ class AgentRuntime:
         self.clock = FollowClock()
         self._boot_seen = 0
         # (a fixed node has no autopilot, so no backend to drive)
-        self.mavsdk = MavsdkAutopilot(af.config.sysid, af.config.origin) \
+        self.mavsdk = MavsdkAutopilot(
+            af.config.sysid, af.config.origin, safety=af.safety,
+            fence=fence_points(af.config.workspace, af.config.origin,
+                               af.safety.fence_margin_m) if af.safety.fence else None) \
             if af.backend == "mavsdk" and autopilot is not None else None
         #: MAVSDK's autopilot link goes through this relay, so it is logged like any other
         self.relay: MavsdkRelay | None = None
@@ -467,6 +471,7 @@ class AgentRuntime:
             st["mavsdk"] = {**ap.counters, "offboard_started": ap.offboard_started,
                             "mode_confirmed": ap.reader.handshake.confirmed,
                             "params_changed": dict(ap.params_changed)}
+            st["preflight"] = list(ap.preflight)
             if self.relay is not None:
                 st["mavsdk"]["relay"] = self.relay.counters()
         else:
@@ -643,9 +648,48 @@ def run_cli(args: Any) -> int:
     try:
         af = load_agent_config(args.config)
         out = Path(args.out) if args.out else None
+        if getattr(args, "check", False):
+            return run_check(af, args.autopilot, out, apply=getattr(args, "apply", False))
+        if getattr(args, "apply", False):
+            raise AgentStartError("--apply goes with --check")
         asyncio.run(serve(af, args.autopilot, list(args.radio or []), args.events, out,
                           clock=getattr(args, "clock", None)))
     except (ConfigError, AgentStartError) as e:
         print(f"mavswarm agent: {e}", file=sys.stderr)
         return 2
     return 0
+
+
+def run_check(af: AgentFile, autopilot: str | None, out: Path | None, apply: bool = False
+              ) -> int:
+    """``mavswarm agent --check``: the pre-flight table on stdout (and ``check.json`` in the
+    run directory); 0 when every row passes, 1 when one fails.  Never arms."""
+    from onboard.preflight import check_mavsdk, check_pymavlink, fence_points, table_text
+
+    if autopilot is None:
+        raise AgentStartError(f"{af.source}: --check needs --autopilot")
+    s = af.safety
+    fence = fence_points(af.config.workspace, af.config.origin, s.fence_margin_m) \
+        if s.fence else None
+    try:
+        if af.backend == "mavsdk":
+            kind, rows = asyncio.run(check_mavsdk(autopilot, s, fence, apply))
+        else:
+            if apply:
+                raise AgentStartError("--apply: the agent sets the autopilot's fence and "
+                                      "failsafe on PX4 (backend = \"mavsdk\") only")
+            kind, rows = check_pymavlink(autopilot, af.config.sysid)
+    except RuntimeError as e:
+        raise AgentStartError(f"--check: {e}") from None
+    failed = [r for r in rows if not r.ok]
+    print(f"mavswarm agent {af.config.id} --check: {kind} (system {af.config.sysid}) on "
+          f"{autopilot}, backend {af.backend}" + (", after --apply" if apply else ""))
+    print(table_text(rows))
+    print("PASS: ready to arm" if not failed else
+          f"FAIL: {len(failed)} of {len(rows)} rows ({', '.join(r.item for r in failed)})")
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out / "check.json", {
+            "t_unix": time.time(), "autopilot": kind, "conn": autopilot, "applied": apply,
+            "rows": [r.as_dict() for r in rows], "pass": not failed})
+    return 0 if not failed else 1

@@ -222,6 +222,13 @@ def _add_agent_parser(sub: argparse._SubParsersAction) -> None:
                         "(listened to, never commanded), e.g. a simulated mast or a SITL "
                         "autopilot at a speed-up; default: this computer's clock")
     a.add_argument("--out", metavar="DIR", help="run directory (default runs/agent-<UTC time>)")
+    a.add_argument("--check", action="store_true",
+                   help="pre-flight report: connect, read the autopilot's fence, failsafes "
+                        "and readiness, print a pass/fail table and exit (0: all pass); "
+                        "never arms")
+    a.add_argument("--apply", action="store_true",
+                   help="with --check on PX4: first set the fence and failsafe the agent "
+                        "would set before arming")
     a.set_defaults(func=_cmd_agent)
 
 
@@ -438,6 +445,7 @@ def _cmd_mission(args: argparse.Namespace) -> int:
         Path(__file__).parent / "scenarios" / "mission_small.toml"
     out = Path(args.out) if args.out else default_run_dir("mission")
     opts = MissionOptions(autopilot=args.autopilot, ardupilot_bin=args.ardupilot_bin,
+                          personality=args.personality,
                           speedup=args.speedup, periods=args.periods,
                           lead_s=args.lead if args.lead is not None else
                           90.0 if args.autopilot == "arducopter" else 30.0,
@@ -470,6 +478,9 @@ def _add_mission_parser(sub: argparse._SubParsersAction) -> None:
                    help="simulated ArduCopters (default) or real ArduPilot SITL")
     m.add_argument("--ardupilot-bin", metavar="PATH",
                    help="the arducopter SITL binary (default $MAVSWARM_ARDUPILOT_BIN)")
+    m.add_argument("--personality", choices=("arducopter", "px4"), default=None,
+                   help="what the simulated vehicles speak (default: the scenario's); a PX4 "
+                        "team is flown with the MAVSDK backend")
     m.add_argument("--speedup", type=float, default=1.0, help="simulation speed-up")
     m.add_argument("--periods", type=int, help="periods to run (default: the file's)")
     m.add_argument("--lead", type=float, default=None, metavar="S",

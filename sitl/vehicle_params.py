@@ -123,6 +123,8 @@ VEHICLE_PARAMS: tuple[ParamDef, ...] = (
     ParamDef("FENCE_ALT_MAX", REAL32, 100.0),
     ParamDef("FENCE_RADIUS", REAL32, 150.0),
     ParamDef("FENCE_MARGIN", REAL32, 2.0),
+    ParamDef("FENCE_TOTAL", INT8, 0),       # polygon points stored (none: no fence upload)
+    ParamDef("FS_GCS_ENABLE", INT8, 0),     # GCS failsafe off, ArduCopter's default
 )
 
 # ---------------------------------------------------------------------------------------------

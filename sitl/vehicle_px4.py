@@ -30,8 +30,14 @@ or pymavlink client depends on:
 * A companion computer's heartbeat (``MAV_TYPE_ONBOARD_CONTROLLER``) lost for
   ``COM_OBC_LOSS_T`` gives "Connection to mission computer lost" and nothing else.
 
+* A geofence uploaded with the mission protocol (``sitl.vehicle_fence``; inclusion polygons
+  enforced): leaving it takes ``GF_ACTION`` as PX4 SIH does: 1 a warning ("Geofence:
+  approaching or outside geofence") and nothing else, 2 HOLD, 3 HOLD for 5 s then RTL, 4
+  termination, 5 LAND ("Failsafe activated").
+
 Not simulated: PX4's own trajectory generator and controller (moves take the ArduCopter
-controller's time at PX4's speed limits), geofence, missions, remote control.
+controller's time at PX4's speed limits), PX4's correction of its home altitude in the two
+minutes after takeoff, missions, remote control.
 """
 
 from __future__ import annotations
@@ -62,6 +68,8 @@ from onboard.modes import (
 )
 from sitl import vehicle_params as vp
 from sitl.vehicle import SimVehicle, VehicleConfig, _Cmd
+from sitl.vehicle_fence import FenceStore, inclusion_polygons
+from sitl.vehicle_geo import geodetic_to_ned
 
 M = mavlink2
 
@@ -182,6 +190,16 @@ class Px4Vehicle(SimVehicle):
             M.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
             M.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
         })
+        self.fence = FenceStore(lambda: self.sysid, self._queue)
+        for mid in (M.MAVLINK_MSG_ID_MISSION_COUNT, M.MAVLINK_MSG_ID_MISSION_ITEM_INT,
+                    M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST, M.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
+                    M.MAVLINK_MSG_ID_MISSION_REQUEST, M.MAVLINK_MSG_ID_MISSION_ACK,
+                    M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL):
+            self._handlers[mid] = self._on_mission
+        self._fence_ne: list[list[tuple[float, float]]] = []   # inclusion polygons, N/E m
+        self._fence_items: list[Any] = []
+        self._breached = False
+        self._breach_rtl_at: float | None = None
         self._commands.update({
             M.MAV_CMD_DO_SET_MODE: self._cmd_do_set_mode,
             M.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
@@ -310,6 +328,8 @@ class Px4Vehicle(SimVehicle):
     # ---- flight logic
     def _timer(self) -> float:
         t = super()._timer()
+        if self._breach_rtl_at is not None:
+            t = min(t, self._breach_rtl_at)
         if self._pending is not None:
             t = min(t, self._pending[1])
         if self.px4_mode[0] == PX4_OFFBOARD and self._sp_time > -math.inf:
@@ -320,6 +340,8 @@ class Px4Vehicle(SimVehicle):
 
     def _flight_logic(self, t: float) -> None:
         super()._flight_logic(t)
+        if self._breach_rtl_at is not None and t + 1e-9 >= self._breach_rtl_at:
+            self._check_fence(t)
         if self._pending is not None and t + 1e-9 >= self._pending[1]:
             (main, sub), _ = self._pending
             self._pending = None
@@ -348,6 +370,7 @@ class Px4Vehicle(SimVehicle):
 
     def _after_step(self, t: float, cmd: dict[str, Any]) -> None:
         super()._after_step(t, cmd)
+        self._check_fence(t)
         if self.px4_mode == (PX4_AUTO, PX4_AUTO_TAKEOFF) and not self._takeoff_active \
                 and not self._landed and self._spool_until is None:
             target = self._target
@@ -359,6 +382,59 @@ class Px4Vehicle(SimVehicle):
         if not self.armed and self.px4_mode != (PX4_AUTO, PX4_AUTO_LOITER):
             self.px4_mode = (PX4_AUTO, PX4_AUTO_LOITER)
             self.mode = vp.LOITER
+
+    # ---- geofence (GF_ACTION on leaving every inclusion polygon)
+    def _on_mission(self, port: int, msg: Any) -> None:
+        if self.fence.handles(msg):
+            self.fence.handle(port, msg)
+
+    def _inside_fence(self) -> bool:
+        if self.fence.items is not self._fence_items:   # a new fence: into this vehicle's frame
+            self._fence_items = self.fence.items
+            self._fence_ne = [[geodetic_to_ned(self.origin, lat, lon, 0.0)[:2] for lat, lon in p]
+                              for p in inclusion_polygons(self.fence.items)]
+        if not self._fence_ne:
+            return True
+        n, e, _ = self._est()
+        return any(_point_in_polygon(n, e, p) for p in self._fence_ne)
+
+    def _check_fence(self, t: float) -> None:
+        if self._breach_rtl_at is not None and t + 1e-9 >= self._breach_rtl_at:
+            self._breach_rtl_at = None
+            if self.px4_mode == (PX4_AUTO, PX4_AUTO_LOITER):
+                self._enter_px4((PX4_AUTO, PX4_AUTO_RTL))
+                self._failsafe = True
+        if not self.armed or self._landed or (self.px4_mode[1] in (PX4_AUTO_RTL, PX4_AUTO_LAND) \
+                and self.px4_mode[0] == PX4_AUTO):
+            return
+        inside = self._inside_fence()
+        if inside:
+            self._breached = False
+            return
+        if self._breached:
+            return
+        self._breached = True
+        action = int(self._px_params["GF_ACTION"])
+        if action == 0:
+            return
+        self._text(M.MAV_SEVERITY_CRITICAL, "Geofence: approaching or outside geofence")
+        if action == 1:
+            return
+        if action == 4:
+            self._text(M.MAV_SEVERITY_EMERGENCY, "Failsafe activated: flight termination")
+            self._disarm()
+            return
+        if action == 3:
+            # PX4 holds for COM_FAIL_ACT_T (5 s) before its Return (measured on SIH)
+            self._text(M.MAV_SEVERITY_CRITICAL, "Failsafe activated: entering Hold for 5 "
+                       "seconds")
+            self._enter_px4((PX4_AUTO, PX4_AUTO_LOITER))
+            self._breach_rtl_at = t + 5.0
+        else:
+            self._text(M.MAV_SEVERITY_CRITICAL, "Failsafe activated")
+            self._enter_px4((PX4_AUTO, PX4_AUTO_LAND) if action == 5
+                            else (PX4_AUTO, PX4_AUTO_LOITER))
+        self._failsafe = True
 
     # ---- incoming
     def _on_heartbeat(self, port: int, msg: Any) -> None:
@@ -474,6 +550,16 @@ class Px4Vehicle(SimVehicle):
         return mav.autopilot_version_encode(_CAPABILITIES, _PX4_VERSION, 0, 0, 0,
                                             [0] * 8, [0] * 8, [0] * 8, 0, 0,
                                             0x5058_3400 + self.sysid)
+
+
+def _point_in_polygon(x: float, y: float, poly: list[tuple[float, float]]) -> bool:
+    """Ray casting (any simple polygon)."""
+    inside = False
+    for i in range(len(poly)):
+        (x1, y1), (x2, y2) = poly[i - 1], poly[i]
+        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
+            inside = not inside
+    return inside
 
 
 def make_vehicle(config: VehicleConfig, personality: str = "arducopter",

@@ -120,6 +120,7 @@ def story(request, tmp_path_factory):
         cfg = write_toml(d / "agent1.toml", agent_config(
             1, ep["origin"], mission_start=time.time() + 20.0, timing=TIMING,
             flight={"altitude_m": ALT, "start": list(START)}, algorithm={"eps": EPS},
+            workspace={"polygon": [[-40, -40], [80, -40], [80, 60], [-40, 60]]},
             autopilot={"backend": "mavsdk"}))
         a = AgentProcess(d / "agent1", cfg, v["udp"])
         a.wait_for(lambda: len(a.json("metrics.json")) >= 1, 60, "one period")
@@ -174,9 +175,13 @@ def test_bringup_reaches_the_altitude_and_a_stale_heartbeat_is_no_pilot(story):
     assert at_start.size and np.all(np.abs(track[at_start[0]:, 2] - ALT) < 0.5), \
         track[at_start[0]:, 2].min()
     if story["personality"] == "px4":
-        # the race was there: a heartbeat of the old mode came after the OFFBOARD request
         assert st["autopilot_type"] == M.MAV_AUTOPILOT_PX4
         assert st["mavsdk"]["mode_confirmed"]
+        # PX4's own fence (the workspace + 10 m) and failsafe were set and read back first
+        rows = {r["item"]: r for r in st["preflight"]}
+        assert all(r["ok"] for r in rows.values()), rows
+        assert rows["geofence"]["got"] == "same" and rows["GF_ACTION"]["got"] == "3"
+        assert "not arming" not in story["log"]
 
 
 def test_periods_with_probing_moves(story):
