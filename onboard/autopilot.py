@@ -6,42 +6,42 @@ the deployment altitude), fly to a point (``goto(now, east, north, alt)``), and 
 does.  Reports are :data:`VehicleEvent` values handed to ``Agent.on_vehicle(event, now)``:
 
 =============== ===========================================================================
-``Heartbeat``   the autopilot is alive; armed, its mode, and whether the agent may command
-                in that mode (``guided``: ArduCopter GUIDED, PX4 OFFBOARD)
+``Heartbeat``   the autopilot is alive; armed, its mode (number and the autopilot's own
+                name, ``onboard.modes``), and whether the agent may command in it
+                (:class:`ModeHandshake`: ArduCopter GUIDED, PX4 OFFBOARD)
 ``Position``    east/north of the swarm's shared origin (``onboard.geo``) from the global
                 position (``GLOBAL_POSITION_INT``), and the height above home
-``Clock``       Unix time of the autopilot's GPS-derived clock (``SYSTEM_TIME``): the period
-                clock all vehicles share
+``Clock``       Unix time of the autopilot's clock (``SYSTEM_TIME``)
+``Landed``      the autopilot's landed state (``EXTENDED_SYS_STATE``): the takeoff is over
+                by the autopilot's own account
 ``Bringup``     a bring-up step done: ``"armed"``, ``"takeoff accepted"`` or ``"no takeoff"``
 ``Refused``     a bring-up command was refused (counted; the backend retries it)
 =============== ===========================================================================
 
-Backends:
+Both backends read the vehicle the same way, with :class:`VehicleReader` on the link's MAVLink
+messages.
 
 * :class:`MavlinkAutopilot` (``backend = "mavlink"``; ArduPilot): sans-IO, bytes on the
   agent's ``"autopilot"`` port.  ``MAV_CMD_SET_MESSAGE_INTERVAL`` for the streams (real
   ArduPilot sends none until asked), ``MAV_CMD_DO_SET_MODE`` GUIDED, arm, ``NAV_TAKEOFF``, each
   a ``COMMAND_LONG`` retried until acknowledged (``onboard.mavio.CommandQueue``); setpoints as
-  ``SET_POSITION_TARGET_GLOBAL_INT`` (relative altitude, position only).
-* :class:`MavsdkAutopilot` (``backend = "mavsdk"``; PX4 style): MAVSDK is asynchronous and
-  owns its connection, so it lives at the runtime level: :func:`run_mavsdk` drives ``action``
-  (arm, takeoff), ``offboard`` position setpoints (``set_position_global``, relative
-  altitude) and ``telemetry`` subscriptions (position, armed, flight mode, Unix epoch time),
-  and feeds the core the same events.  The core's ``goto`` only records the target; MAVSDK
-  re-sends offboard setpoints at 20 Hz itself.
+  ``SET_POSITION_TARGET_GLOBAL_INT`` (relative altitude, which ArduCopter converts right;
+  position only).  A PX4 on this backend is named in the log: PX4 is flown with MAVSDK.
+* :class:`MavsdkAutopilot` (``backend = "mavsdk"``; PX4, and ArduPilot too): MAVSDK owns its
+  connection, so the runtime relays it (``onboard.mavsdk_relay``) and feeds the relayed bytes to
+  the backend's reader; :func:`run_mavsdk` does the commanding: stream rates, on PX4 its own
+  geofence and offboard-loss failsafe set and read back (``onboard.preflight``), arm, takeoff
+  (PX4's ``MIS_TAKEOFF_ALT`` set for it and put back), and ``offboard`` position setpoints in
+  AMSL from the home latched at arming (PX4 gets a relative-altitude target wrong; docs/design.md,
+  "Autopilots").  MAVSDK re-sends the setpoint at 20 Hz while the vehicle is in OFFBOARD.  Against
+  ArduCopter, ``offboard.start()`` switches to GUIDED and MAVSDK reports GUIDED as offboard.
 
-  Against ArduCopter (the simulated vehicle, or real SITL), MAVSDK maps its offboard mode to
-  GUIDED: ``offboard.start()`` switches the vehicle to GUIDED and the offboard setpoints
-  arrive as ``SET_POSITION_TARGET_GLOBAL_INT``, which ArduCopter obeys only in GUIDED while
-  flying; MAVSDK reports GUIDED as ``FlightMode.OFFBOARD``.  ``offboard.stop()`` would switch
-  to LOITER (MAVSDK's HOLD), so on ArduPilot the backend leaves the vehicle in GUIDED when the
-  agent stops (it holds the last target, as with the pymavlink backend); on PX4 it calls
-  ``offboard.stop()`` (HOLD), since PX4 treats a setpoint stream that ends as a failsafe.
-  PX4 takes off in its TAKEOFF mode and then holds (HOLD): until offboard has started, those
-  modes count as the agent's own (``guided``), so the core does not mistake its own takeoff
-  for a pilot taking over.
-
-Neither backend ever disarms.
+Semantics per autopilot (docs/design.md, "Autopilots"): a mode change is a pilot's only after the
+agent's own mode request has shown in a heartbeat; a vehicle given back (GUIDED / OFFBOARD) is
+taken up again at its current position; on PX4, while a pilot has the vehicle, a hold setpoint
+keeps streaming so that PX4 accepts the switch back to OFFBOARD.  At a stop the ArduPilot
+vehicle stays in GUIDED holding its last target and PX4 is switched to HOLD (``offboard.stop()``;
+PX4 treats a setpoint stream that ends as a failsafe).  Neither backend ever disarms.
 """
 
 from __future__ import annotations

@@ -126,8 +126,22 @@ def test_example_config_loads_with_documented_values():
     assert c.workspace.shape == (4, 2) and c.start == (30.0, 0.0)
 
 
+def test_px4_example_config_loads():
+    af = load_agent_config(REPO / "onboard" / "examples" / "agent-px4.toml")
+    assert af.backend == "mavsdk" and af.config.altitude_m == 15.0
+    s = af.safety
+    assert (s.fence, s.fence_margin_m, s.fence_action) == (True, 10.0, "rtl")
+    assert (s.offboard_loss_s, s.offboard_loss_action) == (1.0, "hold")
+
+
 @pytest.mark.parametrize(("doc", "key", "words"), [
     ({"id": 1}, "origin", "required"),
+    ({"id": 1, "origin": ORIGIN, "autopilot": {"fence_action": "boom"}},
+     "autopilot.fence_action", "one of"),
+    ({"id": 1, "origin": ORIGIN, "autopilot": {"offboard_loss_s": 0.0}},
+     "autopilot.offboard_loss_s", ""),
+    ({"id": 1, "origin": ORIGIN, "autopilot": {"fence": "yes"}}, "autopilot.fence",
+     "true or false"),
     ({"id": 1, "origin": {"lat": 95, "lon": 0}}, "origin.lat", "[-90, 90]"),
     ({"id": 1, "origin": ORIGIN, "flight": {"altitude_m": "high"}}, "flight.altitude_m",
      "finite number"),
