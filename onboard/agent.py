@@ -653,13 +653,13 @@ class Agent:
     def on_vehicle(self, ev: VehicleEvent, now: float) -> None:
         """An event from the autopilot backend (``onboard.autopilot``)."""
         if isinstance(ev, Heartbeat):
-            if self.state == "stopped":
-                return
             self.last_hb = now
             self.armed = ev.armed
             self.mode = ev.mode
             self.mode_name = ev.name or f"mode {ev.mode}"
             self.autopilot_type = ev.autopilot
+            if self.state == "stopped":
+                return   # (still recorded: what the vehicle did after the stop)
             if self.state == "bringup" and not self._bringup_started:
                 self._start_bringup(now)
             elif self.state == "no_autopilot":
@@ -673,6 +673,10 @@ class Agent:
             elif self.state == "pilot" and ev.guided and self.armed:
                 self.x = self.position.copy() if self.position is not None else self.x
                 self._go(now, "ready", f"{self.mode_name} again")
+                if self.x is not None:
+                    # hold where the pilot left it, at the agent's own altitude (the pilot's
+                    # hold point is the pilot's, and the old setpoint is stale)
+                    self._setpoint_to(now, self.x)
         elif isinstance(ev, Position):
             self.position = np.array([ev.east, ev.north])
             self.rel_alt = ev.rel_alt

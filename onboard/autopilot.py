@@ -227,12 +227,15 @@ class VehicleReader:
         self.landed_reports = 0
         self.home: Geodetic | None = None              # HOME_POSITION (AMSL altitude)
         self.home_latched: Geodetic | None = None      # the one setpoints refer to
+        self.latch_next_home = False                   # latch the next one (after arming)
         self.global_pos: Geodetic | None = None        # latest GLOBAL_POSITION_INT (AMSL)
         self.rel_alt: float | None = None
 
     def latch_home(self) -> Geodetic | None:
-        """The home setpoints are given from, fixed at the first call after arming (None while
-        there is no home).  AMSL setpoints stay put where PX4 corrects its home in flight."""
+        """The home setpoints are given from: the first HOME_POSITION after arming (the
+        backend sets ``latch_next_home``), else the home at the first call while armed (None
+        while there is no home).  AMSL setpoints stay put where PX4 corrects its home in
+        flight."""
         if self.home_latched is None and self.armed and self.home is not None:
             self.home_latched = self.home
         return self.home_latched if self.home_latched is not None else self.home
@@ -294,6 +297,8 @@ class VehicleReader:
         elif kind == "HOME_POSITION":
             if valid_latlon_e7(m.latitude, m.longitude) and (m.latitude or m.longitude):
                 self.home = Geodetic(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3)
+                if self.latch_next_home and self.armed:
+                    self.home_latched, self.latch_next_home = self.home, False
         elif kind == "STATUSTEXT":
             self.texts.append(m.text)
         return []
@@ -627,6 +632,7 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                     await _sleep_or(stop, opts.arm_retry_s)
             if stop.is_set():
                 return
+            r.latch_next_home = True   # the home PX4 / ArduPilot set as they armed
             sink(Bringup("armed"))
             if r.landed_state == M.MAV_LANDED_STATE_IN_AIR:
                 sink(Bringup("takeoff accepted"))   # flying already (an agent restarted)
@@ -668,7 +674,10 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                     alt, takeoff = backend.bringup
                     backend.bringup = None
                     await bring_up(alt, takeoff)
-                if backend.target is not None and backend.target_seq != sent_seq:
+                # PX4 with a pilot: only hold setpoints, the agent's target once it is back
+                pilot_has_it = px4 and hs.confirmed and not r.in_commanded_mode()
+                if backend.target is not None and backend.target_seq != sent_seq and \
+                        not pilot_has_it:
                     sent_seq = backend.target_seq
                     if await send(*backend.target):
                         backend.counters["setpoints_sent"] += 1
@@ -691,8 +700,8 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                     if backend.target is not None and await send(*backend.target):
                         with contextlib.suppress(OffboardError):
                             await off.start()
-                elif px4 and hs.confirmed and not r.in_commanded_mode() and \
-                        r.global_pos is not None and time.monotonic() >= next_hold:
+                elif pilot_has_it and r.global_pos is not None and \
+                        time.monotonic() >= next_hold:
                     # A pilot has it (HOLD, say): keep a hold setpoint where it is streaming,
                     # so that a switch back to OFFBOARD is accepted (MAVSDK stops its own
                     # stream when the vehicle leaves offboard).
@@ -702,6 +711,7 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                         await off.set_position_global(PositionGlobalYaw(
                             g.lat, g.lon, g.alt, 0.0, PositionGlobalYaw.AltitudeType.AMSL))
                         backend.counters["hold_setpoints"] += 1
+                    sent_seq = -1   # the agent's target goes out again once it is given back
                 backend.wake.clear()
                 wait = 0.5
                 if px4 and hs.confirmed and not r.in_commanded_mode():
@@ -709,9 +719,20 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(backend.wake.wait(), wait)
         finally:
-            if px4 and backend.offboard_started:
-                with contextlib.suppress(Exception):
-                    await off.stop()   # PX4 treats a setpoint stream that ends as a failsafe
+            if px4 and backend.offboard_started and r.in_commanded_mode():
+                # HOLD: PX4 treats a setpoint stream that ends as a failsafe.  Its first ack
+                # is always ACCEPTED, so the heartbeat says whether it took; once more if not.
+                for attempt in (off.stop, act.hold):
+                    with contextlib.suppress(Exception):
+                        await attempt()
+                    t_end = time.monotonic() + 2.0
+                    while r.in_commanded_mode() and time.monotonic() < t_end:
+                        await asyncio.sleep(0.05)
+                    if not r.in_commanded_mode():
+                        break
+                if r.in_commanded_mode():
+                    log.error("MAVSDK: PX4 still in OFFBOARD after the stop: its offboard-loss "
+                              "failsafe (COM_OBL_RC_ACT) takes it")
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(put_back(act), 3.0)
 

@@ -408,14 +408,23 @@ class Harness:
                                f"px4)")
         if not config.speedup > 0:
             raise HarnessError(f"--speedup must be positive, got {config.speedup}")
-        self.personality = config.personality or getattr(scenario, "personality",
-                                                         "arducopter")
+        if config.autopilot != "sim":
+            # real SITL processes are what they are: a scenario's personality names which
+            # autopilot it was written for, and must not contradict the one started
+            real = "px4" if config.autopilot == "px4" else "arducopter"
+            wanted = config.personality or getattr(scenario, "personality", real)
+            if real == "px4" and config.personality is None:
+                wanted = real   # (a scenario says "px4" only when it means it)
+            if wanted != real:
+                raise HarnessError(f"the vehicles' personality {wanted!r} is not "
+                                   f"--autopilot {config.autopilot}'s")
+            self.personality = real
+        else:
+            self.personality = config.personality or getattr(scenario, "personality",
+                                                             "arducopter")
         if self.personality not in PERSONALITIES:
             raise HarnessError(f"unknown vehicle personality {self.personality!r} "
                                f"(one of {', '.join(PERSONALITIES)})")
-        if self.personality != "arducopter" and config.autopilot != "sim":
-            raise HarnessError("--personality is for the simulated vehicles; real SITL "
-                               "processes are what they are")
         self.scenario = scenario
         self.config = dataclasses.replace(config, personality=self.personality)
         config = self.config
@@ -626,7 +635,10 @@ def _announce(h: Harness) -> None:
              f"run directory {h.config.out}"]
     for v in ep["vehicles"]:
         # the arducopter backend serves a fixed base station no MAVLink port (no autopilot)
-        where = f"{v['tcp']}  {v['udp']}" if v["tcp"] else "fixed, no autopilot"
+        if not (v.get("tcp") or v.get("udp")):
+            where = "fixed, no autopilot"
+        else:   # (real PX4: its offboard link, and the harness's proxy of its GCS link)
+            where = "  ".join(str(v[k]) for k in ("tcp", "udp", "gcs") if v.get(k))
         lines.append(f"  vehicle {v['id']} (sysid {v['sysid']}): {where}")
     for lk in ep["links"]:
         lines.append(f"  link {lk['a']}-{lk['b']}: {lk['a_end']}  {lk['b_end']}")
@@ -659,7 +671,9 @@ def config_from_args(args: Any, scenario: Any = None) -> HarnessConfig:
     if tcp_base is None:
         # real instances own 5760 + 10k themselves; the harness's proxies sit 1000 above
         tcp_base = DEFAULT_TCP_BASE + (1000 if args.autopilot == "arducopter" else 0)
-    personality = getattr(args, "personality", None) or getattr(scenario, "personality", None)
+    personality = getattr(args, "personality", None)
+    if personality is None and args.autopilot == "sim":
+        personality = getattr(scenario, "personality", None)
     udp_base = args.udp_base
     if udp_base is None:
         udp_base = PX4_UDP_BASE if personality == "px4" else DEFAULT_UDP_BASE

@@ -182,7 +182,7 @@ def test_bringup_reaches_the_altitude(story):
     assert abs(st["rel_alt"] - ALT) < 0.5, st["rel_alt"]
     # The agent flies AMSL setpoints from the home it latched after arming; PX4 SIH moves its
     # HOME_POSITION (and relative_alt with it) by up to ~2 m for 120 s after takeoff
-    # (FINDINGS.md, section 5), so the height is judged AMSL, above that latched home: from
+    # (docs/design.md, "Autopilots"), so the height is judged AMSL, above that latched home: from
     # arriving at the start until the pilot takes over, and over the last 5 s before the
     # SIGINT.  (In between the agent holds where the pilot left it, which PX4's AUTO.LOITER
     # may have put some decimetres higher, until the next period.)
