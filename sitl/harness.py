@@ -273,7 +273,8 @@ class SimVehicleNode(VehicleNode):
             remote = (cfg.host, cfg.px4_remote_base + index)
         self.ports.append(UdpPort(f"vehicle{spec.id}-udp", cfg.host, ports[3], harness.clock,
                                   cfg.out / f"vehicle{spec.id}-udp.tlog", self._input(3),
-                                  what=f"vehicle {spec.id} UDP", remote=remote))
+                                  what=f"vehicle {spec.id} UDP", remote=remote,
+                                  first_peer=self.personality == "px4"))
 
     def _input(self, serial: int) -> Any:
         def on_bytes(data: bytes) -> None:

@@ -451,8 +451,11 @@ class _UdpProtocol(asyncio.DatagramProtocol):
         self.owner = owner
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
-        self.owner.peer = addr
-        self.owner._received(data)
+        o = self.owner
+        if not o._peer_fixed:
+            o.peer = addr
+            o._peer_fixed = o.first_peer
+        o._received(data)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable after the client went away: keep serving
@@ -463,17 +466,21 @@ class UdpPort(ServedPort):
     """UDP server that replies to the address that last sent to it.
 
     With ``remote`` (host, port) it sends there until someone sends to it, as a PX4 SITL
-    MAVLink instance sends to its partner port (14540 + i) before any client has spoken.
+    MAVLink instance sends to its partner port (14540 + i) before any client has spoken; with
+    ``first_peer`` it then answers only that first sender, as PX4 does (a second client on
+    another port hears nothing: clients of PX4 SITL listen on 14540 + i instead).
     """
 
     kind = "udp"
 
     def __init__(self, *args: Any, remote: tuple[str, int] | None = None,
-                 **kwargs: Any) -> None:
+                 first_peer: bool = False, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._transport: asyncio.DatagramTransport | None = None
         self.remote = remote
+        self.first_peer = first_peer
         self.peer: Any = remote
+        self._peer_fixed = False
 
     @property
     def connected(self) -> bool:

@@ -159,7 +159,8 @@ def test_a_px4_team(tmp_path):
     assert 'backend = "mavsdk"' in doc
     for vid in (2, 3, 4):
         st = json.loads((out / f"agent{vid}" / "status.json").read_text())
-        assert st["autopilot_type"] == 12 and st["mode_name"] == "OFFBOARD", st
+        # (left in HOLD by the agent as it stopped, before the mission landed it)
+        assert st["autopilot_type"] == 12 and st["mode_name"] == "AUTO.LOITER", st
         assert st["mavsdk"]["params_changed"] == {}
         ev = json.loads((out / f"agent{vid}" / "events.json").read_text())
         assert not [e for e in ev if e["kind"] == "move late"], vid

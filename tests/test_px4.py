@@ -37,7 +37,8 @@ M = mavlink2
 ALT = 12.0
 START = (15.0, 10.0)
 EPS = 3.0
-TIMING = {"flood_s": 1.0, "move_s": 3.5, "dwell_s": 1.0}
+# (real PX4 SIH settles a 5 m move within 0.3 m in about 3.3 s: 4.5 s leaves it braked)
+TIMING = {"flood_s": 1.0, "move_s": 4.5, "dwell_s": 1.0}
 HOLD = {"px4": (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_AUTO, PX4_AUTO_LOITER),
         "arducopter": (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5, 0)}           # LOITER
 BACK = {"px4": (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_OFFBOARD, 0),

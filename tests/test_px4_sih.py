@@ -115,6 +115,7 @@ def story(tmp_path_factory):
         cfg = write_toml(d / "agent1.toml", agent_config(
             1, ep["origin"], mission_start=time.time() + 30.0, timing=TIMING,
             flight={"altitude_m": ALT, "start": list(START)}, algorithm={"eps": EPS},
+            workspace={"polygon": [[-40, -40], [80, -40], [80, 60], [-40, 60]]},
             autopilot={"backend": "mavsdk"}))
         a = AgentProcess(d / "agent1", cfg, v["udp"])
         a.wait_for(lambda: len(a.json("metrics.json")) >= 1, 120, "one period")
@@ -180,12 +181,16 @@ def test_bringup_reaches_the_altitude(story):
     st = story["status_flying"]
     assert st["mavsdk"]["mode_confirmed"]
     assert abs(st["rel_alt"] - ALT) < 0.5, st["rel_alt"]
+    # PX4's own geofence (the workspace + 10 m) and failsafe were set and read back first
+    rows = {r["item"]: r for r in st["preflight"]}
+    assert all(r["ok"] for r in rows.values()), rows
+    assert rows["geofence"]["got"] == "same" and rows["COM_OBL_RC_ACT"]["got"] == "5"
     # The agent flies AMSL setpoints from the home it latched after arming; PX4 SIH moves its
     # HOME_POSITION (and relative_alt with it) by up to ~2 m for 120 s after takeoff
     # (docs/design.md, "Autopilots"), so the height is judged AMSL, above that latched home: from
     # arriving at the start until the pilot takes over, and over the last 5 s before the
-    # SIGINT.  (In between the agent holds where the pilot left it, which PX4's AUTO.LOITER
-    # may have put some decimetres higher, until the next period.)
+    # SIGINT.  (In between the vehicle settles back from the pilot's hold point, which PX4's
+    # AUTO.LOITER may have put some decimetres higher, to the agent's altitude.)
     home = story["setpoint_amsl"] - ALT
     homes = story["home_alt"]
     assert homes.min() - 0.01 <= home <= homes.max() + 0.01, (home, homes.min(), homes.max())
@@ -230,3 +235,25 @@ def test_sigint_leaves_the_vehicle_holding(story):
     # still over its last two seconds, some 13 s after the SIGINT
     assert np.ptp(track[t > t[-1] - 2.0, :2], axis=0).max() < 0.5
     assert math.dist(track[-1, :2], st["position"]) < 3.0
+
+
+@real_px4
+def test_check_and_apply_against_real_px4(tmp_path):
+    """``mavswarm agent --check`` on PX4 as it boots fails (its defaults are not the agent's),
+    ``--check --apply`` sets the fence and failsafe and passes, on PX4's offboard link as a
+    companion takes it (``udpin`` on 14540 + i: PX4 answers only its first sender)."""
+    from tests.test_preflight import _check
+
+    h = HarnessProcess(tmp_path / "sitl", "--vehicles", "1", "--autopilot", "px4",
+                       "--tcp-base", "0", "--udp-base", "0", "--link-base", "0", timeout=60.0)
+    try:
+        conn = h.endpoints["vehicles"][0]["udp_remote"]
+        rc, text, rep = _check(tmp_path, "before", conn)
+        assert rc == 1 and rep["autopilot"] == "PX4", text
+        assert {r["item"] for r in rep["rows"] if not r["ok"]} == \
+            {"COM_OBL_RC_ACT", "GF_ACTION", "geofence"}, text
+        rc, text, rep = _check(tmp_path, "apply", conn, "--apply")
+        assert rc == 0 and rep["pass"], text
+        assert {r["item"]: r["got"] for r in rep["rows"]}["geofence"] == "same"
+    finally:
+        h.stop()
