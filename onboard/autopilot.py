@@ -518,6 +518,24 @@ def amsl_target(origin: Geodetic, home: Geodetic, east: float, north: float, alt
     return Geodetic(g.lat, g.lon, home.alt + alt)
 
 
+_mavsdk_log = logging.getLogger("mavsdk")
+
+
+def route_mavsdk_logs() -> None:
+    """MAVSDK's own log lines into Python's logging (logger ``mavsdk``), instead of coloured
+    lines on stdout."""
+    from mavsdk import LogLevel, log_subscribe
+
+    levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO,
+              LogLevel.WARN: logging.WARNING, LogLevel.ERROR: logging.ERROR}
+
+    def handler(level: Any, message: str, file: str | None, line: int) -> bool:
+        _mavsdk_log.log(levels.get(level, logging.INFO), "%s", message)
+        return True   # (handled: not printed again)
+
+    log_subscribe(handler)
+
+
 async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink: EventSink,
                      stop: asyncio.Event) -> None:
     """Connect with MAVSDK and serve ``backend`` until ``stop`` is set.
@@ -537,6 +555,7 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
     opts = backend.options
     r = backend.reader
     hs = r.handshake
+    route_mavsdk_logs()
     cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
     async with Mavsdk(cfg) as mavsdk:
         await mavsdk.add_any_connection(mavsdk_url(conn))

@@ -258,8 +258,9 @@ async def check_mavsdk(conn: str, safety: AutopilotSafety,
     from mavsdk.asyncio.plugins.param import ParamAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-    from onboard.autopilot import mavsdk_url
+    from onboard.autopilot import mavsdk_url, route_mavsdk_logs
 
+    route_mavsdk_logs()
     cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
     async with Mavsdk(cfg) as mavsdk:
         await mavsdk.add_any_connection(mavsdk_url(conn))

@@ -304,6 +304,8 @@ def test_backend_logs_the_autopilot_link(flights, vid):
     track = _track(path, vid, flights["origin"])
     assert np.linalg.norm(track[-1, :2] - np.array(flights[vid]["status"]["position"])) < 1.0
     if BACKEND[vid] == "mavsdk":
+        # MAVSDK's own lines go through the agent's logging, not coloured onto stdout
+        assert "\x1b[" not in flights[vid]["log"] and " mavsdk " in flights[vid]["log"]
         relay = flights[vid]["status"]["mavsdk"]["relay"]
         assert relay["frames_logged"]["from_autopilot"] >= seen[(True, "HEARTBEAT")]
         assert relay["frames_logged"]["to_autopilot"] >= setpoints
