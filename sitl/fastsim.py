@@ -213,6 +213,12 @@ class FastSim:
                  warmup: Warmup | None = None) -> None:
         """``warmup``: the vehicles' start-up timeline (default: ``Warmup()``, a short one;
         ``sitl.vehicle.REALISTIC_WARMUP`` for real SITL's)."""
+        if getattr(scenario, "personality", "arducopter") != "arducopter":
+            from sitl.scenario import ScenarioError
+
+            raise ScenarioError(scenario.source, "personality", "\"arducopter\" on the fast "
+                                "simulator, whose agents fly the pymavlink backend (ArduPilot); "
+                                "a PX4 team flies in real time: mavswarm mission")
         self.scenario = scenario
         self.now = 0.0
         self.run_dir = Path(run_dir) if run_dir is not None else None

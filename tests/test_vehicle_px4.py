@@ -264,3 +264,14 @@ def test_a_stale_heartbeat_after_the_offboard_request_is_no_pilot_for_the_backen
 def test_px4_mode_numbers():
     assert px4_custom_mode(PX4_OFFBOARD) == 0x0006_0000
     assert mode_name(M.MAV_AUTOPILOT_PX4, 0x0304_0000) == "AUTO.LOITER"
+
+
+def test_the_fast_simulator_refuses_a_px4_scenario_by_name():
+    import dataclasses
+
+    from sitl.fastsim import FastSim
+    from sitl.scenario import ScenarioError, line_scenario
+
+    sc = dataclasses.replace(line_scenario(2), personality="px4")
+    with pytest.raises(ScenarioError, match=r"personality.*mavswarm mission"):
+        FastSim(sc)
