@@ -304,7 +304,23 @@ class VehicleReader:
         return []
 
 
-class MavlinkAutopilot:
+class _ReadsVehicle:
+    """What the runtime reads of either backend's :class:`VehicleReader`."""
+
+    reader: VehicleReader
+
+    @property
+    def boot_s(self) -> float | None:
+        """The autopilot's latest boot time (the runtime's clock follows it)."""
+        return self.reader.boot_s
+
+    @property
+    def boot_samples(self) -> int:
+        """How many boot-time samples came."""
+        return self.reader.boot_samples
+
+
+class MavlinkAutopilot(_ReadsVehicle):
     """The pymavlink/ArduPilot backend: sans-IO, on the agent's ``"autopilot"`` :class:`MavPort`.
 
     :meth:`feed` parses the port's bytes and returns the events in message order; everything it
@@ -320,16 +336,6 @@ class MavlinkAutopilot:
         self.texts = self.reader.texts
         self._out: list[VehicleEvent] = []
         self._px4_warned = False
-
-    @property
-    def boot_s(self) -> float | None:
-        """The autopilot's latest boot time (the runtime's clock follows it)."""
-        return self.reader.boot_s
-
-    @property
-    def boot_samples(self) -> int:
-        """How many boot-time samples came."""
-        return self.reader.boot_samples
 
     @property
     def invalid(self) -> int:
@@ -434,7 +440,7 @@ class MavsdkOptions:
     hold_hz: float = 5.0
 
 
-class MavsdkAutopilot:
+class MavsdkAutopilot(_ReadsVehicle):
     """The MAVSDK backend's sans-IO half: what the core asked for, and the vehicle as read from
     the relayed link (:meth:`feed`); :func:`run_mavsdk` does the commanding."""
 
@@ -462,16 +468,6 @@ class MavsdkAutopilot:
         #: autopilot parameters the backend changed and has not yet put back: name -> value
         self.params_changed: dict[str, float] = {}
         self.wake = asyncio.Event()
-
-    @property
-    def boot_s(self) -> float | None:
-        """The autopilot's latest boot time (the runtime's clock follows it)."""
-        return self.reader.boot_s
-
-    @property
-    def boot_samples(self) -> int:
-        """How many boot-time samples came."""
-        return self.reader.boot_samples
 
     def feed(self, data: bytes, now: float) -> list[VehicleEvent]:
         """Bytes from the autopilot (the runtime relays them to MAVSDK too); their events."""

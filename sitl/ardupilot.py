@@ -273,7 +273,35 @@ class _AutopilotProtocol(asyncio.Protocol):
         self.node._autopilot_lost()
 
 
-class ArduPilotNode(VehicleNode):
+class ProcessNode(VehicleNode):
+    """A real SITL process behind the harness: the harness's own session with it (a task, a
+    transport, a tlog) and the proxy ports in front of it; ``sitl`` ends it by PID."""
+
+    sitl: Any
+    tlog: Any
+    _task: asyncio.Task[None] | None = None
+    _transport: Any = None
+
+    def flush(self) -> None:
+        """Flush the tlogs."""
+        super().flush()
+        self.tlog.flush()
+
+    async def close(self) -> None:
+        """Proxies, the harness's session, then the process (by PID)."""
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        await super().close()
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+        self.exit_status = await self.sitl.stop()
+        self.tlog.close()
+
+
+class ArduPilotNode(ProcessNode):
     """One ArduPilot SITL instance, its SERIAL0 session and the proxy ports in front of it."""
 
     def __init__(self, harness: Any, plan: PlannedInstance, ports: list[int]) -> None:
@@ -386,24 +414,6 @@ class ArduPilotNode(VehicleNode):
                 "home": {"lat": self.home.lat, "lon": self.home.lon, "alt": self.home.alt},
                 "autopilot": {"pid": self.sitl.pid, "serial0": f"tcp:127.0.0.1:{s0}",
                               "workdir": str(self.sitl.workdir), "command": self.sitl.cmd}}
-
-    def flush(self) -> None:
-        """Flush the tlogs."""
-        super().flush()
-        self.tlog.flush()
-
-    async def close(self) -> None:
-        """Proxies, SERIAL0 session, then the process (by PID)."""
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-        await super().close()
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
-        self.exit_status = await self.sitl.stop()
-        self.tlog.close()
 
     def summary(self) -> dict[str, Any]:
         """Counters plus what the instance did."""

@@ -55,7 +55,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from sitl.ardupilot import FixedNode, _die_with_parent, _tail
+from sitl.ardupilot import FixedNode, ProcessNode, _die_with_parent, _tail
 from sitl.harness import HarnessError, VehicleNode, geodetic_enu, shared_enu
 from sitl.harness_net import FrameTap, LazyTlog, UdpPort, held_by
 from sitl.vehicle_geo import Geodetic
@@ -266,7 +266,7 @@ class _GcsProtocol(asyncio.DatagramProtocol):
         pass   # ICMP port unreachable while PX4 has not bound yet: keep knocking
 
 
-class Px4Node(VehicleNode):
+class Px4Node(ProcessNode):
     """One PX4 SITL instance, the harness's GCS session with it and the proxy of that session."""
 
     def __init__(self, harness: Any, plan: PlannedPx4, ports: list[int]) -> None:
@@ -368,24 +368,6 @@ class Px4Node(VehicleNode):
                               "build_dir": str(self.sitl.opts.build_dir),
                               "rootfs": str(self.sitl.rootfs), "logdir": str(self.sitl.logdir),
                               "command": self.sitl.cmd, "env": self.sitl.env}}
-
-    def flush(self) -> None:
-        """Flush the tlogs."""
-        super().flush()
-        self.tlog.flush()
-
-    async def close(self) -> None:
-        """Proxy, GCS session, then the process (by PID)."""
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
-        await super().close()
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
-        self.exit_status = await self.sitl.stop()
-        self.tlog.close()
 
     def summary(self) -> dict[str, Any]:
         """Counters plus what the instance did."""

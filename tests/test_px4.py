@@ -102,6 +102,33 @@ class Pilot:
         self.m.close()
 
 
+def takeover_and_stop(a: AgentProcess, pilot: Pilot, personality: str, res: dict,
+                      period_timeout: float = 60.0) -> None:
+    """The story after the first period, into ``res``: a pilot takes the vehicle, the agent
+    must not fight it, the pilot gives it back and a period runs; then SIGINT."""
+    px4 = personality == "px4"
+    res["pilot_unix"] = time.time()
+    res["hold_ack"] = pilot.set_mode(*HOLD[personality], px4=px4)
+    a.wait_for(lambda: a.json("status.json")["state"] == "pilot", 10, "the pilot state")
+    time.sleep(3.0)
+    res["mode_in_pilot"] = pilot.heartbeat()
+    res["status_pilot"] = a.json("status.json")
+    n = len(a.json("metrics.json"))
+    res["back_ack"] = pilot.set_mode(*BACK[personality], px4=px4)
+    a.wait_for(lambda: len(a.json("metrics.json")) >= n + 1, period_timeout, "a period after")
+    # SIGINT: the vehicle holds where it is
+    res["sigint_unix"] = time.time()
+    assert a.stop() == 0
+    time.sleep(2.0)
+    res["mode_after"] = pilot.heartbeat()
+    res["texts_after"] = pilot.texts(3.0)
+    res["status"] = a.json("status.json")
+    res["kinds"] = a.kinds()
+    res["events"] = a.json("events.json")
+    res["records"] = a.json("metrics.json")
+    res["log"] = a.output()
+
+
 @pytest.fixture(scope="module", params=["px4", "arducopter"])
 def story(request, tmp_path_factory):
     pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk 4.x native binding")
@@ -126,27 +153,9 @@ def story(request, tmp_path_factory):
         a = AgentProcess(d / "agent1", cfg, v["udp"])
         a.wait_for(lambda: len(a.json("metrics.json")) >= 1, 60, "one period")
         res["status_flying"] = a.json("status.json")
-        # a pilot takes it ...
+        # a pilot takes it, gives it back; SIGINT
         pilot = Pilot(v["serial1"], v["sysid"])
-        res["hold_ack"] = pilot.set_mode(*HOLD[personality], px4=personality == "px4")
-        a.wait_for(lambda: a.json("status.json")["state"] == "pilot", 10, "the pilot state")
-        time.sleep(3.0)
-        res["mode_in_pilot"] = pilot.heartbeat()
-        res["status_pilot"] = a.json("status.json")
-        n = len(a.json("metrics.json"))
-        # ... and gives it back
-        res["back_ack"] = pilot.set_mode(*BACK[personality], px4=personality == "px4")
-        a.wait_for(lambda: len(a.json("metrics.json")) >= n + 1, 60, "a period after")
-        # SIGINT: the vehicle holds where it is
-        assert a.stop() == 0
-        time.sleep(2.0)
-        res["mode_after"] = pilot.heartbeat()
-        res["texts_after"] = pilot.texts(3.0)
-        res["status"] = a.json("status.json")
-        res["kinds"] = a.kinds()
-        res["events"] = a.json("events.json")
-        res["records"] = a.json("metrics.json")
-        res["log"] = a.output()
+        takeover_and_stop(a, pilot, personality, res)
     finally:
         if pilot is not None:
             pilot.close()

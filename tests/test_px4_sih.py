@@ -33,14 +33,13 @@ from tests.test_autopilot import _track
 from tests.test_harness import HarnessProcess
 from tests.test_px4 import (
     ALT,
-    BACK,
     EPS,
-    HOLD,
     START,
     TIMING,
     M,
     Pilot,
     _name,
+    takeover_and_stop,
 )
 from tests.test_px4 import test_periods_with_probing_moves as _periods_with_probing_moves
 from tests.test_runtime import AgentProcess, agent_config, write_toml
@@ -123,27 +122,7 @@ def story(tmp_path_factory):
         res["status_flying"] = a.json("status.json")
         # a pilot takes it, through the harness's proxy of the GCS link ...
         pilot = Pilot(v["gcs"], v["sysid"])
-        res["pilot_unix"] = time.time()
-        res["hold_ack"] = pilot.set_mode(*HOLD["px4"], px4=True)
-        a.wait_for(lambda: a.json("status.json")["state"] == "pilot", 10, "the pilot state")
-        time.sleep(3.0)
-        res["mode_in_pilot"] = pilot.heartbeat()
-        res["status_pilot"] = a.json("status.json")
-        n = len(a.json("metrics.json"))
-        # ... and gives it back
-        res["back_ack"] = pilot.set_mode(*BACK["px4"], px4=True)
-        a.wait_for(lambda: len(a.json("metrics.json")) >= n + 1, 90, "a period after")
-        # SIGINT: the vehicle holds where it is
-        res["sigint_unix"] = time.time()
-        assert a.stop() == 0
-        time.sleep(2.0)
-        res["mode_after"] = pilot.heartbeat()
-        res["texts_after"] = pilot.texts(3.0)
-        res["status"] = a.json("status.json")
-        res["kinds"] = a.kinds()
-        res["events"] = a.json("events.json")
-        res["records"] = a.json("metrics.json")
-        res["log"] = a.output()
+        takeover_and_stop(a, pilot, "px4", res, period_timeout=90.0)
         # PX4's AUTO.LOITER brakes, overshoots and creeps back for several seconds
         time.sleep(6.0)
     finally:
