@@ -169,6 +169,24 @@ def _tail(path: Path, n: int = 8) -> str:
     return "\n    ".join(lines)
 
 
+async def stop_process(p: subprocess.Popen[Any] | None, timeout_s: float) -> int | None:
+    """End a process we started, by PID: SIGTERM, then SIGKILL after ``timeout_s``; its exit
+    status (None: never started)."""
+    if p is None:
+        return None
+    if p.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        while p.poll() is None and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        if p.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                p.kill()
+            await asyncio.to_thread(p.wait, 5)
+    return p.returncode
+
+
 class ArduPilotInstance:
     """One ``arducopter`` process: started, watched, connected to, stopped by PID."""
 
@@ -246,20 +264,7 @@ class ArduPilotInstance:
 
     async def stop(self) -> int | None:
         """SIGTERM, then SIGKILL after STOP_TIMEOUT_S; returns the exit status."""
-        p = self.proc
-        if p is None:
-            return None
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                p.send_signal(signal.SIGTERM)
-            deadline = time.monotonic() + STOP_TIMEOUT_S
-            while p.poll() is None and time.monotonic() < deadline:
-                await asyncio.sleep(0.05)
-            if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    p.kill()
-                await asyncio.to_thread(p.wait, 5)
-        return p.returncode
+        return await stop_process(self.proc, STOP_TIMEOUT_S)
 
 
 class _AutopilotProtocol(asyncio.Protocol):
@@ -281,6 +286,10 @@ class ProcessNode(VehicleNode):
     tlog: Any
     _task: asyncio.Task[None] | None = None
     _transport: Any = None
+
+    async def connect(self) -> None:
+        """Open the harness's own session with the started instance."""
+        raise NotImplementedError
 
     def flush(self) -> None:
         """Flush the tlogs."""
@@ -466,19 +475,12 @@ def build_nodes(harness: Any, defaults: list[Path]) -> list[VehicleNode]:
     return nodes
 
 
-async def start_ardupilot_nodes(harness: Any) -> list[VehicleNode]:
-    """Start every planned instance, connect to each, then open the proxy ports."""
-    cfg = harness.config
-    opts: ArduPilotOptions = cfg.ardupilot
-    if opts is None:
-        raise ArduPilotError("--autopilot arducopter needs ArduPilotOptions (the binary)")
-    defaults = [Path(p).resolve() for p in opts.defaults] or default_param_files(opts.binary)
-    for p in defaults:
-        if not p.is_file():
-            raise ArduPilotError(f"defaults file {p}: no such file")
-    nodes = build_nodes(harness, defaults)
-    harness.vehicles = nodes  # so that a failure below still stops what was started
-    real = [n for n in nodes if isinstance(n, ArduPilotNode)]
+async def start_process_nodes(harness: Any, nodes: list[VehicleNode]) -> list[VehicleNode]:
+    """Check the real instances' ports, start them, connect to each (all at once), then open
+    the proxy ports; ``harness.vehicles`` holds them first, so a failure still stops what was
+    started."""
+    harness.vehicles = nodes
+    real = [n for n in nodes if isinstance(n, ProcessNode)]
     for n in real:
         n.sitl.check_ports()
     for n in real:
@@ -491,3 +493,16 @@ async def start_ardupilot_nodes(harness: Any) -> list[VehicleNode]:
         for port in n.ports:
             await port.start()
     return nodes
+
+
+async def start_ardupilot_nodes(harness: Any) -> list[VehicleNode]:
+    """Start every planned instance, connect to each, then open the proxy ports."""
+    cfg = harness.config
+    opts: ArduPilotOptions = cfg.ardupilot
+    if opts is None:
+        raise ArduPilotError("--autopilot arducopter needs ArduPilotOptions (the binary)")
+    defaults = [Path(p).resolve() for p in opts.defaults] or default_param_files(opts.binary)
+    for p in defaults:
+        if not p.is_file():
+            raise ArduPilotError(f"defaults file {p}: no such file")
+    return await start_process_nodes(harness, build_nodes(harness, defaults))

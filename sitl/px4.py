@@ -44,7 +44,6 @@ import asyncio
 import contextlib
 import errno
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -55,7 +54,14 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from sitl.ardupilot import FixedNode, ProcessNode, _die_with_parent, _tail
+from sitl.ardupilot import (
+    FixedNode,
+    ProcessNode,
+    _die_with_parent,
+    _tail,
+    start_process_nodes,
+    stop_process,
+)
 from sitl.harness import HarnessError, VehicleNode, geodetic_enu, shared_enu
 from sitl.harness_net import FrameTap, LazyTlog, UdpPort, held_by
 from sitl.vehicle_geo import Geodetic
@@ -238,20 +244,7 @@ class Px4Instance:
 
     async def stop(self) -> int | None:
         """SIGTERM, then SIGKILL after STOP_TIMEOUT_S; returns the exit status."""
-        p = self.proc
-        if p is None:
-            return None
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                p.send_signal(signal.SIGTERM)
-            deadline = time.monotonic() + STOP_TIMEOUT_S
-            while p.poll() is None and time.monotonic() < deadline:
-                await asyncio.sleep(0.05)
-            if p.poll() is None:
-                with contextlib.suppress(ProcessLookupError):
-                    p.kill()
-                await asyncio.to_thread(p.wait, 5)
-        return p.returncode
+        return await stop_process(self.proc, STOP_TIMEOUT_S)
 
 
 class _GcsProtocol(asyncio.DatagramProtocol):
@@ -406,18 +399,4 @@ async def start_px4_nodes(harness: Any) -> list[VehicleNode]:
     if cfg.speedup != 1.0:
         raise Px4Error("PX4 SIH runs at wall-clock speed: --speedup must be 1 with "
                        "--autopilot px4")
-    nodes = build_nodes(harness)
-    harness.vehicles = nodes  # so that a failure below still stops what was started
-    real = [n for n in nodes if isinstance(n, Px4Node)]
-    for n in real:
-        n.sitl.check_ports()
-    for n in real:
-        n.sitl.start()
-    results = await asyncio.gather(*(n.connect() for n in real), return_exceptions=True)
-    for r in results:
-        if isinstance(r, BaseException):
-            raise r
-    for n in real:
-        for port in n.ports:
-            await port.start()
-    return nodes
+    return await start_process_nodes(harness, build_nodes(harness))
