@@ -284,12 +284,22 @@ class ProcessNode(VehicleNode):
 
     sitl: Any
     tlog: Any
+    mav: Any
     _task: asyncio.Task[None] | None = None
     _transport: Any = None
 
     async def connect(self) -> None:
         """Open the harness's own session with the started instance."""
         raise NotImplementedError
+
+    def _to_autopilot(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def _send(self, msg: Any) -> None:
+        """A message of the harness's own (its ``mav``) to the instance."""
+        frame = msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256   # as MAVLink.send() does; pack() alone not
+        self._to_autopilot(frame)
 
     def flush(self) -> None:
         """Flush the tlogs."""
@@ -367,11 +377,6 @@ class ArduPilotNode(ProcessNode):
             1e6 / POSITION_RATE_HZ, 0, 0, 0, 0, 0))
         self._last_request = time.monotonic()
         self.stream_requests += 1
-
-    def _send(self, msg: Any) -> None:
-        frame = msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256
-        self._to_autopilot(frame)
 
     # ---- data paths --------------------------------------------------------------------------
     def _to_autopilot(self, data: bytes) -> None:

@@ -312,11 +312,6 @@ class Px4Node(ProcessNode):
                                                  0, 0, 0))
             await asyncio.sleep(HEARTBEAT_S if self.heartbeats else KNOCK_S)
 
-    def _send(self, msg: Any) -> None:
-        frame = msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256
-        self._to_autopilot(frame)
-
     # ---- data paths --------------------------------------------------------------------------
     def _to_autopilot(self, data: bytes) -> None:
         t = self._transport
