@@ -70,7 +70,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import logging
 import math
 import os
@@ -97,6 +96,7 @@ from onboard.clock import ClockSource, FollowClock
 from onboard.mavio import MavPort
 from onboard.protocol import AGENT_STATES
 
+from .files import write_json_atomic
 from .link import KEY_LEN
 from .plan_io import ConfigError, _Reader, parse_config
 from .radio_power import SIK_TX_POWER_LEVELS_DBM
@@ -106,7 +106,6 @@ from .service import (
     AgentEntry,
     GcsConfig,
     GroundStation,
-    _json_safe,
     read_rows,
 )
 
@@ -537,15 +536,6 @@ class Endpoint:
                 if self.is_open else None, "opened": self.opened, "errors": self.errors,
                 "last_error": self.last_error, "bytes_in": self.bytes_in,
                 "bytes_out": self.bytes_out, "dropped_bytes": self.dropped}
-
-
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Strict JSON (non-finite numbers as null), replaced in one step: a reader never sees
-    half a file."""
-    text = json.dumps(_json_safe(data), indent=1, allow_nan=False) + "\n"
-    part = path.with_suffix(path.suffix + ".part")
-    part.write_text(text)
-    os.replace(part, path)
 
 
 # ---- the runtime -----------------------------------------------------------------------------

@@ -82,6 +82,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.protocol import AGENT_COMPID, Plan, PlanAck, ProtocolError, Route, XHat, decode_tunnel
 
+from .files import json_safe
 from .link import GcsLink
 from .plan_io import ConfigError, read_plan, write_plan
 from .planner import Flow, Node, Planner, PlanRequest, check_plan, link_mask
@@ -727,7 +728,7 @@ class GroundStation:
         path = self.run_dir / METRICS_FILE
         tmp = path.with_suffix(".json.tmp")
         try:
-            tmp.write_text(json.dumps(_json_safe(self.previous_records + self.records),
+            tmp.write_text(json.dumps(json_safe(self.previous_records + self.records),
                                       indent=1, allow_nan=False) + "\n")
             os.replace(tmp, path)
         except (OSError, ValueError) as e:
@@ -953,11 +954,3 @@ def _finite_or_none(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
-def _json_safe(v: Any) -> Any:
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {str(k): _json_safe(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_safe(x) for x in v]
-    return v

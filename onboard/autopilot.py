@@ -61,6 +61,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import CommandQueue, MavPort
+from onboard.mavsdk_util import mavsdk_url, route_mavsdk_logs
 from onboard.modes import is_commanded_mode, is_px4, mode_name
 from onboard.preflight import AutopilotSafety, px4_apply, px4_check, table_text
 
@@ -407,23 +408,6 @@ class MavlinkAutopilot(_ReadsVehicle):
 
 # ---------------------------------------------------------------------------------------------
 # MAVSDK
-def mavsdk_url(conn: str) -> str:
-    """A pymavlink connection string as MAVSDK's (``udpout:H:P`` -> ``udpout://H:P``, ...).
-
-    Serial ports: ``/dev/ttyUSB0:57600`` or ``/dev/ttyUSB0,57600`` -> ``serial:///dev/ttyUSB0:57600``.
-    """
-    if "://" in conn:
-        return conn
-    for pym, sdk in (("udpout:", "udpout://"), ("udpin:", "udpin://"), ("udp:", "udpin://"),
-                     ("tcpin:", "tcpin://"), ("tcp:", "tcpout://")):
-        if conn.startswith(pym):
-            return sdk + conn[len(pym):]
-    dev, _, baud = conn.replace(",", ":").rpartition(":")
-    if dev and baud.isdigit():
-        return f"serial://{dev}:{baud}"
-    return f"serial://{conn}:57600"
-
-
 @dataclass
 class MavsdkOptions:
     """Timing of the MAVSDK bring-up (wall seconds)."""
@@ -512,24 +496,6 @@ def amsl_target(origin: Geodetic, home: Geodetic, east: float, north: float, alt
     its estimator's reference altitude; docs/design.md, "Altitude frames")."""
     g = ned_to_geodetic(origin, north, east, 0.0)
     return Geodetic(g.lat, g.lon, home.alt + alt)
-
-
-_mavsdk_log = logging.getLogger("mavsdk")
-
-
-def route_mavsdk_logs() -> None:
-    """MAVSDK's own log lines into Python's logging (logger ``mavsdk``), instead of coloured
-    lines on stdout."""
-    from mavsdk import LogLevel, log_subscribe
-
-    levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO,
-              LogLevel.WARN: logging.WARNING, LogLevel.ERROR: logging.ERROR}
-
-    def handler(level: Any, message: str, file: str | None, line: int) -> bool:
-        _mavsdk_log.log(levels.get(level, logging.INFO), "%s", message)
-        return True   # (handled: not printed again)
-
-    log_subscribe(handler)
 
 
 async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink: EventSink,

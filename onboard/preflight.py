@@ -258,7 +258,7 @@ async def check_mavsdk(conn: str, safety: AutopilotSafety,
     from mavsdk.asyncio.plugins.param import ParamAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-    from onboard.autopilot import mavsdk_url, route_mavsdk_logs
+    from onboard.mavsdk_util import mavsdk_url, route_mavsdk_logs
 
     route_mavsdk_logs()
     cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)

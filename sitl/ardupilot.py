@@ -58,8 +58,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from sitl.harness import PORT_STRIDE, HarnessError, VehicleNode, geodetic_enu, shared_enu
 from sitl.harness_net import FrameTap, LazyTlog, TcpPort, UdpPort, held_by, probe_tcp_port
+from sitl.harness_node import PORT_STRIDE, HarnessError, VehicleNode, geodetic_enu, shared_enu
 from sitl.vehicle_geo import Geodetic
 
 M = mavlink2

@@ -11,17 +11,12 @@ import json
 import logging
 import sys
 from collections.abc import Sequence
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from sitl.outputs import default_run_dir
+
 log = logging.getLogger("mavswarm")
-
-
-def default_run_dir(command: str, root: str | Path = "runs") -> Path:
-    """``runs/<command>-<UTC time>``, the default place a run writes its outputs."""
-    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
-    return Path(root) / f"{command}-{stamp}"
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

@@ -69,9 +69,15 @@ from typing import Any
 import numpy as np
 
 from radio_sim.sik import SikLink
-from sitl.harness_net import Clock, PortInUseError, ServedPort, TcpPort, Timer, UdpPort
+from sitl.harness_net import Clock, PortInUseError, TcpPort, Timer, UdpPort
+from sitl.harness_node import (
+    PORT_STRIDE,
+    HarnessError,
+    VehicleNode,
+    shared_enu,
+    split_frames,
+)
 from sitl.vehicle import REALISTIC_WARMUP, SimVehicle, VehicleConfig, Warmup
-from sitl.vehicle_geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from sitl.vehicle_params import STREAM_NAMES, stream_param_name
 from sitl.vehicle_px4 import PERSONALITIES, make_vehicle
 
@@ -88,7 +94,6 @@ DEFAULT_LINK_BASE = 15600
 TCP_SERIAL_OFFSETS = (0, 2, 3)
 #: Serial port of the simulated vehicle behind the UDP GCS port.
 UDP_SERIAL = 3
-PORT_STRIDE = 10
 #: PX4 SITL's offboard link of instance i: local UDP port 14580 + i, partner 14540 + i.
 PX4_UDP_BASE = 14580
 PX4_REMOTE_BASE = 14540
@@ -131,8 +136,7 @@ class HarnessConfig:
     px4_sitl: Any = None
 
 
-class HarnessError(RuntimeError):
-    """The harness cannot start; the message says why and what to change."""
+
 
 
 def port_layout(n_vehicles: int, n_links: int, cfg: HarnessConfig) -> dict[str, list[Any]]:
@@ -161,78 +165,6 @@ def port_layout(n_vehicles: int, n_links: int, cfg: HarnessConfig) -> dict[str, 
                                f"--link-base apart (vehicles use udp_base + 10k, links "
                                f"link_base + 2j)")
     return {"vehicles": vehicles, "links": links}
-
-
-def shared_enu(origin: Geodetic, home: Geodetic, ned: tuple[float, float, float]
-               ) -> tuple[float, float, float]:
-    """A position given north/east/down of ``home`` as east/north/up of ``origin``."""
-    g = ned_to_geodetic(home, *ned)
-    n, e, d = geodetic_to_ned(origin, g.lat, g.lon, g.alt)
-    return e, n, -d
-
-
-def geodetic_enu(origin: Geodetic, lat: float, lon: float, alt: float
-                 ) -> tuple[float, float, float]:
-    """A geodetic point as east/north/up of ``origin``."""
-    n, e, d = geodetic_to_ned(origin, lat, lon, alt)
-    return e, n, -d
-
-
-class VehicleNode:
-    """What the harness needs of one vehicle, simulated or real: ports and a position."""
-
-    spec: Any
-    index: int
-    ports: list[ServedPort]
-
-    def position_enu(self) -> tuple[float, float, float]:
-        """True (or reported) position, east/north/up of the scenario origin, m."""
-        raise NotImplementedError
-
-    async def start(self) -> None:
-        """Bring the vehicle up and listen on its ports."""
-        for p in self.ports:
-            await p.start()
-
-    def endpoint(self) -> dict[str, Any]:
-        """This vehicle's entry in the endpoints file."""
-        raise NotImplementedError
-
-    async def close(self) -> None:
-        """Stop serving; end whatever was started."""
-        for p in self.ports:
-            p.close()
-
-    def flush(self) -> None:
-        """Flush the tlogs."""
-        for p in self.ports:
-            if p.tlog is not None:
-                p.tlog.flush()
-
-    def summary(self) -> dict[str, Any]:
-        """Counters for ``harness.json``."""
-        return {p.name: {"port": p.port, "bytes_in": p.bytes_in, "bytes_out": p.bytes_out,
-                         "frames_in": p.tap_in.frames, "frames_out": p.tap_out.frames}
-                for p in self.ports}
-
-
-def split_frames(data: bytes) -> list[bytes] | None:
-    """Whole MAVLink frames of a core's output by their headers; None if it is not that."""
-    frames = []
-    i, n = 0, len(data)
-    while i < n:
-        magic = data[i]
-        if magic == 0xFD and i + 3 <= n:
-            size = 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
-        elif magic == 0xFE and i + 2 <= n:
-            size = 8 + data[i + 1]
-        else:
-            return None
-        if i + size > n:
-            return None
-        frames.append(data[i:i + size])
-        i += size
-    return frames
 
 
 class SimVehicleNode(VehicleNode):
@@ -653,7 +585,7 @@ def _announce(h: Harness) -> None:
 def config_from_args(args: Any, scenario: Any = None) -> HarnessConfig:
     """A ``HarnessConfig`` from the parsed ``mavswarm sitl`` arguments (and the scenario,
     whose ``personality`` is the default of ``--personality``)."""
-    from sitl.cli import default_run_dir
+    from sitl.outputs import default_run_dir
 
     out = Path(args.out) if args.out else default_run_dir("sitl")
     ap = None

@@ -62,8 +62,8 @@ from sitl.ardupilot import (
     start_process_nodes,
     stop_process,
 )
-from sitl.harness import HarnessError, VehicleNode, geodetic_enu, shared_enu
 from sitl.harness_net import FrameTap, LazyTlog, UdpPort, held_by
+from sitl.harness_node import HarnessError, VehicleNode, geodetic_enu, shared_enu
 from sitl.vehicle_geo import Geodetic
 
 M = mavlink2

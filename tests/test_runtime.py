@@ -18,8 +18,8 @@ from typing import Any
 
 import pytest
 
-from onboard.autopilot import mavsdk_url
 from onboard.config import ConfigError, load_agent_config, parse_agent_config
+from onboard.mavsdk_util import mavsdk_url
 from onboard.runtime import AgentRuntime, AgentStartError, split_serial
 from tests.conftest import stop_process
 from tests.test_harness import REPO, HarnessProcess
@@ -260,7 +260,8 @@ def test_agent_command_never_loads_the_simulator():
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "['sitl', 'sitl.cli']"
+    # (sitl.outputs: the run directory's name, standard library only)
+    assert r.stdout.strip() == "['sitl', 'sitl.cli', 'sitl.outputs']"
 
 
 def test_connection_strings():
