@@ -20,6 +20,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -102,6 +103,17 @@ class Pilot:
         self.m.close()
 
 
+def story_agent(d: Path, origin: dict, conn: str, lead_s: float) -> AgentProcess:
+    """The stories' agent (MAVSDK backend, with a workspace: PX4's fence is set too) on
+    ``conn``, its period 0 ``lead_s`` from now."""
+    cfg = write_toml(d / "agent1.toml", agent_config(
+        1, origin, mission_start=time.time() + lead_s, timing=TIMING,
+        flight={"altitude_m": ALT, "start": list(START)}, algorithm={"eps": EPS},
+        workspace={"polygon": [[-40, -40], [80, -40], [80, 60], [-40, 60]]},
+        autopilot={"backend": "mavsdk"}))
+    return AgentProcess(d / "agent1", cfg, conn)
+
+
 def takeover_and_stop(a: AgentProcess, pilot: Pilot, personality: str, res: dict,
                       period_timeout: float = 60.0) -> None:
     """The story after the first period, into ``res``: a pilot takes the vehicle, the agent
@@ -145,12 +157,7 @@ def story(request, tmp_path_factory):
         ep = h.endpoints
         v = ep["vehicles"][0]
         res["origin"] = ep["origin"]
-        cfg = write_toml(d / "agent1.toml", agent_config(
-            1, ep["origin"], mission_start=time.time() + 20.0, timing=TIMING,
-            flight={"altitude_m": ALT, "start": list(START)}, algorithm={"eps": EPS},
-            workspace={"polygon": [[-40, -40], [80, -40], [80, 60], [-40, 60]]},
-            autopilot={"backend": "mavsdk"}))
-        a = AgentProcess(d / "agent1", cfg, v["udp"])
+        a = story_agent(d, ep["origin"], v["udp"], lead_s=20.0)
         a.wait_for(lambda: len(a.json("metrics.json")) >= 1, 60, "one period")
         res["status_flying"] = a.json("status.json")
         # a pilot takes it, gives it back; SIGINT

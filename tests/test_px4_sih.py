@@ -33,16 +33,14 @@ from tests.test_autopilot import _track
 from tests.test_harness import HarnessProcess
 from tests.test_px4 import (
     ALT,
-    EPS,
     START,
-    TIMING,
     M,
     Pilot,
     _name,
+    story_agent,
     takeover_and_stop,
 )
 from tests.test_px4 import test_periods_with_probing_moves as _periods_with_probing_moves
-from tests.test_runtime import AgentProcess, agent_config, write_toml
 
 PX4_DIR = os.environ.get(ENV_DIR)
 real_px4 = pytest.mark.skipif(not PX4_DIR, reason=f"needs a PX4 SITL build (${ENV_DIR})")
@@ -111,12 +109,7 @@ def story(tmp_path_factory):
         v = ep["vehicles"][0]
         res["endpoint"] = v
         res["origin"] = ep["origin"]
-        cfg = write_toml(d / "agent1.toml", agent_config(
-            1, ep["origin"], mission_start=time.time() + 30.0, timing=TIMING,
-            flight={"altitude_m": ALT, "start": list(START)}, algorithm={"eps": EPS},
-            workspace={"polygon": [[-40, -40], [80, -40], [80, 60], [-40, 60]]},
-            autopilot={"backend": "mavsdk"}))
-        a = AgentProcess(d / "agent1", cfg, v["udp"])
+        a = story_agent(d, ep["origin"], v["udp"], lead_s=30.0)
         a.wait_for(lambda: len(a.json("metrics.json")) >= 1, 120, "one period")
         res["first_period_s"] = time.monotonic() - t0
         res["status_flying"] = a.json("status.json")
