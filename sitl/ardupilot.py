@@ -288,6 +288,22 @@ class ProcessNode(VehicleNode):
     _task: asyncio.Task[None] | None = None
     _transport: Any = None
 
+    def __init__(self, harness: Any, spec: Any, instance: int) -> None:
+        """What every real instance's node has: its place, home, the tlog of the harness's
+        own session with it (both directions), its MAVLink identity, its counters."""
+        self.h = harness
+        self.spec = spec
+        self.index = instance
+        self.home = harness.scenario.home_of(spec.id)
+        self.tlog = LazyTlog(harness.config.out / f"vehicle{spec.id}-autopilot.tlog",
+                             harness.clock)
+        self.tap_in = FrameTap(self.tlog.write)   # instance -> harness
+        self.tap_out = FrameTap(self.tlog.write)  # harness and clients -> instance
+        self.mav = M.MAVLink(None, srcSystem=HARNESS_SYSID, srcComponent=HARNESS_COMPID)
+        self.heartbeats = 0
+        self.positions = 0
+        self._task = None
+
     async def connect(self) -> None:
         """Open the harness's own session with the started instance."""
         raise NotImplementedError
@@ -324,17 +340,12 @@ class ArduPilotNode(ProcessNode):
     """One ArduPilot SITL instance, its SERIAL0 session and the proxy ports in front of it."""
 
     def __init__(self, harness: Any, plan: PlannedInstance, ports: list[int]) -> None:
-        self.h = harness
-        spec = self.spec = plan.spec
-        self.index = plan.instance
+        super().__init__(harness, plan.spec, plan.instance)
+        spec = plan.spec
         cfg = harness.config
-        self.home = harness.scenario.home_of(spec.id)
         self.sitl = ArduPilotInstance(cfg.ardupilot, plan.instance, plan.workdir, plan.cmd,
                                       cfg.host)
         clock = harness.clock
-        self.tlog = LazyTlog(cfg.out / f"vehicle{spec.id}-autopilot.tlog", clock)
-        self.tap_in = FrameTap(self.tlog.write)   # instance -> harness
-        self.tap_out = FrameTap(self.tlog.write)  # harness and clients -> instance
         self.ports = [
             TcpPort(f"vehicle{spec.id}-tcp", cfg.host, ports[0], clock,
                     cfg.out / f"vehicle{spec.id}-tcp.tlog", self._to_autopilot,
@@ -343,15 +354,11 @@ class ArduPilotNode(ProcessNode):
                     cfg.out / f"vehicle{spec.id}-udp.tlog", self._to_autopilot,
                     what=f"vehicle {spec.id} UDP proxy"),
         ]
-        self.mav = M.MAVLink(None, srcSystem=HARNESS_SYSID, srcComponent=HARNESS_COMPID)
         self._transport: asyncio.Transport | None = None
         self._enu = (spec.east_m, spec.north_m, 0.0)
         self._last_position = -1e9
         self._last_request = -1e9
-        self.heartbeats = 0
-        self.positions = 0
         self.stream_requests = 0
-        self._task: asyncio.Task[None] | None = None
 
     # ---- bring-up ----------------------------------------------------------------------------
     async def connect(self) -> None:

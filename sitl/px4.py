@@ -55,6 +55,8 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from sitl.ardupilot import (
+    HARNESS_COMPID,
+    HARNESS_SYSID,
     FixedNode,
     ProcessNode,
     _die_with_parent,
@@ -62,7 +64,7 @@ from sitl.ardupilot import (
     start_process_nodes,
     stop_process,
 )
-from sitl.harness_net import FrameTap, LazyTlog, UdpPort, held_by
+from sitl.harness_net import UdpPort, held_by
 from sitl.harness_node import HarnessError, VehicleNode, geodetic_enu, shared_enu
 from sitl.vehicle_geo import Geodetic
 
@@ -81,8 +83,6 @@ STOP_TIMEOUT_S = 5.0
 HEARTBEAT_S = 1.0
 #: Before PX4's first answer the harness knocks more often (it binds ~1 s after its start).
 KNOCK_S = 0.25
-HARNESS_SYSID = 255
-HARNESS_COMPID = 240
 
 
 class Px4Error(HarnessError):
@@ -263,28 +263,18 @@ class Px4Node(ProcessNode):
     """One PX4 SITL instance, the harness's GCS session with it and the proxy of that session."""
 
     def __init__(self, harness: Any, plan: PlannedPx4, ports: list[int]) -> None:
-        self.h = harness
-        spec = self.spec = plan.spec
-        self.index = plan.instance
+        super().__init__(harness, plan.spec, plan.instance)
+        spec = plan.spec
         cfg = harness.config
-        self.home = harness.scenario.home_of(spec.id)
         self.sitl = Px4Instance(cfg.px4_sitl, plan)
         self.gcs_port = GCS_LOCAL_BASE + plan.instance
         self.onboard_port = ONBOARD_LOCAL_BASE + plan.instance
-        clock = harness.clock
-        self.tlog = LazyTlog(cfg.out / f"vehicle{spec.id}-autopilot.tlog", clock)
-        self.tap_in = FrameTap(self.tlog.write)   # instance -> harness
-        self.tap_out = FrameTap(self.tlog.write)  # harness and clients -> instance
-        self.ports = [UdpPort(f"vehicle{spec.id}-gcs", cfg.host, ports[3], clock,
+        self.ports = [UdpPort(f"vehicle{spec.id}-gcs", cfg.host, ports[3], harness.clock,
                               cfg.out / f"vehicle{spec.id}-gcs.tlog", self._to_autopilot,
                               what=f"vehicle {spec.id} GCS proxy")]
-        self.mav = M.MAVLink(None, srcSystem=HARNESS_SYSID, srcComponent=HARNESS_COMPID)
         self._transport: asyncio.DatagramTransport | None = None
         self._enu = shared_enu(harness.scenario.origin, self.home, (0.0, 0.0, 0.0))
-        self.heartbeats = 0
-        self.positions = 0
         self._first_heartbeat = asyncio.Event()
-        self._task: asyncio.Task[None] | None = None
 
     # ---- bring-up ----------------------------------------------------------------------------
     async def connect(self) -> None:

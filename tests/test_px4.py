@@ -177,13 +177,29 @@ def _name(hb) -> str:
     return mode_name(hb.autopilot, hb.custom_mode)
 
 
-def test_bringup_reaches_the_altitude_and_a_stale_heartbeat_is_no_pilot(story):
-    kinds = story["kinds"]
+def check_bringup_order(kinds: list[str]) -> None:
+    """Armed, taken off, at the start, a period; no pilot before the one the story made."""
     i_ready = kinds.index("state to_start -> ready")
     assert "armed" in kinds and i_ready > kinds.index("state bringup -> to_start")
-    # no pilot before the one the test made
     first_pilot = next(i for i, k in enumerate(kinds) if k.endswith("-> pilot"))
     assert first_pilot > kinds.index("state ready -> period"), kinds
+
+
+def check_px4_preflight(story: dict) -> None:
+    """PX4's own fence (the workspace + 10 m) and failsafe were set and read back before the
+    agent armed, and the offboard switch was confirmed."""
+    st = story["status_flying"]
+    assert st["autopilot_type"] == M.MAV_AUTOPILOT_PX4
+    assert st["mavsdk"]["mode_confirmed"]
+    rows = {r["item"]: r for r in st["preflight"]}
+    assert all(r["ok"] for r in rows.values()), rows
+    assert rows["geofence"]["got"] == "same" and rows["GF_ACTION"]["got"] == "3"
+    assert rows["COM_OBL_RC_ACT"]["got"] == "5"
+    assert "not arming" not in story["log"]
+
+
+def test_bringup_reaches_the_altitude_and_a_stale_heartbeat_is_no_pilot(story):
+    check_bringup_order(story["kinds"])
     st = story["status_flying"]
     assert abs(st["rel_alt"] - ALT) < 0.5, st["rel_alt"]
     track = story["track"]
@@ -192,13 +208,7 @@ def test_bringup_reaches_the_altitude_and_a_stale_heartbeat_is_no_pilot(story):
     assert at_start.size and np.all(np.abs(track[at_start[0]:, 2] - ALT) < 0.5), \
         track[at_start[0]:, 2].min()
     if story["personality"] == "px4":
-        assert st["autopilot_type"] == M.MAV_AUTOPILOT_PX4
-        assert st["mavsdk"]["mode_confirmed"]
-        # PX4's own fence (the workspace + 10 m) and failsafe were set and read back first
-        rows = {r["item"]: r for r in st["preflight"]}
-        assert all(r["ok"] for r in rows.values()), rows
-        assert rows["geofence"]["got"] == "same" and rows["GF_ACTION"]["got"] == "3"
-        assert "not arming" not in story["log"]
+        check_px4_preflight(story)
 
 
 def test_periods_with_probing_moves(story):

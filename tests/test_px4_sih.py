@@ -37,6 +37,8 @@ from tests.test_px4 import (
     M,
     Pilot,
     _name,
+    check_bringup_order,
+    check_px4_preflight,
     story_agent,
     takeover_and_stop,
 )
@@ -145,18 +147,10 @@ def test_the_harness_serves_real_px4(story):
 
 @real_px4
 def test_bringup_reaches_the_altitude(story):
-    kinds = story["kinds"]
-    i_ready = kinds.index("state to_start -> ready")
-    assert "armed" in kinds and i_ready > kinds.index("state bringup -> to_start")
-    first_pilot = next(i for i, k in enumerate(kinds) if k.endswith("-> pilot"))
-    assert first_pilot > kinds.index("state ready -> period"), kinds
+    check_bringup_order(story["kinds"])
+    check_px4_preflight(story)
     st = story["status_flying"]
-    assert st["mavsdk"]["mode_confirmed"]
     assert abs(st["rel_alt"] - ALT) < 0.5, st["rel_alt"]
-    # PX4's own geofence (the workspace + 10 m) and failsafe were set and read back first
-    rows = {r["item"]: r for r in st["preflight"]}
-    assert all(r["ok"] for r in rows.values()), rows
-    assert rows["geofence"]["got"] == "same" and rows["COM_OBL_RC_ACT"]["got"] == "5"
     # The agent flies AMSL setpoints from the home it latched after arming; PX4 SIH moves its
     # HOME_POSITION (and relative_alt with it) by up to ~2 m for 120 s after takeoff
     # (docs/design.md, "Autopilots"), so the height is judged AMSL, above that latched home: from
