@@ -285,6 +285,7 @@ class ProcessNode(VehicleNode):
     sitl: Any
     tlog: Any
     mav: Any
+    _enu: tuple[float, float, float]
     _task: asyncio.Task[None] | None = None
     _transport: Any = None
 
@@ -310,6 +311,38 @@ class ProcessNode(VehicleNode):
 
     def _to_autopilot(self, data: bytes) -> None:
         raise NotImplementedError
+
+    def _on_heartbeat(self) -> None:
+        """The instance's heartbeat came (before it is counted)."""
+
+    def _on_position(self) -> None:
+        """A position of the instance came (before it is counted)."""
+
+    def _from_autopilot(self, data: bytes) -> None:
+        """The instance's frames: its heartbeats and positions read, every frame but the
+        answers to the harness's own requests sent on to the proxy ports' clients."""
+        frames = []
+        for m in self.tap_in.feed(data):
+            kind = m.get_type()
+            if m.get_srcSystem() == self.spec.sysid:
+                if kind == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    self._on_heartbeat()
+                    self.heartbeats += 1
+                elif kind == "GLOBAL_POSITION_INT" and (m.lat or m.lon):
+                    self._enu = geodetic_enu(self.h.scenario.origin, m.lat * 1e-7,
+                                             m.lon * 1e-7, m.alt * 1e-3)
+                    self._on_position()
+                    self.positions += 1
+            if (kind == "COMMAND_ACK" and m.target_system == HARNESS_SYSID
+                    and m.target_component == HARNESS_COMPID):
+                continue  # the answer to the harness's own request
+            frames.append(bytes(m.get_msgbuf()))
+        for p in self.ports:
+            p.send_frames(frames)
+
+    def position_enu(self) -> tuple[float, float, float]:
+        """The last position the instance reported, in the shared frame."""
+        return self._enu
 
     def _send(self, msg: Any) -> None:
         """A message of the harness's own (its ``mav``) to the instance."""
@@ -393,27 +426,12 @@ class ArduPilotNode(ProcessNode):
         self.tap_out.feed(data)
         t.write(data)
 
-    def _from_autopilot(self, data: bytes) -> None:
-        msgs = self.tap_in.feed(data)
-        frames = []
-        for m in msgs:
-            kind = m.get_type()
-            if m.get_srcSystem() == self.spec.sysid:
-                if kind == "HEARTBEAT" and m.get_srcComponent() == 1:
-                    if not self.heartbeats:
-                        self.request_streams()
-                    self.heartbeats += 1
-                elif kind == "GLOBAL_POSITION_INT" and (m.lat or m.lon):
-                    self._enu = geodetic_enu(self.h.scenario.origin, m.lat * 1e-7,
-                                             m.lon * 1e-7, m.alt * 1e-3)
-                    self._last_position = time.monotonic()
-                    self.positions += 1
-            if (kind == "COMMAND_ACK" and m.target_system == HARNESS_SYSID
-                    and m.target_component == HARNESS_COMPID):
-                continue  # the answer to the harness's own request
-            frames.append(bytes(m.get_msgbuf()))
-        for p in self.ports:
-            p.send_frames(frames)
+    def _on_heartbeat(self) -> None:
+        if not self.heartbeats:
+            self.request_streams()
+
+    def _on_position(self) -> None:
+        self._last_position = time.monotonic()
 
     def _autopilot_lost(self) -> None:
         self._transport = None
@@ -422,10 +440,6 @@ class ArduPilotNode(ProcessNode):
                                f"(see {self.sitl.stdout_path})")
 
     # ---- VehicleNode -------------------------------------------------------------------------
-    def position_enu(self) -> tuple[float, float, float]:
-        """The last position the instance reported, in the shared frame."""
-        return self._enu
-
     def endpoint(self) -> dict[str, Any]:
         """Proxy ports, plus the instance's own free serial ports."""
         s0 = self.sitl.serial0

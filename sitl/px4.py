@@ -55,8 +55,6 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from sitl.ardupilot import (
-    HARNESS_COMPID,
-    HARNESS_SYSID,
     FixedNode,
     ProcessNode,
     _die_with_parent,
@@ -65,7 +63,7 @@ from sitl.ardupilot import (
     stop_process,
 )
 from sitl.harness_net import UdpPort, held_by
-from sitl.harness_node import HarnessError, VehicleNode, geodetic_enu, shared_enu
+from sitl.harness_node import HarnessError, VehicleNode, shared_enu
 from sitl.vehicle_geo import Geodetic
 
 M = mavlink2
@@ -310,30 +308,10 @@ class Px4Node(ProcessNode):
         self.tap_out.feed(data)
         t.sendto(data, ("127.0.0.1", self.gcs_port))
 
-    def _from_autopilot(self, data: bytes) -> None:
-        frames = []
-        for m in self.tap_in.feed(data):
-            kind = m.get_type()
-            if m.get_srcSystem() == self.spec.sysid:
-                if kind == "HEARTBEAT" and m.get_srcComponent() == 1:
-                    self.heartbeats += 1
-                    self._first_heartbeat.set()
-                elif kind == "GLOBAL_POSITION_INT" and (m.lat or m.lon):
-                    self._enu = geodetic_enu(self.h.scenario.origin, m.lat * 1e-7,
-                                             m.lon * 1e-7, m.alt * 1e-3)
-                    self.positions += 1
-            if (kind == "COMMAND_ACK" and m.target_system == HARNESS_SYSID
-                    and m.target_component == HARNESS_COMPID):
-                continue  # the answer to the harness's own request
-            frames.append(bytes(m.get_msgbuf()))
-        for p in self.ports:
-            p.send_frames(frames)
+    def _on_heartbeat(self) -> None:
+        self._first_heartbeat.set()
 
     # ---- VehicleNode -------------------------------------------------------------------------
-    def position_enu(self) -> tuple[float, float, float]:
-        """The last position the instance reported, in the shared frame."""
-        return self._enu
-
     def endpoint(self) -> dict[str, Any]:
         """PX4's own onboard link for the agent, the harness's GCS proxy for anyone else."""
         return {"id": self.spec.id, "sysid": self.spec.sysid, "fixed": self.spec.fixed,
