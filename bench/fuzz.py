@@ -3,7 +3,7 @@
 For each target, ``--inputs`` hostile inputs (random bytes, truncated, bit-flipped, wrong-CRC,
 oversize and lying-length MAVLink 2/1 frames, frames split across reads, valid frames with
 absurd values; on signed targets also unsigned, wrong-key, replayed and forged-source frames)
-interleaved with valid traffic, checked after every ``--batch`` inputs (``sitl.fuzz.run``):
+interleaved with valid traffic, checked after every ``--batch`` inputs (``tests.fuzz.common.run``):
 
 - ``inputs``, ``inputs_per_s``, ``seconds``;
 - ``rejected_total`` and ``rejected`` (the target's own counters), ``logged_warnings``;
@@ -17,10 +17,10 @@ interleaved with valid traffic, checked after every ``--batch`` inputs (``sitl.f
 - ``baseline`` (agent targets): the health of the same rig, seed and number of steps run
   without hostile input, in the same bench run;
 - ``checks``: every figure ``all_ok`` requires, each ``{"value", "bound", "op", "ok"}``
-  (``sitl.fuzz.checks``, the same the tests apply): no exception; every probe answered within
-  two valid frames and at most one valid frame of the rigs' own traffic lost per 10,000 inputs
-  (and one), which only a false frame passing the 16-bit CRC by chance can cost
-  (``sitl.fuzz.PROBE_FRAMES``); every size under its cap; resident growth under 64 MiB and
+  (``tests.fuzz.common.checks``, the same the tests apply): no exception; every probe answered
+  within two valid frames and at most one valid frame of the rigs' own traffic lost per 10,000
+  inputs (and one), which only a false frame passing the 16-bit CRC by chance can cost
+  (``tests.fuzz.common.PROBE_FRAMES``); every size under its cap; resident growth under 64 MiB and
   traced growth under 8 MiB; the agent's periods at least the baseline's less one and its
   Floodmin-complete periods at least 90% of the baseline's, in a period or ready, the vehicle
   still GUIDED; every serial port of the vehicle answering every probe; the station projecting
@@ -56,9 +56,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+# the fuzzing lives in the tests (not installed): the repository root makes them importable
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from _common import machine
 
-from sitl import fuzz
+from tests.fuzz.targets import TARGETS, evaluate
 
 KEYS = ("inputs", "inputs_per_s", "seconds", "exceptions", "rejected_total", "rejected",
         "logged_warnings", "rss_growth_bytes", "probes", "probe_failures", "max_probe_frames",
@@ -68,7 +70,7 @@ KEYS = ("inputs", "inputs_per_s", "seconds", "exceptions", "rejected_total", "re
 def bench_target(name: str, n: int, n_traced: int, seed: int, batch: int
                  ) -> dict[str, object]:
     """One target's figures, its baseline's health and its checks."""
-    v = fuzz.evaluate(name, n, seed, batch, trace_inputs=n_traced)
+    v = evaluate(name, n, seed, batch, trace_inputs=n_traced)
     d = v.report.as_dict()
     out: dict[str, object] = {k: d[k] for k in KEYS}
     if v.baseline is not None:
@@ -89,7 +91,7 @@ def main() -> None:
     ap.add_argument("--inputs", type=int, default=100_000)
     ap.add_argument("--batch", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--targets", default=",".join(fuzz.TARGETS))
+    ap.add_argument("--targets", default=",".join(TARGETS))
     ap.add_argument("--trace-inputs", type=int, default=10_000,
                     help="inputs of the traced run (0: none)")
     ap.add_argument("--quick", action="store_true", help="5000 inputs, 1000 traced")

@@ -1,7 +1,7 @@
 """Hostile input into the agent, the ground-station service, the simulated vehicle, and what
 the station and the agent decode and load.
 
-The seeded runs of ``sitl.fuzz`` (3000 inputs per target here, signed and unsigned; 20,000 for
+The seeded runs of ``tests.fuzz`` (3000 inputs per target here, signed and unsigned; 20,000 for
 the agent in the slow tests; ``bench/fuzz.py`` runs 100,000), each held to the checks the bench
 applies and, for the agent, to an unfuzzed run of the same rig and seed; hypothesis properties
 of the decoders and of the planner's configuration and plan-file loaders; then one regression
@@ -34,8 +34,24 @@ from onboard.agent import AUTOPILOT, EVENTS, Agent, AgentConfig
 from onboard.geo import Geodetic
 from onboard.mavio import MavPort
 from onboard.rssi import SIK_COMPID, SIK_SYSID
-from sitl import fuzz
 from sitl.vehicle import SimVehicle, VehicleConfig
+from tests.fuzz.agent_rig import AgentRig
+from tests.fuzz.common import (
+    MAX_FRAME,
+    TRACED_GROWTH_BOUND,
+    Check,
+    Input,
+    LogCounter,
+    Report,
+    checks,
+    failed,
+    lost_bound,
+    run,
+)
+from tests.fuzz.frames import I32_MIN, Encoder, Hostile, SignedPeers
+from tests.fuzz.gcs_rig import GCS_LINK_REFUSED, GcsRig
+from tests.fuzz.targets import WARMUP_TICKS, evaluate, fuzz_target
+from tests.fuzz.vehicle_rig import VehicleRig
 
 M = mavlink2
 N = 3000        # hostile inputs per target in the default run
@@ -44,35 +60,35 @@ SEED = 20261214
 INVALID_KINDS = ("random", "truncated", "bit_flipped", "wrong_crc", "length_lie", "unknown_id")
 
 
-def _invalid_inputs(rep: fuzz.Report) -> int:
+def _invalid_inputs(rep: Report) -> int:
     return sum(rep.kinds.get(k, 0) for k in INVALID_KINDS)
 
 
 # ---------------------------------------------------------------------------------------------
-# The seeded runs: each must pass the checks bench/fuzz.py applies (sitl.fuzz.checks)
-def _common(rig, rep: fuzz.Report, base: fuzz.Report | None = None) -> None:
+# The seeded runs: each must pass the checks bench/fuzz.py applies (tests.fuzz.common.checks)
+def _common(rig, rep: Report, base: Report | None = None) -> None:
     assert rep.inputs == N
     assert rep.exceptions == 0, [f.__dict__ for f in rep.failures[:3]]
     # every probe answered by its first valid frame (or, after a chance CRC match, the next),
     # nothing valid lost but to those, sizes under their caps, the rig's health figures
-    cs = fuzz.checks(rig, rep, base)
-    assert not fuzz.failed(cs), (fuzz.failed(cs), rep.failures[:3])
+    cs = checks(rig, rep, base)
+    assert not failed(cs), (failed(cs), rep.failures[:3])
     assert cs["probes"].value >= N // 500
     assert rep.logged_warnings > 0
     assert all(rep.kinds.get(k, 0) > 0 for k in INVALID_KINDS), rep.kinds
 
 
-def _agent_runs(signed: bool) -> tuple[fuzz.AgentRig, fuzz.Report, fuzz.Report]:
+def _agent_runs(signed: bool) -> tuple[AgentRig, Report, Report]:
     """A fuzzed run, and the unfuzzed run of the same rig, seed, steps and probes."""
-    warm = fuzz.WARMUP_TICKS["agent"]
-    rig = fuzz.AgentRig(SEED, signed=signed)
-    rep = fuzz.run(rig, N, SEED, batch=500, warmup_ticks=warm)
-    base = fuzz.run(fuzz.AgentRig(SEED, signed=signed), N, SEED, batch=500, warmup_ticks=warm,
+    warm = WARMUP_TICKS["agent"]
+    rig = AgentRig(SEED, signed=signed)
+    rep = run(rig, N, SEED, batch=500, warmup_ticks=warm)
+    base = run(AgentRig(SEED, signed=signed), N, SEED, batch=500, warmup_ticks=warm,
                     hostile=False)
     return rig, rep, base
 
 
-def _agent_keeps_pace(rig: fuzz.AgentRig, rep: fuzz.Report, base: fuzz.Report) -> None:
+def _agent_keeps_pace(rig: AgentRig, rep: Report, base: Report) -> None:
     h, b = rep.health, base.health
     # unfuzzed: 2500 + 3000 ticks of 20 ms, periods of 29 s from t = 20 s, each one with its
     # Floodmin complete
@@ -85,12 +101,12 @@ def _agent_keeps_pace(rig: fuzz.AgentRig, rep: fuzz.Report, base: fuzz.Report) -
     assert h["periods"] >= b["periods"] - 1
     assert h["floodmin_complete"] >= math.ceil(0.9 * b["floodmin_complete"])
     assert h["state"] in ("period", "ready") and h["vehicle_mode"] == "GUIDED"
-    # nothing valid lost but to a chance CRC match (fuzz.LOST_PER_INPUTS)
-    assert sum(h["valid_frames_lost"].values()) <= fuzz.lost_bound(N)
+    # nothing valid lost but to a chance CRC match (LOST_PER_INPUTS)
+    assert sum(h["valid_frames_lost"].values()) <= lost_bound(N)
     assert h["valid_frames"] > 1000
     assert h["bad_frames_from_agent"] == 0          # what it sends stays clean (and signed)
     for name in ("autopilot", "events", "link1-2", "link1-3"):
-        assert rep.max_sizes[f"parser_buf.{name}"] < fuzz.MAX_FRAME   # the start of one frame
+        assert rep.max_sizes[f"parser_buf.{name}"] < MAX_FRAME   # the start of one frame
 
 
 def test_agent_survives_hostile_input_and_keeps_flying_periods():
@@ -121,7 +137,7 @@ def test_signed_agent_survives_hostile_input_and_keeps_flying_periods():
         rep.kinds["wrong_key"] + rep.kinds["replay"] > 0
     assert r["agent.foreign_source"] >= rep.kinds["forged_source"] > 0
     assert h["uncounted"] == {} and h["counted_inputs"] == sum(
-        rep.kinds[k] for k in fuzz.SignedPeers.KINDS)
+        rep.kinds[k] for k in SignedPeers.KINDS)
     # the radios' reports were taken unsigned, everything else signed
     assert h["unsigned_ok"] >= 2 * round(rep.health["virtual_s"] - 1) and h["signed_ok"] > 0
     # absurd content signed by key holders still reaches the agent's decoders
@@ -131,22 +147,22 @@ def test_signed_agent_survives_hostile_input_and_keeps_flying_periods():
 @pytest.mark.slow
 @pytest.mark.parametrize("target", ["agent", "agent_signed"])
 def test_agent_keeps_pace_with_an_unfuzzed_run_over_20000_inputs(target):
-    v = fuzz.evaluate(target, 20_000, seed=SEED)
-    assert v.ok, fuzz.failed(v.checks)
+    v = evaluate(target, 20_000, seed=SEED)
+    assert v.ok, failed(v.checks)
     h, b = v.report.health, v.baseline.health
     assert b["periods"] >= 14 and h["periods"] >= b["periods"] - 1
     assert h["floodmin_complete"] >= math.ceil(0.9 * b["floodmin_complete"])
 
 
 def test_vehicle_survives_hostile_input_and_answers_every_port():
-    rig = fuzz.VehicleRig(SEED)
-    rep = fuzz.run(rig, N, SEED, batch=500, warmup_ticks=fuzz.WARMUP_TICKS["vehicle"])
+    rig = VehicleRig(SEED)
+    rep = run(rig, N, SEED, batch=500, warmup_ticks=WARMUP_TICKS["vehicle"])
     _common(rig, rep)
     assert rep.rejected["bad_data"] >= _invalid_inputs(rep)
     assert rep.rejected["invalid"] > 0 and rep.rejected["refused"] > 0
     assert rep.rejected["not_for_us"] > 0
     h = rep.health
-    assert h["bad_frames_from_vehicle"] == 0 and h["valid_frames_lost"] <= fuzz.lost_bound(N)
+    assert h["bad_frames_from_vehicle"] == 0 and h["valid_frames_lost"] <= lost_bound(N)
     assert h["ports_answering_every_probe"] == rig.v.ports == 3
     # (bring-up is re-sent only when hostile commands have landed or disarmed it)
     assert h["bringups_sent"] >= 1 and h["valid_frames"] > 100
@@ -155,8 +171,8 @@ def test_vehicle_survives_hostile_input_and_answers_every_port():
 def test_signed_vehicle_survives_hostile_input_and_answers_every_port():
     # The vehicle keyed as stored, its peers signing with the port as the link id; on
     # SERIAL1/2 also unsigned, wrong-key and replayed frames (SERIAL0 takes anything)
-    rig = fuzz.VehicleRig(SEED, signed=True)
-    rep = fuzz.run(rig, N, SEED, batch=500, warmup_ticks=fuzz.WARMUP_TICKS["vehicle"])
+    rig = VehicleRig(SEED, signed=True)
+    rep = run(rig, N, SEED, batch=500, warmup_ticks=WARMUP_TICKS["vehicle"])
     _common(rig, rep)
     r, h = rep.rejected, rep.health
     assert r["unsigned_rejected.0"] == r["bad_signature.0"] == 0     # SERIAL0: anything goes
@@ -166,15 +182,15 @@ def test_signed_vehicle_survives_hostile_input_and_answers_every_port():
     assert h["uncounted"] == {} and h["counted_inputs"] == sum(
         rep.kinds[k] for k in ("unsigned", "wrong_key", "replay"))
     # what it sends is signed (the receivers hold the key), nothing valid lost
-    assert h["bad_frames_from_vehicle"] == 0 and h["valid_frames_lost"] <= fuzz.lost_bound(N)
+    assert h["bad_frames_from_vehicle"] == 0 and h["valid_frames_lost"] <= lost_bound(N)
     assert h["ports_answering_every_probe"] == 3 and h["signed_ok"] > h["valid_frames"]
     assert r["invalid"] > 0 and r["refused"] > 0     # absurd content from key holders
 
 
-def _gcs_run(signed: bool) -> tuple[fuzz.GcsRig, fuzz.Report]:
-    rig = fuzz.GcsRig(SEED, signed=signed)
+def _gcs_run(signed: bool) -> tuple[GcsRig, Report]:
+    rig = GcsRig(SEED, signed=signed)
     try:
-        return rig, fuzz.run(rig, N, SEED, batch=500)
+        return rig, run(rig, N, SEED, batch=500)
     finally:
         rig.close()
 
@@ -183,11 +199,11 @@ GCS_KINDS = ("xhat_storm", "xhat_nonfinite", "wrong_sysid", "ack_unknown", "frag
              "mid_frame_reads", "random_fields", "absurd", "absurd_v1")
 
 
-def _gcs_common(rig: fuzz.GcsRig, rep: fuzz.Report) -> None:
+def _gcs_common(rig: GcsRig, rep: Report) -> None:
     assert rep.inputs == N
     assert rep.exceptions == 0, [f.__dict__ for f in rep.failures[:3]]
-    cs = fuzz.checks(rig, rep)
-    assert not fuzz.failed(cs), (fuzz.failed(cs), rep.failures[:3])
+    cs = checks(rig, rep)
+    assert not failed(cs), (failed(cs), rep.failures[:3])
     assert rep.probes >= N // 500
     assert all(rep.kinds.get(k, 0) > 0 for k in (*INVALID_KINDS, *GCS_KINDS)), rep.kinds
     r, h = rep.rejected, rep.health
@@ -203,7 +219,7 @@ def _gcs_common(rig: fuzz.GcsRig, rep: fuzz.Report) -> None:
     assert h["plans_received"] >= h["plans_sent"] and h["acks"] > 0
     assert h["bad_frames_from_station"] == 0 and h["forwarded_bytes"] > 0
     assert h["handler_errors"] == h["solver_errors"] == 0
-    assert h["valid_frames_lost"] <= fuzz.lost_bound(N) and h["valid_frames"] > 100
+    assert h["valid_frames_lost"] <= lost_bound(N) and h["valid_frames"] > 100
     assert rep.max_sizes["planners"] > 1          # silent agents: smaller node sets planned
     assert rep.logged_warnings > 0 and "log_records" not in rep.over_cap   # rate-limited
 
@@ -223,7 +239,7 @@ def test_signed_ground_station_survives_hostile_input_and_keeps_planning():
     r = rep.rejected
     assert r["link.unsigned_rejected"] >= rep.kinds["unsigned"]
     assert r["link.bad_signature"] >= rep.kinds["forged"] + rep.kinds["replay"] > 0
-    assert sum(r[f"link.{k}"] for k in fuzz.GCS_LINK_REFUSED) >= _invalid_inputs(rep)
+    assert sum(r[f"link.{k}"] for k in GCS_LINK_REFUSED) >= _invalid_inputs(rep)
     # a frame cut short in its signature is rescanned: the next one is not lost
     h = rep.health
     assert h["uncounted"] == {} and h["counted_inputs"] > 0, h["uncounted"]
@@ -236,40 +252,40 @@ def _without_timing(d: dict) -> dict:
 
 
 def test_runs_are_deterministic():
-    a, b = (_without_timing(fuzz.fuzz_target("vehicle", 400, seed=3, batch=200).as_dict())
+    a, b = (_without_timing(fuzz_target("vehicle", 400, seed=3, batch=200).as_dict())
             for _ in range(2))
     assert a == b and a["inputs"] == 400
 
 
 def test_gcs_runs_are_deterministic():
-    a, b = (_without_timing(fuzz.fuzz_target("gcs_signed", 400, seed=3, batch=200).as_dict())
+    a, b = (_without_timing(fuzz_target("gcs_signed", 400, seed=3, batch=200).as_dict())
             for _ in range(2))
     assert a == b and a["probes"] == 2
 
 
 def test_an_unfuzzed_run_takes_the_same_steps_and_probes_without_inputs():
-    rep = fuzz.fuzz_target("vehicle", 400, seed=3, batch=200, hostile=False)
+    rep = fuzz_target("vehicle", 400, seed=3, batch=200, hostile=False)
     assert (rep.inputs, rep.steps, rep.probes, rep.kinds) == (0, 400, 2, {})
     assert rep.rejected_total == 0 and rep.health["valid_frames_lost"] == 0
 
 
 def test_memory_is_traced_when_asked():
-    rep = fuzz.fuzz_target("vehicle", 300, seed=1, batch=100, trace_memory=True)
+    rep = fuzz_target("vehicle", 300, seed=1, batch=100, trace_memory=True)
     assert rep.memory_peak_growth_bytes is not None
-    assert rep.memory_growth_bytes < fuzz.TRACED_GROWTH_BOUND
+    assert rep.memory_growth_bytes < TRACED_GROWTH_BOUND
 
 
 def test_checks_hold_only_within_their_bounds():
-    assert fuzz.Check(3, ">=", 2).ok and not fuzz.Check(1, ">=", 2).ok
-    assert fuzz.Check(0, "==", 0).ok and not fuzz.Check(None, "<=", 5).ok
-    assert fuzz.Check(7, "<=", 5).as_dict() == {"value": 7, "bound": 5, "op": "<=", "ok": False}
+    assert Check(3, ">=", 2).ok and not Check(1, ">=", 2).ok
+    assert Check(0, "==", 0).ok and not Check(None, "<=", 5).ok
+    assert Check(7, "<=", 5).as_dict() == {"value": 7, "bound": 5, "op": "<=", "ok": False}
 
 
 # ---------------------------------------------------------------------------------------------
 # Generators
 def test_mutations_break_what_they_claim():
-    h = fuzz.Hostile(1)
-    enc = fuzz.Encoder()
+    h = Hostile(1)
+    enc = Encoder()
     frame = enc(M.MAVLink_heartbeat_message(2, 3, 0, 4, 4, 3), 1, 1)
     rx = M.MAVLink(None)
     rx.robust_parsing = True
@@ -309,7 +325,7 @@ def test_decode_tunnel_of_another_message_is_none():
 
 def test_agent_survives_a_heartbeat_on_the_events_port():
     a = Agent(AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0), radios={}))
-    a.deliver(EVENTS, fuzz.Encoder()(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), 255, 190),
+    a.deliver(EVENTS, Encoder()(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), 255, 190),
               1.0)
     assert a.ports[EVENTS].received == 1
 
@@ -347,7 +363,7 @@ ABSURD_VALUES: tuple = (
     [1e308, 1e308, 1e308], {"": 1}, None)
 
 
-def _absurd_doc(h: fuzz.Hostile, doc):
+def _absurd_doc(h: Hostile, doc):
     """A deep copy of ``doc`` with one to three mutations: a leaf replaced by an absurd value, a
     key dropped or added, a list emptied, shortened, repeated or swapped for a scalar."""
     out = copy.deepcopy(doc)
@@ -367,7 +383,7 @@ def _paths(doc, prefix: tuple = ()) -> list[tuple]:
     return out
 
 
-def _mutate_doc(h: fuzz.Hostile, doc):
+def _mutate_doc(h: Hostile, doc):
     r = h.rng
     path = h.pick(_paths(doc))
     if not path:
@@ -414,14 +430,14 @@ def test_parse_config_raises_only_config_error(doc):
 def test_parse_config_of_a_mutated_example_raises_only_config_error(seed):
     # random documents rarely get past the first checks; mutations of a real one reach all
     with contextlib.suppress(plan_io.ConfigError):
-        plan_io.parse_config(_absurd_doc(fuzz.Hostile(seed), EXAMPLE_DOC), "<fuzz>")
+        plan_io.parse_config(_absurd_doc(Hostile(seed), EXAMPLE_DOC), "<fuzz>")
 
 
 @settings(max_examples=300, deadline=None)
 @given(st.data())
 def test_plan_from_dict_raises_only_config_error(data):
     doc = plan_io.plan_to_dict(_sample_plan())
-    h = fuzz.Hostile(data.draw(st.integers(0, 2 ** 32)))
+    h = Hostile(data.draw(st.integers(0, 2 ** 32)))
     with contextlib.suppress(plan_io.ConfigError):
         plan_io.plan_from_dict(_absurd_doc(h, doc))
 
@@ -431,7 +447,7 @@ def test_mutated_documents_are_accepted_or_refused_and_the_originals_stay_whole(
     plan_doc = plan_io.plan_to_dict(_sample_plan())
     outcomes: Counter = Counter()
     for seed in range(150):
-        h = fuzz.Hostile(seed)
+        h = Hostile(seed)
         for what, parse, doc in (("config", plan_io.parse_config, EXAMPLE_DOC),
                                  ("plan", plan_io.plan_from_dict, plan_doc)):
             try:
@@ -449,7 +465,7 @@ def test_mutated_documents_are_accepted_or_refused_and_the_originals_stay_whole(
 @given(st.integers(0, 2 ** 32), st.sampled_from(["truncated", "bit_flipped"]))
 def test_load_config_of_mangled_text_raises_only_config_error(tmp_path, seed, kind):
     p = tmp_path / "config.toml"
-    p.write_bytes(getattr(fuzz.Hostile(seed), kind)(EXAMPLE_CONFIG.read_bytes()))
+    p.write_bytes(getattr(Hostile(seed), kind)(EXAMPLE_CONFIG.read_bytes()))
     with contextlib.suppress(plan_io.ConfigError):
         plan_io.load_config(p)
 
@@ -460,7 +476,7 @@ def test_load_config_of_mangled_text_raises_only_config_error(tmp_path, seed, ki
                                                    "Infinity", "-Infinity", "1e999"]))
 def test_read_plan_of_mangled_text_raises_only_config_error(tmp_path, seed, kind):
     text = json.dumps(plan_io.plan_to_dict(_sample_plan())).encode()
-    h = fuzz.Hostile(seed)
+    h = Hostile(seed)
     data = getattr(h, kind)(text) if kind in ("truncated", "bit_flipped") else \
         text.replace(b"123.0", kind.encode())
     p = tmp_path / "plan.json"
@@ -548,7 +564,7 @@ def test_vehicle_acks_commands_with_absurd_params(command, value):
     # was OverflowError (int(inf)) for 9 of these commands, and struct.error for the
     # MESSAGE_INTERVAL reply to a message id beyond uint16
     v = _ready_vehicle()
-    enc = fuzz.Encoder()
+    enc = Encoder()
     for i in range(7):
         p = [0.0] * 7
         p[i] = value
@@ -563,7 +579,7 @@ def test_vehicle_acks_commands_with_absurd_params(command, value):
 def test_vehicle_refuses_a_home_with_a_non_finite_altitude(z, as_int):
     # was a NaN home, then ValueError building every HOME_POSITION and GLOBAL_POSITION_INT
     v = _ready_vehicle()
-    enc = fuzz.Encoder()
+    enc = Encoder()
     cmd = M.MAVLink_command_int_message(1, 1, M.MAV_FRAME_GLOBAL, M.MAV_CMD_DO_SET_HOME, 0, 0,
                                         0, 0, 0, 0, -353632620, 1491652370, z) if as_int else \
         M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, 0, -35.36,
@@ -579,7 +595,7 @@ def test_vehicle_refuses_a_home_with_a_non_finite_altitude(z, as_int):
 
 def test_vehicle_counts_invalid_setpoints_and_params():
     v = _ready_vehicle()
-    enc = fuzz.Encoder()
+    enc = Encoder()
     send = [M.MAVLink_param_set_message(1, 1, b"WPNAV_SPEED", math.nan, 9),
             M.MAVLink_param_set_message(1, 1, b"NO_SUCH_PARAM", 1.0, 9),
             M.MAVLink_command_long_message(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0)]
@@ -592,8 +608,8 @@ def test_vehicle_counts_invalid_setpoints_and_params():
 # The agent's bugs the fuzzing found (onboard/agent.py, onboard/rssi.py)
 
 def test_agent_periods_survive_one_absurd_clock():
-    rig = fuzz.AgentRig(SEED, state_spoofs=False)
-    for _ in range(fuzz.WARMUP_TICKS["agent"]):
+    rig = AgentRig(SEED, state_spoofs=False)
+    for _ in range(WARMUP_TICKS["agent"]):
         rig.tick()
     assert rig.agent.state == "period"
     # the very next tick the autopilot's own SYSTEM_TIME is back to normal
@@ -608,7 +624,7 @@ def test_agent_periods_survive_one_absurd_clock():
 
 def test_agent_event_table_is_bounded():
     a = Agent(AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0), radios={}))
-    enc = fuzz.Encoder()
+    enc = Encoder()
     rng = random.Random(0)
     for k in range(5000):
         ev = proto.Event(rng.randrange(2 ** 32), 1.0, 2.0).to_tunnel()
@@ -619,8 +635,8 @@ def test_agent_event_table_is_bounded():
 
 def test_agent_warnings_are_rate_limited():
     a = Agent(AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0), radios={"r": 2}))
-    enc = fuzz.Encoder()
-    counter = fuzz.LogCounter()
+    enc = Encoder()
+    counter = LogCounter()
     undo = counter.install()
     try:
         for k in range(1000):
@@ -639,9 +655,9 @@ def test_agent_warnings_are_rate_limited():
 
 def test_agent_rejects_out_of_range_neighbour_positions():
     a = Agent(AgentConfig(id=1, sysid=1, origin=Geodetic(49.0, -123.0, 0.0), radios={"r": 2}))
-    enc = fuzz.Encoder()
+    enc = Encoder()
     a.deliver("r", enc(M.MAVLink_global_position_int_message(
-        0, fuzz.I32_MIN, fuzz.I32_MIN, 0, 0, 0, 0, 0, 65535), 2, proto.AGENT_COMPID), 1.0)
+        0, I32_MIN, I32_MIN, 0, 0, 0, 0, 0, 65535), 2, proto.AGENT_COMPID), 1.0)
     assert 2 not in a.neighbour_pos
 
 
@@ -660,13 +676,13 @@ def test_logging_of_bad_frames_is_rate_limited(caplog):
 
 
 def test_one_xhat_before_the_first_projection_does_not_stop_the_planner():
-    rig = fuzz.GcsRig(SEED, cold=True)          # no projection yet
+    rig = GcsRig(SEED, cold=True)          # no projection yet
     try:
         while rig.now < 2.0:
             rig.tick()
         a = rig.agents[1]
         lone = proto.XHat(2 ** 32 - 1, 1, 60.0, 0.0, 60.0, 0.0)
-        rig.feed(fuzz.Input("absurd", a.entry.port, [a.frame(lone.to_tunnel(), rig.now)]))
+        rig.feed(Input("absurd", a.entry.port, [a.frame(lone.to_tunnel(), rig.now)]))
         for _ in range(100):                    # 5 s: (as it is) projected after wait_s
             rig.tick()
         for _ in range(3):                      # the agents' periods 1, 2, 3
@@ -678,7 +694,7 @@ def test_one_xhat_before_the_first_projection_does_not_stop_the_planner():
 def test_one_agent_ahead_does_not_take_the_period_clock():
     """One robot reporting two periods ahead of the others (its clock off, or one forged XHAT
     from its system id) is not projected alone: the others' periods keep being planned."""
-    rig = fuzz.GcsRig(SEED)
+    rig = GcsRig(SEED)
     try:
         for _ in range(3):
             rig.probe()
