@@ -44,6 +44,7 @@ from tests.fuzz.common import (
     lost_bound,
     parse_all,
     parser_len,
+    port_view,
 )
 from tests.fuzz.frames import Encoder, Hostile, SignedPeers, frames_in
 
@@ -129,6 +130,15 @@ class _Neighbour:
 def _geo(east_north: tuple[float, float]) -> tuple[float, float]:
     g = ned_to_geodetic(HOME, east_north[1], east_north[0], 0.0)
     return g.lat, g.lon
+
+
+def _agent_view(a: Agent) -> dict[str, int]:
+    """What the rig reads of the agent's internals, in one place until ``Agent`` offers it
+    publicly: its period (``period``, -1 before the first), the Floodmin messages it keeps
+    (``flood_messages``, over its rounds), and the commands queued for its autopilot
+    (``queued_commands``, ``CommandQueue``'s)."""
+    return {"period": a._k, "flood_messages": sum(len(v) for v in a._flood.values()),
+            "queued_commands": len(a.autopilot.commands._queue)}
 
 
 class AgentRig:
@@ -292,9 +302,10 @@ class AgentRig:
         else:
             nb, link_id = self.RADIOS[port], NEIGHBOUR_LINK_ID
             sysid, compid = nb, proto.AGENT_COMPID
+            period = max(_agent_view(a)["period"], 0) % 2 ** 32
             msg = h.pick((M.MAVLink_global_position_int_message(
                 0, self.neighbours[port].lat, self.neighbours[port].lon, 0, 0, 0, 0, 0, 0),
-                proto.Floodmin(max(a._k, 0) % 2 ** 32, 0, nb, nb, 1.0).to_tunnel()))
+                proto.Floodmin(period, 0, nb, nb, 1.0).to_tunnel()))
             if kind == "unsigned" and r.random() < 0.3:
                 # a report from a source that is not the radio's: only 51/68 may be unsigned
                 msg = M.MAVLink_radio_status_message(200, 200, 100, 10, 10, 0, 0)
@@ -432,7 +443,7 @@ class AgentRig:
                 and lr.t == t and lr.rssi == rssi, f"{port} report"))
         # The farthest period the agent keeps events for: the probe's event is taken back
         # before that period comes, so it has no effect on the flight.
-        k = (max(a._k, 0) + EVENT_HORIZON) % 2**32
+        k = (max(_agent_view(a)["period"], 0) + EVENT_HORIZON) % 2**32
         saved = a.event_z.get(k)
         ev = proto.Event(k, 12.5, -7.25).to_tunnel()
         worst = max(worst, self._until(
@@ -477,15 +488,16 @@ class AgentRig:
     def sizes(self) -> dict[str, int]:
         """Parser buffers, send queues, the agent's dicts and logs."""
         a = self.agent
+        view = _agent_view(a)
         out = {f"parser_buf.{n}": parser_len(p) for n, p in a.ports.items()}
-        out.update({f"out_queue.{n}": len(p._out) for n, p in a.ports.items()})
+        out.update({f"out_queue.{n}": port_view(p)["out_bytes"] for n, p in a.ports.items()})
         out["event_z"] = len(a.event_z)
-        out["flood_rounds"] = sum(len(v) for v in a._flood.values())
+        out["flood_rounds"] = view["flood_messages"]
         out["neighbour_pos"] = len(a.neighbour_pos)
         out["last_good_pos"] = len(a.last_good_pos)
         ap = a.autopilot
         out["autopilot_texts"] = len(ap.texts)
-        out["command_queue"] = len(ap.commands._queue)
+        out["command_queue"] = view["queued_commands"]
         out["commands_refused"] = len(ap.commands.refused)
         out["agent_events"] = len(a.events)
         out["records"] = len(a.records)

@@ -53,6 +53,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
 from onboard.geo import Geodetic
+from onboard.mavio import MavPort
 from tests.fuzz.frames import Hostile
 
 #: Longest MAVLink frame: 10 header + 255 payload + 2 CRC + 13 signature bytes.
@@ -395,6 +396,13 @@ def parser_len(port: Any) -> int:
     """Bytes a port's framer holds (a MavPort, a GcsLink or a vehicle port): at most the start
     of one frame."""
     return int(getattr(port, "port", port).framer.pending)
+
+
+def port_view(port: MavPort) -> dict[str, int]:
+    """What the rigs read of a MavPort's internals (an agent's port, a station link's), in one
+    place until MavPort offers it publicly: the bytes queued to send (``out_bytes``, drained
+    by every ``outgoing()``) and the signed streams it trusts (``good_streams``)."""
+    return {"out_bytes": len(port._out), "good_streams": len(port._good_streams)}
 
 
 def parse_all(rx: Any, data: bytes) -> list[Any]:

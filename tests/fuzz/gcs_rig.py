@@ -53,6 +53,7 @@ from tests.fuzz.common import (
     Report,
     lost_bound,
     parser_len,
+    port_view,
     where,
 )
 from tests.fuzz.frames import WRONG_KEY, Encoder, Hostile, SigningEncoder, frames_in
@@ -88,6 +89,19 @@ def gcs_config(signed: bool = False) -> GcsConfig:
     agents = tuple(AgentEntry(i, 10 + i, f"agent{i}") for i in ids)
     return GcsConfig(req, agents, period_s=GCS_PERIOD_S, forward_port=GCS_FORWARD,
                      signing_key=GCS_KEY if signed else None)
+
+
+def _station_view(gs: GroundStation) -> dict[str, int]:
+    """What the rig reads of the station's internals, in one place until ``GroundStation``
+    offers it publicly: the sizes of its tables, each bounded by one of its constants
+    (:meth:`GcsRig.caps`): periods with XHATs pending and their entries, first-XHAT times,
+    kept deliveries, releases due, compiled planners, the forward buffer, rate-limited log
+    keys."""
+    return {"xhat_periods": len(gs._xhats), "first_t": len(gs._first_t),
+            "xhat_entries": sum(len(t) for t in gs._xhats.values()),
+            "deliveries": len(gs._deliveries), "releases": len(gs._releases),
+            "planners": len(gs._planners), "forward_buf": len(gs._fwd),
+            "log_keys": len(gs._logged)}
 
 
 class _StationLog(logging.Handler):
@@ -275,12 +289,7 @@ class GcsRig:
                 self.valid_lost += max(0, n - (link.counters["frames_in"] - before))
 
     def _tables(self) -> dict[str, int]:
-        gs = self.gs
-        return {"xhat_periods": len(gs._xhats), "first_t": len(gs._first_t),
-                "xhat_entries": sum(len(t) for t in gs._xhats.values()),
-                "deliveries": len(gs._deliveries), "releases": len(gs._releases),
-                "planners": len(gs._planners), "forward_buf": len(gs._fwd),
-                "log_keys": len(gs._logged)}
+        return _station_view(self.gs)
 
     def _measure(self) -> None:
         """Keep the peak of every station table (they shrink again within a batch)."""
@@ -641,10 +650,11 @@ class GcsRig:
         for port, link in gs.links.items():
             key = f"parser_buf.{port}"
             out[key] = max(self._peak.pop(key, 0), parser_len(link))
-            out[f"out_queue.{port}"] = len(link.port._out)
+            pv = port_view(link.port)
+            out[f"out_queue.{port}"] = pv["out_bytes"]
             if self.signed:
                 out[f"signing_streams.{port}"] = len(link.mav.signing.stream_timestamps)
-                out[f"good_streams.{port}"] = len(link.port._good_streams)
+                out[f"good_streams.{port}"] = pv["good_streams"]
         for k, v in self._tables().items():
             out[k] = max(self._peak.pop(k, 0), v)
         out.update({"records": len(gs.records), "log_records": self.log.count})
