@@ -52,8 +52,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from groundstation.files import write_json_atomic
 from groundstation.link import GcsLink
+from onboard.files import write_json_atomic
 from onboard.protocol import Event
 
 log = logging.getLogger(__name__)

@@ -93,10 +93,10 @@ from rich.table import Table
 from rich.text import Text
 
 from onboard.clock import ClockSource, FollowClock
+from onboard.files import write_json_atomic
 from onboard.mavio import MavPort
 from onboard.protocol import AGENT_STATES
 
-from .files import write_json_atomic
 from .link import KEY_LEN
 from .plan_io import ConfigError, _Reader, parse_config
 from .radio_power import SIK_TX_POWER_LEVELS_DBM

@@ -80,9 +80,9 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from onboard.files import json_safe
 from onboard.protocol import AGENT_COMPID, Plan, PlanAck, ProtocolError, Route, XHat, decode_tunnel
 
-from .files import json_safe
 from .link import GcsLink
 from .plan_io import ConfigError, read_plan, write_plan
 from .planner import Flow, Node, Planner, PlanRequest, check_plan, link_mask

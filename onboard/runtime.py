@@ -68,6 +68,7 @@ from onboard.agent import AUTOPILOT, EVENTS, Agent
 from onboard.autopilot import Clock, MavsdkAutopilot, run_mavsdk
 from onboard.clock import ClockSource, FollowClock
 from onboard.config import AgentFile
+from onboard.files import write_json_atomic
 from onboard.mavio import MavPort
 from onboard.mavsdk_relay import MavsdkRelay
 from onboard.preflight import fence_points
@@ -179,19 +180,6 @@ class Port:
             with contextlib.suppress(Exception):
                 self.conn.close()
             self.conn = None
-
-
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Readers see the old file or the new one, never half of one."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=_json_default))
-    os.replace(tmp, path)
-
-
-def _json_default(x: Any) -> Any:
-    if hasattr(x, "tolist"):
-        return x.tolist()
-    return str(x)
 
 
 def _metrics_csv(records: list[dict[str, Any]]) -> str:

@@ -57,7 +57,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import json
 import logging
 import math
 import os
@@ -68,6 +67,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard.files import write_json_atomic
 from radio_sim.sik import SikLink
 from sitl.harness_net import Clock, PortInUseError, TcpPort, Timer, UdpPort
 from sitl.harness_node import (
@@ -521,15 +521,6 @@ class Harness:
             "links": [lk.summary() for lk in self.links],
             "problems": self.problems,
         }
-
-
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON so that a reader sees either nothing or the whole file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=str))
-    os.replace(tmp, path)
 
 
 async def serve(scenario: Any, config: HarnessConfig, handle_signals: bool = True,
