@@ -59,7 +59,14 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from sitl.harness_net import FrameTap, LazyTlog, TcpPort, UdpPort, held_by, probe_tcp_port
-from sitl.harness_node import PORT_STRIDE, HarnessError, VehicleNode, geodetic_enu, shared_enu
+from sitl.harness_node import (
+    PORT_STRIDE,
+    SERIAL_OFFSETS,
+    HarnessError,
+    VehicleNode,
+    geodetic_enu,
+    shared_enu,
+)
 from sitl.vehicle_geo import Geodetic
 
 M = mavlink2
@@ -72,8 +79,6 @@ STOP_TIMEOUT_S = 5.0
 #: The harness's own MAVLink identity on SERIAL0 (MAV_COMP_ID_UDP_BRIDGE).
 HARNESS_SYSID = 255
 HARNESS_COMPID = 240
-#: SITL's SERIAL0..2 TCP ports relative to its base port.
-SERIAL_OFFSETS = (0, 2, 3)
 
 
 class ArduPilotError(HarnessError):

@@ -72,6 +72,7 @@ from radio_sim.sik import SikLink
 from sitl.harness_net import Clock, PortInUseError, TcpPort, Timer, UdpPort
 from sitl.harness_node import (
     PORT_STRIDE,
+    SERIAL_OFFSETS,
     HarnessError,
     VehicleNode,
     shared_enu,
@@ -90,8 +91,6 @@ FLUSH_S = 1.0
 DEFAULT_TCP_BASE = 5760
 DEFAULT_UDP_BASE = 14600
 DEFAULT_LINK_BASE = 15600
-#: SITL's TCP serial ports relative to 5760 + 10k.
-TCP_SERIAL_OFFSETS = (0, 2, 3)
 #: Serial port of the simulated vehicle behind the UDP GCS port.
 UDP_SERIAL = 3
 #: PX4 SITL's offboard link of instance i: local UDP port 14580 + i, partner 14540 + i.
@@ -150,7 +149,7 @@ def port_layout(n_vehicles: int, n_links: int, cfg: HarnessConfig) -> dict[str, 
 
     # a PX4 instance's UDP ports are one apart (14580 + i), ArduPilot's ten (sim_vehicle.py)
     stride = 1 if cfg.personality == "px4" else PORT_STRIDE
-    vehicles = [[at(cfg.tcp_base, PORT_STRIDE * k + o) for o in TCP_SERIAL_OFFSETS]
+    vehicles = [[at(cfg.tcp_base, PORT_STRIDE * k + o) for o in SERIAL_OFFSETS]
                 + [at(cfg.udp_base, stride * k)] for k in range(n_vehicles)]
     links = [[at(cfg.link_base, 2 * j), at(cfg.link_base, 2 * j + 1)] for j in range(n_links)]
     tcp = [p for v in vehicles for p in v[:3] if p]

@@ -14,6 +14,9 @@ from sitl.vehicle_geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 
 #: Instance k's ports are ``base + PORT_STRIDE * k`` (ArduPilot SITL's -I k layout).
 PORT_STRIDE = 10
+#: An instance's TCP serial ports (SERIAL0..2) relative to its base port: ArduPilot SITL's
+#: 5760, 5762, 5763 for instance 0, which the simulated vehicles copy.
+SERIAL_OFFSETS = (0, 2, 3)
 
 
 class HarnessError(RuntimeError):
