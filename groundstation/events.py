@@ -346,7 +346,8 @@ def run_cli(args: Any) -> int:
     import sys
 
     from onboard.config import ConfigError, load_agent_config
-    from onboard.signing import SigningKeyError, load_key
+    from onboard.keyfile import load_key
+    from onboard.signing import SigningKeyError
 
     try:
         if args.config is not None:

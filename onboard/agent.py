@@ -129,7 +129,6 @@ import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -152,7 +151,7 @@ from onboard.autopilot import (
 )
 from onboard.dataplane import DataParams, DataPlane
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
-from onboard.mavio import MavPort, worth_logging
+from onboard.mavio import FrameSink, MavPort, worth_logging
 from onboard.protocol import (
     AGENT_COMPID,
     AGENT_STATES,
@@ -172,7 +171,6 @@ from onboard.rssi import FilterParams, LinkGains
 from onboard.safety import SafetyFilter
 from onboard.signing import Signing
 from onboard.timesync import ClockParams, ClockSync
-from onboard.tlog import TlogWriter
 from onboard.txpower import PowerChange, worth_changing
 
 log = logging.getLogger(__name__)
@@ -444,12 +442,11 @@ class PeriodRecord:
 class Agent:
     """See the module docstring."""
 
-    def __init__(self, cfg: AgentConfig, tlog_dir: Any = None, epoch_s: float = 0.0,
-                 autopilot: Autopilot | None = None,
-                 unix_of: Callable[[float], float] | None = None) -> None:
+    def __init__(self, cfg: AgentConfig, tlogs: Callable[[str], FrameSink] | None = None,
+                 epoch_s: float = 0.0, autopilot: Autopilot | None = None) -> None:
         """``autopilot``: the vehicle's backend; by default pymavlink on the "autopilot" port.
-        ``unix_of(now)``: the Unix time of the agent's time ``now`` for its tlogs (default
-        ``epoch_s + now``; a runtime whose clock follows a sped-up autopilot gives host time).
+        ``tlogs(port)``: where that port records its frames (the runtime's
+        ``onboard.tlog.TlogFiles``, which it flushes and closes); none by default.
 
         Another backend (``onboard.autopilot.MavsdkAutopilot``) has no port here: its driver
         hands the core its events through :meth:`on_vehicle`.
@@ -462,9 +459,8 @@ class Agent:
         names = [*([AUTOPILOT] if autopilot is None else []), EVENTS, *cfg.radios]
         # (a fixed node never talks to an autopilot: no empty tlog for that port)
         self.ports = {n: MavPort(cfg.sysid, AGENT_COMPID,
-                                 TlogWriter(Path(tlog_dir) / f"agent{cfg.id}-{n}.tlog", epoch_s,
-                                            unix_of)
-                                 if tlog_dir is not None and not (cfg.fixed and n == AUTOPILOT)
+                                 tlogs(n)
+                                 if tlogs is not None and not (cfg.fixed and n == AUTOPILOT)
                                  else None,
                                  **(RADIO_PORT_FRAMING if n in cfg.radios else {}),
                                  signing=self._signing(n, link_id), epoch_s=epoch_s)
@@ -1532,15 +1528,3 @@ class Agent:
         self.event_z.pop(k, None)
         for old in [kk for kk in self.event_z if kk < k]:
             del self.event_z[old]
-
-    def close(self) -> None:
-        """Flush and close the tlogs."""
-        for p in self.ports.values():
-            if p.tlog is not None:
-                p.tlog.close()
-
-    def flush(self) -> None:
-        """Flush the tlogs."""
-        for p in self.ports.values():
-            if p.tlog is not None:
-                p.tlog.flush()

@@ -29,7 +29,8 @@ messages.
   position only).  A PX4 on this backend is named in the log: PX4 is flown with MAVSDK.
 * :class:`MavsdkAutopilot` (``backend = "mavsdk"``; PX4, and ArduPilot too): MAVSDK owns its
   connection, so the runtime relays it (``onboard.mavsdk_relay``) and feeds the relayed bytes to
-  the backend's reader; :func:`run_mavsdk` does the commanding: stream rates, on PX4 its own
+  the backend's reader; the driver task (``onboard.mavsdk_driver.run_mavsdk``, asyncio: the
+  only part of a backend that does I/O) does the commanding: stream rates, on PX4 its own
   geofence and offboard-loss failsafe set and read back (``onboard.preflight``), arm, takeoff
   (PX4's ``MIS_TAKEOFF_ALT`` set for it and put back), and ``offboard`` position setpoints in
   AMSL from the home latched at arming (PX4 gets a relative-altitude target wrong; docs/design.md,
@@ -46,24 +47,19 @@ PX4 treats a setpoint stream that ends as a failsafe).  Neither backend ever dis
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import logging
 import math
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import CommandQueue, MavPort
-from onboard.mavsdk_util import mavsdk_url, route_mavsdk_logs
 from onboard.modes import is_commanded_mode, is_px4, mode_name
-from onboard.preflight import AutopilotSafety, px4_apply, px4_check, table_text
+from onboard.preflight import AutopilotSafety
 
 log = logging.getLogger(__name__)
 M = mavlink2
@@ -426,7 +422,7 @@ class MavsdkOptions:
 
 class MavsdkAutopilot(_ReadsVehicle):
     """The MAVSDK backend's sans-IO half: what the core asked for, and the vehicle as read from
-    the relayed link (:meth:`feed`); :func:`run_mavsdk` does the commanding."""
+    the relayed link (:meth:`feed`); ``onboard.mavsdk_driver.run_mavsdk`` does the commanding."""
 
     def __init__(self, sysid: int, origin: Geodetic, options: MavsdkOptions | None = None,
                  safety: AutopilotSafety | None = None,
@@ -451,7 +447,8 @@ class MavsdkAutopilot(_ReadsVehicle):
         self.offboard_started = False
         #: autopilot parameters the backend changed and has not yet put back: name -> value
         self.params_changed: dict[str, float] = {}
-        self.wake = asyncio.Event()
+        #: called on every request the driver task must carry out (it sets its wake-up event)
+        self.on_request: Callable[[], None] = lambda: None
 
     def feed(self, data: bytes, now: float) -> list[VehicleEvent]:
         """Bytes from the autopilot (the runtime relays them to MAVSDK too); their events."""
@@ -462,12 +459,12 @@ class MavsdkAutopilot(_ReadsVehicle):
         return out
 
     def start_bringup(self, now: float, altitude_m: float, takeoff: bool) -> None:
-        """Recorded; :func:`run_mavsdk` carries it out."""
+        """Recorded; the driver task carries it out."""
         self.bringup = (altitude_m, takeoff)
         self._kick()
 
     def goto(self, now: float, east: float, north: float, alt: float) -> None:
-        """Recorded; :func:`run_mavsdk` sends it as an offboard setpoint when it changes."""
+        """Recorded; the driver task sends it as an offboard setpoint when it changes."""
         t = (east, north, alt)
         if t != self.target:
             self.target = t
@@ -482,7 +479,7 @@ class MavsdkAutopilot(_ReadsVehicle):
         return math.inf
 
     def _kick(self) -> None:
-        self.wake.set()
+        self.on_request()
 
 
 #: Sink for vehicle events: ``sink(event)``; the runtime stamps them with its clock.
@@ -496,228 +493,3 @@ def amsl_target(origin: Geodetic, home: Geodetic, east: float, north: float, alt
     its estimator's reference altitude; docs/design.md, "Altitude frames")."""
     g = ned_to_geodetic(origin, north, east, 0.0)
     return Geodetic(g.lat, g.lon, home.alt + alt)
-
-
-async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink: EventSink,
-                     stop: asyncio.Event) -> None:
-    """Connect with MAVSDK and serve ``backend`` until ``stop`` is set.
-
-    Telemetry reaches the core from the relayed link (:meth:`MavsdkAutopilot.feed`); this
-    task arms, takes off and streams the offboard setpoints.  Raises ``RuntimeError`` when no
-    autopilot answers within ``connect_timeout_s``.
-    """
-    from mavsdk import ComponentType
-    from mavsdk.asyncio import Configuration, Mavsdk
-    from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
-    from mavsdk.asyncio.plugins.geofence import GeofenceAsync
-    from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, PositionGlobalYaw
-    from mavsdk.asyncio.plugins.param import ParamAsync
-    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
-
-    opts = backend.options
-    r = backend.reader
-    hs = r.handshake
-    route_mavsdk_logs()
-    cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
-    async with Mavsdk(cfg) as mavsdk:
-        await mavsdk.add_any_connection(mavsdk_url(conn))
-        system = await mavsdk.first_autopilot(timeout_s=opts.connect_timeout_s)
-        if system is None:
-            raise RuntimeError(f"MAVSDK: no autopilot on {mavsdk_url(conn)} within "
-                               f"{opts.connect_timeout_s:g} s")
-        tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
-        t_hb = time.monotonic() + opts.connect_timeout_s
-        while r.autopilot is None and time.monotonic() < t_hb and not stop.is_set():
-            await asyncio.sleep(0.05)   # its first heartbeat, through the relay
-        px4 = r.px4
-
-        async def send(east: float, north: float, alt: float) -> bool:
-            if r.home is None:
-                with contextlib.suppress(Exception):
-                    h = await asyncio.wait_for(tel.home(), 5.0)
-                    r.home = Geodetic(h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
-            home = r.latch_home()
-            if home is None:
-                log.warning("MAVSDK: no home position yet: setpoint held back")
-                return False
-            g = amsl_target(origin, home, east, north, alt)
-            await off.set_position_global(PositionGlobalYaw(
-                g.lat, g.lon, g.alt, 0.0, PositionGlobalYaw.AltitudeType.AMSL))
-            return True
-
-        async def takeoff_done(altitude: float) -> None:
-            # The autopilot's own state, over two of its reports, never one: in the air and
-            # out of its takeoff (PX4 AUTO.TAKEOFF -> AUTO.LOITER; ArduCopter's landed state
-            # TAKEOFF -> IN_AIR); without EXTENDED_SYS_STATE, the height over a second.
-            t_end = time.monotonic() + opts.takeoff_timeout_s
-            first: int | None = None
-            while not stop.is_set() and time.monotonic() < t_end:
-                await asyncio.sleep(0.1)
-                if r.landed_state is None:
-                    ok = r.rel_alt is not None and r.rel_alt >= altitude - 1.0
-                    seen = int(time.monotonic() * 10)
-                    need = 10
-                else:
-                    ok = r.landed_state == M.MAV_LANDED_STATE_IN_AIR and \
-                        r.mode_name != "AUTO.TAKEOFF"
-                    seen, need = r.landed_reports, 1
-                if not ok:
-                    first = None
-                elif first is None:
-                    first = seen
-                elif seen - first >= need:
-                    return
-            log.warning("MAVSDK: takeoff not seen to end within %g s", opts.takeoff_timeout_s)
-
-        async def autopilot_safety() -> None:
-            # PX4's own geofence and offboard-loss failsafe, set and read back; no arming
-            # until every row passes (retried: a parameter refused now may be taken later)
-            assert backend.safety is not None
-            plugins = SimpleNamespace(param=ParamAsync(system), geofence=GeofenceAsync(system))
-            while not stop.is_set():
-                try:
-                    await px4_apply(plugins, backend.safety, backend.fence)
-                except Exception as e:   # reported in the table's rows below
-                    log.warning("MAVSDK: setting PX4's fence and failsafe: %s", e)
-                rows = await px4_check(plugins, backend.safety, backend.fence)
-                backend.preflight = [r.as_dict() for r in rows]
-                if all(r.ok for r in rows):
-                    log.info("PX4 fence and failsafe set and read back:\n%s", table_text(rows))
-                    return
-                log.error("PX4 fence and failsafe not as set; not arming:\n%s",
-                          table_text(rows))
-                sink(Refused("preflight", M.MAV_RESULT_FAILED))
-                await _sleep_or(stop, 5.0)
-
-        async def bring_up(altitude: float, takeoff: bool) -> None:
-            # MAVSDK asks for no streams by itself (docs/design.md, "MAVSDK and streams"): ask,
-            # as the pymavlink backend does.
-            for setter, hz in ((tel.set_rate_position, opts.position_hz),
-                               (tel.set_rate_unix_epoch_time, opts.clock_hz),
-                               (tel.set_rate_landed_state, opts.landed_hz)):
-                with contextlib.suppress(Exception):
-                    await setter(hz)
-            if not takeoff:
-                sink(Bringup("no takeoff"))
-                return
-            hs.begin()
-            if px4 and backend.safety is not None:
-                await autopilot_safety()
-            while not stop.is_set():
-                try:
-                    await act.arm()
-                    break
-                except ActionError:
-                    backend.counters["arm_refused"] += 1
-                    sink(Refused("arm", M.MAV_RESULT_FAILED))
-                    await _sleep_or(stop, opts.arm_retry_s)
-            if stop.is_set():
-                return
-            r.latch_next_home = True   # the home PX4 / ArduPilot set as they armed
-            sink(Bringup("armed"))
-            if r.landed_state == M.MAV_LANDED_STATE_IN_AIR:
-                sink(Bringup("takeoff accepted"))   # flying already (an agent restarted)
-                return
-            restore = None
-            if px4:
-                # PX4's takeoff climbs to MIS_TAKEOFF_ALT: set for this takeoff, put back after
-                with contextlib.suppress(Exception):
-                    restore = await act.get_takeoff_altitude()
-                    await act.set_takeoff_altitude(altitude)
-                    backend.params_changed["MIS_TAKEOFF_ALT"] = restore
-            while not stop.is_set():
-                try:
-                    await act.takeoff()
-                    break
-                except ActionError:
-                    sink(Refused("takeoff", M.MAV_RESULT_FAILED))
-                    await _sleep_or(stop, opts.arm_retry_s)
-            sink(Bringup("takeoff accepted"))
-            await takeoff_done(altitude)
-            if restore is not None:
-                await put_back(act)
-
-        async def put_back(action: Any) -> None:
-            old = backend.params_changed.pop("MIS_TAKEOFF_ALT", None)
-            if old is not None:
-                try:
-                    await action.set_takeoff_altitude(old)
-                    log.info("MAVSDK: MIS_TAKEOFF_ALT put back to %g", old)
-                except Exception as e:   # kept in params_changed, reported in status.json
-                    backend.params_changed["MIS_TAKEOFF_ALT"] = old
-                    log.warning("MAVSDK: MIS_TAKEOFF_ALT not put back to %g: %s", old, e)
-
-        sent_seq = 0
-        next_hold = 0.0
-        try:
-            while not stop.is_set():
-                if backend.bringup is not None:
-                    alt, takeoff = backend.bringup
-                    backend.bringup = None
-                    await bring_up(alt, takeoff)
-                # PX4 with a pilot: only hold setpoints, the agent's target once it is back
-                pilot_has_it = px4 and hs.confirmed and not r.in_commanded_mode()
-                if backend.target is not None and backend.target_seq != sent_seq and \
-                        not pilot_has_it:
-                    sent_seq = backend.target_seq
-                    if await send(*backend.target):
-                        backend.counters["setpoints_sent"] += 1
-                        if not backend.offboard_started:
-                            try:
-                                hs.request(time.monotonic())
-                                await off.start()
-                                backend.offboard_started = True
-                            except OffboardError as e:
-                                backend.counters["offboard_refused"] += 1
-                                log.warning("MAVSDK: offboard start refused: %s", e)
-                                sent_seq = 0   # try again with the next wake-up
-                    else:
-                        sent_seq = 0
-                elif backend.offboard_started and hs.overdue(time.monotonic()):
-                    # asked, acknowledged, never seen: ask again (PX4 acks ACCEPTED first)
-                    backend.counters["offboard_retries"] = \
-                        backend.counters.get("offboard_retries", 0) + 1
-                    hs.request(time.monotonic())
-                    if backend.target is not None and await send(*backend.target):
-                        with contextlib.suppress(OffboardError):
-                            await off.start()
-                elif pilot_has_it and r.global_pos is not None and \
-                        time.monotonic() >= next_hold:
-                    # A pilot has it (HOLD, say): keep a hold setpoint where it is streaming,
-                    # so that a switch back to OFFBOARD is accepted (MAVSDK stops its own
-                    # stream when the vehicle leaves offboard).
-                    next_hold = time.monotonic() + 1.0 / opts.hold_hz
-                    g = r.global_pos
-                    with contextlib.suppress(Exception):
-                        await off.set_position_global(PositionGlobalYaw(
-                            g.lat, g.lon, g.alt, 0.0, PositionGlobalYaw.AltitudeType.AMSL))
-                        backend.counters["hold_setpoints"] += 1
-                    sent_seq = -1   # the agent's target goes out again once it is given back
-                backend.wake.clear()
-                wait = 0.5
-                if px4 and hs.confirmed and not r.in_commanded_mode():
-                    wait = 1.0 / opts.hold_hz
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(backend.wake.wait(), wait)
-        finally:
-            if px4 and backend.offboard_started and r.in_commanded_mode():
-                # HOLD: PX4 treats a setpoint stream that ends as a failsafe.  Its first ack
-                # is always ACCEPTED, so the heartbeat says whether it took; once more if not.
-                for attempt in (off.stop, act.hold):
-                    with contextlib.suppress(Exception):
-                        await attempt()
-                    t_end = time.monotonic() + 2.0
-                    while r.in_commanded_mode() and time.monotonic() < t_end:
-                        await asyncio.sleep(0.05)
-                    if not r.in_commanded_mode():
-                        break
-                if r.in_commanded_mode():
-                    log.error("MAVSDK: PX4 still in OFFBOARD after the stop: its offboard-loss "
-                              "failsafe (COM_OBL_RC_ACT) takes it")
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(put_back(act), 3.0)
-
-
-async def _sleep_or(stop: asyncio.Event, seconds: float) -> None:
-    with contextlib.suppress(TimeoutError):
-        await asyncio.wait_for(stop.wait(), seconds)

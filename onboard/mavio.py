@@ -5,7 +5,7 @@ before anything else is judged); it is the one framing path of the project, used
 :class:`MavPort` here, by the ground station's links and by the simulated vehicle.
 ``MavPort`` packs and parses MAVLink 2 frames on one byte stream (advancing the sequence
 number, which pymavlink's ``pack`` alone does not), applies MAVLink 2 signing to whole frames
-and can log both directions to a tlog.
+and hands both directions to a frame sink (a tlog, which the runtime owns).
 ``CommandQueue`` sends ``COMMAND_LONG``s one at a time and retries each until its
 ``COMMAND_ACK`` arrives, as a ground station must over a lossy radio link; a refused command
 (pre-arm checks failing while the EKF warms up) is retried after a pause.
@@ -18,17 +18,23 @@ import math
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.signing import Signing, SigningCounters, apply_signing
 from onboard.signing import timestamp as signing_timestamp
-from onboard.tlog import TlogWriter
 
 M = mavlink2
 _STX1, _STX2 = 0xFE, 0xFD
 log = logging.getLogger(__name__)
+
+
+class FrameSink(Protocol):
+    """Where a port records every frame it sends or takes: ``onboard.tlog.TlogWriter``
+    (made, flushed and closed by the runtime), or anything with the same method."""
+
+    def write_frame(self, frame: bytes, t_s: float) -> None: ...
 
 #: At most one warning about bad input per port in this many seconds (of the caller's clock).
 BAD_LOG_INTERVAL_S = 10.0
@@ -232,7 +238,7 @@ class MavPort:
     unknown ids).
     """
 
-    def __init__(self, sysid: int, compid: int, tlog: TlogWriter | None = None,
+    def __init__(self, sysid: int, compid: int, tlog: FrameSink | None = None,
                  ignore: Iterable[int] = (), twins: Mapping[int, int] | None = None,
                  signing: Signing | None = None, epoch_s: float = 0.0) -> None:
         self.mav = M.MAVLink(None, srcSystem=sysid, srcComponent=compid)

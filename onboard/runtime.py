@@ -65,15 +65,24 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.agent import AUTOPILOT, EVENTS, Agent
-from onboard.autopilot import Clock, MavsdkAutopilot, run_mavsdk
+from onboard.autopilot import Clock, MavsdkAutopilot
 from onboard.clock import ClockSource, FollowClock
 from onboard.config import AgentFile
 from onboard.files import write_json_atomic
 from onboard.mavio import MavPort
+from onboard.mavsdk_driver import check_mavsdk, run_mavsdk
 from onboard.mavsdk_relay import MavsdkRelay
-from onboard.preflight import fence_points
+from onboard.modes import is_px4
+from onboard.preflight import (
+    ARDUPILOT_PARAMS,
+    CheckRow,
+    ardupilot_rows,
+    fence_points,
+    readiness_rows,
+    table_text,
+)
 from onboard.protocol import AGENT_COMPID
-from onboard.tlog import TlogWriter
+from onboard.tlog import TlogFiles
 
 log = logging.getLogger("mavswarm.agent")
 M = mavlink2
@@ -243,8 +252,10 @@ class AgentRuntime:
             self.out.mkdir(parents=True, exist_ok=True)
             self._prev_events = self._load_previous("events.json")
             self._prev_records = self._load_previous("metrics.json")
-        self.agent = Agent(self.cfg, tlog_dir=self.out, epoch_s=self.epoch,
-                           autopilot=self.mavsdk, unix_of=self.unix_of)
+        # the agent's tlogs, stamped in host time (unix_of); this runtime flushes and closes them
+        self.tlogs = (TlogFiles(self.out, f"agent{self.cfg.id}-", self.epoch, self.unix_of)
+                      if self.out is not None else None)
+        self.agent = Agent(self.cfg, tlogs=self.tlogs, epoch_s=self.epoch, autopilot=self.mavsdk)
         self.autopilot_conn = autopilot
         self.ports: dict[str, Port] = {}
         if autopilot is not None:
@@ -260,9 +271,9 @@ class AgentRuntime:
         self.clock_source = ClockSource(self.clock, M.MAV_TYPE_ONBOARD_CONTROLLER)
         if clock is not None:
             self.ports[CLOCK] = Port(CLOCK, clock, self.cfg.sysid)
-            self.clock_port = MavPort(self.cfg.sysid, AGENT_COMPID, TlogWriter(
-                self.out / f"agent{self.cfg.id}-{CLOCK}.tlog", self.epoch, self.unix_of)
-                if self.out is not None else None, epoch_s=self.epoch)
+            self.clock_port = MavPort(self.cfg.sysid, AGENT_COMPID,
+                                      self.tlogs(CLOCK) if self.tlogs is not None else None,
+                                      epoch_s=self.epoch)
         if events is not None:
             self.ports[EVENTS] = Port(EVENTS, events, self.cfg.sysid)
         elif self.cfg.rates is not None:
@@ -509,9 +520,8 @@ class AgentRuntime:
         if desc != self._described:   # a udpout port has its local address after its first send
             self._described = desc
             write_json_atomic(self.out / "agent.json", desc)
-        a.flush()
-        if self.clock_port is not None and self.clock_port.tlog is not None:
-            self.clock_port.tlog.flush()
+        if self.tlogs is not None:
+            self.tlogs.flush()
         if self.relay is not None:
             self.relay.flush()
 
@@ -593,9 +603,8 @@ class AgentRuntime:
                 with contextlib.suppress(Exception):
                     self._loop.remove_reader(self.relay.fileno())
             self.relay.close()
-        self.agent.close()
-        if self.clock_port is not None and self.clock_port.tlog is not None:
-            self.clock_port.tlog.close()
+        if self.tlogs is not None:
+            self.tlogs.close()
 
 
 async def serve(af: AgentFile, autopilot: str | None, radios: list[str], events: str | None,
@@ -652,8 +661,6 @@ def run_check(af: AgentFile, autopilot: str | None, out: Path | None, apply: boo
               ) -> int:
     """``mavswarm agent --check``: the pre-flight table on stdout (and ``check.json`` in the
     run directory); 0 when every row passes, 1 when one fails.  Never arms."""
-    from onboard.preflight import check_mavsdk, check_pymavlink, fence_points, table_text
-
     if autopilot is None:
         raise AgentStartError(f"{af.source}: --check needs --autopilot")
     s = af.safety
@@ -681,3 +688,54 @@ def run_check(af: AgentFile, autopilot: str | None, out: Path | None, apply: boo
             "t_unix": time.time(), "autopilot": kind, "conn": autopilot, "applied": apply,
             "rows": [r.as_dict() for r in rows], "pass": not failed})
     return 0 if not failed else 1
+
+
+def check_pymavlink(conn: str, sysid: int, timeout_s: float = 30.0, settle_s: float = 10.0
+                    ) -> tuple[str, list[CheckRow]]:
+    """The pymavlink backend's table (``mavswarm agent --check``): what an ArduPilot has set,
+    and its readiness."""
+    c = mavutil.mavlink_connection(conn, source_system=sysid, source_component=191,
+                                   dialect="ardupilotmega")
+    try:
+        end = time.monotonic() + timeout_s
+        hb = None
+        while hb is None and time.monotonic() < end:
+            c.mav.heartbeat_send(18, 8, 0, 0, 0)   # (a udpout link hears nothing until then)
+            m = c.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0)
+            if m is not None and m.get_srcSystem() == sysid and m.get_srcComponent() == 1:
+                hb = m
+        if hb is None:
+            raise RuntimeError(f"no autopilot (system {sysid}) on {conn} within {timeout_s:g} s")
+        if is_px4(hb.autopilot):
+            return "PX4", [CheckRow("backend", "mavsdk for PX4", "mavlink", False)]
+        got: dict[str, float | None] = dict.fromkeys(ARDUPILOT_PARAMS)
+        for name in ARDUPILOT_PARAMS:
+            c.mav.param_request_read_send(sysid, 1, name.encode(), -1)
+            m = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=2.0,
+                             condition=f"PARAM_VALUE.param_id=='{name}'")
+            if m is not None:
+                got[name] = float(m.param_value)
+        prearm = mavutil.mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        ahrs = mavutil.mavlink.MAV_SYS_STATUS_AHRS
+        # the vehicle's readiness settles over its first seconds: ask each second, up to
+        # settle_s, for the first report that is all good (else the last one)
+        ss = gps = None
+        settle_end = time.monotonic() + settle_s
+        while time.monotonic() < settle_end:
+            for mid in (mavutil.mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+                        mavutil.mavlink.MAVLINK_MSG_ID_GPS_RAW_INT):
+                c.mav.command_long_send(sysid, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                        mid, 0, 0, 0, 0, 0, 0)
+            ss = c.recv_match(type="SYS_STATUS", blocking=True, timeout=1.0) or ss
+            gps = c.recv_match(type="GPS_RAW_INT", blocking=True, timeout=1.0) or gps
+            if ss is not None and gps is not None and gps.fix_type >= 3 and \
+                    ss.onboard_control_sensors_health & prearm:
+                break
+        rows = ardupilot_rows(got) + readiness_rows(
+            None if gps is None else int(gps.fix_type),
+            None if ss is None else bool(ss.onboard_control_sensors_health & ahrs),
+            None, None if ss is None else bool(ss.onboard_control_sensors_health & prearm))
+        # (ArduPilot has no "home set" bit: a home is set with the EKF origin, the row above)
+        return "ArduPilot", [r for r in rows if r.item != "home set"]
+    finally:
+        c.close()

@@ -10,19 +10,15 @@ On a radio port the only frames accepted unsigned are the radio's own reports: `
 (109) and its legacy twin ``RADIO`` (166), from the radio's ids 51/68 -- SiK firmware cannot
 sign. Everything else unsigned is rejected, counted and logged.
 
-Key files hold the 32 raw key bytes and must not be readable by group or others (as ssh keys):
-``mavswarm keygen`` writes them with mode 0600.
+Key files (``onboard.keyfile``) hold the 32 raw key bytes; this module does no I/O.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
-import os
 import secrets
-import stat
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 log = logging.getLogger(__name__)
@@ -59,38 +55,6 @@ def generate_passphrase() -> str:
 def fingerprint(key: bytes) -> str:
     """A short public name for a key (first 8 bytes of its SHA-256), safe to print and log."""
     return hashlib.sha256(key).hexdigest()[:16]
-
-
-def write_key(path: str | Path, key: bytes, overwrite: bool = False) -> Path:
-    """Write ``key`` to ``path`` with mode 0600 (created exclusively unless ``overwrite``)."""
-    if len(key) != KEY_LEN:
-        raise SigningKeyError(f"a signing key is {KEY_LEN} bytes, not {len(key)}")
-    p = Path(path)
-    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
-    try:
-        fd = os.open(p, flags, 0o600)
-    except FileExistsError:
-        raise SigningKeyError(f"{p}: exists (refusing to overwrite a key)") from None
-    with os.fdopen(fd, "wb") as f:
-        os.fchmod(f.fileno(), 0o600)
-        f.write(key)
-    return p
-
-
-def load_key(path: str | Path) -> bytes:
-    """Read a key file, refusing one of the wrong size or readable by group/others."""
-    p = Path(path)
-    try:
-        st = p.stat()
-        data = p.read_bytes()
-    except OSError as e:
-        raise SigningKeyError(f"{p}: {e.strerror or e}") from None
-    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
-        raise SigningKeyError(f"{p}: mode {stat.S_IMODE(st.st_mode):04o} lets others read the key; "
-                        f"chmod 600 {p}")
-    if len(data) != KEY_LEN:
-        raise SigningKeyError(f"{p}: {len(data)} bytes, a signing key is {KEY_LEN}")
-    return data
 
 
 def timestamp(unix_s: float) -> int:

@@ -3,6 +3,10 @@
 Each record is an 8-byte big-endian timestamp in microseconds since the Unix epoch followed by
 one raw MAVLink frame; ``pymavlink.mavutil.mavlink_connection(path)`` replays it.  The writer
 takes its timestamps from the caller, so the fast simulator stamps virtual time.
+
+The sans-IO cores never open these files: a core's MAVLink ports write frames to whatever
+sink they are given (``onboard.mavio.FrameSink``), and the runtime that owns the files makes
+them (:class:`TlogFiles`), flushes and closes them.
 """
 
 from __future__ import annotations
@@ -52,3 +56,35 @@ class TlogWriter:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
+
+
+class TlogFiles:
+    """One endpoint's tlogs, ``<directory>/<prefix><port>.tlog``, each made when its port first
+    asks for it (``files("radio1")``): the factory a runtime hands a core, which keeps the files
+    and flushes and closes them all."""
+
+    def __init__(self, directory: str | Path, prefix: str, epoch_s: float = 0.0,
+                 unix_of: Callable[[float], float] | None = None) -> None:
+        """``epoch_s`` and ``unix_of`` as for :class:`TlogWriter`."""
+        self.directory = Path(directory)
+        self.prefix = prefix
+        self.epoch_s = epoch_s
+        self.unix_of = unix_of
+        self.writers: dict[str, TlogWriter] = {}
+
+    def __call__(self, port: str) -> TlogWriter:
+        w = self.writers.get(port)
+        if w is None:
+            w = self.writers[port] = TlogWriter(self.directory / f"{self.prefix}{port}.tlog",
+                                                self.epoch_s, self.unix_of)
+        return w
+
+    def flush(self) -> None:
+        """Push every file's buffered records."""
+        for w in self.writers.values():
+            w.flush()
+
+    def close(self) -> None:
+        """Flush and close every file."""
+        for w in self.writers.values():
+            w.close()

@@ -129,7 +129,7 @@ def _cmd_radio_stats(args: argparse.Namespace) -> int:
 
 
 def _cmd_keygen(args: argparse.Namespace) -> int:
-    from onboard import signing
+    from onboard import keyfile, signing
 
     try:
         if args.passphrase_stdin:
@@ -137,7 +137,7 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
         else:
             phrase = signing.generate_passphrase()
         key = signing.passphrase_key(phrase)
-        path = signing.write_key(args.out, key, overwrite=args.force)
+        path = keyfile.write_key(args.out, key, overwrite=args.force)
     except (signing.SigningKeyError, OSError) as e:
         print(f"mavswarm keygen: {e}", file=sys.stderr)
         return 2
@@ -162,10 +162,10 @@ Check a copy with:  mavswarm keygen --fingerprint FILE   (prints {fp})""")
 
 
 def _cmd_key_fingerprint(path: str) -> int:
-    from onboard import signing
+    from onboard import keyfile, signing
 
     try:
-        print(signing.fingerprint(signing.load_key(path)))
+        print(signing.fingerprint(keyfile.load_key(path)))
     except signing.SigningKeyError as e:
         print(f"mavswarm keygen: {e}", file=sys.stderr)
         return 2

@@ -9,15 +9,14 @@ load a team of hovering vehicles puts on the simulator.  Sans-IO: bytes and time
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from onboard.mavio import FrameSink
 from sitl.mavclient import CommandQueue, MavPort
-from sitl.tlog import TlogWriter
 
 M = mavlink2
 #: MAV_COMP_ID_ONBOARD_COMPUTER
@@ -45,7 +44,9 @@ class HoverCompanion:
 
     def __init__(self, sysid: int, radio_ports: list[str], altitude_m: float = 20.0,
                  streams: Mapping[int, float] | None = None, takeoff: bool = True,
-                 tlog_dir: Path | None = None, epoch_s: float = 0.0) -> None:
+                 tlogs: Callable[[str], FrameSink] | None = None) -> None:
+        """``tlogs(port)``: where that port records its frames (the runtime's
+        ``onboard.tlog.TlogFiles``); none by default."""
         self.sysid = sysid
         self.altitude_m = altitude_m
         self.streams = dict(DEFAULT_STREAMS if streams is None else streams)
@@ -53,9 +54,8 @@ class HoverCompanion:
         self.state = "wait_heartbeat"
         self.ports: dict[str, MavPort] = {}
         for name in [AUTOPILOT, *radio_ports]:
-            tlog = (TlogWriter(tlog_dir / f"vehicle{sysid}-{name}.tlog", epoch_s)
-                    if tlog_dir is not None else None)
-            self.ports[name] = MavPort(sysid, COMPANION_COMPID, tlog)
+            self.ports[name] = MavPort(sysid, COMPANION_COMPID,
+                                       tlogs(name) if tlogs is not None else None)
         self.radio = {name: RadioPortState() for name in radio_ports}
         self.commands = CommandQueue(self.ports[AUTOPILOT], sysid)
         self.relative_alt_m: float | None = None
@@ -117,18 +117,6 @@ class HoverCompanion:
             self.relative_alt_m = m.relative_alt * 1e-3
             if self.state == "climb" and self.relative_alt_m >= self.altitude_m - 0.5:
                 self.state = "hover"
-
-    def close(self) -> None:
-        """Flush and close the tlogs."""
-        for port in self.ports.values():
-            if port.tlog is not None:
-                port.tlog.close()
-
-    def flush(self) -> None:
-        """Flush the tlogs."""
-        for port in self.ports.values():
-            if port.tlog is not None:
-                port.tlog.flush()
 
     @property
     def hovering(self) -> bool:

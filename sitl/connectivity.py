@@ -38,7 +38,7 @@ from onboard.safety import SafetyFilter
 from onboard.signing import passphrase_key
 from onboard.timesync import ClockParams
 from radio_sim.pathloss import LogDistancePathLoss
-from sitl.fastsim import FastSim
+from sitl.fastsim import FastSim, TlogOpener
 from sitl.outputs import write_metrics
 from sitl.scenario import Scenario
 
@@ -267,9 +267,10 @@ def run_spsa(sc: Scenario, events: np.ndarray, setup: ConnectivitySetup,
     # Every agent <-> agent link is signed, as in the field; the run's key follows its seed.
     key = passphrase_key(f"mavswarm-sim-{sc.seed}")
 
-    def factory(spec: Any, radios: dict[str, int], tlog_dir: Path | None, epoch: float) -> Agent:
+    def factory(spec: Any, radios: dict[str, int], tlogs: TlogOpener | None,
+                epoch: float) -> Agent:
         cfg = sim_agent_config(sc, spec, radios, epoch, setup, key)
-        agent = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
+        agent = Agent(cfg, tlogs=tlogs and tlogs(f"agent{spec.id}-"), epoch_s=epoch)
         agents[spec.id] = agent
         return agent
 

@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard.tlog import TlogFiles
 from radio_sim.sik import SikLink
 from sitl.companion import AUTOPILOT, HoverCompanion
 from sitl.scenario import Scenario, VehicleSpec
@@ -193,17 +194,21 @@ class _TimerNode(_Node):
             fn(now)
 
 
+#: Opens one endpoint's tlogs in the run directory, named ``<prefix><port>.tlog``; the
+#: simulator flushes and closes them (the endpoints only write frames).
+TlogOpener = Callable[[str], TlogFiles]
 #: Builds the endpoint on a vehicle's companion computer:
-#: (spec, radio port name -> neighbour id, tlog folder or None, epoch) -> endpoint.
-CompanionFactory = Callable[[VehicleSpec, dict[str, int], Path | None, float], Any]
+#: (spec, radio port name -> neighbour id, tlog opener or None, epoch) -> endpoint.
+CompanionFactory = Callable[[VehicleSpec, dict[str, int], TlogOpener | None, float], Any]
 
 
 class FastSim:
     """A scenario's team on the virtual clock; :meth:`run_until` advances it.
 
     ``companion`` builds each vehicle's endpoint (default: ``HoverCompanion``); it must offer
-    ``deadline()``, ``run(now) -> {port: bytes}``, ``deliver(port, data, now)``, ``flush()`` and
-    ``close()``, with an ``"autopilot"`` port and one port per radio link.
+    ``deadline()``, ``run(now) -> {port: bytes}`` and ``deliver(port, data, now)``, with an
+    ``"autopilot"`` port and one port per radio link; it writes its tlogs through the opener it
+    is handed, and the simulator flushes and closes them.
     """
 
     def __init__(self, scenario: Scenario, run_dir: str | Path | None = None,
@@ -230,9 +235,11 @@ class FastSim:
         self._heap: list[tuple[float, int, int]] = []
 
         ports = scenario.radio_ports()
-        tlog_dir = self.run_dir
-        if tlog_dir is not None:
-            tlog_dir.mkdir(parents=True, exist_ok=True)
+        self.epoch_s = epoch_s
+        self.tlog_files: list[TlogFiles] = []
+        if self.run_dir is not None:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        opener = None if self.run_dir is None else self._open_tlogs
         self.vehicles: dict[int, SimVehicle] = {}
         self._vehicle_nodes: list[_VehicleNode] = []
         self.companions: dict[int, Any] = {}
@@ -240,12 +247,13 @@ class FastSim:
         comp_nodes: dict[int, _CompanionNode] = {}
         for k, spec in enumerate(scenario.vehicles):
             if companion is not None:
-                comp = companion(spec, ports[spec.id], tlog_dir, epoch_s)
+                comp = companion(spec, ports[spec.id], opener, epoch_s)
             else:
                 comp = HoverCompanion(spec.sysid, list(ports[spec.id]),
                                       altitude_m=spec.altitude_m, streams=streams,
-                                      takeoff=takeoff and not spec.fixed, tlog_dir=tlog_dir,
-                                      epoch_s=epoch_s)
+                                      takeoff=takeoff and not spec.fixed,
+                                      tlogs=None if opener is None
+                                      else opener(f"vehicle{spec.sysid}-"))
             cnode = _CompanionNode(comp)
             self.companions[spec.id] = comp
             comp_nodes[spec.id] = cnode
@@ -292,7 +300,6 @@ class FastSim:
             self._air = np.zeros(ends.shape)
             self._air_t: float | None = None
         self.endpoints: list[Any] = []
-        self.epoch_s = epoch_s
         self.events = 0
 
     def add_endpoint(self, endpoint: Any, wires: dict[str, tuple[int, str]]) -> None:
@@ -402,14 +409,24 @@ class FastSim:
                 flush_at = math.floor(t) + 1.0
         self.now = max(self.now, t_end)
 
+    def _open_tlogs(self, prefix: str) -> TlogFiles:
+        assert self.run_dir is not None
+        files = TlogFiles(self.run_dir, prefix, self.epoch_s)
+        self.tlog_files.append(files)
+        return files
+
     def flush(self) -> None:
         """Flush every tlog (the run directory stays readable if the process dies)."""
-        for c in [*self.companions.values(), *self.endpoints]:
+        for f in self.tlog_files:
+            f.flush()
+        for c in self.endpoints:
             c.flush()
 
     def close(self) -> None:
         """Flush and close the outputs."""
-        for c in [*self.companions.values(), *self.endpoints]:
+        for f in self.tlog_files:
+            f.close()
+        for c in self.endpoints:
             c.close()
 
     def summary(self) -> dict[str, Any]:

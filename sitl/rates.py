@@ -73,7 +73,7 @@ from sitl.connectivity import (
     sim_agent_config,
     windowed_mean,
 )
-from sitl.fastsim import FastSim
+from sitl.fastsim import FastSim, TlogOpener
 from sitl.faults import (
     FailingProjections,
     Fault,
@@ -365,10 +365,11 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
     key = passphrase_key(f"mavswarm-sim-{sc.seed}")
     agents: dict[int, Agent] = {}
 
-    def factory(spec: Any, radios: dict[str, int], tlog_dir: Path | None, epoch: float) -> Agent:
+    def factory(spec: Any, radios: dict[str, int], tlogs: TlogOpener | None,
+                epoch: float) -> Agent:
         cfg = sim_agent_config(sc, spec, radios, epoch, setup, key,
                                rates=rate_mode(sc, setup, spec.id))
-        agent = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
+        agent = Agent(cfg, tlogs=tlogs and tlogs(f"agent{spec.id}-"), epoch_s=epoch)
         agents[spec.id] = agent
         if any(f.kind == "vehicle_lost" and f.node == spec.id for f in faults):
             switches[spec.id] = Switchable(agent)

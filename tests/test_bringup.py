@@ -38,10 +38,10 @@ def _fast_bringup(tmp_path, warmup):
     sc = line_scenario(1, seed=3)
     agents: dict[int, Agent] = {}
 
-    def factory(spec, radios, tlog_dir, epoch):
+    def factory(spec, radios, tlogs, epoch):
         cfg = AgentConfig(id=spec.id, sysid=spec.sysid, origin=sc.origin, radios=radios,
                           altitude_m=ALT, start=(10.0, 5.0), mission_start_unix=epoch + 1e6)
-        agents[spec.id] = Agent(cfg, tlog_dir=tlog_dir, epoch_s=epoch)
+        agents[spec.id] = Agent(cfg, tlogs=tlogs and tlogs(f"agent{spec.id}-"), epoch_s=epoch)
         return agents[spec.id]
 
     sim = FastSim(sc, run_dir=tmp_path, companion=factory, warmup=warmup)

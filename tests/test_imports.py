@@ -4,8 +4,8 @@ functions, read from the source, not run).
 * ``radio_sim`` and ``onboard`` import none of the others: field code never depends on the
   simulation, and the radio model stands alone.
 * ``groundstation`` imports only ``onboard``'s wire-level modules: the protocol, the MAVLink
-  port, signing, tlogs, geodesy, the autopilot clock it follows, the config reader and the run
-  files' writers.
+  port, signing and its key files, tlogs, geodesy, the autopilot clock it follows, the config
+  reader and the run files' writers.
 * ``sitl`` may import all four.
 * No module imports itself back through others: no cycle anywhere.
 """
@@ -22,8 +22,8 @@ PACKAGES = ("onboard", "groundstation", "sitl", "radio_sim")
 ALLOWED = {"radio_sim": set(), "onboard": set(), "groundstation": {"onboard"},
            "sitl": set(PACKAGES)}
 #: onboard's modules the ground station may use
-WIRE_LEVEL = {"onboard.protocol", "onboard.mavio", "onboard.signing", "onboard.tlog",
-              "onboard.geo", "onboard.clock", "onboard.config", "onboard.files"}
+WIRE_LEVEL = {"onboard.protocol", "onboard.mavio", "onboard.signing", "onboard.keyfile",
+              "onboard.tlog", "onboard.geo", "onboard.clock", "onboard.config", "onboard.files"}
 
 
 def _modules() -> dict[str, Path]:

@@ -16,9 +16,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from groundstation.events import EventsError, EventSource, read_schedule, serve
 from onboard.agent import AgentConfig
 from onboard.config import load_agent_config
+from onboard.keyfile import load_key
 from onboard.mavio import MavPort
 from onboard.protocol import Event, decode_tunnel
-from onboard.signing import Signing, load_key
+from onboard.signing import Signing
 from sitl.connectivity import draw_events
 from sitl.kit import agent_command, write_kit
 from sitl.scenario import load_scenario

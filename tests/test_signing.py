@@ -9,7 +9,7 @@ import stat
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from onboard import signing
+from onboard import keyfile, signing
 from onboard.agent import EVENTS, Agent, AgentConfig
 from onboard.geo import Geodetic, geodetic_to_ned
 from onboard.mavio import MavPort
@@ -52,21 +52,21 @@ def _signed_flags(data: bytes) -> list[bool]:
 
 
 def test_key_files_are_private_and_checked(tmp_path):
-    p = signing.write_key(tmp_path / "k", KEY)
+    p = keyfile.write_key(tmp_path / "k", KEY)
     assert stat.S_IMODE(p.stat().st_mode) == 0o600
-    assert signing.load_key(p) == KEY
+    assert keyfile.load_key(p) == KEY
     with pytest.raises(SigningKeyError, match="exists"):
-        signing.write_key(p, KEY)
+        keyfile.write_key(p, KEY)
     os.chmod(p, 0o644)
     with pytest.raises(SigningKeyError, match="chmod 600"):
-        signing.load_key(p)
+        keyfile.load_key(p)
     short = tmp_path / "short"
     short.write_bytes(b"x" * 31)
     short.chmod(0o600)
     with pytest.raises(SigningKeyError, match="31 bytes"):
-        signing.load_key(short)
+        keyfile.load_key(short)
     with pytest.raises(SigningKeyError, match=r"(?i)no such file"):
-        signing.load_key(tmp_path / "missing")
+        keyfile.load_key(tmp_path / "missing")
     # The passphrase derivation is MAVProxy's: SHA-256 of the ASCII passphrase.
     assert hashlib.sha256(b"correct horse battery staple").digest() == KEY
     with pytest.raises(SigningKeyError):
@@ -77,7 +77,7 @@ def test_keygen_command(tmp_path, capsys, monkeypatch):
     out = tmp_path / "swarm.key"
     assert main(["keygen", str(out)]) == 0
     text = capsys.readouterr().out
-    key = signing.load_key(out)
+    key = keyfile.load_key(out)
     assert stat.S_IMODE(out.stat().st_mode) == 0o600 and len(key) == 32
     phrase = text.split("passphrase (shown once; it is the key): ")[1].split()[0]
     assert signing.passphrase_key(phrase) == key
@@ -89,7 +89,7 @@ def test_keygen_command(tmp_path, capsys, monkeypatch):
     import io
     monkeypatch.setattr("sys.stdin", io.StringIO("hello\n"))
     assert main(["keygen", "--passphrase-stdin", "--force", str(out)]) == 0
-    assert signing.load_key(out) == hashlib.sha256(b"hello").digest()
+    assert keyfile.load_key(out) == hashlib.sha256(b"hello").digest()
     assert "hello" not in capsys.readouterr().out               # a given passphrase is not echoed
 
 
