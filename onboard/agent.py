@@ -968,6 +968,19 @@ class Agent:
         self.event_z[k] = np.asarray(z, dtype=float)
 
     # -- time ---------------------------------------------------------------------------------
+    @property
+    def period(self) -> int:
+        """The period the agent is in (-1 before the first)."""
+        return self._k
+
+    def sizes(self) -> dict[str, int]:
+        """How much the agent holds of what grows with its input (the fuzzing rigs compare
+        these with their caps)."""
+        commands = getattr(self.autopilot, "commands", None)
+        return {"flood_messages": sum(len(v) for v in self._flood.values()),
+                "queued_commands": len(commands) if commands is not None else 0,
+                "events": len(self.events), "event_periods": len(self.event_z)}
+
     def deadline(self) -> float:
         """Next time the agent has something to do."""
         if any(p.pending for p in self.ports.values()):

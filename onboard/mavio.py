@@ -431,6 +431,10 @@ class CommandQueue:
         p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
         self._queue.append(_Command(command, p, on_done))
 
+    def __len__(self) -> int:
+        """Commands waiting (the one in flight included)."""
+        return len(self._queue)
+
     @property
     def idle(self) -> bool:
         """No command waiting or in flight."""

@@ -133,12 +133,12 @@ def _geo(east_north: tuple[float, float]) -> tuple[float, float]:
 
 
 def _agent_view(a: Agent) -> dict[str, int]:
-    """What the rig reads of the agent's internals, in one place until ``Agent`` offers it
-    publicly: its period (``period``, -1 before the first), the Floodmin messages it keeps
-    (``flood_messages``, over its rounds), and the commands queued for its autopilot
-    (``queued_commands``, ``CommandQueue``'s)."""
-    return {"period": a._k, "flood_messages": sum(len(v) for v in a._flood.values()),
-            "queued_commands": len(a.autopilot.commands._queue)}
+    """What the rig reads of the agent: its period (``period``, -1 before the first), the
+    Floodmin messages it keeps (``flood_messages``, over its rounds), and the commands queued
+    for its autopilot (``queued_commands``)."""
+    sizes = a.sizes()
+    return {"period": a.period, "flood_messages": sizes["flood_messages"],
+            "queued_commands": sizes["queued_commands"]}
 
 
 class AgentRig:
