@@ -13,6 +13,8 @@ fixture flies the whole story once; each test reads one part of it:
    agent kept a hold setpoint streaming) and the periods resume;
 4. SIGINT: the vehicle is left holding where it is (PX4 in HOLD, ArduCopter in GUIDED), with
    no failsafe, and no parameter left changed.
+
+The PX4 story is ``slow`` (CI runs it); the ArduCopter one is ``campaign`` (by hand).
 """
 
 from __future__ import annotations
@@ -141,7 +143,11 @@ def takeover_and_stop(a: AgentProcess, pilot: Pilot, personality: str, res: dict
     res["log"] = a.output()
 
 
-@pytest.fixture(scope="module", params=["px4", "arducopter"])
+# The same story on the ArduCopter personality (about 75 s) is run by hand (``-m campaign``):
+# CI's 30 minutes on 2 cores have no room left for it; tests/test_harness_mavsdk.py flies
+# MAVSDK against the simulated ArduCopter in the default run.
+@pytest.fixture(scope="module", params=["px4", pytest.param("arducopter",
+                                                            marks=pytest.mark.campaign)])
 def story(request, tmp_path_factory):
     pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk 4.x native binding")
     personality = request.param
