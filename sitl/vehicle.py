@@ -15,59 +15,33 @@ Driving it::
 
 Time is in seconds on the caller's clock; the vehicle boots at ``config.boot_time``.
 
-Behaviour (ArduCopter sources followed: ``ArduCopter/GCS_MAVLink_Copter.cpp``,
-``ArduCopter/mode_guided.cpp``, ``ArduCopter/takeoff.cpp``, ``ArduCopter/mode.cpp``,
-``libraries/GCS_MAVLink/GCS_Common.cpp``, ``libraries/AP_Arming``):
+This module is the vehicle itself: the tick scheduler, warm-up, arming, modes and flight
+logic.  Its parts, one concern each: ``sitl.vehicle_link`` (the serial ports, as ArduPilot's
+``GCS_MAVLINK``: dispatch, replies, streams, the parameter protocol, signing through
+``sitl.vehicle_signing``), ``sitl.vehicle_params`` (the parameters), ``sitl.vehicle_commands``
+(the command table), ``sitl.vehicle_guided`` (GUIDED), ``sitl.vehicle_telemetry`` (what each
+message sent says), ``sitl.vehicle_physics`` (point mass and position controller),
+``sitl.vehicle_config`` (``VehicleConfig``).
 
-* Ports are ArduPilot's SERIAL0..n: each has its own parser, its own outgoing sequence numbers,
-  its own stream-rate parameters and message intervals.  Replies go out of the port the request
-  came in on; STATUSTEXT and PARAM_VALUE after a PARAM_SET go out of every port, as
-  ``GCS::send_text`` / ``send_parameter_value`` do.  Output is always MAVLink 2.
-* HEARTBEAT at 1 Hz on every port; **no other stream until asked** (real SITL's default):
-  ``MAV_CMD_SET_MESSAGE_INTERVAL`` (per message and port; -1 stops, 0 restores the stream-rate
-  default), ``MAV_CMD_REQUEST_MESSAGE``, legacy ``REQUEST_DATA_STREAM`` (ArduPilot's stream
-  groups) and the ``MAVn_*`` (or older ``SRn_*``) stream-rate parameters.  Stream-rate
-  parameters take effect when set; ArduPilot applies a changed value at the next boot, so set
-  them through ``VehicleConfig.params`` (as ``--defaults`` does) to be exact.
 * Warm-up: GPS found, EKF origin (and home) set, EKF ready, at ``Warmup`` times after boot; arming
   before ready is refused with ``MAV_RESULT_FAILED`` and a "PreArm: ..." STATUSTEXT.
   ``REALISTIC_WARMUP`` reproduces real SITL's timeline (2 s, 11 s, 21 s, 43 s); the default is
   short so tests stay fast.
-* COMMAND_LONG and COMMAND_INT always get a COMMAND_ACK (target = the sender) with ArduPilot's
-  result: takeoff while disarmed / flying / in a mode without user takeoff -> FAILED, a
-  COMMAND_INT takeoff in another frame than GLOBAL_RELATIVE_ALT -> DENIED, an unknown command
-  -> UNSUPPORTED.  COMMAND_LONG is converted to COMMAND_INT as ArduPilot does
-  (``convert_COMMAND_LONG_to_COMMAND_INT``).  SET_MODE is acked with command 11, as ArduPilot
-  does.
-* SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT are obeyed only in GUIDED while flying, and never
-  acked; position, velocity and position+velocity (tracked as position) type masks; frames
-  LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED, BODY_OFFSET_NED, GLOBAL(_INT), GLOBAL_RELATIVE_ALT(_INT),
-  GLOBAL_TERRAIN_ALT(_INT) (flat terrain).  Invalid input makes GUIDED hold where it can stop
-  (``mode_guided.init(true)``).  Velocity commands time out after GUID_TIMEOUT.
 * LAND descends at LAND_SPEED below LAND_ALT_LOW (WPNAV_SPEED_DN or LAND_SPEED_HIGH above) and
   disarms one second (the land detector) after touchdown; RTL climbs to RTL_ALT (cone-limited),
   flies home, loiters RTL_LOIT_TIME and lands; landed and armed without a takeoff, the vehicle
   disarms after DISARM_DELAY.  STABILIZE and ALT_HOLD without RC input descend, as SITL does
   with its throttle stick low.
-* Kinematics: see ``sitl.vehicle_physics`` (point mass; horizontal position control is
-  ArduCopter 4.7's GUIDED position controller, from WPNAV_SPEED, WPNAV_ACCEL, PSC_JERK_XY,
-  PSC_POSXY_P, PSC_VELXY_*, ATC_INPUT_TC, with a rotor-drag airframe, so that moves of 5-50 m
-  take real ArduCopter's time; fixed physics step ``physics_hz``).  The physics only runs while
-  something moves: a vehicle at rest (on the ground, or hovering exactly at its target without
-  noise or gusts) costs nothing between its telemetry messages.  Everything happens on the
-  physics tick grid, streams included (a message due between ticks goes out at the next one).
+* The physics only runs while something moves: a vehicle at rest (on the ground, or hovering
+  exactly at its target without noise or gusts) costs nothing between its telemetry messages.
+  Everything happens on the physics tick grid (``physics_hz``), streams included (a message
+  due between ticks goes out at the next one).
 * Frames: each vehicle has its own EKF origin (its configured home), so ``LOCAL_POSITION_NED``
   of two vehicles is not comparable; the geodetic conversion is ``sitl.vehicle_geo``'s flat earth.
 * Optional GPS noise (Gauss-Markov; the controller flies its estimate, so the true position
   wanders by the estimate's error) and wind (mean, for airspeed and attitude; gusts as an
   uncompensated Gauss-Markov velocity).  All randomness comes from ``random.Random(seed)``: the
   same configuration, seed and inputs produce identical bytes.
-* MAVLink 2 signing as ArduPilot does it (``sitl.vehicle_signing``): a key from SETUP_SIGNING
-  (refused while armed) or already stored (``VehicleConfig.signing_key``); once keyed every port
-  signs what it sends (link id = port) and takes only frames signed with the key, except
-  RADIO_STATUS / RADIO from anyone and anything on SERIAL0 (ArduPilot's USB channel);
-  ``MAVn_OPTIONS`` bit 0 keeps a port out of signing.  An all-zero key and timestamp turn it
-  off.  ``stats`` count what signing took and refused.
 
 Not simulated: missions (AUTO cannot be entered armed), fences (FENCE_* are parameters only),
 RC input, batteries draining, failsafes, acceleration-only GUIDED targets (held as a
@@ -81,169 +55,36 @@ import logging
 import math
 import random
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from onboard.mavio import BAD_LOG_INTERVAL_S, Framer
+from onboard.mavio import BAD_LOG_INTERVAL_S
 from sitl import vehicle_params as vp
+from sitl.vehicle_commands import Commands
+from sitl.vehicle_config import DEFAULT_HOME, REALISTIC_WARMUP, VehicleConfig, Warmup
 from sitl.vehicle_geo import Geodetic, geodetic_to_ned, ned_to_geodetic
-from sitl.vehicle_physics import GaussMarkov, Limits, PointMass, wrap_pi
-from sitl.vehicle_signing import OPTION_SIGNING_DISABLED, StoredKey, VehicleSigning
-from sitl.vehicle_telemetry import SUPPORTED_MESSAGES, Telemetry
+from sitl.vehicle_guided import Guided
+from sitl.vehicle_link import Links
+from sitl.vehicle_physics import (
+    GaussMarkov,
+    Limits,
+    PointMass,
+    airframe_speed,
+    copter_limits,
+    wrap_pi,
+)
+from sitl.vehicle_signing import StoredKey
+from sitl.vehicle_telemetry import Telemetry
 
 M = mavlink2
 log = logging.getLogger(__name__)
 
-#: ArduPilot SITL's default location (CMAC, Canberra).
-DEFAULT_HOME = Geodetic(-35.363262, 149.165237, 584.0)
-
-#: ArduPilot's "force arm" / "force disarm" magic values in COMMAND_LONG param2.
-FORCE_ARM_MAGIC = 2989.0
-FORCE_DISARM_MAGIC = 21196.0
+# (the configuration is importable from here, where it always was)
+__all__ = ["DEFAULT_HOME", "REALISTIC_WARMUP", "SimVehicle", "VehicleConfig", "Warmup"]
 
 _LAND_DETECT_S = 1.0  # LAND_DETECTOR_TRIGGER_SEC
 _YAW_RATE = math.radians(60.0)  # ATC_SLEW_YAW default, 6000 cdeg/s
-
-# COMMAND_LONG commands whose param5/param6 hold a latitude/longitude
-# (GCS_MAVLINK::command_long_stores_location).
-_LOCATION_COMMANDS = frozenset({M.MAV_CMD_DO_SET_HOME, M.MAV_CMD_DO_SET_ROI,
-                                M.MAV_CMD_DO_SET_ROI_LOCATION, M.MAV_CMD_DO_REPOSITION})
-
-
-@dataclass(frozen=True)
-class Warmup:
-    """Seconds after boot at which the autopilot reaches each start-up milestone."""
-
-    boot: float = 0.0    #: first HEARTBEAT; input before it is lost
-    gps: float = 1.0     #: GPS detected with a 3D fix
-    origin: float = 2.0  #: EKF origin and home set
-    ready: float = 3.0   #: EKF using GPS; pre-arm checks pass
-
-
-#: Real ArduCopter SITL at speedup 1 (docs/design.md, "Real ArduCopter SITL, as measured").
-REALISTIC_WARMUP = Warmup(boot=2.0, gps=11.0, origin=21.0, ready=43.0)
-
-
-@dataclass
-class VehicleConfig:
-    """Everything that makes one simulated vehicle (and its random stream) what it is."""
-
-    sysid: int = 1
-    home: Geodetic = DEFAULT_HOME
-    heading_deg: float = 0.0
-    ports: int = 3
-    warmup: Warmup = field(default_factory=Warmup)
-    boot_time: float = 0.0
-    #: Unix time (s) at caller time 0: SYSTEM_TIME.time_unix_usec = epoch + now, once GPS is up.
-    epoch_unix: float = 1_704_067_200.0
-    #: SYSTEM_TIME's Unix time runs this much fast (ppm): a clock whose crystal drifts
-    clock_drift_ppm: float = 0.0
-    physics_hz: float = 50.0
-    #: Longest run of physics ticks ``next_deadline`` lets pass unobserved while nothing is due
-    #: (0: wake the caller every tick). Callers reading the true state in between must
-    #: ``advance`` first; outputs are unaffected, they are all due at a deadline.
-    batch_s: float = 0.0
-    seed: int = 0
-    #: Horizontal position error of the EKF (GPS), m (1-sigma), and its correlation time.
-    gps_noise_m: float = 0.0
-    gps_noise_tau_s: float = 20.0
-    #: Height error (the EKF's height source is the barometer), m (1-sigma).
-    baro_noise_m: float = 0.0
-    baro_noise_tau_s: float = 20.0
-    wind_speed: float = 0.0
-    wind_from_deg: float = 0.0
-    wind_gust: float = 0.0
-    wind_gust_tau_s: float = 2.0
-    #: Arming-to-lift-off time of a user takeoff (motor spool-up and throttle ramp).
-    takeoff_delay_s: float = 2.0
-    #: "MAV" (ArduPilot 4.7 MAVn_*, n = port + 1) or "SR" (older SRn_*, n = port).
-    stream_param_style: str = "MAV"
-    #: Parameter values at boot, like SITL's --defaults files.
-    params: dict[str, float] = field(default_factory=dict)
-    #: MAVLink 2 signing key already in storage (32 bytes; None: no key stored), and the
-    #: timestamp stored with it (10 us units since 2015-01-01), as a reboot reads them back
-    #: (``SimVehicle.signing.stored``).  Set at run time by SETUP_SIGNING.
-    signing_key: bytes | None = field(default=None, repr=False)
-    signing_timestamp: int = 0
-
-
-@dataclass
-class _Cmd:
-    """A command in COMMAND_INT form."""
-
-    command: int
-    frame: int
-    param1: float
-    param2: float
-    param3: float
-    param4: float
-    x: int
-    y: int
-    z: float
-
-
-class _Port:
-    __slots__ = ("due", "framer", "intervals", "mav", "out")
-
-    def __init__(self, sysid: int) -> None:
-        self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
-        self.framer = Framer()
-        self.out = bytearray()
-        self.intervals: dict[int, float] = {}
-        self.due: dict[int, float] = {}
-
-
-def _f(x: float) -> float:
-    """NaN (MAVSDK's "unused") as 0, as ArduPilot reads unused params."""
-    return 0.0 if math.isnan(x) else x
-
-
-_I32_MIN, _I32_MAX = -(2 ** 31), 2 ** 31 - 1
-#: What a multirotor's motors can reach, m/s.  ArduPilot takes any WPNAV_* or LAND_* speed a
-#: PARAM_SET gives it and asks for it; the airframe, not the autopilot, is what stops short.
-AIRFRAME_SPEED_MAX = 30.0
-#: The same for a horizontal acceleration, m/s^2 (an absurd WPNAV_ACCEL would also make the
-#: shaping's gain PSC_JERK_XY / WPNAV_ACCEL vanish, and the vehicle never start).
-AIRFRAME_ACCEL_MAX = 20.0
-#: Position controller parameters the physics reads, each held to the range ArduPilot documents
-#: (a PARAM_SET beyond it is stored and reported, but a point mass with, say, a negative gain
-#: would fly off to infinity where a real copter would crash): name -> (least, most, scale).
-_PSC_RANGES: dict[str, tuple[float, float, float]] = {
-    "PSC_JERK_XY": (1.0, 20.0, 1.0),
-    "PSC_POSXY_P": (0.5, 2.0, 1.0),
-    "PSC_VELXY_P": (0.1, 6.0, 1.0),
-    "PSC_VELXY_I": (0.02, 1.0, 1.0),
-    "PSC_VELXY_D": (0.0, 1.0, 1.0),
-    "PSC_VELXY_IMAX": (0.0, 4500.0, 0.01),   # cm/s/s
-    "PSC_VELXY_FLTE": (0.0, 100.0, 1.0),
-    "PSC_VELXY_FLTD": (0.0, 100.0, 1.0),
-    "ATC_INPUT_TC": (0.0, 1.0, 1.0),
-}
-
-
-def _airframe(speed: float, least: float) -> float:
-    """A commanded speed (m/s) as the airframe flies it: at least ``least``, at most
-    :data:`AIRFRAME_SPEED_MAX` (NaN as ``least``)."""
-    return min(max(speed, least), AIRFRAME_SPEED_MAX) if speed == speed else least
-
-
-def _within(x: float, least: float, most: float) -> float:
-    """``x`` held to [least, most] (NaN as ``least``)."""
-    return min(max(x, least), most) if x == x else least
-
-
-def _i(x: float, scale: float = 1.0, rounding: bool = False) -> int:
-    """A float param cast to an integer: NaN as 0, and saturated to int32 like ARM's VCVT.
-
-    Python's ``int(inf)`` raises where ArduPilot's cast just gives a useless number, which its
-    range checks then refuse.
-    """
-    v = _f(x) * scale
-    if not _I32_MIN <= v <= _I32_MAX:
-        return _I32_MIN if v < 0 else _I32_MAX
-    return round(v) if rounding else int(v)
 
 
 class SimVehicle(Telemetry):
@@ -273,17 +114,19 @@ class SimVehicle(Telemetry):
                                       "refused": 0}
         self._bad_logged, self._bad_log_t = 0, -math.inf
 
-        self._init_params(cfg)
-        self._ports = [_Port(self.sysid) for _ in range(cfg.ports)]
+        self._params = vp.copter_params(cfg.sysid, cfg.ports, cfg.stream_param_style,
+                                        cfg.params)
         stored = None if cfg.signing_key is None else \
             StoredKey(bytes(cfg.signing_key), cfg.signing_timestamp)
-        self.signing = VehicleSigning([p.mav for p in self._ports], stored,
-                                      self._signing_option_disabled, self.stats)
-        for i, port in enumerate(self._ports):
+        #: the serial ports: framing, dispatch, replies, streams, the parameter protocol
+        self.links = Links(cfg.ports, self._params, cfg.stream_param_style, stored,
+                           self._first_due, self.stats)
+        self.signing = self.links.signing
+        for i, port in enumerate(self.links.ports):
             port.intervals[M.MAVLINK_MSG_ID_HEARTBEAT] = 1.0
             port.due[M.MAVLINK_MSG_ID_HEARTBEAT] = self._t0 + cfg.warmup.boot
             for stream in vp.STREAM_NAMES:
-                self._apply_stream_rate(i, stream, self._boot_time_rate(i, stream))
+                self.links.apply_stream_rate(i, stream, self.links.stream_rate(i, stream))
 
         # geography: the EKF origin is the configured home, as SITL's --home sets both
         self.origin = cfg.home
@@ -307,10 +150,7 @@ class SimVehicle(Telemetry):
         self._takeoff_active = False
         self._disarm_pending = False
         self._target = (0.0, 0.0, 0.0)  # hold/position target (north, east, up), estimate frame
-        self._submode = "pos"  # GUIDED: "pos" | "vel"
-        self._vel_target = (0.0, 0.0, 0.0)
-        self._vel_time = 0.0
-        self._guided_speeds: dict[str, float] = {}
+        self.guided = Guided(self)
         self._rtl_stage = ""
         self._rtl_alt = 0.0
         self._rtl_until = 0.0
@@ -328,38 +168,22 @@ class SimVehicle(Telemetry):
             [(self._t0 + w.boot, self._ev_boot), (self._t0 + w.gps, self._ev_gps),
              (self._t0 + w.origin, self._ev_origin), (self._t0 + w.ready, self._ev_ready)],
             key=lambda e: e[0])
-        self._after_ack: list[tuple[int, int]] = []
-
-        self._handlers: dict[int, Callable[[int, Any], None]] = {
+        self.commands = Commands(self)
+        links, g = self.links, self.guided
+        links.handlers.update({
             M.MAVLINK_MSG_ID_HEARTBEAT: lambda port, msg: None,
-            M.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
-            M.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
-            M.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
-            M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: self._on_request_data_stream,
-            M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._on_param_request_list,
-            M.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._on_param_request_read,
-            M.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
-            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_set_position_target_local,
-            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_set_position_target_global,
-            M.MAVLINK_MSG_ID_SETUP_SIGNING: self._on_setup_signing,
-        }
-        self._commands: dict[int, Callable[[int, _Cmd], int]] = {
-            M.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
-            M.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
-            M.MAV_CMD_DO_SET_MODE: self._cmd_do_set_mode,
-            M.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda port, c: self._mode_result(vp.RTL),
-            M.MAV_CMD_NAV_LAND: lambda port, c: self._mode_result(vp.LAND),
-            M.MAV_CMD_NAV_LOITER_UNLIM: lambda port, c: self._mode_result(vp.LOITER),
-            M.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
-            M.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_message_interval,
-            M.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
-            M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_autopilot_capabilities,
-            M.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home_position,
-            M.MAV_CMD_DO_SET_HOME: self._cmd_do_set_home,
-            M.MAV_CMD_DO_CHANGE_SPEED: self._cmd_do_change_speed,
-            M.MAV_CMD_CONDITION_YAW: self._cmd_condition_yaw,
-            M.MAV_CMD_DO_REPOSITION: self._cmd_do_reposition,
-        }
+            M.MAVLINK_MSG_ID_COMMAND_LONG: self.commands.on_command_long,
+            M.MAVLINK_MSG_ID_COMMAND_INT: self.commands.on_command_int,
+            M.MAVLINK_MSG_ID_SET_MODE: self.commands.on_set_mode,
+            M.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: links.on_request_data_stream,
+            M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: links.on_param_request_list,
+            M.MAVLINK_MSG_ID_PARAM_REQUEST_READ: links.on_param_request_read,
+            M.MAVLINK_MSG_ID_PARAM_SET: links.on_param_set,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: g.on_set_position_target_local,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: g.on_set_position_target_global,
+            M.MAVLINK_MSG_ID_SETUP_SIGNING: lambda port, msg: links.on_setup_signing(port, msg,
+                                                                                 self.armed),
+        })
 
     # =========================================================================================
     # Driving interface
@@ -369,19 +193,9 @@ class SimVehicle(Telemetry):
         if now < self._t0 + self.config.warmup.boot:
             self.stats["before_boot"] += len(data)
             return
-        p = self._ports[port]
-        sg = self.signing
-        if sg.enabled:
+        if self.signing.enabled:
             self._signing_clock()
-        bad = p.framer.bad
-        # a signed port judges each whole frame by ArduPilot's policy (sitl.vehicle_signing)
-        msgs = sg.feed(port, p.framer, data) if sg.active[port] else \
-            p.framer.messages(data, p.mav)
-        self.stats["bad_data"] += p.framer.bad - bad
-        for msg in msgs:
-            self._dispatch(port, msg)
-        if sg.enabled:
-            sg.log_refusals(self.sysid, now)
+        self.links.receive(port, data, now)
         bad = self.stats["bad_data"]
         if bad > self._bad_logged and now - self._bad_log_t >= BAD_LOG_INTERVAL_S:
             log.warning("vehicle %d: %d bad MAVLink chunks since the last report (%d in all)",
@@ -403,21 +217,18 @@ class SimVehicle(Telemetry):
 
     def outgoing(self, port: int) -> bytes:
         """The bytes queued on ``port`` (MAVLink 2 frames, in order); the queue is emptied."""
-        p = self._ports[port]
-        data = bytes(p.out)
-        p.out.clear()
-        return data
+        return self.links.outgoing(port)
 
     def poll(self, now: float) -> dict[int, bytes]:
         """Advance to ``now`` and return the frames due per port (ports with none are left out)."""
         self.advance(now)
         if self.signing.enabled:
             self._signing_clock()
-        return {i: self.outgoing(i) for i, p in enumerate(self._ports) if p.out}
+        return {i: self.outgoing(i) for i, p in enumerate(self.links.ports) if p.out}
 
     def next_deadline(self) -> float:
         """Earliest time at which the vehicle has something to do or to send (inf: nothing)."""
-        if any(p.out for p in self._ports):
+        if self.links.pending():
             return self._now
         batch = self.config.batch_s
         if batch > 0.0 and self._physics_running():
@@ -441,7 +252,7 @@ class SimVehicle(Telemetry):
     @property
     def ports(self) -> int:
         """Number of serial ports."""
-        return len(self._ports)
+        return len(self.links.ports)
 
     @property
     def mode_name(self) -> str:
@@ -498,79 +309,45 @@ class SimVehicle(Telemetry):
 
     def param_names(self) -> list[str]:
         """All parameter names, in PARAM_VALUE index order."""
-        return list(self._param_order)
+        return list(self._params.order)
 
-    # =========================================================================================
-    # Parameters
-    def _init_params(self, cfg: VehicleConfig) -> None:
-        self._params: dict[str, float] = {}
-        self._ptypes: dict[str, int] = {}
-        self._param_order: list[str] = []
-        self._stream_param: dict[str, tuple[int, str]] = {}
-        for d in vp.VEHICLE_PARAMS:
-            self._add_param(d.name, d.ptype, d.default)
-        self._params["SYSID_THISMAV"] = float(cfg.sysid)
-        for i in range(cfg.ports):
-            for stream in vp.STREAM_NAMES:
-                name = vp.stream_param_name(cfg.stream_param_style, i, stream)
-                self._add_param(name, vp.INT16, 0)
-                self._stream_param[name] = (i, stream)
-            if cfg.stream_param_style == "MAV":
-                # GCS_MAVLINK's options (bit 0: no signing on this link), read at key load
-                self._add_param(f"MAV{i + 1}_OPTIONS", vp.INT16, 0)
-        for name, value in cfg.params.items():
-            if name not in self._params:
-                raise ValueError(f"unknown parameter {name!r} in VehicleConfig.params")
-            self._params[name] = vp.coerce(self._ptypes[name], value)
-        if not 1 <= self._params["SYSID_THISMAV"] <= 255:
-            raise ValueError("SYSID_THISMAV must be 1..255")
+    # ---- views for test rigs
+    def message_ids(self) -> list[int]:
+        """The MAVLink message ids the vehicle handles (the others are ignored), in table
+        order."""
+        return list(self.links.handlers)
 
-    def _add_param(self, name: str, ptype: int, value: float) -> None:
-        self._params[name] = float(value)
-        self._ptypes[name] = ptype
-        self._param_order.append(name)
+    def command_ids(self) -> list[int]:
+        """The MAV_CMD ids in its command table (the others are UNSUPPORTED), in table order."""
+        return list(self.commands.handlers)
 
-    def _signing_option_disabled(self, port: int) -> bool:
-        v = self._params.get(f"MAV{port + 1}_OPTIONS", 0.0)
-        return bool(int(v) & OPTION_SIGNING_DISABLED)
-
-    def _boot_time_rate(self, port: int, stream: str) -> float:
-        return self._params[vp.stream_param_name(self.config.stream_param_style, port, stream)]
+    def sizes(self) -> dict[str, int]:
+        """How much each buffer, queue, schedule and table that input could grow holds:
+        per port ``parser_buf.i`` (bytes), ``out_queue.i`` (bytes), ``intervals.i`` (entries);
+        ``params``, ``timers`` (events and messages due after an ack), ``guided_speeds``,
+        ``signing_streams``."""
+        out: dict[str, int] = {}
+        for i, p in enumerate(self.links.ports):
+            out[f"parser_buf.{i}"] = int(p.framer.pending)
+            out[f"out_queue.{i}"] = len(p.out)
+            out[f"intervals.{i}"] = len(p.intervals) + len(p.due)
+        out["params"] = len(self._params)
+        out["timers"] = len(self._events) + len(self.commands.after_ack)
+        out["guided_speeds"] = len(self.guided.speeds)
+        out["signing_streams"] = len(self.signing.streams)
+        return out
 
     def _p(self, name: str) -> float:
         return self._params[name]
-
-    def _set_param(self, name: str, value: float) -> None:
-        self._params[name] = vp.coerce(self._ptypes[name], value)
-        if name == "SYSID_THISMAV":
-            for p in self._ports:
-                p.mav.srcSystem = self.sysid
-        elif name in self._stream_param:
-            port, stream = self._stream_param[name]
-            self._apply_stream_rate(port, stream, self._params[name])
-
-    def _apply_stream_rate(self, port: int, stream: str, rate: float) -> None:
-        iv = vp.stream_interval_s(rate)
-        for msgid in vp.STREAM_MESSAGES[stream]:
-            self._set_interval(port, msgid, iv)
-
-    def _set_interval(self, port: int, msgid: int, interval: float) -> None:
-        p = self._ports[port]
-        if interval <= 0.0:
-            p.intervals.pop(msgid, None)
-            p.due.pop(msgid, None)
-            return
-        if p.intervals.get(msgid) == interval:
-            return  # unchanged: keep the phase
-        p.intervals[msgid] = interval
-        # first one at the next tick; the phase follows from there
-        p.due[msgid] = max(self._tick_time(self._tick + 1), self._t0 + self.config.warmup.boot)
-        self._due_min = -math.inf
 
     # =========================================================================================
     # Scheduler
     def _tick_time(self, k: int) -> float:
         return self._t0 + k * self._dt
+
+    def _first_due(self) -> float:
+        # a newly scheduled message: at the next tick, not before boot
+        return max(self._tick_time(self._tick + 1), self._t0 + self.config.warmup.boot)
 
     def _ceil_tick(self, t: float) -> int:
         return math.ceil((t - self._t0) / self._dt - 1e-9)
@@ -603,10 +380,7 @@ class SimVehicle(Telemetry):
         t = self._timer()
         if self._events:
             t = min(t, self._events[0][0])
-        for p in self._ports:
-            if p.due:
-                t = min(t, min(p.due.values()))
-        return t
+        return min(t, self.links.next_due())
 
     def _next_tick(self) -> int | None:
         if self._physics_running():
@@ -629,24 +403,9 @@ class SimVehicle(Telemetry):
             self._physics(t, self._dt)
         self._emit_streams(t)
 
-    # The earliest stream due time (-inf: recompute); most ticks have nothing due.
-    _due_min = -math.inf
-
     def _emit_streams(self, t: float) -> None:
-        if t + 1e-9 < self._due_min:
-            return
-        for i, p in enumerate(self._ports):
-            if not p.due:
-                continue
-            for msgid, due in list(p.due.items()):
-                if due > t + 1e-9:
-                    continue
-                iv = p.intervals[msgid]
-                nxt = due + iv
-                p.due[msgid] = nxt if nxt > t + 1e-9 else t + iv
-                self._send(i, msgid, t)
-        self._due_min = min((min(p.due.values()) for p in self._ports if p.due),
-                            default=math.inf)
+        for port, msgid in self.links.due_streams(t):
+            self._send(port, msgid, t)
 
     # =========================================================================================
     # Warm-up milestones
@@ -680,7 +439,7 @@ class SimVehicle(Telemetry):
 
     def _broadcast_home(self) -> None:
         # Copter::set_home sends HOME_POSITION and GPS_GLOBAL_ORIGIN to every GCS
-        for i in range(len(self._ports)):
+        for i in range(len(self.links.ports)):
             self._send(i, M.MAVLINK_MSG_ID_HOME_POSITION, self._now)
             self._send(i, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, self._now)
 
@@ -696,28 +455,20 @@ class SimVehicle(Telemetry):
         speed_up = p["WPNAV_SPEED_UP"] / 100.0
         speed_dn = p["WPNAV_SPEED_DN"] / 100.0
         if self.mode == vp.GUIDED:
-            speed_xy = self._guided_speeds.get("xy", speed_xy)
-            speed_up = self._guided_speeds.get("up", speed_up)
-            speed_dn = self._guided_speeds.get("dn", speed_dn)
+            gs = self.guided.speeds
+            speed_xy = gs.get("xy", speed_xy)
+            speed_up = gs.get("up", speed_up)
+            speed_dn = gs.get("dn", speed_dn)
         elif self.mode == vp.RTL and p["RTL_SPEED"] > 0:
             speed_xy = p["RTL_SPEED"] / 100.0
-        g = {name: _within(p[name], lo, hi) * scale
-             for name, (lo, hi, scale) in _PSC_RANGES.items()}
-        return Limits(speed_xy=_airframe(speed_xy, 0.2),
-                      accel_xy=_within(p["WPNAV_ACCEL"] / 100.0, 0.5, AIRFRAME_ACCEL_MAX),
-                      speed_up=_airframe(speed_up, 0.1), speed_down=_airframe(speed_dn, 0.1),
-                      accel_z=max(p["WPNAV_ACCEL_Z"], 50.0) / 100.0,
-                      kp_xy=g["PSC_POSXY_P"], jerk_xy=g["PSC_JERK_XY"], vel_p=g["PSC_VELXY_P"],
-                      vel_i=g["PSC_VELXY_I"], vel_d=g["PSC_VELXY_D"],
-                      vel_imax=g["PSC_VELXY_IMAX"], vel_flte_hz=g["PSC_VELXY_FLTE"],
-                      vel_fltd_hz=g["PSC_VELXY_FLTD"], input_tc=g["ATC_INPUT_TC"])
+        return copter_limits(p.values, speed_xy, speed_up, speed_dn)
 
     def _land_speed(self, alt: float) -> float:
         p = self._params
         if alt * 100.0 > p["LAND_ALT_LOW"]:
             high = p["LAND_SPEED_HIGH"] if p["LAND_SPEED_HIGH"] > 0 else p["WPNAV_SPEED_DN"]
-            return _airframe(high / 100.0, 0.3)
-        return _airframe(p["LAND_SPEED"] / 100.0, 0.3)
+            return airframe_speed(high / 100.0, 0.3)
+        return airframe_speed(p["LAND_SPEED"] / 100.0, 0.3)
 
     def _stopping_point(self) -> tuple[float, float, float]:
         lim = self._limits()
@@ -728,7 +479,7 @@ class SimVehicle(Telemetry):
     def _hold_here(self) -> None:
         self._target = self._stopping_point() if not self._landed else self._est()
         self.body.reset_xy()   # a mode's init starts the position controller afresh
-        self._submode = "pos"
+        self.guided.submode = "pos"
         self._settled = False
 
     def _flight_logic(self, t: float) -> None:
@@ -758,7 +509,7 @@ class SimVehicle(Telemetry):
         n, e, _ = self._est()
         self._target = (n, e, self._home_u + self._takeoff_alt)
         self._takeoff_active = True
-        self._submode = "pos"
+        self.guided.submode = "pos"
         self._settled = False
 
     def _command(self, t: float) -> dict[str, Any]:
@@ -767,12 +518,7 @@ class SimVehicle(Telemetry):
         if self._takeoff_active:
             return {"pos_xy": tgt[:2], "pos_z": tgt[2]}
         if mode == vp.GUIDED:
-            if self._submode == "vel":
-                if t - self._vel_time > self._p("GUID_TIMEOUT"):
-                    self._vel_target = (0.0, 0.0, 0.0)
-                vn, ve, vu = self._vel_target
-                return {"vel_xy": (vn, ve), "vel_z": vu}
-            return {"pos_xy": tgt[:2], "pos_z": tgt[2]}
+            return self.guided.command(t)
         if mode in (vp.LOITER, vp.POSHOLD, vp.BRAKE, vp.AUTO):
             return {"pos_xy": tgt[:2], "pos_z": tgt[2]}
         if mode == vp.LAND:
@@ -883,7 +629,7 @@ class SimVehicle(Telemetry):
     def _arm(self) -> None:
         self.armed = True
         self._landed_since = self._now
-        self._guided_speeds.clear()
+        self.guided.speeds.clear()
         # ArduCopter moves home to where it arms (home is not locked)
         est = self._est()
         self._home = ned_to_geodetic(self.origin, est[0], est[1], -est[2])
@@ -939,213 +685,8 @@ class SimVehicle(Telemetry):
         if mode == vp.LAND and self._landed and self.armed:
             self._disarm_pending = True
 
-    def _mode_result(self, mode: int) -> int:
-        return M.MAV_RESULT_ACCEPTED if self._set_mode(mode) else M.MAV_RESULT_FAILED
-
-    def _set_mode_common(self, base_mode: int, custom_mode: int) -> int:
-        # GCS_MAVLINK::_set_mode_common: only custom modes are understood
-        if int(base_mode) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return self._mode_result(int(custom_mode))
-        return M.MAV_RESULT_DENIED
-
     # =========================================================================================
-    # Incoming messages
-    def _dispatch(self, port: int, msg: Any) -> None:
-        mid = msg.get_msgId()
-        if mid < 0 or msg.get_type() == "BAD_DATA":
-            self.stats["bad_data"] += 1
-            return
-        self.stats["frames"] += 1
-        handler = self._handlers.get(mid)
-        # Only our own frames echoed back are dropped (MAVLink_routing::check_and_forward): a
-        # companion computer shares the vehicle's sysid with its own component id.
-        if handler is None or (msg.get_srcSystem(), msg.get_srcComponent()) == (self.sysid, 1):
-            self.stats["ignored"] += 1
-            return
-        handler(port, msg)
-
-    def _for_me(self, msg: Any, with_component: bool = True) -> bool:
-        ts = msg.target_system
-        ok = ts in (0, self.sysid) and (not with_component or msg.target_component in (0, 1))
-        if not ok:
-            self.stats["not_for_us"] += 1
-        return ok
-
-    def _on_command_long(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg):
-            return
-        command = msg.command
-        if command in _LOCATION_COMMANDS:
-            x, y = _i(msg.param5, 1e7, True), _i(msg.param6, 1e7, True)
-        else:
-            x, y = _i(msg.param5), _i(msg.param6)
-        frame = M.MAV_FRAME_GLOBAL
-        if command in (M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_VTOL_TAKEOFF,
-                       M.MAV_CMD_DO_SET_ROI_LOCATION):
-            frame = M.MAV_FRAME_GLOBAL_RELATIVE_ALT
-        cmd = _Cmd(command, frame, msg.param1, msg.param2, msg.param3, msg.param4, x, y,
-                   msg.param7)
-        self._run_command(port, msg, cmd)
-
-    def _on_command_int(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg):
-            return
-        cmd = _Cmd(msg.command, msg.frame, msg.param1, msg.param2, msg.param3, msg.param4,
-                   msg.x, msg.y, msg.z)
-        self._run_command(port, msg, cmd)
-
-    def _run_command(self, port: int, msg: Any, cmd: _Cmd) -> None:
-        self._after_ack = []
-        handler = self._commands.get(cmd.command)
-        result = M.MAV_RESULT_UNSUPPORTED if handler is None else handler(port, cmd)
-        if result not in (M.MAV_RESULT_ACCEPTED, M.MAV_RESULT_IN_PROGRESS):
-            self.stats["refused"] += 1
-        ack = self._ports[port].mav.command_ack_encode(cmd.command, result, 0, 0,
-                                                        msg.get_srcSystem(),
-                                                        msg.get_srcComponent())
-        self._queue(port, ack)
-        pending, self._after_ack = self._after_ack, []
-        for p, msgid in pending:
-            self._send(p, msgid, self._now)
-
-    def _on_set_mode(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg, with_component=False):
-            return
-        result = self._set_mode_common(msg.base_mode, msg.custom_mode)
-        # ArduPilot acks SET_MODE with a COMMAND_ACK whose command is the message id (11)
-        ack = self._ports[port].mav.command_ack_encode(M.MAVLINK_MSG_ID_SET_MODE, result, 0, 0,
-                                                        msg.get_srcSystem(),
-                                                        msg.get_srcComponent())
-        self._queue(port, ack)
-
-    def _on_setup_signing(self, port: int, msg: Any) -> None:
-        # GCS_MAVLINK::handle_setup_signing; it got here past this port's signing policy
-        if not self._for_me(msg):
-            return
-        if self.armed:
-            p = self._ports[port]
-            self._queue(port, p.mav.statustext_encode(
-                M.MAV_SEVERITY_WARNING, b"ERROR: Won't setup signing when armed"))
-            self.stats["refused"] += 1
-            return
-        self.signing.setup(bytes(msg.secret_key), msg.initial_timestamp)
-
-    def _on_request_data_stream(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg):
-            return
-        if msg.start_stop == 0:
-            freq = 0
-        elif msg.start_stop == 1:
-            freq = msg.req_message_rate
-        else:
-            return
-        if msg.req_stream_id == M.MAV_DATA_STREAM_ALL:
-            streams = [s for s in vp.STREAM_NAMES if s != "PARAMS"]
-        elif msg.req_stream_id in vp.DATA_STREAM_IDS:
-            streams = [vp.DATA_STREAM_IDS[msg.req_stream_id]]
-        else:
-            return
-        for stream in streams:
-            name = vp.stream_param_name(self.config.stream_param_style, port, stream)
-            self._params[name] = vp.coerce(vp.INT16, freq)
-            self._apply_stream_rate(port, stream, freq)
-
-    # ---- parameters
-    def _param_value(self, port: int, name: str) -> None:
-        idx = self._param_order.index(name)
-        msg = self._ports[port].mav.param_value_encode(
-            name.encode(), self._params[name], self._ptypes[name], len(self._param_order), idx)
-        self._queue(port, msg)
-
-    def _on_param_request_list(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg):
-            return
-        for name in self._param_order:
-            self._param_value(port, name)
-
-    def _on_param_request_read(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg):
-            return
-        if msg.param_index >= 0:
-            if msg.param_index >= len(self._param_order):
-                return
-            name = self._param_order[msg.param_index]
-        else:
-            name = msg.param_id
-            if name not in self._params:
-                return
-        self._param_value(port, name)
-
-    def _on_param_set(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg):
-            return
-        name, value = msg.param_id, msg.param_value
-        if name not in self._params or math.isnan(value) or math.isinf(value) or \
-                (name == "SYSID_THISMAV" and not 1 <= round(value) <= 255):
-            self.stats["invalid"] += 1
-            return
-        self._set_param(name, value)
-        for i in range(len(self._ports)):
-            self._param_value(i, name)
-
-    # ---- GUIDED targets
-    def _guided_accepts(self) -> bool:
-        if self.mode != vp.GUIDED or not self.armed or self._landed:
-            self.stats["ignored"] += 1
-            return False
-        return True
-
-    def _on_set_position_target_local(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg) or not self._guided_accepts():
-            return
-        frame = msg.coordinate_frame
-        if frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_OFFSET_NED, M.MAV_FRAME_BODY_NED,
-                         M.MAV_FRAME_BODY_OFFSET_NED):
-            self._guided_hold()
-            return
-        body = frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED)
-        offset = frame != M.MAV_FRAME_LOCAL_NED
-        c, s = math.cos(self._yaw), math.sin(self._yaw)
-        pos = None
-        if not msg.type_mask & 0x7:
-            x, y, up = msg.x, msg.y, -msg.z
-            if body:
-                x, y = c * x - s * y, s * x + c * y
-            if offset:
-                n, e, u = self._est()
-                x, y, up = x + n, y + e, up + u
-            pos = (x, y, up)
-        vel = None
-        if not msg.type_mask & 0x38:
-            vx, vy, vu = msg.vx, msg.vy, -msg.vz
-            if body:
-                vx, vy = c * vx - s * vy, s * vx + c * vy
-            vel = (vx, vy, vu)
-        yaw = None
-        if not msg.type_mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE:
-            yaw = msg.yaw + (self._yaw if body else 0.0)
-        self._guided_target(msg.type_mask, pos, vel, yaw)
-
-    def _on_set_position_target_global(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg) or not self._guided_accepts():
-            return
-        pos = None
-        if not msg.type_mask & 0x7:
-            up = self._setpoint_alt_to_up(msg.coordinate_frame, msg.alt)
-            if abs(msg.lat_int) > 90 * 10 ** 7 or abs(msg.lon_int) > 180 * 10 ** 7 or up is None:
-                self.stats["invalid"] += 1
-                self._guided_hold()
-                return
-            n, e, _ = geodetic_to_ned(self.origin, msg.lat_int * 1e-7, msg.lon_int * 1e-7, 0.0)
-            pos = (n, e, up)
-        vel = None
-        if not msg.type_mask & 0x38:
-            vel = (msg.vx, msg.vy, -msg.vz)
-        yaw = None
-        if not msg.type_mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE:
-            yaw = msg.yaw
-        self._guided_target(msg.type_mask, pos, vel, yaw)
-
+    # Positions
     def _alt_to_up(self, frame: int, alt: float) -> float | None:
         """Height above the EKF origin of an altitude in a MAVLink global frame (None: bad)."""
         if frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
@@ -1161,233 +702,28 @@ class SimVehicle(Telemetry):
         convert it its own way)."""
         return self._alt_to_up(frame, alt)
 
-    def _guided_hold(self) -> None:
-        # ModeGuided::init(true): stop where the vehicle can
-        self._takeoff_active = False
-        self._hold_here()
-
-    def _guided_target(self, mask: int, pos: tuple[float, float, float] | None,
-                       vel: tuple[float, float, float] | None, yaw: float | None) -> None:
-        acc_ignore = bool(mask & 0x1C0)
-        force = bool(mask & M.POSITION_TARGET_TYPEMASK_FORCE_SET)
-        if force and not acc_ignore:
-            self._guided_hold()
-            return
-        bad_vel = vel is not None and not all(math.isfinite(v) and abs(v) <= 1000 for v in vel)
-        if bad_vel or (pos is not None and not all(math.isfinite(v) for v in pos)):
-            self.stats["invalid"] += 1
-            self._guided_hold()
-            return
-        self._takeoff_active = False
-        self._settled = False
-        if yaw is not None and math.isfinite(yaw):
-            self._yaw_target = wrap_pi(yaw)
-        if pos is not None:
-            # position (+ velocity, flown as a position target)
-            self._target = (pos[0], pos[1], max(pos[2], 0.0))
-            self._submode = "pos"
-        elif vel is not None:
-            self._vel_target = vel
-            self._vel_time = self._now
-            self._submode = "vel"
-        else:
-            # acceleration-only targets are not simulated: hold
-            self._hold_here()
-
-    # ---- commands (each returns a MAV_RESULT)
-    def _cmd_arm_disarm(self, port: int, c: _Cmd) -> int:
-        if c.param1 == 1.0:
-            if self.armed:
-                return M.MAV_RESULT_ACCEPTED
-            failure = self._prearm_failure(force=c.param2 == FORCE_ARM_MAGIC)
-            if failure:
-                self._text(M.MAV_SEVERITY_CRITICAL, failure)
-                return M.MAV_RESULT_FAILED
-            self._arm()
-            return M.MAV_RESULT_ACCEPTED
-        if c.param1 == 0.0:
-            if not self.armed:
-                return M.MAV_RESULT_ACCEPTED
-            if not self._landed and c.param2 != FORCE_DISARM_MAGIC:
-                return M.MAV_RESULT_FAILED  # no GCS disarm in flight unless forced
-            self._disarm()
-            return M.MAV_RESULT_ACCEPTED
-        return M.MAV_RESULT_UNSUPPORTED
-
-    def _prearm_failure(self, force: bool) -> str | None:
-        t = self._now - self._t0
-        w = self.config.warmup
-        if self.mode in vp.NOT_ARMABLE_MODES:
-            return "Arm: Mode not armable"
-        checks = self._p("ARMING_CHECK") != 0 and not force
-        if checks and t < w.ready:
-            if t < w.gps:
-                return "PreArm: GPS 1: was not found"
-            if t < w.origin:
-                return "PreArm: AHRS: waiting for home"
-            return "PreArm: Need Position Estimate"
-        if self.mode in vp.POSITION_MODES and t < w.ready:
-            return "PreArm: Need Position Estimate"
-        return None
-
-    def _cmd_takeoff(self, port: int, c: _Cmd) -> int:
-        if c.frame != M.MAV_FRAME_GLOBAL_RELATIVE_ALT:
-            return M.MAV_RESULT_DENIED
-        alt = c.z
-        must_navigate = _f(c.param3) == 0.0
-        ok_mode = self.mode in vp.TAKEOFF_MODES or \
-            (self.mode in vp.TAKEOFF_NO_NAV_MODES and not must_navigate)
-        current = self._est()[2] - self._home_u
-        if not (self.armed and self._landed and ok_mode and math.isfinite(alt)) or \
-                alt <= current:
-            return M.MAV_RESULT_FAILED
+    def _start_takeoff(self, alt: float) -> None:
+        # a user takeoff: lift-off to ``alt`` above home once the motors have spooled up
         self._takeoff_alt = alt
         if self._spool_until is None:
             self._spool_until = self._now + self.config.takeoff_delay_s
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_do_set_mode(self, port: int, c: _Cmd) -> int:
-        return self._set_mode_common(_i(c.param1), _i(c.param2))
-
-    def _cmd_set_message_interval(self, port: int, c: _Cmd) -> int:
-        msgid, interval_us = _i(c.param1), _i(c.param2)
-        if msgid not in SUPPORTED_MESSAGES:
-            return M.MAV_RESULT_FAILED
-        if interval_us == 0:
-            # "default rate": the message's stream-group rate (HEARTBEAT: 1 Hz)
-            if msgid == M.MAVLINK_MSG_ID_HEARTBEAT:
-                interval = 1.0
-            elif msgid in vp.MESSAGE_STREAM:
-                interval = vp.stream_interval_s(self._boot_time_rate(port,
-                                                                     vp.MESSAGE_STREAM[msgid]))
-            else:
-                return M.MAV_RESULT_FAILED
-        elif interval_us == -1:
-            interval = 0.0
-        elif interval_us < 1000:
-            interval = 0.001
-        else:
-            interval = min(interval_us // 1000, 60000) / 1000.0
-        self._set_interval(port, msgid, interval)
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_get_message_interval(self, port: int, c: _Cmd) -> int:
-        msgid = _i(c.param1)
-        if msgid not in SUPPORTED_MESSAGES:
-            interval_us = 0
-        else:
-            iv = self._ports[port].intervals.get(msgid, 0.0)
-            interval_us = round(iv * 1e6) if iv > 0 else -1
-        p = self._ports[port]
-        # the field is uint16: ArduPilot's C call truncates the id it was asked about
-        self._queue(port, p.mav.message_interval_encode(msgid & 0xFFFF, interval_us))
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_request_message(self, port: int, c: _Cmd) -> int:
-        msgid = _i(c.param1)
-        if msgid not in SUPPORTED_MESSAGES:
-            return M.MAV_RESULT_FAILED
-        self._after_ack.append((port, msgid))
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_request_autopilot_capabilities(self, port: int, c: _Cmd) -> int:
-        if _f(c.param1) != 1.0:
-            return M.MAV_RESULT_FAILED
-        self._after_ack.append((port, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_get_home_position(self, port: int, c: _Cmd) -> int:
-        if not self._home_set:
-            return M.MAV_RESULT_FAILED
-        self._after_ack.append((port, M.MAVLINK_MSG_ID_HOME_POSITION))
-        self._after_ack.append((port, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN))
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_do_set_home(self, port: int, c: _Cmd) -> int:
-        if _f(c.param1) == 1.0:
-            if not self._origin_set:
-                return M.MAV_RESULT_FAILED
-            n, e, u = self._est()
-            self._home = ned_to_geodetic(self.origin, n, e, -u)
-            self._home_u = u
-        else:
-            if c.x == 0 and c.y == 0:
-                return M.MAV_RESULT_FAILED
-            if abs(c.x) > 90 * 10 ** 7 or abs(c.y) > 180 * 10 ** 7:
-                return M.MAV_RESULT_FAILED
-            up = self._alt_to_up(c.frame, c.z)
-            if up is None or not math.isfinite(up):
-                # a NaN home would reach every HOME_POSITION and relative altitude sent
-                return M.MAV_RESULT_DENIED
-            self._home = Geodetic(c.x * 1e-7, c.y * 1e-7, self.origin.alt + up)
-            self._home_u = up
-        self._home_set = True
-        self._broadcast_home()
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_do_change_speed(self, port: int, c: _Cmd) -> int:
-        speed = _f(c.param2)
-        if speed <= 0.0:
-            return M.MAV_RESULT_DENIED
-        kind = {0: "xy", 1: "xy", 2: "up", 3: "dn"}.get(_i(c.param1))
-        if kind is None:
-            return M.MAV_RESULT_DENIED
-        if self.mode != vp.GUIDED:
-            return M.MAV_RESULT_FAILED  # only GUIDED accepts speed changes outside missions
-        self._guided_speeds[kind] = speed
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_condition_yaw(self, port: int, c: _Cmd) -> int:
-        angle, direction, relative = _f(c.param1), _f(c.param3), _f(c.param4)
-        if not (0.0 <= angle <= 360.0 and relative in (0.0, 1.0)):
-            return M.MAV_RESULT_FAILED
-        if relative:
-            sign = -1.0 if direction < 0 else 1.0
-            self._yaw_target = wrap_pi(self._yaw + sign * math.radians(angle))
-        else:
-            self._yaw_target = wrap_pi(math.radians(angle))
-        self._settled = False
-        return M.MAV_RESULT_ACCEPTED
-
-    def _cmd_do_reposition(self, port: int, c: _Cmd) -> int:
-        change_mode = _i(c.param2) & M.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
-        if self.mode != vp.GUIDED and not change_mode:
-            return M.MAV_RESULT_DENIED
-        if abs(c.x) > 90 * 10 ** 7 or abs(c.y) > 180 * 10 ** 7 or (c.x == 0 and c.y == 0):
-            return M.MAV_RESULT_DENIED
-        up = self._alt_to_up(c.frame, c.z)
-        if up is None or not math.isfinite(up):
-            return M.MAV_RESULT_DENIED
-        if not self.armed or self._landed:
-            return M.MAV_RESULT_FAILED
-        if self.mode != vp.GUIDED and not self._set_mode(vp.GUIDED):
-            return M.MAV_RESULT_FAILED
-        n, e, _ = geodetic_to_ned(self.origin, c.x * 1e-7, c.y * 1e-7, 0.0)
-        self._guided_target(0, (n, e, up), None, None)
-        return M.MAV_RESULT_ACCEPTED
 
     # =========================================================================================
     # Outgoing messages
-    def _queue(self, port: int, msg: Any) -> None:
-        p = self._ports[port]
-        p.out += msg.pack(p.mav)
-        p.mav.seq = (p.mav.seq + 1) % 256  # as MAVLink.send() does; pack() alone does not
-
     def _send(self, port: int, msgid: int, t: float) -> None:
         if msgid == M.MAVLINK_MSG_ID_HEARTBEAT and self.signing.stored is not None:
             self.signing.save(t - self._t0)     # GCS_MAVLINK::send_message(MSG_HEARTBEAT)
         msg = self._build(port, msgid, t)
         if msg is not None:
-            self._queue(port, msg)
+            self.links.queue(port, msg)
 
     def _text(self, severity: int, text: str) -> None:
         if self._now < self._t0 + self.config.warmup.boot:
             return
-        for i, p in enumerate(self._ports):
-            self._queue(i, p.mav.statustext_encode(severity, text[:50].encode()))
+        self.links.text(severity, text)
 
     def _boot_ms(self, t: float) -> int:
         return int((t - self._t0) * 1000.0) & 0xFFFFFFFF
 
     def _build(self, port: int, msgid: int, t: float) -> Any:
-        return self.build(self._ports[port].mav, msgid, t)
+        return self.build(self.links.ports[port].mav, msgid, t)

@@ -1,12 +1,16 @@
-"""ArduCopter tables the simulated vehicle answers with: modes, parameters, stream groups.
+"""The simulated vehicle's parameters (as ``AP_Param`` keeps them) and ArduCopter's tables.
 
-Values are ArduCopter 4.x defaults (``ArduCopter/Parameters.cpp``, ``AC_WPNav``, ``AP_Arming``,
-``libraries/GCS_MAVLink/GCS_Common.cpp``); units as ArduPilot has them (cm, cm/s, ms).
+:class:`Params` is a parameter store: value and MAVLink type by name, in PARAM_VALUE index
+order; :func:`copter_params` makes an ArduCopter's.  The tables: modes, parameter defaults,
+stream groups.  Values are ArduCopter 4.x defaults (its parameter tables, ``AC_WPNav``,
+``AP_Arming``, ``GCS_MAVLINK``'s stream groups); units as ArduPilot has them (cm, cm/s, ms).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
@@ -188,3 +192,83 @@ def stream_interval_s(rate_hz: float) -> float:
     if rate <= 0:
         return 0.0
     return min(1000 // rate, 60000) / 1000.0
+
+
+# ---------------------------------------------------------------------------------------------
+# The store
+class Params:
+    """Parameters by name: value (as its type stores it), MAVLink type, index order.
+
+    ``streams`` names the stream-rate parameters: name -> (port, stream group).
+    """
+
+    def __init__(self) -> None:
+        self.values: dict[str, float] = {}
+        self.types: dict[str, int] = {}
+        self.order: list[str] = []
+        self.streams: dict[str, tuple[int, str]] = {}
+
+    def add(self, name: str, ptype: int, value: float) -> None:
+        """A new parameter, last in index order."""
+        self.values[name] = float(value)
+        self.types[name] = ptype
+        self.order.append(name)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.values
+
+    def __getitem__(self, name: str) -> float:
+        return self.values[name]
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def get(self, name: str, default: float) -> float:
+        """The value of ``name``, or ``default`` if there is no such parameter."""
+        return self.values.get(name, default)
+
+    def store(self, name: str, value: float) -> float:
+        """Set ``name`` to ``value`` as its type stores it; the value stored."""
+        v = self.values[name] = coerce(self.types[name], value)
+        return v
+
+    def lookup(self, index: int, name: str) -> str | None:
+        """The parameter a PARAM_REQUEST_READ asks for: by ``index`` if >= 0, else by
+        ``name``; None if there is none."""
+        if index >= 0:
+            return self.order[index] if index < len(self.order) else None
+        return name if name in self.values else None
+
+    def wire_value(self, name: str) -> float:
+        """The value as PARAM_VALUE carries it (ArduPilot: the number as a float)."""
+        return self.values[name]
+
+    def value_message(self, mav: Any, name: str) -> Any:
+        """PARAM_VALUE of ``name``, encoded with ``mav``."""
+        return mav.param_value_encode(name.encode(), self.wire_value(name), self.types[name],
+                                      len(self.order), self.order.index(name))
+
+
+def copter_params(sysid: int, ports: int, style: str, values: Mapping[str, float]) -> Params:
+    """An ArduCopter's parameters: :data:`VEHICLE_PARAMS`, each port's stream rates (and, in
+    ``"MAV"`` style, ``MAVn_OPTIONS``), then ``values`` (ValueError for an unknown name or a
+    SYSID_THISMAV outside 1..255)."""
+    p = Params()
+    for d in VEHICLE_PARAMS:
+        p.add(d.name, d.ptype, d.default)
+    p.values["SYSID_THISMAV"] = float(sysid)
+    for i in range(ports):
+        for stream in STREAM_NAMES:
+            name = stream_param_name(style, i, stream)
+            p.add(name, INT16, 0)
+            p.streams[name] = (i, stream)
+        if style == "MAV":
+            # GCS_MAVLINK's options (bit 0: no signing on this link), read at key load
+            p.add(f"MAV{i + 1}_OPTIONS", INT16, 0)
+    for name, value in values.items():
+        if name not in p:
+            raise ValueError(f"unknown parameter {name!r} in VehicleConfig.params")
+        p.store(name, value)
+    if not 1 <= p["SYSID_THISMAV"] <= 255:
+        raise ValueError("SYSID_THISMAV must be 1..255")
+    return p

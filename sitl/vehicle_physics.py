@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 GRAVITY = 9.80665
@@ -87,6 +88,56 @@ class Limits:
     vel_flte_hz: float = 5.0
     vel_fltd_hz: float = 5.0
     input_tc: float = 0.15
+
+
+#: What a multirotor's motors can reach, m/s.  ArduPilot takes any WPNAV_* or LAND_* speed a
+#: PARAM_SET gives it and asks for it; the airframe, not the autopilot, is what stops short.
+AIRFRAME_SPEED_MAX = 30.0
+#: The same for a horizontal acceleration, m/s^2 (an absurd WPNAV_ACCEL would also make the
+#: shaping's gain PSC_JERK_XY / WPNAV_ACCEL vanish, and the vehicle never start).
+AIRFRAME_ACCEL_MAX = 20.0
+#: Position controller parameters the physics reads, each held to the range ArduPilot documents
+#: (a PARAM_SET beyond it is stored and reported, but a point mass with, say, a negative gain
+#: would fly off to infinity where a real copter would crash): name -> (least, most, scale).
+_PSC_RANGES: dict[str, tuple[float, float, float]] = {
+    "PSC_JERK_XY": (1.0, 20.0, 1.0),
+    "PSC_POSXY_P": (0.5, 2.0, 1.0),
+    "PSC_VELXY_P": (0.1, 6.0, 1.0),
+    "PSC_VELXY_I": (0.02, 1.0, 1.0),
+    "PSC_VELXY_D": (0.0, 1.0, 1.0),
+    "PSC_VELXY_IMAX": (0.0, 4500.0, 0.01),   # cm/s/s
+    "PSC_VELXY_FLTE": (0.0, 100.0, 1.0),
+    "PSC_VELXY_FLTD": (0.0, 100.0, 1.0),
+    "ATC_INPUT_TC": (0.0, 1.0, 1.0),
+}
+
+
+def airframe_speed(speed: float, least: float) -> float:
+    """A commanded speed (m/s) as the airframe flies it: at least ``least``, at most
+    :data:`AIRFRAME_SPEED_MAX` (NaN as ``least``)."""
+    return min(max(speed, least), AIRFRAME_SPEED_MAX) if speed == speed else least
+
+
+def _within(x: float, least: float, most: float) -> float:
+    """``x`` held to [least, most] (NaN as ``least``)."""
+    return min(max(x, least), most) if x == x else least
+
+
+def copter_limits(p: Mapping[str, float], speed_xy: float, speed_up: float,
+                  speed_dn: float) -> Limits:
+    """The controller's limits from an ArduCopter's parameters ``p`` and the speeds (m/s) its
+    mode flies at, each held to what the airframe can do."""
+    g = {name: _within(p[name], lo, hi) * scale
+         for name, (lo, hi, scale) in _PSC_RANGES.items()}
+    return Limits(speed_xy=airframe_speed(speed_xy, 0.2),
+                  accel_xy=_within(p["WPNAV_ACCEL"] / 100.0, 0.5, AIRFRAME_ACCEL_MAX),
+                  speed_up=airframe_speed(speed_up, 0.1),
+                  speed_down=airframe_speed(speed_dn, 0.1),
+                  accel_z=max(p["WPNAV_ACCEL_Z"], 50.0) / 100.0,
+                  kp_xy=g["PSC_POSXY_P"], jerk_xy=g["PSC_JERK_XY"], vel_p=g["PSC_VELXY_P"],
+                  vel_i=g["PSC_VELXY_I"], vel_d=g["PSC_VELXY_D"],
+                  vel_imax=g["PSC_VELXY_IMAX"], vel_flte_hz=g["PSC_VELXY_FLTE"],
+                  vel_fltd_hz=g["PSC_VELXY_FLTD"], input_tc=g["ATC_INPUT_TC"])
 
 
 def sqrt_controller(error: float, kp: float, accel: float, dt: float) -> float:

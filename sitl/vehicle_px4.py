@@ -67,7 +67,8 @@ from onboard.modes import (
     px4_modes,
 )
 from sitl import vehicle_params as vp
-from sitl.vehicle import SimVehicle, VehicleConfig, _Cmd
+from sitl.vehicle import SimVehicle, VehicleConfig
+from sitl.vehicle_commands import Cmd
 from sitl.vehicle_fence import FenceStore, inclusion_polygons
 from sitl.vehicle_geo import geodetic_to_ned
 
@@ -157,6 +158,24 @@ def _float_as_int(x: float) -> int:
     return struct.unpack("<i", struct.pack("<f", x))[0]
 
 
+class Px4Params(vp.Params):
+    """PX4's parameters, its integers sent bytewise (their bits as the float's)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        for name, (ptype, default) in PX4_PARAMS.items():
+            self.add(name, ptype, default)
+
+    def wire_value(self, name: str) -> float:
+        """The value as PX4's PARAM_VALUE carries it."""
+        v = self.values[name]
+        return _int_as_float(int(v)) if self.types[name] == vp.INT32 else v
+
+    def from_wire(self, name: str, value: float) -> float:
+        """A PARAM_SET's value as the number it stands for."""
+        return float(_float_as_int(value)) if self.types[name] == vp.INT32 else value
+
+
 class Px4Vehicle(SimVehicle):
     """One simulated PX4 multicopter (module docstring)."""
 
@@ -166,13 +185,13 @@ class Px4Vehicle(SimVehicle):
                  **overrides: Any) -> None:
         super().__init__(config, **overrides)
         self.px4 = px4 or Px4Options()
-        self._px_params = {name: float(d) for name, (_, d) in PX4_PARAMS.items()}
-        self._px_params["MAV_SYS_ID"] = float(self.sysid)
-        self._px_order = list(PX4_PARAMS)
+        self.px4_params = Px4Params()
+        self.px4_params.values["MAV_SYS_ID"] = float(self.sysid)
         for name, (internal, scale) in _INTERNAL.items():
             if name != "MAV_SYS_ID":
-                self._params[internal] = vp.coerce(self._ptypes[internal],
-                                                   self._px_params[name] * scale)
+                self._params.store(internal, self.px4_params[name] * scale)
+        links = self.links
+        links.served = self.px4_params   # the flight model's ArduPilot names stay inside
         self.px4_mode = (PX4_AUTO, PX4_AUTO_LOITER)
         self.mode = vp.LOITER
         self._sp_time = -math.inf       # the latest offboard setpoint's arrival
@@ -185,22 +204,26 @@ class Px4Vehicle(SimVehicle):
         self._applying = False
         for i in range(self.ports):
             for msgid, hz in PX4_STREAMS.items():
-                self._set_interval(i, msgid, 1.0 / hz)
-        self._handlers.update({
+                links.set_interval(i, msgid, 1.0 / hz)
+        links.handlers.update({
             M.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
             M.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
+            M.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_set_position_target_local,
+            M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_set_position_target_global,
         })
-        self.fence = FenceStore(lambda: self.sysid, self._queue)
+        self.fence = FenceStore(lambda: self.sysid, links.queue)
         for mid in (M.MAVLINK_MSG_ID_MISSION_COUNT, M.MAVLINK_MSG_ID_MISSION_ITEM_INT,
                     M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST, M.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
                     M.MAVLINK_MSG_ID_MISSION_REQUEST, M.MAVLINK_MSG_ID_MISSION_ACK,
                     M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL):
-            self._handlers[mid] = self._on_mission
+            links.handlers[mid] = self._on_mission
         self._fence_ne: list[list[tuple[float, float]]] = []   # inclusion polygons, N/E m
         self._fence_items: list[Any] = []
         self._breached = False
         self._breach_rtl_at: float | None = None
-        self._commands.update({
+        self.commands.handlers.update({
+            M.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
             M.MAV_CMD_DO_SET_MODE: self._cmd_do_set_mode,
             M.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
             M.MAV_CMD_NAV_LAND: lambda port, c: self._px4_set_mode(PX4_AUTO, PX4_AUTO_LAND),
@@ -223,11 +246,11 @@ class Px4Vehicle(SimVehicle):
 
     def get_param(self, name: str) -> float:
         """A PX4 parameter's value (KeyError if PX4 has none of that name here)."""
-        return self._px_params[name]
+        return self.px4_params[name]
 
     def param_names(self) -> list[str]:
         """PX4 parameter names, in PARAM_VALUE index order."""
-        return list(self._px_order)
+        return list(self.px4_params.order)
 
     # ---- modes
     def _px4_set_mode(self, main: int, sub: int) -> int:
@@ -253,7 +276,7 @@ class Px4Vehicle(SimVehicle):
             if not (self.armed and self._landed):
                 return MODE_REFUSED
             self._enter_px4(key)
-            self._start_takeoff(self._px_params["MIS_TAKEOFF_ALT"])
+            self._start_takeoff(self.px4_params["MIS_TAKEOFF_ALT"])
             return M.MAV_RESULT_ACCEPTED
         if self.px4.mode_delay_s > 0.0 and not self._applying:
             self._pending = (key, self._now + self.px4.mode_delay_s)
@@ -262,9 +285,9 @@ class Px4Vehicle(SimVehicle):
         if main == PX4_OFFBOARD and self._sp_last is not None and self.armed \
                 and not self._landed:
             # the stream's latest setpoint is flown at once
-            super()._on_set_position_target_global(0, self._sp_last) \
+            self.guided.on_set_position_target_global(0, self._sp_last) \
                 if self._sp_last.get_type() == "SET_POSITION_TARGET_GLOBAL_INT" else \
-                super()._on_set_position_target_local(0, self._sp_last)
+                self.guided.on_set_position_target_local(0, self._sp_last)
         return M.MAV_RESULT_ACCEPTED
 
     def _enter_px4(self, key: tuple[int, int]) -> None:
@@ -273,28 +296,21 @@ class Px4Vehicle(SimVehicle):
         self._enter_mode(_FLOWN[key])
 
     def _loss_t(self, name: str) -> float:
-        return self._px_params[name] * max(self.px4.speed_factor, 1.0)
+        return self.px4_params[name] * max(self.px4.speed_factor, 1.0)
 
     def _offboard_signal(self) -> bool:
         return self._now - self._sp_time <= self._loss_t("COM_OF_LOSS_T")
 
-    def _start_takeoff(self, alt: float) -> None:
-        self._takeoff_alt = alt
-        if self._spool_until is None:
-            self._spool_until = self._now + self.config.takeoff_delay_s
-
-    def _cmd_do_set_mode(self, port: int, c: _Cmd) -> int:
+    def _cmd_do_set_mode(self, port: int, c: Cmd) -> int:
         # PX4 answers DO_SET_MODE twice: ACCEPTED at once from its MAVLink receiver, then
         # commander's own result (measured on PX4 SIH, main 2026)
-        p = self._ports[port]
-        self._queue(port, p.mav.command_ack_encode(M.MAV_CMD_DO_SET_MODE,
-                                                   M.MAV_RESULT_ACCEPTED, 0, 0, 0, 0))
+        self.links.ack(port, M.MAV_CMD_DO_SET_MODE, M.MAV_RESULT_ACCEPTED, (0, 0))
         if not int(c.param1) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return M.MAV_RESULT_DENIED
         return self._px4_set_mode(int(c.param2), int(c.param3) if c.param3 == c.param3 else 0)
 
-    def _cmd_arm_disarm(self, port: int, c: _Cmd) -> int:
-        result = super()._cmd_arm_disarm(port, c)
+    def _cmd_arm_disarm(self, port: int, c: Cmd) -> int:
+        result = self.commands.arm_disarm(port, c)
         if result == M.MAV_RESULT_FAILED and c.param1 == 1.0:
             self._text(M.MAV_SEVERITY_CRITICAL, "Arming denied: Resolve system health "
                        "failures first")
@@ -302,21 +318,21 @@ class Px4Vehicle(SimVehicle):
         return result
 
     def _on_set_mode(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg, with_component=False):
+        if not self.links.for_me(msg, with_component=False):
             return
         main, sub = px4_modes(msg.custom_mode)
         result = self._px4_set_mode(main, sub) \
             if msg.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED else M.MAV_RESULT_DENIED
-        self._queue(port, self._ports[port].mav.command_ack_encode(
-            M.MAV_CMD_DO_SET_MODE, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        self.links.ack(port, M.MAV_CMD_DO_SET_MODE, result,
+                       (msg.get_srcSystem(), msg.get_srcComponent()))
 
-    def _cmd_takeoff(self, port: int, c: _Cmd) -> int:
+    def _cmd_takeoff(self, port: int, c: Cmd) -> int:
         if not self.armed:
             return M.MAV_RESULT_DENIED
         if not self._landed:
             return M.MAV_RESULT_ACCEPTED if self.px4_mode[1] == PX4_AUTO_TAKEOFF else \
                 M.MAV_RESULT_TEMPORARILY_REJECTED
-        alt = self._px_params["MIS_TAKEOFF_ALT"]
+        alt = self.px4_params["MIS_TAKEOFF_ALT"]
         if math.isfinite(c.z):
             alt = c.z - self._home.alt   # param7 is AMSL on PX4
         if not alt > 0.0:
@@ -352,7 +368,7 @@ class Px4Vehicle(SimVehicle):
                 self._applying = False
         if self.px4_mode[0] == PX4_OFFBOARD and not self._offboard_signal():
             self.px4_stats["offboard_losses"] += 1
-            action = int(self._px_params["COM_OBL_RC_ACT"])
+            action = int(self.px4_params["COM_OBL_RC_ACT"])
             if self.armed and not self._landed:
                 self._text(M.MAV_SEVERITY_CRITICAL, "Failsafe activated: offboard signal lost")
                 if action in (6, 7):
@@ -414,7 +430,7 @@ class Px4Vehicle(SimVehicle):
         if self._breached:
             return
         self._breached = True
-        action = int(self._px_params["GF_ACTION"])
+        action = int(self.px4_params["GF_ACTION"])
         if action == 0:
             return
         self._text(M.MAV_SEVERITY_CRITICAL, "Geofence: approaching or outside geofence")
@@ -444,18 +460,18 @@ class Px4Vehicle(SimVehicle):
             self._obc_seen, self._obc_lost = self._now, False
 
     def _note_setpoint(self, msg: Any) -> bool:
-        if not self._for_me(msg):
+        if not self.links.for_me(msg):
             return False
         self._sp_time, self._sp_last = self._now, msg
         return self.px4_mode[0] == PX4_OFFBOARD
 
     def _on_set_position_target_global(self, port: int, msg: Any) -> None:
         if self._note_setpoint(msg):
-            super()._on_set_position_target_global(port, msg)
+            self.guided.on_set_position_target_global(port, msg)
 
     def _on_set_position_target_local(self, port: int, msg: Any) -> None:
         if self._note_setpoint(msg):
-            super()._on_set_position_target_local(port, msg)
+            self.guided.on_set_position_target_local(port, msg)
 
     def _setpoint_alt_to_up(self, frame: int, alt: float) -> float | None:
         if frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
@@ -466,48 +482,22 @@ class Px4Vehicle(SimVehicle):
         return self._alt_to_up(frame, alt)
 
     # ---- parameters (PX4's names; integers encoded bytewise)
-    def _wire_value(self, name: str) -> float:
-        v = self._px_params[name]
-        return _int_as_float(int(v)) if PX4_PARAMS[name][0] == vp.INT32 else v
-
-    def _param_value(self, port: int, name: str) -> None:
-        msg = self._ports[port].mav.param_value_encode(
-            name.encode(), self._wire_value(name), PX4_PARAMS[name][0], len(self._px_order),
-            self._px_order.index(name))
-        self._queue(port, msg)
-
-    def _on_param_request_list(self, port: int, msg: Any) -> None:
-        if self._for_me(msg):
-            for name in self._px_order:
-                self._param_value(port, name)
-
-    def _on_param_request_read(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg):
-            return
-        if msg.param_index >= 0:
-            if msg.param_index < len(self._px_order):
-                self._param_value(port, self._px_order[msg.param_index])
-        elif msg.param_id in self._px_params:
-            self._param_value(port, msg.param_id)
-
     def _on_param_set(self, port: int, msg: Any) -> None:
-        if not self._for_me(msg):
+        if not self.links.for_me(msg):
             return
-        name = msg.param_id
-        if name not in self._px_params:
+        name, params = msg.param_id, self.px4_params
+        if name not in params:
             self.stats["invalid"] += 1
             return
-        ptype = PX4_PARAMS[name][0]
-        value = float(_float_as_int(msg.param_value)) if ptype == vp.INT32 else msg.param_value
+        value = params.from_wire(name, msg.param_value)
         if not math.isfinite(value) or (name == "MAV_SYS_ID" and not 1 <= value <= 255):
             self.stats["invalid"] += 1
             return
-        self._px_params[name] = value
+        params.values[name] = value
         if name in _INTERNAL:
             internal, scale = _INTERNAL[name]
-            self._set_param(internal, value * scale)
-        for i in range(self.ports):
-            self._param_value(i, name)
+            self.links.set_param(internal, value * scale)
+        self.links.param_value_all(name)
 
     # ---- telemetry
     def _b_heartbeat(self, mav: Any, t: float) -> Any:

@@ -76,7 +76,7 @@ class Telemetry:
             health |= M.MAV_SYS_STATUS_SENSOR_GPS
         if self._origin_set:
             health |= M.MAV_SYS_STATUS_AHRS
-        if self.armed or self._prearm_failure(force=False) is None:
+        if self.armed or self.commands.prearm_failure(force=False) is None:
             health |= M.MAV_SYS_STATUS_PREARM_CHECK
         current = 1500 if self.armed and not self._landed else (200 if self.armed else 0)
         return mav.sys_status_encode(present, enabled, health, 200, 12600, current, 100,
