@@ -33,22 +33,10 @@ from tests.fuzz.common import (
     Report,
     lost_bound,
     parse_all,
-    parser_len,
 )
 from tests.fuzz.frames import F_ABSURD, Encoder, Hostile, SignedPeers
 
 M = mavlink2
-
-def _vehicle_view(v: SimVehicle) -> dict[str, Any]:
-    """What the rig reads of the vehicle's internals, in one place until ``SimVehicle`` offers
-    it publicly: the message ids and ``MAV_CMD`` ids it handles (what is worth fuzzing), its
-    serial ports (parser, output queue, stream schedule each), and the sizes of its tables
-    (parameters, timers, guided speeds)."""
-    return {"message_ids": list(v._handlers), "command_ids": list(v._commands),
-            "ports": list(v._ports), "params": len(v._params),
-            "timers": len(v._events) + len(v._after_ack),
-            "guided_speeds": len(v._guided_speeds)}
-
 
 class VehicleRig:
     """A simulated ArduCopter with a ground station on SERIAL0 and a companion on SERIAL2.
@@ -95,9 +83,9 @@ class VehicleRig:
         # SETUP_SIGNING is left out: a new key is what it is for, and ArduPilot takes one while
         # disarmed from anyone on SERIAL0 (or on an unsigned vehicle) and from key holders;
         # tests/test_vehicle_signing.py covers it
-        self._fuzzed_ids = [i for i in _vehicle_view(self.v)["message_ids"]
+        self._fuzzed_ids = [i for i in self.v.message_ids()
                             if i != M.MAVLINK_MSG_ID_SETUP_SIGNING]
-        self._command_ids = _vehicle_view(self.v)["command_ids"]   # fixed at construction
+        self._command_ids = self.v.command_ids()   # fixed at construction
         self.answers = [0] * self.v.ports      # probes each port answered
         self.valid_sent = self.valid_lost = 0
         self.probes_done = 0
@@ -317,15 +305,9 @@ class VehicleRig:
 
     def sizes(self) -> dict[str, int]:
         """Parser buffers, output queues, schedules and tables of every port."""
-        view = _vehicle_view(self.v)
-        out: dict[str, int] = {}
-        for i, p in enumerate(view["ports"]):
-            out[f"parser_buf.{i}"] = parser_len(p)
-            out[f"out_queue.{i}"] = len(p.out)
-            out[f"intervals.{i}"] = len(p.intervals) + len(p.due)
-        out.update({k: view[k] for k in ("params", "timers", "guided_speeds")})
-        if self.signed:
-            out["signing_streams"] = len(self.v.signing.streams)
+        out = self.v.sizes()
+        if not self.signed:
+            del out["signing_streams"]   # (no key: nothing to bound)
         return out
 
     def caps(self) -> dict[str, int]:
