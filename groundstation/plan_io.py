@@ -62,10 +62,11 @@ from __future__ import annotations
 
 import json
 import math
-import tomllib
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
+
+from onboard.config import ConfigError, Reader, read_toml, short_repr
 
 from .planner import (
     CANDIDATE_RULES,
@@ -104,93 +105,9 @@ _PLANNER_KEYS = {"trust_region_m", "max_iterations", "tolerance", "candidates", 
                  "link_range_m"}
 
 
-class ConfigError(ValueError):
-    """A planner configuration that cannot be used: which file, which key, what was expected."""
-
-    def __init__(self, source: str, key: str, expected: str) -> None:
-        super().__init__(f"{source}: {key}: {expected}")
-        self.source, self.key, self.expected = source, key, expected
-
-
-def _finite(v: Any) -> float | None:
-    """``v`` as a finite float; None for anything else (NaN, inf, a bool, an int too large)."""
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        return None
-    try:
-        f = float(v)
-    except OverflowError:
-        return None
-    return f if math.isfinite(f) else None
-
-
-def _short(v: Any) -> str:
-    try:
-        r = repr(v)
-    except ValueError:   # an int with more digits than str() allows
-        return f"an integer of {v.bit_length()} bits"
-    return r if len(r) <= 60 else r[:57] + "..."
-
-
-class _Reader:
-    def __init__(self, source: str) -> None:
-        self.source = source
-
-    def err(self, key: str, expected: str) -> ConfigError:
-        return ConfigError(self.source, key, expected)
-
-    def keys(self, d: Any, name: str, allowed: set[str]) -> dict[str, Any]:
-        if not isinstance(d, dict):
-            raise self.err(name, f"expected a table, got {type(d).__name__}")
-        unknown = set(d) - allowed
-        if unknown:
-            key = sorted(unknown)[0]
-            raise self.err(f"{name}.{key}" if name else key,
-                           f"unknown key (expected one of {sorted(allowed)})")
-        return d
-
-    def number(self, d: dict[str, Any], key: str, name: str, default: float | None = None,
-               positive: bool = False, lo: float = -math.inf) -> float:
-        if key not in d:
-            if default is None:
-                raise self.err(name, "required")
-            return default
-        v = _finite(d[key])
-        if v is None:
-            raise self.err(name, f"expected a finite number, got {_short(d[key])}")
-        if positive and not v > 0:
-            raise self.err(name, f"expected a positive number, got {v!r}")
-        if v < lo:
-            raise self.err(name, f"expected a number >= {lo:g}, got {v!r}")
-        return v
-
-    def integer(self, d: dict[str, Any], key: str, name: str, default: int | None = None,
-                lo: int = 0) -> int:
-        if key not in d:
-            if default is None:
-                raise self.err(name, "required")
-            return default
-        v = d[key]
-        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            raise self.err(name, f"expected an integer >= {lo}, got {_short(v)}")
-        return v
-
-    def choice(self, d: dict[str, Any], key: str, name: str, options: tuple[str, ...],
-               default: str) -> str:
-        v = d.get(key, default)
-        if v not in options:
-            raise self.err(name, f"expected one of {list(options)}, got {v!r}")
-        return v
-
-    def point(self, v: Any, name: str) -> tuple[float, float]:
-        xy = [_finite(x) for x in v] if isinstance(v, list) and len(v) == 2 else [None]
-        if None in xy:
-            raise self.err(name, f"expected [east, north] in metres, got {_short(v)}")
-        return xy[0], xy[1]
-
-
 def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
     """A :class:`PlanRequest` from a parsed TOML document; :class:`ConfigError` if unusable."""
-    r = _Reader(source)
+    r = Reader(source)
     r.keys(data, "", _TOP)
     if "channel" not in data:
         raise r.err("channel", "required table")
@@ -298,7 +215,7 @@ def parse_config(data: dict[str, Any], source: str = "<config>") -> PlanRequest:
     return PlanRequest(tuple(nodes), tuple(flows), channel, settings)
 
 
-def _scale(r: _Reader, d: dict[str, Any], name: str) -> float:
+def _scale(r: Reader, d: dict[str, Any], name: str) -> float:
     """``interference_scale`` of a channel table: a number in [0, 1], default 1."""
     v = r.number(d, "interference_scale", name, 1.0, lo=0.0)
     if v > 1.0:
@@ -306,16 +223,16 @@ def _scale(r: _Reader, d: dict[str, Any], name: str) -> float:
     return v
 
 
-def _links(r: _Reader, v: Any, ids: list[int]) -> tuple[tuple[int, int], ...]:
+def _links(r: Reader, v: Any, ids: list[int]) -> tuple[tuple[int, int], ...]:
     """``[planner] links``: an array of [id, id] pairs of existing, different nodes."""
     if not isinstance(v, list):
-        raise r.err("planner.links", f"expected an array of [id, id] pairs, got {_short(v)}")
+        raise r.err("planner.links", f"expected an array of [id, id] pairs, got {short_repr(v)}")
     out = []
     for k, pair in enumerate(v):
         name = f"planner.links[{k}]"
         if not (isinstance(pair, list) and len(pair) == 2
                 and all(isinstance(x, int) and not isinstance(x, bool) for x in pair)):
-            raise r.err(name, f"expected [id, id], got {_short(pair)}")
+            raise r.err(name, f"expected [id, id], got {short_repr(pair)}")
         for x in pair:
             if x not in ids:
                 raise r.err(name, f"no node with id {x}")
@@ -325,10 +242,11 @@ def _links(r: _Reader, v: Any, ids: list[int]) -> tuple[tuple[int, int], ...]:
     return tuple(out)
 
 
-def _node_floors(r: _Reader, v: Any, ids: list[int]) -> tuple[tuple[int, float], ...]:
+def _node_floors(r: Reader, v: Any, ids: list[int]) -> tuple[tuple[int, float], ...]:
     """``[planner] node_p_min_w``: a table {node id = W} of existing nodes."""
     if not isinstance(v, dict):
-        raise r.err("planner.node_p_min_w", f"expected a table {{node id = W}}, got {_short(v)}")
+        raise r.err("planner.node_p_min_w",
+                    f"expected a table {{node id = W}}, got {short_repr(v)}")
     out = []
     for key in v:
         name = f"planner.node_p_min_w.{key}"
@@ -340,17 +258,7 @@ def _node_floors(r: _Reader, v: Any, ids: list[int]) -> tuple[tuple[int, float],
 
 def load_config(path: str | Path) -> PlanRequest:
     """Read and check a planner configuration file."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise ConfigError(str(path), "<file>", f"cannot read: {e.strerror}") from None
-    except UnicodeDecodeError as e:
-        raise ConfigError(str(path), "<file>", f"not UTF-8 text: {e.reason} at byte "
-                          f"{e.start}") from None
-    except (ValueError, RecursionError) as e:   # TOMLDecodeError, or an int too long to read
-        raise ConfigError(str(path), "<file>", f"not TOML: {e}") from None
-    return parse_config(data, str(path))
+    return parse_config(read_toml(path), str(path))
 
 
 def _num(v: float) -> float | None:
@@ -408,7 +316,7 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
     A malformed plan (a missing key, a wrong type, a non-finite or negative number) fails with
     :class:`ConfigError` naming the key, never with whatever the conversion would raise.
     """
-    r = _Reader(source)
+    r = Reader(source)
     r.keys(d, "", PLAN_KEYS | PLAN_OPTIONAL_KEYS)
     for key in sorted(PLAN_KEYS):
         if key not in d:
@@ -416,7 +324,7 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
 
     def items(v: Any, name: str) -> list[Any]:
         if not isinstance(v, list):
-            raise r.err(name, f"expected an array, got {_short(v)}")
+            raise r.err(name, f"expected an array, got {short_repr(v)}")
         return v
 
     def table(v: Any, name: str, keys: set[str], optional: set[str] = frozenset()) -> dict:
@@ -449,7 +357,7 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
         name = f"nodes[{k}]"
         n = table(n, name, NODE_KEYS)
         if not isinstance(n["fixed"], bool):
-            raise r.err(f"{name}.fixed", f"expected true or false, got {_short(n['fixed'])}")
+            raise r.err(f"{name}.fixed", f"expected true or false, got {short_repr(n['fixed'])}")
         nodes.append(Node(r.integer(n, "id", f"{name}.id"),
                           r.point(n["position"], f"{name}.position"),
                           r.point(n["target"], f"{name}.target"), n["fixed"],
@@ -473,7 +381,7 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
         demand = {}
         for key in dem:
             if not isinstance(key, str) or not (key.isascii() and key.isdigit()):
-                raise r.err(f"{name}.demand", f"expected node ids as keys, got {_short(key)}")
+                raise r.err(f"{name}.demand", f"expected node ids as keys, got {short_repr(key)}")
             demand[int(key)] = r.number(dem, key, f"{name}.demand.{key}", positive=True)
         rates = {}
         for j, e in enumerate(items(f["link_rates"], f"{name}.link_rates")):
@@ -485,9 +393,9 @@ def plan_from_dict(d: Any, source: str = "<plan>") -> Plan:
     obj = d["objective"]
     objective = math.nan if obj is None else r.number(d, "objective", "objective", lo=0.0)
     if not isinstance(d["feasible"], bool):
-        raise r.err("feasible", f"expected true or false, got {_short(d['feasible'])}")
+        raise r.err("feasible", f"expected true or false, got {short_repr(d['feasible'])}")
     if not isinstance(d["solver"], str):
-        raise r.err("solver", f"expected a string, got {_short(d['solver'])}")
+        raise r.err("solver", f"expected a string, got {short_repr(d['solver'])}")
     def per_link(key: str, keys: set[str], value: str) -> dict[tuple[int, int], float]:
         """An optional list of ``{"from", "to", value}`` entries, by (from, to)."""
         out = {}

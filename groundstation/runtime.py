@@ -80,7 +80,6 @@ import socket
 import stat
 import sys
 import time
-import tomllib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -93,12 +92,13 @@ from rich.table import Table
 from rich.text import Text
 
 from onboard.clock import ClockSource, FollowClock
+from onboard.config import ConfigError, Reader, read_toml
 from onboard.files import write_json_atomic
 from onboard.mavio import MavPort
 from onboard.protocol import AGENT_STATES
 
 from .link import KEY_LEN
-from .plan_io import ConfigError, _Reader, parse_config
+from .plan_io import parse_config
 from .radio_power import SIK_TX_POWER_LEVELS_DBM
 from .service import (
     METRICS_FILE,
@@ -200,7 +200,7 @@ def read_key_file(path: Path) -> bytes:
     return data
 
 
-def _config_file(r: _Reader, key: str, name: Any, what: str, base_dir: Path | None) -> Path:
+def _config_file(r: Reader, key: str, name: Any, what: str, base_dir: Path | None) -> Path:
     """A file the configuration names: ``~`` expanded, relative to the file's own directory
     (else the working directory)."""
     if not isinstance(name, str) or not name:
@@ -240,7 +240,7 @@ def parse_gcs_config(data: dict[str, Any], source: str = "<config>",
 
     ``key_file`` is relative to ``base_dir`` (the configuration file's folder).
     """
-    r = _Reader(source)
+    r = Reader(source)
     r.keys(data, "", _TOP)
     request = parse_config({k: v for k, v in data.items()
                             if k not in ("gcs", "agents", "events")},
@@ -330,7 +330,7 @@ def parse_gcs_config(data: dict[str, Any], source: str = "<config>",
     return GcsFile(source, cfg, conns, fingerprint, events)
 
 
-def _parse_events(r: _Reader, raw: Any, period_s: float, base_dir: Path | None) -> EventsPlan:
+def _parse_events(r: Reader, raw: Any, period_s: float, base_dir: Path | None) -> EventsPlan:
     """``[events]``: a schedule file (as ``mavswarm events --schedule`` reads it) and when."""
     # (imported here: groundstation.events imports this module)
     from .events import EventsError, read_schedule
@@ -415,18 +415,7 @@ def gcs_document(cfg: GcsConfig, conns: Mapping[str, str], key_file: str | None 
 def load_gcs_config(path: str | Path) -> GcsFile:
     """Read and check a ground-station configuration file."""
     path = Path(path)
-    where = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as e:
-        raise ConfigError(where, "<file>", f"not UTF-8 text ({e.reason})") from None
-    except OSError as e:
-        raise ConfigError(where, "<file>", f"cannot read: {e.strerror or e}") from None
-    try:
-        data = tomllib.loads(text)
-    except (ValueError, RecursionError) as e:    # TOMLDecodeError is a ValueError
-        raise ConfigError(where, "<file>", f"not TOML: {e}") from None
-    return parse_gcs_config(data, where, path.resolve().parent)
+    return parse_gcs_config(read_toml(path), str(path), path.resolve().parent)
 
 
 # ---- ports -----------------------------------------------------------------------------------

@@ -120,9 +120,10 @@ from onboard.agent import (
 from onboard.autopilot import BACKENDS
 from onboard.dataplane import DataParams
 from onboard.geo import Geodetic
+from onboard.keyfile import load_key
 from onboard.preflight import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, AutopilotSafety
 from onboard.rssi import FilterParams
-from onboard.signing import SigningKeyError, load_key
+from onboard.signing import SigningKeyError
 from onboard.timesync import ClockParams
 
 _TOP = {"signing", "id", "sysid", "seed", "mission_start", "origin", "flight", "workspace",
@@ -132,7 +133,8 @@ _TOP = {"signing", "id", "sysid", "seed", "mission_start", "origin", "flight", "
 
 
 class ConfigError(ValueError):
-    """An agent configuration that cannot be used: which file, which key, what was expected."""
+    """A configuration file that cannot be used (an agent's or the ground station's, a planner
+    configuration, a plan, a scenario): which file, which key, what was expected."""
 
     def __init__(self, source: str, key: str, expected: str) -> None:
         super().__init__(f"{source}: {key}: {expected}")
@@ -157,55 +159,130 @@ def radio_port_name(neighbour: int) -> str:
     return f"radio{neighbour}"
 
 
-class _Reader:
+def _finite(v: Any) -> float | None:
+    """``v`` as a finite float; None for anything else (NaN, inf, a bool, an int too large)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
+def short_repr(v: Any) -> str:
+    """``repr(v)`` short enough for an error message."""
+    try:
+        r = repr(v)
+    except ValueError:   # an int with more digits than str() allows
+        return f"an integer of {v.bit_length()} bits"
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+class Reader:
+    """Checks the values of one parsed configuration file (TOML or JSON) for every reader of
+    the project's files (the agent's, the planner's, the ground station's, the scenarios);
+    each failure is a :class:`ConfigError` naming the file and the key."""
+
     def __init__(self, source: str) -> None:
         self.source = source
 
     def err(self, key: str, expected: str) -> ConfigError:
+        """The error for ``key`` of this file."""
         return ConfigError(self.source, key, expected)
 
-    def table(self, d: dict[str, Any], key: str, allowed: set[str]) -> dict[str, Any]:
-        v = d.get(key, {})
-        if not isinstance(v, dict):
-            raise self.err(key, f"expected a table, got {type(v).__name__}")
-        unknown = set(v) - allowed
+    def keys(self, d: Any, name: str, allowed: set[str] | None = None) -> dict[str, Any]:
+        """``d`` if it is a table with only ``allowed`` keys (any keys if None); ``name`` is
+        its key, "" for the whole file."""
+        if not isinstance(d, dict):
+            raise self.err(name, f"expected a table, got {type(d).__name__}")
+        unknown = set(d) - allowed if allowed is not None else set()
         if unknown:
-            raise self.err(f"{key}.{sorted(unknown)[0]}",
+            key = sorted(unknown)[0]
+            raise self.err(f"{name}.{key}" if name else key,
                            f"unknown key (expected one of {sorted(allowed)})")
+        return d
+
+    def table(self, d: dict[str, Any], key: str, allowed: set[str] | None = None
+              ) -> dict[str, Any]:
+        """The table ``d[key]`` (empty if absent), checked as :meth:`keys` does."""
+        return self.keys(d.get(key, {}), key, allowed)
+
+    def finite(self, v: Any, name: str, lo: float = -math.inf, hi: float = math.inf,
+               positive: bool = False) -> float:
+        """``v`` as a finite float in [lo, hi] (and > 0 if ``positive``)."""
+        f = _finite(v)
+        if f is None:
+            raise self.err(name, f"expected a finite number, got {short_repr(v)}")
+        if positive and not f > 0:
+            raise self.err(name, f"expected a positive number, got {f!r}")
+        if not lo <= f <= hi:
+            raise self.err(name, f"expected a number >= {lo:g}, got {f!r}" if hi == math.inf
+                           else f"expected a number in [{lo:g}, {hi:g}], got {f!r}")
+        return f
+
+    def whole(self, v: Any, name: str, lo: int = 0, hi: int | None = None) -> int:
+        """``v`` as an integer in [lo, hi] (no upper bound if ``hi`` is None)."""
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo or (hi is not None
+                                                                       and v > hi):
+            raise self.err(name, f"expected an integer >= {lo}, got {short_repr(v)}"
+                           if hi is None else
+                           f"expected an integer in [{lo}, {hi}], got {short_repr(v)}")
         return v
 
     def number(self, d: dict[str, Any], key: str, name: str, default: float | None = None,
                lo: float = -math.inf, hi: float = math.inf, positive: bool = False) -> float:
+        """``d[key]`` checked as :meth:`finite` does; ``default`` if absent (required if
+        None)."""
         if key not in d:
             if default is None:
                 raise self.err(name, "required")
             return default
-        v = d[key]
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise self.err(name, f"expected a finite number, got {v!r}")
-        if positive and not v > 0:
-            raise self.err(name, f"expected a positive number, got {v!r}")
-        if not lo <= v <= hi:
-            raise self.err(name, f"expected a number in [{lo:g}, {hi:g}], got {v!r}")
-        return float(v)
+        return self.finite(d[key], name, lo, hi, positive)
 
     def integer(self, d: dict[str, Any], key: str, name: str, default: int | None = None,
-                lo: int = -(2**31), hi: int = 2**31) -> int:
+                lo: int = 0, hi: int | None = None) -> int:
+        """``d[key]`` checked as :meth:`whole` does; ``default`` if absent (required if
+        None)."""
         if key not in d:
             if default is None:
                 raise self.err(name, "required")
             return default
-        v = d[key]
-        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-            raise self.err(name, f"expected an integer in [{lo}, {hi}], got {v!r}")
+        return self.whole(d[key], name, lo, hi)
+
+    def choice(self, d: dict[str, Any], key: str, name: str, options: tuple[str, ...],
+               default: str) -> str:
+        """``d[key]``, one of ``options``; ``default`` if absent."""
+        v = d.get(key, default)
+        if v not in options:
+            raise self.err(name, f"expected one of {list(options)}, got {v!r}")
         return v
 
     def point(self, v: Any, name: str) -> tuple[float, float]:
-        if not isinstance(v, list) or len(v) != 2 or not all(
-                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-                for x in v):
-            raise self.err(name, f"expected [east, north] in metres, got {v!r}")
-        return float(v[0]), float(v[1])
+        """``v`` as a finite ``[east, north]`` pair."""
+        xy = [_finite(x) for x in v] if isinstance(v, list) and len(v) == 2 else [None]
+        if None in xy:
+            raise self.err(name, f"expected [east, north] in metres, got {short_repr(v)}")
+        return xy[0], xy[1]
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """A TOML file's document; :class:`ConfigError` (key ``<file>``) if it cannot be read as
+    UTF-8 TOML."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(str(p), "<file>", "no such file") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(str(p), "<file>", f"not UTF-8 text: {e.reason} at byte "
+                          f"{e.start}") from None
+    except OSError as e:
+        raise ConfigError(str(p), "<file>", f"cannot read: {e.strerror or e}") from None
+    try:
+        return tomllib.loads(text)
+    except (ValueError, RecursionError) as e:   # TOMLDecodeError, or an int too long to read
+        raise ConfigError(str(p), "<file>", f"not TOML: {e}") from None
 
 
 def _convex(poly: np.ndarray) -> bool:
@@ -223,13 +300,13 @@ def _inside(poly: np.ndarray, p: tuple[float, float]) -> bool:
 
 def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentFile:
     """An :class:`AgentFile` from a parsed TOML document; :class:`ConfigError` if unusable."""
-    r = _Reader(source)
+    r = Reader(source)
     unknown = set(data) - _TOP
     if unknown:
         raise r.err(sorted(unknown)[0], f"unknown key (expected one of {sorted(_TOP)})")
     aid = r.integer(data, "id", "id", lo=0, hi=255)
     sysid = r.integer(data, "sysid", "sysid", aid, lo=1, hi=255)
-    seed = r.integer(data, "seed", "seed", aid, lo=0)
+    seed = r.integer(data, "seed", "seed", aid, lo=0, hi=2**31)
     mission_start = 0.0
     if "mission_start" in data:
         v = data["mission_start"]
@@ -360,7 +437,8 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
     fp: dict[str, Any] = {}
     for fl in fields(FilterParams):
         if fl.name == "reinit_after":
-            fp[fl.name] = r.integer(fd, fl.name, f"filter.{fl.name}", fl.default, lo=1)
+            fp[fl.name] = r.integer(fd, fl.name, f"filter.{fl.name}", fl.default, lo=1,
+                                   hi=2**31)
         else:
             fp[fl.name] = r.number(fd, fl.name, f"filter.{fl.name}", fl.default, lo=0.0)
     filt = FilterParams(**fp)
@@ -486,14 +564,7 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
 
 def load_agent_config(path: str | Path) -> AgentFile:
     """Read and check an agent configuration file."""
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(str(p), "(file)", "no such file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(str(p), "(syntax)", f"not valid TOML: {e}") from None
-    return parse_agent_config(data, str(p))
+    return parse_agent_config(read_toml(path), str(path))
 
 
 def _schedule_doc(s: spsa.StepSchedule) -> float | dict[str, Any]:

@@ -63,14 +63,16 @@ def _sim_scenario(args: argparse.Namespace, name: str, default: str, setup_cls: 
                   ) -> tuple[Any, Any] | None:
     """The scenario (given, or the packaged ``default``) and its setup; None after printing
     why it cannot run."""
-    from .scenario import ScenarioError, load_scenario
+    from onboard.config import ConfigError
+
+    from .scenario import load_scenario
 
     path = Path(args.scenario) if args.scenario else Path(__file__).parent / "scenarios" / \
         default
     try:
         sc = load_scenario(path)
         return sc, setup_cls.from_scenario(sc, args.periods)
-    except (ScenarioError, ValueError) as e:
+    except (ConfigError, ValueError) as e:
         print(f"mavswarm sim {name}: {e}", file=sys.stderr)
         return None
 
@@ -286,8 +288,9 @@ def _add_sitl_parser(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_plan(args: argparse.Namespace) -> int:
     # Ground-station code only: the planner never loads the simulator.
-    from groundstation.plan_io import ConfigError, load_config, write_plan
+    from groundstation.plan_io import load_config, write_plan
     from groundstation.planner import Planner
+    from onboard.config import ConfigError
 
     try:
         request = load_config(args.config)
@@ -433,8 +436,9 @@ def _add_configs_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_mission(args: argparse.Namespace) -> int:
+    from onboard.config import ConfigError
+
     from .mission import MissionError, MissionOptions, report_text, run_mission
-    from .scenario import ScenarioError
 
     path = Path(args.scenario) if args.scenario else \
         Path(__file__).parent / "scenarios" / "mission_small.toml"
@@ -447,7 +451,7 @@ def _cmd_mission(args: argparse.Namespace) -> int:
                           at_end=args.at_end, live=args.live, transient=args.transient)
     try:
         data = run_mission(path, out, opts)
-    except (MissionError, ScenarioError, ValueError) as e:
+    except (MissionError, ConfigError, ValueError) as e:
         print(f"mavswarm mission: {e}", file=sys.stderr)
         return 2
     print(report_text(data))

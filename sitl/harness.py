@@ -618,7 +618,8 @@ def run_cli(args: Any) -> int:
     """``mavswarm sitl``: returns the exit status."""
     import sys
 
-    from sitl.scenario import ScenarioError, line_scenario, load_scenario
+    from onboard.config import ConfigError
+    from sitl.scenario import line_scenario, load_scenario
 
     try:
         if args.scenario and args.vehicles:
@@ -629,7 +630,7 @@ def run_cli(args: Any) -> int:
             sc = line_scenario(args.vehicles or 1, spacing_m=args.spacing, seed=args.seed)
         cfg = config_from_args(args, sc)
         summary = asyncio.run(serve(sc, cfg, announce=_announce))
-    except (HarnessError, ScenarioError) as e:
+    except (HarnessError, ConfigError) as e:
         print(f"mavswarm sitl: {e}", file=sys.stderr)
         return 2
     print(f"mavswarm sitl: stopped after {summary['virtual_s']:.1f} s; tlogs in {cfg.out}",

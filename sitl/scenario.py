@@ -1,7 +1,8 @@
 """Scenario files (TOML): the team, the area, the radios, the events, the algorithm.
 
 A scenario is read and checked completely before anything starts: a bad file fails with the
-file, the key and what was expected (:class:`ScenarioError`), never halfway through a run.
+file, the key and what was expected (:class:`onboard.config.ConfigError`, the project's one
+configuration error), never halfway through a run.
 
 Coordinates are metres east and north of the shared geodetic ``origin`` (docs/design.md,
 "Frames and the shared origin"); each vehicle's home is the origin offset by its start position, so
@@ -54,13 +55,13 @@ from __future__ import annotations
 
 import itertools
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from onboard.config import ConfigError, Reader, read_toml
 from radio_sim.channel import ChannelModel
 from radio_sim.sik import PRESETS, SikParams
 from sitl.vehicle_geo import Geodetic, ned_to_geodetic
@@ -77,12 +78,9 @@ _TOP_KEYS = {"name", "seed", "periods", "personality", "origin", "workspace", "v
              "topology", "events", "channel", "radio", "algorithm", "rates"}
 
 
-class ScenarioError(ValueError):
-    """A scenario that cannot be used: says which file, which key, and what was expected."""
-
-    def __init__(self, source: str, key: str, expected: str) -> None:
-        super().__init__(f"{source}: {key}: {expected}")
-        self.source, self.key, self.expected = source, key, expected
+#: the scenario's errors are the project's one configuration error (sitl.rates and sitl.fastsim
+#: still raise it by this name)
+ScenarioError = ConfigError
 
 
 @dataclass(frozen=True)
@@ -286,125 +284,115 @@ def grid_scenario(n: int, spacing_m: float = 40.0, seed: int = 0,
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and check a scenario file."""
-    p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ScenarioError(str(p), "(file)", "no such file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(str(p), "(syntax)", f"valid TOML ({e})") from None
-    return parse_scenario(raw, str(p))
+    return parse_scenario(read_toml(path), str(path))
 
 
 def parse_scenario(raw: dict[str, Any], source: str = "<scenario>") -> Scenario:
     """Check a scenario given as a dict (as TOML parses it)."""
 
-    def fail(key: str, expected: str) -> ScenarioError:
-        return ScenarioError(source, key, expected)
-
+    r = Reader(source)
     unknown = sorted(set(raw) - _TOP_KEYS)
     if unknown:
-        raise fail(unknown[0], f"not a scenario key (expected one of {sorted(_TOP_KEYS)})")
-    seed = _int(raw.get("seed", 0), "seed", fail, lo=0)
-    periods = _int(raw.get("periods", 100), "periods", fail, lo=1)
+        raise r.err(unknown[0], f"not a scenario key (expected one of {sorted(_TOP_KEYS)})")
+    seed = r.whole(raw.get("seed", 0), "seed", lo=0, hi=2**31)
+    periods = r.whole(raw.get("periods", 100), "periods", lo=1, hi=2**31)
     personality = raw.get("personality", "arducopter")
     if personality not in PERSONALITIES:
-        raise fail("personality", f"one of {list(PERSONALITIES)}")
+        raise r.err("personality", f"one of {list(PERSONALITIES)}")
 
-    o = _table(raw.get("origin", {}), "origin", fail, {"lat", "lon", "alt"})
-    origin = Geodetic(_num(o.get("lat", DEFAULT_ORIGIN.lat), "origin.lat", fail, -90, 90),
-                      _num(o.get("lon", DEFAULT_ORIGIN.lon), "origin.lon", fail, -180, 180),
-                      _num(o.get("alt", DEFAULT_ORIGIN.alt), "origin.alt", fail, -500, 9000))
+    o = dict(r.table(raw, "origin", {"lat", "lon", "alt"}))
+    origin = Geodetic(r.finite(o.get("lat", DEFAULT_ORIGIN.lat), "origin.lat", -90, 90),
+                      r.finite(o.get("lon", DEFAULT_ORIGIN.lon), "origin.lon", -180, 180),
+                      r.finite(o.get("alt", DEFAULT_ORIGIN.alt), "origin.alt", -500, 9000))
 
     vs = raw.get("vehicles")
     if not isinstance(vs, list) or not vs:
-        raise fail("vehicles", "an array of tables [[vehicles]] with at least one vehicle")
+        raise r.err("vehicles", "an array of tables [[vehicles]] with at least one vehicle")
     vehicles: list[VehicleSpec] = []
     for i, v in enumerate(vs):
         key = f"vehicles[{i}]"
-        v = _table(v, key, fail, {"id", "sysid", "position", "altitude", "fixed"})
-        vid = _int(v.get("id", i + 1), f"{key}.id", fail, lo=1)
-        sysid = _int(v.get("sysid", vid), f"{key}.sysid", fail, lo=1, hi=250)
+        v = dict(r.keys(v, key, {"id", "sysid", "position", "altitude", "fixed"}))
+        vid = r.whole(v.get("id", i + 1), f"{key}.id", lo=1, hi=2**31)
+        sysid = r.whole(v.get("sysid", vid), f"{key}.sysid", lo=1, hi=250)
         pos = v.get("position")
         if not (isinstance(pos, list) and len(pos) == 2):
-            raise fail(f"{key}.position", "[east, north] in metres")
-        east = _num(pos[0], f"{key}.position", fail)
-        north = _num(pos[1], f"{key}.position", fail)
-        alt = _num(v.get("altitude", DEFAULT_ALTITUDE_M), f"{key}.altitude", fail, 0, 500)
+            raise r.err(f"{key}.position", "[east, north] in metres")
+        east = r.finite(pos[0], f"{key}.position")
+        north = r.finite(pos[1], f"{key}.position")
+        alt = r.finite(v.get("altitude", DEFAULT_ALTITUDE_M), f"{key}.altitude", 0, 500)
         fixed = v.get("fixed", False)
         if not isinstance(fixed, bool):
-            raise fail(f"{key}.fixed", "true or false")
+            raise r.err(f"{key}.fixed", "true or false")
         vehicles.append(VehicleSpec(vid, sysid, east, north, alt, fixed))
     for attr in ("id", "sysid"):
         seen = [getattr(v, attr) for v in vehicles]
         dup = sorted({x for x in seen if seen.count(x) > 1})
         if dup:
-            raise fail(f"vehicles.{attr}", f"unique values (duplicated: {dup})")
+            raise r.err(f"vehicles.{attr}", f"unique values (duplicated: {dup})")
     pos = np.array([v.position for v in vehicles])
     ids = [v.id for v in vehicles]
 
-    w = _table(raw.get("workspace", {}), "workspace", fail, {"polygon"})
+    w = dict(r.table(raw, "workspace", {"polygon"}))
     if "polygon" in w:
         poly = w["polygon"]
         try:
             workspace = np.array(poly, dtype=float)
         except (TypeError, ValueError):
-            raise fail("workspace.polygon", "a list of [east, north] vertices") from None
+            raise r.err("workspace.polygon", "a list of [east, north] vertices") from None
         if workspace.ndim != 2 or workspace.shape[1] != 2 or len(workspace) < 3 \
                 or not np.all(np.isfinite(workspace)):
-            raise fail("workspace.polygon", "at least three finite [east, north] vertices")
+            raise r.err("workspace.polygon", "at least three finite [east, north] vertices")
         if not _convex(workspace):
-            raise fail("workspace.polygon", "a convex polygon (the paper's W is convex)")
+            raise r.err("workspace.polygon", "a convex polygon (the paper's W is convex)")
     else:
         lo, hi = pos.min(axis=0) - 50.0, pos.max(axis=0) + 50.0
         workspace = np.array([lo, [hi[0], lo[1]], hi, [lo[0], hi[1]]])
     outside = [v.id for v, ok in zip(vehicles, inside_convex(workspace, pos), strict=True)
                if not ok]
     if outside:
-        raise fail("workspace.polygon", f"to contain every start position (outside: {outside})")
+        raise r.err("workspace.polygon", f"to contain every start position (outside: {outside})")
 
-    t = _table(raw.get("topology", {}), "topology", fail, {"kind", "links"})
+    t = dict(r.table(raw, "topology", {"kind", "links"}))
     kind = t.get("kind", "delaunay")
     if kind not in TOPOLOGIES:
-        raise fail("topology.kind", f"one of {list(TOPOLOGIES)}, got {kind!r}")
+        raise r.err("topology.kind", f"one of {list(TOPOLOGIES)}, got {kind!r}")
     explicit = None
     if kind == "explicit":
         links = t.get("links")
         if not isinstance(links, list) or not links:
-            raise fail("topology.links", "a list of [id, id] pairs (kind = \"explicit\")")
+            raise r.err("topology.links", "a list of [id, id] pairs (kind = \"explicit\")")
         explicit = []
         for k, pair in enumerate(links):
             if not (isinstance(pair, list) and len(pair) == 2 and all(x in ids for x in pair)
                     and pair[0] != pair[1]):
-                raise fail(f"topology.links[{k}]", f"two different vehicle ids from {ids}")
+                raise r.err(f"topology.links[{k}]", f"two different vehicle ids from {ids}")
             explicit.append((pair[0], pair[1]))
     elif "links" in t:
-        raise fail("topology.links", "only with kind = \"explicit\"")
+        raise r.err("topology.links", "only with kind = \"explicit\"")
     links = topology_links(kind, pos, ids, explicit)
 
-    events = _events(raw.get("events", {}), fail)
-    channel = _table(raw.get("channel", {}), "channel", fail)
+    events = _events(raw.get("events", {}), r)
+    channel = dict(r.table(raw, "channel"))
     if not isinstance(channel.get("shared_band", False), bool):
-        raise fail("channel.shared_band", "true or false")
+        raise r.err("channel.shared_band", "true or false")
     try:
         ChannelModel.from_config(len(vehicles), _gain_config(channel), seed=seed)
     except (TypeError, ValueError) as e:
-        raise fail("channel", str(e)) from None
-    radio = _table(raw.get("radio", {}), "radio", fail)
+        raise r.err("channel", str(e)) from None
+    radio = dict(r.table(raw, "radio"))
     sc = Scenario(name=str(raw.get("name", Path(source).stem)), origin=origin,
                   vehicles=vehicles, links=links, workspace=workspace, events=events,
-                  channel=channel, radio=radio, algorithm=_table(raw.get("algorithm", {}),
-                                                                 "algorithm", fail),
-                  rates=_table(raw.get("rates", {}), "rates", fail),
+                  channel=channel, radio=radio, algorithm=dict(r.table(raw, "algorithm")),
+                  rates=dict(r.table(raw, "rates")),
                   topology=kind, periods=periods, seed=seed, source=source,
                   personality=personality)
     if "preset" in radio and radio["preset"] not in PRESETS:
-        raise fail("radio.preset", f"one of {sorted(PRESETS)}")
+        raise r.err("radio.preset", f"one of {sorted(PRESETS)}")
     try:
         sc.sik_params("a")
         sc.sik_params("b")
     except (TypeError, ValueError) as e:
-        raise fail("radio", str(e)) from None
+        raise r.err("radio", str(e)) from None
     return sc
 
 
@@ -413,51 +401,27 @@ def _gain_config(channel: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in channel.items() if k not in CHANNEL_SCENARIO_KEYS}
 
 
-def _events(e: Any, fail: Any) -> EventDistribution:
-    e = _table(e, "events", fail, {"kind", "means", "stds", "weights"})
+def _events(e: Any, r: Reader) -> EventDistribution:
+    e = dict(r.keys(e, "events", {"kind", "means", "stds", "weights"}))
     kind = e.get("kind", "uniform")
     if kind not in EVENT_KINDS:
-        raise fail("events.kind", f"one of {list(EVENT_KINDS)}, got {kind!r}")
+        raise r.err("events.kind", f"one of {list(EVENT_KINDS)}, got {kind!r}")
     if kind == "uniform":
         return EventDistribution("uniform")
     means = e.get("means")
     if not isinstance(means, list) or not means or not all(
             isinstance(m, list) and len(m) == 2 for m in means):
-        raise fail("events.means", "a list of [east, north] component means")
+        raise r.err("events.means", "a list of [east, north] component means")
     k = len(means)
     stds = e.get("stds", [50.0] * k)
     weights = e.get("weights", [1.0] * k)
     if not isinstance(stds, list) or len(stds) != k:
-        raise fail("events.stds", f"{k} positive numbers (one per mean)")
+        raise r.err("events.stds", f"{k} positive numbers (one per mean)")
     if not isinstance(weights, list) or len(weights) != k:
-        raise fail("events.weights", f"{k} non-negative numbers (one per mean)")
-    m = tuple((_num(a, "events.means", fail), _num(b, "events.means", fail)) for a, b in means)
-    s = tuple(_num(x, "events.stds", fail, 1e-6, math.inf) for x in stds)
-    w = tuple(_num(x, "events.weights", fail, 0.0, math.inf) for x in weights)
+        raise r.err("events.weights", f"{k} non-negative numbers (one per mean)")
+    m = tuple((r.finite(a, "events.means"), r.finite(b, "events.means")) for a, b in means)
+    s = tuple(r.finite(x, "events.stds", 1e-6) for x in stds)
+    w = tuple(r.finite(x, "events.weights", 0.0) for x in weights)
     if sum(w) <= 0:
-        raise fail("events.weights", "at least one positive weight")
+        raise r.err("events.weights", "at least one positive weight")
     return EventDistribution("gaussian_mixture", m, s, w)
-
-
-def _table(v: Any, key: str, fail: Any, allowed: set[str] | None = None) -> dict[str, Any]:
-    if not isinstance(v, dict):
-        raise fail(key, "a table")
-    if allowed is not None:
-        bad = sorted(set(v) - allowed)
-        if bad:
-            raise fail(f"{key}.{bad[0]}", f"not a key of [{key}] (expected {sorted(allowed)})")
-    return dict(v)
-
-
-def _num(v: Any, key: str, fail: Any, lo: float = -math.inf, hi: float = math.inf) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-            or not lo <= v <= hi:
-        rng = "" if (lo, hi) == (-math.inf, math.inf) else f" in [{lo:g}, {hi:g}]"
-        raise fail(key, f"a finite number{rng}, got {v!r}")
-    return float(v)
-
-
-def _int(v: Any, key: str, fail: Any, lo: int = 0, hi: int = 2**31) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise fail(key, f"an integer in [{lo}, {hi}], got {v!r}")
-    return int(v)

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from onboard.config import ConfigError
 from radio_sim.sik import SikLink, SikParams
 from sitl.companion import HoverCompanion
 from sitl.fastsim import FastSim
-from sitl.scenario import Scenario, ScenarioError, parse_scenario
+from sitl.scenario import Scenario, parse_scenario
 from sitl.shared_band import HoppingBand, mean_interference_mw, received_mw
 from tests.conftest import REPO
 
@@ -366,6 +367,6 @@ def test_scenario_key_is_checked():
     assert sc.channel_model().n_nodes == 7   # the gain model does not see the key
     raw = tomllib.loads((REPO / "sitl" / "scenarios" / "fig1.toml").read_text())
     raw["channel"]["shared_band"] = "yes"
-    with pytest.raises(ScenarioError, match=r"channel\.shared_band"):
+    with pytest.raises(ConfigError, match=r"channel\.shared_band"):
         parse_scenario(raw)
     assert replace(sc, channel={}).shared_band is False

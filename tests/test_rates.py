@@ -17,8 +17,9 @@ from pymavlink import mavutil
 from groundstation.plan_io import read_plan
 from groundstation.planner import check_plan
 from groundstation.radio_power import SIK_TX_POWER_LEVELS_DBM
+from onboard.config import ConfigError
 from sitl.rates import RatesSetup, plan_request, planner_channel, run_rates
-from sitl.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
+from sitl.scenario import Scenario, load_scenario, parse_scenario
 
 FIG3 = Path(__file__).parent.parent / "sitl" / "scenarios" / "fig3.toml"
 #: the same mission on one shared band, every SiK pair hopping over 50 channels
@@ -156,7 +157,7 @@ def test_interference_scale_of_the_planner():
     assert RatesSetup.from_scenario(parse_scenario(raw)).interference_scale == 0.1
     for bad in (1.5, -0.5, "auto"):
         raw["rates"]["interference_scale"] = bad
-        with pytest.raises(ScenarioError, match=r"rates\.interference_scale"):
+        with pytest.raises(ConfigError, match=r"rates\.interference_scale"):
             RatesSetup.from_scenario(parse_scenario(raw))
 
 
@@ -178,11 +179,11 @@ def test_planner_model_is_conservative():
 def test_bad_rates_tables_fail_before_flight():
     raw = {"vehicles": [{"position": [0, 0], "fixed": True}, {"position": [30, 0]}],
            "rates": {"dest": 9}}
-    with pytest.raises(ScenarioError, match=r"rates\.dest"):
+    with pytest.raises(ConfigError, match=r"rates\.dest"):
         RatesSetup.from_scenario(parse_scenario(raw))
     raw["rates"] = {"dest": 1, "speed": 3}
-    with pytest.raises(ScenarioError, match=r"rates\.speed"):
+    with pytest.raises(ConfigError, match=r"rates\.speed"):
         RatesSetup.from_scenario(parse_scenario(raw))
     raw["rates"] = {"dest": 1, "demand": -1.0}
-    with pytest.raises(ScenarioError, match=r"rates\.demand"):
+    with pytest.raises(ConfigError, match=r"rates\.demand"):
         RatesSetup.from_scenario(parse_scenario(raw))

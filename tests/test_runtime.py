@@ -248,7 +248,7 @@ def test_config_error_before_anything_connects(tmp_path):
     r = subprocess.run([sys.executable, "-m", "sitl.cli", "agent", "--autopilot", "tcp:x:1",
                         "--config", str(tmp_path / "missing.toml")], cwd=REPO,
                        capture_output=True, text=True, timeout=30)
-    assert r.returncode == 2 and "missing.toml: (file): no such file" in r.stderr
+    assert r.returncode == 2 and "missing.toml: <file>: no such file" in r.stderr
 
 
 def test_agent_command_never_loads_the_simulator():

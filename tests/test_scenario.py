@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial import Delaunay
 
+from onboard.config import ConfigError
 from sitl.scenario import (
-    ScenarioError,
     inside_convex,
     line_scenario,
     load_scenario,
@@ -66,7 +66,7 @@ def test_event_sampling_stays_in_workspace_and_follows_the_mixture():
 
 
 def _err(raw, tmp_path=None):
-    with pytest.raises(ScenarioError) as e:
+    with pytest.raises(ConfigError) as e:
         parse_scenario(raw, "team.toml")
     assert str(e.value).startswith("team.toml: ")
     return e.value
@@ -102,10 +102,10 @@ def test_bad_scenarios_name_file_key_and_expectation(tmp_path):
 
 
 def test_file_errors(tmp_path):
-    with pytest.raises(ScenarioError, match="no such file"):
+    with pytest.raises(ConfigError, match="no such file"):
         load_scenario(tmp_path / "missing.toml")
     bad = tmp_path / "bad.toml"
     bad.write_text("[vehicles\nposition = 1\n")
-    with pytest.raises(ScenarioError) as e:
+    with pytest.raises(ConfigError) as e:
         load_scenario(bad)
-    assert str(bad) in str(e.value) and e.value.key == "(syntax)"
+    assert str(bad) in str(e.value) and e.value.key == "<file>"

@@ -269,9 +269,10 @@ def test_px4_mode_numbers():
 def test_the_fast_simulator_refuses_a_px4_scenario_by_name():
     import dataclasses
 
+    from onboard.config import ConfigError
     from sitl.fastsim import FastSim
-    from sitl.scenario import ScenarioError, line_scenario
+    from sitl.scenario import line_scenario
 
     sc = dataclasses.replace(line_scenario(2), personality="px4")
-    with pytest.raises(ScenarioError, match=r"personality.*mavswarm mission"):
+    with pytest.raises(ConfigError, match=r"personality.*mavswarm mission"):
         FastSim(sc)
