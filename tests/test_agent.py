@@ -19,7 +19,7 @@ START = 40.0   # virtual seconds after which periods begin
 def _team(sc, alg=None, timing=None, fixed_ids=(), **kw):
     agents = {}
 
-    def factory(spec, radios, tlog_dir, epoch):
+    def factory(spec, radios, tlogs, epoch):
         cfg = AgentConfig(id=spec.id, sysid=spec.sysid, origin=sc.origin, radios=radios,
                           start=spec.position, workspace=sc.workspace,
                           mission_start_unix=epoch + START, seed=spec.id,
@@ -103,7 +103,7 @@ def test_two_perturbation_pairs_average_their_estimates():
 
     def spy(self, h2, log_links):
         orig(self, h2, log_links)
-        seen.append((self.cfg.id, self._k, self._delta.copy(), self._u2s[-1].copy()))
+        seen.append((self.cfg.id, self.period, self._delta.copy(), self._u2s[-1].copy()))
 
     Agent._pair_estimate = spy
     try:

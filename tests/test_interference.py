@@ -17,7 +17,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from onboard.config import ConfigError
 from radio_sim.sik import SikLink, SikParams
 from sitl.companion import HoverCompanion
-from sitl.fastsim import FastSim
+from sitl.fastsim import FastSim, TlogOpener
 from sitl.scenario import Scenario, parse_scenario
 from sitl.shared_band import HoppingBand, mean_interference_mw, received_mw
 from tests.conftest import REPO
@@ -214,10 +214,10 @@ def _two_links(offset_m: float, shared: bool | None, seed: int = 4,
         raw["radio"] = {"num_channels": num_channels}
     sc = parse_scenario(raw)
 
-    def factory(spec: Any, ports: dict[str, int], tlog_dir: Path | None,
+    def factory(spec: Any, ports: dict[str, int], tlogs: TlogOpener | None,
                 epoch: float) -> _Flood:
-        return _Flood(spec.sysid, list(ports), takeoff=False, tlog_dir=tlog_dir, epoch_s=epoch,
-                      flood=("link3-4",))
+        return _Flood(spec.sysid, list(ports), takeoff=False,
+                      tlogs=tlogs and tlogs(f"vehicle{spec.sysid}-"), flood=("link3-4",))
 
     sim = FastSim(sc, run_dir=run_dir, companion=factory)
     if interferer_dbm is not None:
