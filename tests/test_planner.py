@@ -873,7 +873,7 @@ def test_floored_team_stays_feasible_and_reuses_its_structure():
 
 
 def test_least_powers_with_floors_is_the_least_fixed_point():
-    from groundstation.planner import _interference_matrix, _least_powers, _own_gain
+    from groundstation.planner_check import _interference_matrix, _least_powers, _own_gain
 
     rng = np.random.default_rng(3)
     pos = rng.uniform(0, 80, (5, 2))
