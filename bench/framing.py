@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import best_of, machine
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from groundstation.link import GcsLink
+from groundstation.link import gcs_port
 from onboard.agent import RADIO_PORT_FRAMING
 from onboard.mavio import MavPort
 from onboard.rssi import SIK_COMPID, SIK_SYSID
@@ -46,7 +46,7 @@ def receivers() -> dict[str, object]:
         "signed_radio_port": lambda: MavPort(1, 191, signing=Signing.radio_port(KEY, LINK),
                                              epoch_s=EPOCH, **RADIO_PORT_FRAMING),
         "unsigned_port": lambda: MavPort(1, 191),
-        "signed_gcs_link": lambda: GcsLink("agent7", key=KEY, link_id=LINK, epoch_s=EPOCH),
+        "signed_gcs_link": lambda: gcs_port(key=KEY, link_id=LINK, epoch_s=EPOCH),
     }
 
 

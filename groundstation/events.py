@@ -52,8 +52,10 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from groundstation.link import GcsLink
+from groundstation.link import gcs_port, port_counters
+from groundstation.station_files import station_tlogs
 from onboard.files import write_json_atomic
+from onboard.mavio import MavPort
 from onboard.protocol import Event
 
 log = logging.getLogger(__name__)
@@ -254,7 +256,8 @@ def serve(source: EventSource, listen: str, out: Path, key: bytes | None = None,
         return f"udpin:{host}:{port}"
 
     addresses = {"agents": conn(sock), "operator": None if op is None else conn(op)}
-    peers: dict[tuple[str, int], GcsLink] = {}
+    peers: dict[tuple[str, int], MavPort] = {}
+    tlogs = station_tlogs(out, "events-")
     sysids: dict[tuple[str, int], int] = {}
     stop = []
     old = {s: signal.signal(s, lambda *_: stop.append(1))
@@ -264,7 +267,7 @@ def serve(source: EventSource, listen: str, out: Path, key: bytes | None = None,
     def write_status(now: float) -> None:
         status.update({
             "time_unix": round(now, 3), "listen": addresses,
-            "peers": {f"{h}:{p}": {"sysid": sysids.get((h, p)), **link.counters}
+            "peers": {f"{h}:{p}": {"sysid": sysids.get((h, p)), **port_counters(link)}
                       for (h, p), link in peers.items()},
             "announced": sum(1 for a in source.events.values() if a.sent),
             "dropped": len(source.dropped), "bad_operator_lines": bad_op})
@@ -289,8 +292,7 @@ def serve(source: EventSource, listen: str, out: Path, key: bytes | None = None,
                          payload.east, payload.north, len(sysids))
             if now >= next_status:
                 write_status(now)
-                for link in peers.values():
-                    link.flush()
+                tlogs.flush()
                 next_status = now + 1.0
             wait = max(0.0, min(source.deadline(), next_status, t_end) - time.time())
             for sk, _ in sel.select(timeout=min(wait, 0.5)):
@@ -309,10 +311,9 @@ def serve(source: EventSource, listen: str, out: Path, key: bytes | None = None,
                     continue
                 link = peers.get(addr)
                 if link is None:
-                    link = peers[addr] = GcsLink(
-                        f"events-{addr[0]}:{addr[1]}", EVENTS_SYSID, EVENTS_COMPID, key=key,
-                        link_id=len(peers) % 256,
-                        tlog_path=out / f"events-{addr[0]}-{addr[1]}.tlog")
+                    link = peers[addr] = gcs_port(
+                        EVENTS_SYSID, EVENTS_COMPID, key=key, link_id=len(peers) % 256,
+                        tlog=tlogs(f"{addr[0]}-{addr[1]}"))
                 for m in link.feed(data, now):
                     # an agent is a peer once one of its heartbeats passed signing
                     if m.get_type() != "HEARTBEAT" or addr in sysids:
@@ -331,8 +332,7 @@ def serve(source: EventSource, listen: str, out: Path, key: bytes | None = None,
         for s, h in old.items():
             signal.signal(s, h)
         write_status(time.time())
-        for link in peers.values():
-            link.close()
+        tlogs.close()
         sel.close()
         sock.close()
         if op is not None:

@@ -96,10 +96,10 @@ from onboard.config import ConfigError, Reader, read_toml
 from onboard.files import write_json_atomic
 from onboard.mavio import MavPort
 from onboard.protocol import AGENT_STATES
+from onboard.sik_boards import SIK_TX_POWER_LEVELS_DBM
 
 from .link import KEY_LEN
 from .plan_io import parse_config
-from .radio_power import SIK_TX_POWER_LEVELS_DBM
 from .service import (
     METRICS_FILE,
     PLAN_FILE,
@@ -604,9 +604,9 @@ class GcsRuntime:
 
     def _host_stamped(self, link: Any) -> None:
         # tlogs are stamped in this computer's Unix time (as the agents' are), whatever rate
-        # the core's clock runs at: the link stamps epoch + t, so it is given the t for that
-        write = link.write_frame
-        link.write_frame = lambda frame, now: write(frame, self.unix_of(now) - link.epoch_s)
+        # the core's clock runs at
+        if link.tlog is not None:
+            link.tlog.unix_of = self.unix_of
 
     def _on_clock(self, data: bytes, mono: float) -> None:
         assert self.clock_port is not None

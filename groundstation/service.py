@@ -3,9 +3,10 @@
 :class:`GroundStation` is handed bytes per port and the time (:meth:`GroundStation.deliver`)
 and returns bytes per port (:meth:`GroundStation.run`), like h11's ``Connection``; a runtime
 (UDP in real time, in-memory pipes on a virtual clock) moves them and calls ``run`` again at
-:meth:`GroundStation.deadline`.  One port per agent (``AgentEntry.port``), each a
-:class:`groundstation.link.GcsLink` (MAVLink 2, optionally signed, tlogged), and an optional
-output port that gets a copy of every frame accepted from an agent (QGroundControl, MAVProxy).
+:meth:`GroundStation.deadline`.  One port per agent (``AgentEntry.port``), each an
+:class:`onboard.mavio.MavPort` (:func:`groundstation.link.gcs_port`: MAVLink 2, optionally
+signed, tlogged), and an optional output port that gets a copy of every frame accepted from
+an agent (QGroundControl, MAVProxy).
 
 The pieces, each narrow:
 
@@ -82,8 +83,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.files import json_safe
 from onboard.protocol import AGENT_COMPID, Plan, PlanAck, ProtocolError, Route, XHat, decode_tunnel
+from onboard.tlog import TlogWriter
 
-from .link import GcsLink
+from .link import gcs_port, port_counters
 from .plan_io import ConfigError, read_plan, write_plan
 from .planner import Flow, Node, Planner, PlanRequest, check_plan, link_mask
 from .radio_power import (
@@ -217,9 +219,11 @@ class GroundStation:
         for a in cfg.agents:
             self.tracks[a.id].set_estimate(self._nodes[a.id].position, -math.inf)
         self._mobile = [a.id for a in cfg.agents if not self._nodes[a.id].fixed]
-        self.links = {a.port: GcsLink(
-            a.port, cfg.sysid, cfg.compid, cfg.signing_key, k,
-            None if self.run_dir is None else self.run_dir / f"gcs-{a.port}.tlog", epoch_s)
+        self.links = {a.port: gcs_port(
+            cfg.sysid, cfg.compid, cfg.signing_key, k,
+            None if self.run_dir is None else TlogWriter(
+                self.run_dir / f"gcs-{a.port}.tlog", epoch_s, lazy=True, tolerant=True,
+                truncate=True), epoch_s)
             for k, a in enumerate(cfg.agents)}
         self._flows: tuple[Flow, ...] = tuple(req.flows)
         self._dests: list[int] = [f.dest for f in req.flows]
@@ -790,16 +794,17 @@ class GroundStation:
             out["in_force_period"] = k
             break
         for port, link in self.links.items():
-            if link.tlog_path is not None and link.tlog_path.exists():
+            path = link.tlog.path if isinstance(link.tlog, TlogWriter) else None
+            if path is not None and path.exists():
                 try:
-                    dropped = repair_tlog(link.tlog_path)
+                    dropped = repair_tlog(path)
                 except OSError as e:     # appending will fail too: the link logs it
-                    log.warning("%s: not checked: %s", link.tlog_path, e)
+                    log.warning("%s: not checked: %s", path, e)
                     continue
                 if dropped:
                     out["tlog_bytes_dropped"][port] = dropped
                     log.warning("%s: incomplete last record (%d bytes) cut off",
-                                link.tlog_path, dropped)
+                                path, dropped)
         self.resumed = out
         if last is not None or rows:
             log.info("resumed from period %s: plan of period %s in force, %d earlier "
@@ -867,7 +872,24 @@ class GroundStation:
                                                "ack_latency_s", "flows")},
                 "in_force_period": self.in_force_period,
                 "counters": dict(self.counters),
-                "links": {port: dict(link.counters) for port, link in self.links.items()}}
+                "links": {port: port_counters(link) for port, link in self.links.items()}}
+
+    def link_counters(self, port: str) -> dict[str, int]:
+        """What agent port ``port`` has seen and sent (:func:`groundstation.link.
+        port_counters`)."""
+        return port_counters(self.links[port])
+
+    def sizes(self) -> dict[str, int]:
+        """The sizes of the station's tables, each bounded by one of this module's constants:
+        periods with XHATs pending (``xhat_periods``, :data:`MAX_PENDING_PERIODS`) and their
+        entries, first-XHAT times, kept deliveries (:data:`KEPT_DELIVERIES`), releases due,
+        compiled planners (:data:`MAX_PLANNERS`), the forward buffer (:data:`FORWARD_MAX`),
+        rate-limited log keys."""
+        return {"xhat_periods": len(self._xhats), "first_t": len(self._first_t),
+                "xhat_entries": sum(len(t) for t in self._xhats.values()),
+                "deliveries": len(self._deliveries), "releases": len(self._releases),
+                "planners": len(self._planners), "forward_buf": len(self._fwd),
+                "log_keys": len(self._logged)}
 
     def _warn(self, key: str, now: float, fmt: str, *args: Any) -> None:
         # refused input is rate-limited in the log: a noisy or hostile link must not flood it
@@ -878,14 +900,16 @@ class GroundStation:
     def flush(self) -> None:
         """Write the tlogs' buffered frames and the metrics file."""
         for link in self.links.values():
-            link.flush()
+            if link.tlog is not None:
+                link.tlog.flush()
         self._write_metrics()
 
     def close(self) -> None:
         """Flush and close every file."""
         self.flush()
         for link in self.links.values():
-            link.close()
+            if link.tlog is not None:
+                link.tlog.close()
 
 
 def read_rows(path: Path) -> tuple[list[Any], Path | None]:

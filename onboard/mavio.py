@@ -2,7 +2,7 @@
 
 :class:`Framer` cuts a byte stream into whole frames (length, header and checksum checked
 before anything else is judged); it is the one framing path of the project, used by
-:class:`MavPort` here, by the ground station's links and by the simulated vehicle.
+:class:`MavPort` here (the agent's ports and the ground station's) and by the simulated vehicle.
 ``MavPort`` packs and parses MAVLink 2 frames on one byte stream (advancing the sequence
 number, which pymavlink's ``pack`` alone does not), applies MAVLink 2 signing to whole frames
 and hands both directions to a frame sink (a tlog, which the runtime owns).
@@ -235,7 +235,7 @@ class MavPort:
     * everything else is decoded by pymavlink (``received``).
 
     ``bad`` counts the chunks that were no frame (noise, bad checksums, impossible headers,
-    unknown ids).
+    unknown ids); ``bytes_in`` and ``bytes_out`` the bytes fed and taken.
     """
 
     def __init__(self, sysid: int, compid: int, tlog: FrameSink | None = None,
@@ -264,6 +264,8 @@ class MavPort:
         self._got: list[Any] = []
         self.sent = 0
         self.received = 0
+        self.bytes_in = 0
+        self.bytes_out = 0
         self._bad_logged, self._bad_log_t = 0, -math.inf
         self.ignored = 0
         self.twins_dropped = 0
@@ -297,10 +299,12 @@ class MavPort:
         """The queued bytes (the queue is emptied)."""
         out = bytes(self._out)
         self._out.clear()
+        self.bytes_out += len(out)
         return out
 
     def feed(self, data: bytes, now: float) -> list[Any]:
         """Parse received bytes; returns the valid messages (bad data is counted, not raised)."""
+        self.bytes_in += len(data)
         if self.signing is not None:
             self._clock(now)
         self._now = now

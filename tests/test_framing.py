@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from groundstation.link import GcsLink
+from groundstation.link import gcs_port
 from onboard.agent import RADIO_PORT_FRAMING
 from onboard.mavio import MAX_STREAMS, Framer, MavPort, crc_ok
 from onboard.rssi import SIK_COMPID, SIK_SYSID
@@ -74,14 +74,13 @@ def _signed_radio_port() -> MavPort:
                    **RADIO_PORT_FRAMING)
 
 
-def _signed_gcs_link() -> GcsLink:
-    return GcsLink("agent7", key=KEY, link_id=LINK, epoch_s=EPOCH)
+def _signed_gcs_link() -> MavPort:
+    return gcs_port(key=KEY, link_id=LINK, epoch_s=EPOCH)
 
 
-def _counts(rx: MavPort | GcsLink) -> tuple[int, int]:
+def _counts(rx: MavPort) -> tuple[int, int]:
     """(unsigned refused, bad or replayed signatures)."""
-    p = rx.port if isinstance(rx, GcsLink) else rx
-    return p.sig.unsigned_rejected, p.sig.bad_signature
+    return rx.sig.unsigned_rejected, rx.sig.bad_signature
 
 
 SIGNED = {"port": _signed_port, "radio_port": _signed_radio_port, "gcs_link": _signed_gcs_link}
@@ -150,7 +149,7 @@ def _stream(items: list[tuple], signed: bool) -> tuple[bytes, list[int], int, in
     return bytes(out), want, n_unsigned, n_replay
 
 
-def _feed_in_reads(rx: MavPort | GcsLink, data: bytes, cuts: list[int]) -> list:
+def _feed_in_reads(rx: MavPort, data: bytes, cuts: list[int]) -> list:
     bounds = sorted({0, len(data), *(c % (len(data) + 1) for c in cuts)})
     return [m for a, b in pairwise(bounds) for m in rx.feed(data[a:b], 100.0)]
 
@@ -271,13 +270,12 @@ def test_a_stream_of_identical_frames_resynchronises():
 def test_a_stream_that_always_ends_mid_frame_holds_only_the_start_of_one():
     tx = Sender(None, sysid=11)
     frames = [tx.frame(M.MAVLink_heartbeat_message(2, 3, 0, 4, 4, 3)) for _ in range(2001)]
-    for rx in (MavPort(1, 191), GcsLink("agent1")):
-        p = rx.port if isinstance(rx, GcsLink) else rx
+    for rx in (MavPort(1, 191), gcs_port()):
         got = len(rx.feed(frames[0][:5], 0.0))
         most = 0
         for a, b in pairwise(frames):
             got += len(rx.feed(a[5:] + b[:5], 1.0))
-            most = max(most, p.framer.pending)
+            most = max(most, rx.framer.pending)
         assert got == 2000 and most == 5
 
 

@@ -44,7 +44,7 @@ def first_run(run_dir: Path, periods: int = 3) -> Sim:
         assert sim.period(k)["feasible"]
     sim.gs.flush()
     for link in sim.gs.links.values():
-        link.close()
+        link.tlog.close()
     return sim
 
 

@@ -11,7 +11,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from groundstation.link import GcsLink, signing_timestamp
+from groundstation.link import gcs_port, port_counters, signing_timestamp
 from groundstation.plan_io import read_plan
 from groundstation.planner import (
     Band,
@@ -397,7 +397,7 @@ def test_wrong_sysid_garbage_and_bad_payloads_are_counted():
     c = gs.counters
     assert (c["wrong_sysid"], c["xhat_wrong_id"], c["bad_payload"], c["unknown_port"]) == \
         (2, 1, 2, 1)
-    assert gs.links["agent2"].counters["bad_data"] > 10
+    assert port_counters(gs.links["agent2"])["bad_data"] > 10
     assert gs._xhats == {}
     # period 2 right behind the noise (in the same chunk): parsed and projected
     sim.until(sim.t + 1.0)
@@ -438,39 +438,39 @@ def test_signed_links_reject_unsigned_and_forged_frames():
     gs, t = sim.gs, sim.t
     plain = FakeAgent(cfg.agents[1])                             # same ids, no key
     gs.deliver("agent1", plain.xhat(1, t), t)
-    assert gs.links["agent1"].counters["unsigned_rejected"] == 1 and gs._xhats == {}
+    assert port_counters(gs.links["agent1"])["unsigned_rejected"] == 1 and gs._xhats == {}
     # a forged frame with a far-future timestamp must not make the genuine ones look replayed
     forger = FakeAgent(cfg.agents[1], key=bytes(32))
     forger.mav.signing.timestamp = signing_timestamp(EPOCH + 1e6)
     forger.mav.signing.link_id = 1
     gs.deliver("agent1", forger.xhat(1, t), t)
-    assert gs.links["agent1"].counters["bad_signature"] == 1 and gs._xhats == {}
+    assert port_counters(gs.links["agent1"])["bad_signature"] == 1 and gs._xhats == {}
     rec = sim.period(1)
     assert rec["agents_reported"] == [1, 2] and rec["feasible"]
     assert rec["acks"] == {"0": 0, "1": 0, "2": 0}
     # a replayed XHAT (the same signed bytes again) is refused
     frame = sim.agents[2].xhat(2, sim.t)
     gs.deliver("agent2", frame + frame, sim.t)
-    assert gs.links["agent2"].counters["bad_signature"] == 1 and gs.counters["xhat"] == 3
+    assert port_counters(gs.links["agent2"])["bad_signature"] == 1 and gs.counters["xhat"] == 3
 
 
 def test_gcs_link_counts_and_resynchronises():
-    link = GcsLink("x")
+    link = gcs_port()
     other = M.MAVLink(None, srcSystem=3, srcComponent=191)
     hb = bytes(M.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(other))
     # a false v2 start marker announcing 200 bytes, right before two good frames: they are
     # not held back until 200 more bytes have come
     got = link.feed(b"\x01\x02\xfd\xc8\x00\x00" + hb + hb, 0.0)
     assert [m.get_type() for m in got] == ["HEARTBEAT", "HEARTBEAT"]
-    assert link.counters["frames_in"] == 2 and link.counters["bad_data"] == 2
+    assert port_counters(link)["frames_in"] == 2 and port_counters(link)["bad_data"] == 2
     # a frame split over two reads is not mistaken for noise
     assert link.feed(hb[:9], 1.0) == [] and len(link.feed(hb[9:], 1.0)) == 1
     # a bad checksum: counted (and the rest of that frame, as noise); the next frame is found
     bad = bytearray(hb)
     bad[-1] ^= 0xFF
-    assert len(link.feed(bytes(bad) + hb, 2.0)) == 1 and link.counters["bad_data"] == 4
+    assert len(link.feed(bytes(bad) + hb, 2.0)) == 1 and port_counters(link)["bad_data"] == 4
     with pytest.raises(ValueError, match="32 bytes"):
-        GcsLink("y", key=b"short")
+        gcs_port(key=b"short")
 
 
 # --- (g) virtual time: the solve's latency ---------------------------------------------------

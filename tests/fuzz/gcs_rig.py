@@ -1,8 +1,8 @@
 """Fuzz rig of the ground-station service (:class:`GcsRig`).
 
 ``gcs`` (``gcs_signed``)
-    The real ground-station service, ``groundstation.service.GroundStation`` (its
-    ``groundstation.link.GcsLink`` per agent port), with a fixed base and three robots on a
+    The real ground-station service, ``groundstation.service.GroundStation`` (an
+    ``onboard.mavio.MavPort`` per agent port), with a fixed base and three robots on a
     radio-link chain (:class:`GcsRig`): HEARTBEATs, PLAN_ACKs, and at every probe the robots'
     XHATs of the next period, which must be projected and reach every agent as PLANs.
     Hostile input goes to the agent ports (and the forward port, and an unknown port): besides
@@ -89,19 +89,6 @@ def gcs_config(signed: bool = False) -> GcsConfig:
     agents = tuple(AgentEntry(i, 10 + i, f"agent{i}") for i in ids)
     return GcsConfig(req, agents, period_s=GCS_PERIOD_S, forward_port=GCS_FORWARD,
                      signing_key=GCS_KEY if signed else None)
-
-
-def _station_view(gs: GroundStation) -> dict[str, int]:
-    """What the rig reads of the station's internals, in one place until ``GroundStation``
-    offers it publicly: the sizes of its tables, each bounded by one of its constants
-    (:meth:`GcsRig.caps`): periods with XHATs pending and their entries, first-XHAT times,
-    kept deliveries, releases due, compiled planners, the forward buffer, rate-limited log
-    keys."""
-    return {"xhat_periods": len(gs._xhats), "first_t": len(gs._first_t),
-            "xhat_entries": sum(len(t) for t in gs._xhats.values()),
-            "deliveries": len(gs._deliveries), "releases": len(gs._releases),
-            "planners": len(gs._planners), "forward_buf": len(gs._fwd),
-            "log_keys": len(gs._logged)}
 
 
 class _StationLog(logging.Handler):
@@ -278,7 +265,7 @@ class GcsRig:
     def _deliver(self, port: str, data: bytes, valid: bool = False) -> None:
         """``valid``: the agents' own traffic, every frame of which the link must take."""
         link = self.gs.links.get(port)
-        before = None if link is None else link.counters["frames_in"]
+        before = None if link is None else self.gs.link_counters(port)["frames_in"]
         self.gs.deliver(port, data, self.now)
         if link is not None:   # the parser's buffer right after each read (its peak)
             key = f"parser_buf.{port}"
@@ -286,10 +273,11 @@ class GcsRig:
             if valid:
                 n = frames_in(data)
                 self.valid_sent += n
-                self.valid_lost += max(0, n - (link.counters["frames_in"] - before))
+                self.valid_lost += max(0, n - (self.gs.link_counters(port)["frames_in"]
+                                               - before))
 
     def _tables(self) -> dict[str, int]:
-        return _station_view(self.gs)
+        return self.gs.sizes()
 
     def _measure(self) -> None:
         """Keep the peak of every station table (they shrink again within a batch)."""
@@ -566,7 +554,7 @@ class GcsRig:
     def _count_of(self, port: str, expect: tuple[str, str]) -> int:
         scope, name = expect
         if scope == "link":
-            return self.gs.links[port].counters[name]
+            return self.gs.link_counters(port)[name]
         return self.gs.counters[name]
 
     def feed(self, inp: Input) -> None:
@@ -638,7 +626,7 @@ class GcsRig:
         c = self.gs.counters
         out = {k: c[k] for k in GCS_REFUSED}
         for k in GCS_LINK_REFUSED:
-            out[f"link.{k}"] = sum(link.counters[k] for link in self.gs.links.values())
+            out[f"link.{k}"] = sum(self.gs.link_counters(port)[k] for port in self.gs.links)
         return out
 
     def sizes(self) -> dict[str, int]:
@@ -650,7 +638,7 @@ class GcsRig:
         for port, link in gs.links.items():
             key = f"parser_buf.{port}"
             out[key] = max(self._peak.pop(key, 0), parser_len(link))
-            pv = port_view(link.port)
+            pv = port_view(link)
             out[f"out_queue.{port}"] = pv["out_bytes"]
             if self.signed:
                 out[f"signing_streams.{port}"] = len(link.mav.signing.stream_timestamps)
