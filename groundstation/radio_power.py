@@ -50,6 +50,8 @@ from itertools import pairwise
 import numpy as np
 from scipy.optimize import linprog
 
+from onboard.sik_boards import board_levels
+
 from .planner import (
     FlowPlan,
     LinkPlan,
@@ -63,17 +65,6 @@ from .planner import (
 #: program's tolerance (1e-7 absolute) cannot put a rate above it in the exact re-check
 _REROUTE_SHRINK = 1e-6
 
-#: SiK radio.c power tables per board, dBm (the same table as the radio emulation's).
-SIK_TX_POWER_LEVELS_DBM: dict[str, tuple[int, ...]] = {
-    "hm-trp": (1, 2, 5, 8, 11, 14, 17, 20),
-    "rf50": (1, 2, 5, 8, 11, 14, 17, 20),
-    "3dr": (1, 2, 5, 8, 11, 14, 17, 20),
-    "rfd900": (17, 20, 27, 29, 30),
-    "rfd900a": tuple(range(0, 31, 2)),
-    "rfd900x": tuple(range(0, 31, 2)),
-}
-
-
 def dbm_to_w(dbm: float) -> float:
     """dBm -> W."""
     return 10.0 ** (dbm / 10.0) / 1000.0
@@ -84,18 +75,10 @@ def w_to_dbm(w: float) -> float:
     return 10.0 * math.log10(w * 1000.0) if w > 0 else -math.inf
 
 
-def _levels(board: str) -> tuple[int, ...]:
-    try:
-        return SIK_TX_POWER_LEVELS_DBM[board]
-    except KeyError:
-        raise ValueError(f"unknown SiK board {board!r}; expected one of "
-                         f"{sorted(SIK_TX_POWER_LEVELS_DBM)}") from None
-
-
 def radio_level(board: str, requested_dbm: float) -> int:
     """The level a SiK radio on ``board`` sets for ``ATS4=requested_dbm``: the next level up
     from its table (capped); the calibrated RFD900A/X take even values, rounding down."""
-    levels = _levels(board)
+    levels = board_levels(board)
     if levels == tuple(range(0, 31, 2)):
         return int(min(max(int(requested_dbm), 0), 30) // 2 * 2)
     return next((lv for lv in levels if requested_dbm <= lv), levels[-1])
@@ -104,25 +87,25 @@ def radio_level(board: str, requested_dbm: float) -> int:
 def level_up(board: str, dbm: float) -> int:
     """The lowest level of ``board`` at or above ``dbm`` (its maximum if none): sent as ATS4,
     a radio keeps a level exactly."""
-    levels = _levels(board)
+    levels = board_levels(board)
     return next((lv for lv in levels if dbm <= lv + 1e-9), levels[-1])
 
 
 def level_below(board: str, level: int) -> int | None:
     """The next lower level, or None at the lowest."""
-    lower = [lv for lv in _levels(board) if lv < level]
+    lower = [lv for lv in board_levels(board) if lv < level]
     return lower[-1] if lower else None
 
 
 def level_above(board: str, level: int) -> int | None:
     """The next higher level, or None at the highest."""
-    return next((lv for lv in _levels(board) if lv > level), None)
+    return next((lv for lv in board_levels(board) if lv > level), None)
 
 
 def level_step_ratio(board: str) -> float:
     """The largest power ratio between two neighbouring levels of ``board`` (hm-trp: 2 to
     5 dBm, 2.0): the most a request at or above the lowest level is raised by rounding up."""
-    lv = _levels(board)
+    lv = board_levels(board)
     return max(dbm_to_w(b) / dbm_to_w(a) for a, b in pairwise(lv))
 
 
@@ -206,7 +189,7 @@ def snap_plan(plan: Plan, board: str | Mapping[int, str] = "hm-trp",
     cap = [lk.capacity for lk in plan.links]
     slack = tol * capacity_reference(plan)
     # each round raises at least one link by one level: at most as many rounds as levels
-    for _ in range(sum(len(_levels(board_of(k[0]))) for k in key) + 1):
+    for _ in range(sum(len(board_levels(board_of(k[0]))) for k in key) + 1):
         C = exact_link_capacities(snapped)
         short = [k for k, c, cc in zip(key, cap, C.tolist(), strict=True)
                  if c > cc * (1 + tol) + slack]

@@ -143,23 +143,16 @@ INJECT_MAX = 32
 #: sync word and hardware header (NETID) bits that must be right for a packet to be seen.
 DETECT_BITS = 32
 
-#: radio.c power tables per board (dBm); RFD900A/X use calibrated even steps.
-BOARD_TX_POWER_LEVELS: dict[str, tuple[int, ...]] = {
-    "hm-trp": (1, 2, 5, 8, 11, 14, 17, 20),
-    "rf50": (1, 2, 5, 8, 11, 14, 17, 20),
-    "3dr": (1, 2, 5, 8, 11, 14, 17, 20),
-    "rfd900": (17, 20, 27, 29, 30),
-    "rfd900a": tuple(range(0, 31, 2)),
-    "rfd900x": tuple(range(0, 31, 2)),
-}
+#: the calibrated RFD900A/X power levels: even steps 0-30 dBm, set by rounding down
+EVEN_STEP_LEVELS = tuple(range(0, 31, 2))
 
 SIDES = ("a", "b")
 
 
-def snap_tx_power(board: str, dbm: float) -> int:
-    """The level SiK sets for a requested TXPOWER on ``board`` (next level up, capped)."""
-    levels = BOARD_TX_POWER_LEVELS[board]
-    if levels == tuple(range(0, 31, 2)):
+def snap_tx_power(levels: tuple[int, ...], dbm: float) -> int:
+    """The level SiK sets for a requested TXPOWER on a board with these ``levels`` (next level
+    up, capped)."""
+    if levels == EVEN_STEP_LEVELS:
         return int(min(max(int(dbm), 0), 30) // 2 * 2)
     for lv in levels:
         if dbm <= lv:
@@ -192,8 +185,10 @@ class SikParams:
     num_channels: int = 50
     #: S15 MAX_WINDOW in ms
     max_window: int = 131
-    #: board, for the transmit power levels
-    board: str = "hm-trp"
+    #: the board's transmit power levels, dBm, lowest first: HM-TRP's, the emulated board's
+    #: (the simulator passes the row of the board a scenario names, from the one table of
+    #: every board, ``onboard.sik_boards``)
+    tx_power_levels: tuple[int, ...] = (1, 2, 5, 8, 11, 14, 17, 20)
     #: serial.c buffer sizes
     rx_buf_size: int = 2048
     tx_buf_size: int = 512
@@ -218,8 +213,9 @@ class SikParams:
     def __post_init__(self) -> None:
         if self.serial_speed not in SERIAL_SPEEDS:
             raise ValueError(f"unsupported SERIAL_SPEED {self.serial_speed}")
-        if self.board not in BOARD_TX_POWER_LEVELS:
-            raise ValueError(f"unknown board {self.board!r}")
+        levels = self.tx_power_levels
+        if not levels or list(levels) != sorted(set(levels)):
+            raise ValueError(f"tx_power_levels {levels!r}: distinct levels, lowest first")
         if self.rx_buf_size < 64 or self.tx_buf_size < 64:
             raise ValueError("serial buffers must hold at least 64 bytes")
 
@@ -460,7 +456,7 @@ class SikLink:
 
     def _make_radio(self, idx: int, p: SikParams) -> _Radio:
         r = _Radio(idx=idx, p=p, byte_time=10.0 / p.baud)
-        r.txpower = snap_tx_power(p.board, p.txpower)
+        r.txpower = snap_tx_power(p.tx_power_levels, p.txpower)
         r.framing = p.mavlink
         serial_rate = (65536 // (p.serial_speed * 125) + 1) * TICK_S
         r.framer = MavlinkFramer(p.mavlink, self.mav_max_xmit, serial_rate)
@@ -472,14 +468,14 @@ class SikLink:
                   "NUM_CHANNELS": p.num_channels, "MAX_WINDOW": p.max_window}
 
         def set_txpower(dbm: int) -> int:
-            self._set_txpower(r, snap_tx_power(p.board, dbm))
+            self._set_txpower(r, snap_tx_power(p.tx_power_levels, dbm))
             return r.txpower
 
         def set_framing(on: bool) -> None:
             r.framing = on
             r.framer.framing = on
 
-        r.at = AtEngine(values, max(BOARD_TX_POWER_LEVELS[p.board]), set_txpower, set_framing,
+        r.at = AtEngine(values, max(p.tx_power_levels), set_txpower, set_framing,
                         lambda n: self._ati(r, n))
         return r
 
@@ -673,7 +669,7 @@ class SikLink:
         """Set TXPOWER on one radio (snapped to its board's levels); returns the level in dBm."""
         self.advance(self._now)
         r = self._radio(side)
-        level = snap_tx_power(r.p.board, dbm)
+        level = snap_tx_power(r.p.tx_power_levels, dbm)
         self._set_txpower(r, level)
         r.at.values[PARAM_INDEX["TXPOWER"]] = level
         return level

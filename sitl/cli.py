@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from onboard.sik_boards import SIK_BOARDS
 from sitl.outputs import default_run_dir
 
 log = logging.getLogger("mavswarm")
@@ -336,8 +337,7 @@ def _add_plan_parser(sub: argparse._SubParsersAction) -> None:
     pl.add_argument("config", help="planner configuration (TOML)")
     pl.add_argument("--out", required=True, help="plan file to write (JSON)")
     pl.add_argument("--plot", help="also draw the plan as in the paper's Fig. 3 (PNG)")
-    pl.add_argument("--sik-board", choices=("hm-trp", "rf50", "3dr", "rfd900", "rfd900a",
-                                            "rfd900x"),
+    pl.add_argument("--sik-board", choices=SIK_BOARDS,
                     help="snap the powers to this SiK board's ATS4 levels and re-check")
     pl.set_defaults(func=_cmd_plan)
 

@@ -57,12 +57,13 @@ from typing import Any
 import numpy as np
 
 from groundstation.planner import Band, Channel, Flow, Node, PlanRequest, Settings
-from groundstation.radio_power import SIK_TX_POWER_LEVELS_DBM, dbm_to_w, level_step_ratio
+from groundstation.radio_power import dbm_to_w, level_step_ratio
 from groundstation.service import AgentEntry, GcsConfig, GroundStation
 from onboard import spsa
 from onboard.agent import Agent, AlgorithmParams, PeriodTiming, RateMode
 from onboard.dataplane import DataParams
 from onboard.signing import passphrase_key
+from onboard.sik_boards import SIK_TX_POWER_LEVELS_DBM
 from radio_sim.pathloss import LogDistancePathLoss
 from sitl.connectivity import (
     EVENT_LEAD_S,

@@ -46,7 +46,8 @@ Example (every table but ``vehicles`` is optional)::
                         # pairs hopping over [radio] num_channels channels as SiK's do, so a
                         # radio hits another link's receivers when on their channel and on the
                         # air (sitl.shared_band); false: one band per link, no interference
-    [radio]             # radio_sim.sik.SikParams fields, or preset = "ubc-2018"
+    [radio]             # radio_sim.sik.SikParams fields, or preset = "ubc-2018"; board =
+                        # "hm-trp" (default), "rfd900x", ...: that SiK board's power levels
     [algorithm]         # read by the onboard agent (kept as given here)
     [rates]             # rate-constrained mission (Section V): read by sitl.rates
 """
@@ -62,6 +63,7 @@ from typing import Any
 import numpy as np
 
 from onboard.config import ConfigError, Reader, read_toml
+from onboard.sik_boards import board_levels
 from radio_sim.channel import ChannelModel
 from radio_sim.sik import PRESETS, SikParams
 from sitl.vehicle_geo import Geodetic, ned_to_geodetic
@@ -189,6 +191,9 @@ class Scenario:
         preset = cfg.pop("preset", None)
         if preset is not None:
             cfg = {**PRESETS[preset][0 if side == "a" else 1], **cfg}
+        board = cfg.pop("board", None)
+        if board is not None:   # the board's power levels, from the one table of every board
+            cfg["tx_power_levels"] = board_levels(board)
         return SikParams(**cfg)
 
 

@@ -5,7 +5,7 @@ functions, read from the source, not run).
   simulation, and the radio model stands alone.
 * ``groundstation`` imports only ``onboard``'s wire-level modules: the protocol, the MAVLink
   port, signing and its key files, tlogs, geodesy, the autopilot clock it follows, the config
-  reader and the run files' writers.
+  reader, the run files' writers and the SiK boards' power table.
 * ``sitl`` may import all four.
 * No module imports itself back through others: no cycle anywhere.
 """
@@ -23,7 +23,8 @@ ALLOWED = {"radio_sim": set(), "onboard": set(), "groundstation": {"onboard"},
            "sitl": set(PACKAGES)}
 #: onboard's modules the ground station may use
 WIRE_LEVEL = {"onboard.protocol", "onboard.mavio", "onboard.signing", "onboard.keyfile",
-              "onboard.tlog", "onboard.geo", "onboard.clock", "onboard.config", "onboard.files"}
+              "onboard.tlog", "onboard.geo", "onboard.clock", "onboard.config", "onboard.files",
+              "onboard.sik_boards"}
 
 
 def _modules() -> dict[str, Path]:

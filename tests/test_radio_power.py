@@ -9,16 +9,18 @@ import pytest
 
 from groundstation import radio_power as rp
 from groundstation.planner import Band, Channel, Flow, Node, Plan, Planner, PlanRequest
-from radio_sim.sik import BOARD_TX_POWER_LEVELS, snap_tx_power
+from onboard.sik_boards import SIK_TX_POWER_LEVELS_DBM
+from radio_sim.sik import SikParams, snap_tx_power
 
 
 def test_levels_are_the_radios():
-    # groundstation may not import the emulation: its copy of the table must agree with it
-    assert rp.SIK_TX_POWER_LEVELS_DBM == BOARD_TX_POWER_LEVELS
-    for board in BOARD_TX_POWER_LEVELS:
+    # the ground station predicts what the radio (its emulation, which may not import the
+    # ground station) sets for a request, on every board of the one table
+    assert SikParams().tx_power_levels == SIK_TX_POWER_LEVELS_DBM["hm-trp"]
+    for board, levels in SIK_TX_POWER_LEVELS_DBM.items():
         for req in np.arange(-5.0, 33.0, 0.5):
-            assert rp.radio_level(board, req) == snap_tx_power(board, req), (board, req)
-        for lv in BOARD_TX_POWER_LEVELS[board]:   # a level sent as ATS4 is kept exactly
+            assert rp.radio_level(board, req) == snap_tx_power(levels, req), (board, req)
+        for lv in levels:   # a level sent as ATS4 is kept exactly
             assert rp.radio_level(board, rp.level_up(board, lv - 0.3)) == lv
     assert rp.level_up("hm-trp", 9.0) == 11 and rp.level_up("hm-trp", 25.0) == 20
     assert rp.level_up("rfd900x", 5.0) == 6 and rp.radio_level("rfd900x", 5.0) == 4
@@ -44,7 +46,7 @@ def test_snapped_plan_rounds_up_and_stays_feasible():
     sp = rp.snap_plan(plan, "hm-trp")
     (slk,) = sp.plan.links
     lv = sp.levels_dbm[(lk.src, lk.dst, lk.band)]
-    assert lv in rp.SIK_TX_POWER_LEVELS_DBM["hm-trp"]
+    assert lv in SIK_TX_POWER_LEVELS_DBM["hm-trp"]
     assert rp.w_to_dbm(lk.power_w) <= lv < rp.w_to_dbm(lk.power_w) + 3.0 + 1e-9
     assert slk.power_w == pytest.approx(rp.dbm_to_w(lv))
     assert sp.feasible and sp.violations == () and sp.lowered == ()
@@ -88,7 +90,7 @@ def test_plan_cli_snaps_to_a_board(tmp_path, capsys):
     rep = json.loads(capsys.readouterr().out)
     plan = json.loads(out.read_text())
     assert rep["sik_board"] == "rfd900x" and rep["ats4_dbm"]
-    levels = set(rp.SIK_TX_POWER_LEVELS_DBM["rfd900x"])
+    levels = set(SIK_TX_POWER_LEVELS_DBM["rfd900x"])
     assert all(round(rp.w_to_dbm(lk["power_w"]), 6) in levels for lk in plan["links"])
     assert set(rep["ats4_dbm"].values()) <= levels
     # the example's budgets are abstract (microwatts): below any SiK level, so reported

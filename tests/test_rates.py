@@ -16,8 +16,8 @@ from pymavlink import mavutil
 
 from groundstation.plan_io import read_plan
 from groundstation.planner import check_plan
-from groundstation.radio_power import SIK_TX_POWER_LEVELS_DBM
 from onboard.config import ConfigError
+from onboard.sik_boards import SIK_TX_POWER_LEVELS_DBM
 from sitl.rates import RatesSetup, plan_request, planner_channel, run_rates
 from sitl.scenario import Scenario, load_scenario, parse_scenario
 

@@ -47,9 +47,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from groundstation.plan_io import read_plan
 from groundstation.planner import check_plan
-from groundstation.radio_power import SIK_TX_POWER_LEVELS_DBM
 from onboard.protocol import Data, Event, decode_tunnel
 from onboard.signing import timestamp as signing_timestamp
+from onboard.sik_boards import SIK_TX_POWER_LEVELS_DBM
 from sitl.rates import RatesSetup, planner_channel
 from sitl.scenario import load_scenario
 from tests.conftest import REPO, stop_process

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from onboard.sik_boards import board_levels
 from radio_sim.sik import SikLink, SikParams, snap_tx_power
 from radio_sim.sik_mavlink import MavlinkFramer, heartbeat_version
 from radio_sim.units import dbm_to_sik_raw, sik_raw_to_dbm
@@ -286,9 +287,10 @@ def test_same_seed_same_bytes_different_seed_different_bytes():
 
 
 def test_tx_power_snapping():
-    assert [snap_tx_power("hm-trp", p) for p in (0, 1, 3, 13, 20, 25)] == [1, 1, 5, 14, 20, 20]
-    assert [snap_tx_power("rfd900", p) for p in (10, 21, 28, 31)] == [17, 27, 29, 30]
-    assert [snap_tx_power("rfd900x", p) for p in (7, 30, 35)] == [6, 30, 30]
+    hm_trp, rfd900, rfd900x = (board_levels(b) for b in ("hm-trp", "rfd900", "rfd900x"))
+    assert [snap_tx_power(hm_trp, p) for p in (0, 1, 3, 13, 20, 25)] == [1, 1, 5, 14, 20, 20]
+    assert [snap_tx_power(rfd900, p) for p in (10, 21, 28, 31)] == [17, 27, 29, 30]
+    assert [snap_tx_power(rfd900x, p) for p in (7, 30, 35)] == [6, 30, 30]
     link = _link()
     _drive(link, 6.0)
     high = link.status("b")["rssi"]
