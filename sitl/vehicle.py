@@ -122,11 +122,7 @@ class SimVehicle(Telemetry):
         self.links = Links(cfg.ports, self._params, cfg.stream_param_style, stored,
                            self._first_due, self.stats)
         self.signing = self.links.signing
-        for i, port in enumerate(self.links.ports):
-            port.intervals[M.MAVLINK_MSG_ID_HEARTBEAT] = 1.0
-            port.due[M.MAVLINK_MSG_ID_HEARTBEAT] = self._t0 + cfg.warmup.boot
-            for stream in vp.STREAM_NAMES:
-                self.links.apply_stream_rate(i, stream, self.links.stream_rate(i, stream))
+        self.links.schedule_boot(self._t0 + cfg.warmup.boot)
 
         # geography: the EKF origin is the configured home, as SITL's --home sets both
         self.origin = cfg.home
@@ -502,6 +498,12 @@ class SimVehicle(Telemetry):
             self._rtl_stage = "land"
             self._settled = False
 
+    def _start_takeoff(self, alt: float) -> None:
+        # a user takeoff: lift-off to ``alt`` above home once the motors have spooled up
+        self._takeoff_alt = alt
+        if self._spool_until is None:
+            self._spool_until = self._now + self.config.takeoff_delay_s
+
     def _lift_off(self) -> None:
         self._spool_until = None
         self._landed = False
@@ -701,12 +703,6 @@ class SimVehicle(Telemetry):
         """A position target's altitude as height above the EKF origin (a personality may
         convert it its own way)."""
         return self._alt_to_up(frame, alt)
-
-    def _start_takeoff(self, alt: float) -> None:
-        # a user takeoff: lift-off to ``alt`` above home once the motors have spooled up
-        self._takeoff_alt = alt
-        if self._spool_until is None:
-            self._spool_until = self._now + self.config.takeoff_delay_s
 
     # =========================================================================================
     # Outgoing messages

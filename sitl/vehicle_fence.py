@@ -62,6 +62,11 @@ class FenceStore:
         self._upload: tuple[int, int, int, list[FenceItem]] | None = None  # port, src, count
         self.stats = {"uploads": 0, "downloads": 0, "refused": 0}
 
+    def sizes(self) -> dict[str, int]:
+        """Fence items stored, and received so far of an upload under way."""
+        return {"fence_items": len(self.items),
+                "fence_upload": 0 if self._upload is None else len(self._upload[3])}
+
     def handles(self, msg: Any) -> bool:
         """Whether ``msg`` is a fence transfer message for this vehicle."""
         kind = msg.get_type()

@@ -176,6 +176,15 @@ class Links:
             p.mav.srcSystem = sysid
 
     # ---- streams
+    def schedule_boot(self, boot_at: float) -> None:
+        """What every port sends from boot (at ``boot_at``): HEARTBEAT at 1 Hz, and the
+        streams its stream-rate parameters ask for."""
+        for i, port in enumerate(self.ports):
+            port.intervals[M.MAVLINK_MSG_ID_HEARTBEAT] = 1.0
+            port.due[M.MAVLINK_MSG_ID_HEARTBEAT] = boot_at
+            for stream in vp.STREAM_NAMES:
+                self.apply_stream_rate(i, stream, self.stream_rate(i, stream))
+
     def set_interval(self, port: int, msgid: int, interval: float) -> None:
         """Send ``msgid`` on ``port`` every ``interval`` s (<= 0: stop); an unchanged interval
         keeps its phase."""

@@ -252,6 +252,10 @@ class Px4Vehicle(SimVehicle):
         """PX4 parameter names, in PARAM_VALUE index order."""
         return list(self.px4_params.order)
 
+    def sizes(self) -> dict[str, int]:
+        """``SimVehicle.sizes`` and the geofence's (stored, being uploaded)."""
+        return {**super().sizes(), **self.fence.sizes()}
+
     # ---- modes
     def _px4_set_mode(self, main: int, sub: int) -> int:
         """Switch to PX4 mode (main, sub); the MAV_RESULT."""

@@ -193,7 +193,7 @@ def test_relative_altitude_targets_are_held_low_as_on_px4_amsl_right(bug):
     c.run(15.0, each=amsl)
     assert c.last("GLOBAL_POSITION_INT").relative_alt * 1e-3 == pytest.approx(15.0, abs=0.1)
     # the estimator's reference sits below home by the gap
-    origin = c.v.build(c.v._ports[0].mav, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, c.t)
+    origin = c.v.build(c.v.links.ports[0].mav, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, c.t)
     assert home_amsl - origin.altitude * 1e-3 == pytest.approx(gap, abs=0.01)
 
 
