@@ -15,7 +15,7 @@ Top-level states (``STATES``), each with the only transitions it allows:
 bringup      heartbeat seen; streams, GUIDED, arm (retried while pre-arm fails), takeoff
 to_start     climbing and flying to the configured start position
 ready        waiting for the next period boundary on the shared clock
-period       running a period's phases (below)
+period       running a period's phases (``onboard.period``)
 pilot        the vehicle left GUIDED (a pilot took over): no setpoints until GUIDED again
 no_autopilot no autopilot heartbeat for ``heartbeat_timeout_s``: no setpoints
 link_lost    a radio link had no valid reports for ``link_timeout_s``: retreat to where
@@ -30,41 +30,14 @@ message, within a metre of the altitude in two position reports half a second ap
 sends the start point, and is at the start when two position reports in a row are within 2 m
 of it and within ``ALTITUDE_TOLERANCE_M`` of the altitude.
 
-A period (``PeriodTiming``) has a fixed schedule on the clock all vehicles share (the
-autopilot's GPS-derived ``SYSTEM_TIME``; period ``k`` starts at ``mission_start + k P``):
+A period (``PeriodTiming``) runs the phases of ``onboard.period`` on the clock all vehicles
+share: Floodmin (``onboard.floodmin``) to agree on ``i*``, SPSA's perturbation pairs (two moves
+and two dwells each, the RSSI measured in the dwells), the update through the safety filter,
+and in rate mode the plan phase.
 
-======= ===================================================================================
-flood   Floodmin over the radio links (``floodmin_rounds`` rounds) to agree on ``i*`` (6)
-move1   fly to ``x - eps Delta``
-dwell1  once arrived (below), filters reset; after their settle time, collect RSSI;
-        snapshot ``h^1`` at the end
-move2   fly to ``x + eps Delta``
-dwell2  same, snapshot ``h^2``; compute (16)-(18), add (5) if ``i*``, safety filter, set
-        the new ``x``
-plan    rate mode only (below): report ``x_hat``, receive the projected waypoint
-move3   fly to the new ``x`` (the next period starts from there)
-======= ===================================================================================
-
-Rate mode (Section V, ``AgentConfig.rates``): the update of (14) is not flown but reported as
-the unconstrained next position ``x_hat`` (24) to the ground station (``XHAT`` on the
-``"events"`` port, which is the link to the ground station), re-sent every
-``RateMode.xhat_retry_s`` until the station's ``PLAN`` for the period arrives.  The agent
-acknowledges every ``PLAN`` (``PLAN_ACK``), flies to a feasible plan's waypoint through its
-safety filter, and holds its position on an infeasible one or when none comes before the
-plan phase ends (the routes in force stay).  After ``RateMode.ground_loss_periods`` periods
-in a row without a plan it either keeps holding (``on_ground_loss = "hold"``) or flies its own
-update through the safety filter (``"connectivity"``: Algorithm 1 with its SPSA connectivity
-step, so it needs perturbation pairs), until the station's plans come again.  ``ROUTE``
-messages give each flow's rates on the agent's outgoing links; the data plane
-(``onboard.dataplane``) generates the agent's own demand and forwards the flows' packets over
-the radio links.  With ``pairs = 0`` there are no
-perturbation moves and ``x_hat = x + u1`` (the coverage step (5) of ``i*``); with pairs the
-SPSA connectivity step is added as well.  On the ground port the agent also sends a 1 Hz
-``HEARTBEAT`` (``custom_mode`` = index of its state in ``STATES``) and its
-``GLOBAL_POSITION_INT``, so the station can track it.
-
-With ``PeriodTiming.pairs = m > 1`` the four phases move1..dwell2 repeat ``m`` times with a
-fresh ``Delta`` each (``move1#2`` ...), and the update uses the mean of the ``m`` estimates.
+What a period's update becomes is the strategy's (``onboard.rate_mode``): flown by the agent
+itself, or in rate mode (``AgentConfig.rates``) reported to the ground station, whose plan is
+flown instead.
 
 Arrival: a dwell measures only where the vehicle has arrived, never en route.  Its settling
 (the filters' reset, after which ``FilterParams.settle_s`` of readings are ignored) starts
@@ -79,52 +52,10 @@ pairs' estimates, or has no connectivity step; the coverage step is taken as eve
 guard treats a link measured in no pair as unmeasured.  A fixed node has always arrived.  (A
 neighbour's own late arrival is not known here: its link's readings in this agent's dwell may
 still include its last metre.)
-
-Floodmin: every round's message carries the sender's best ``(dist, id)``, its *reach*, the
-number of hops around the sender that best is known to cover, and the ids it has folded in.
-An agent starts a period with reach 0 and its own id; folding in its neighbours' messages (any
-round's, the latest best wins) gives it ``1 + min_j reach_j`` over its neighbours ``j``, since
-every robot within that many hops is within ``reach_j`` of some neighbour, and the union of
-their ids.  Floodmin is complete when the reach is at least the topology's hop diameter
-(``AlgorithmParams.floodmin_diameter``, by default the number of rounds), or, where the agent
-knows the team (``AlgorithmParams.floodmin_team``), when its ids cover the team: either way its
-best is the whole team's.  Without losses, ``R`` rounds give reach ``R``; a message lost in one
-round costs one hop of reach unless a later round makes it up, so rounds beyond the diameter
-tolerate losses (sitl's scenarios give one round more than the diameter where they can).  The
-reach takes the minimum over every neighbour, so one lossy link holds the reach of everyone
-downstream below the diameter; the ids arrive by whichever path carried them (fig1_team20, 5
-hops, 6 rounds: once, all 20 robots incomplete in one period because one robot missed two
-rounds on one link).  If Floodmin does not complete, the agent does not take the coverage step
-this period, whatever it believes ``i*`` is: two robots moving for one event is worse than
-none.
-
-The period clock: every agent runs its periods on its shared clock, its time source
-(``SYSTEM_TIME``'s Unix time; a fixed node's host clock) corrected to follow one reference
-node's over the radio links (``onboard.timesync``: ``TIMESYNC`` exchanges, NTP's strata;
-``AgentConfig.clock``).  A robot joins its first period only once it follows the reference (or
-after ``sync_wait_s``, then on its own time source, logged); a correction beyond ``step_s`` and
-the sample's uncertainty is stepped outside a period, and one that comes up during a period
-cuts that period short (state ``ready``, the next period joined on the corrected clock);
-smaller ones are slewed.  What is left between neighbours is half the difference of their
-link's delays in the two directions (tens of ms on SiK).  Measured in the fast simulator (fig3,
-22 periods, robots' clocks 2 s ahead and 2 s behind, drifting +-50 ppm): Floodmin complete in
-100% of agent-periods (``tests/test_faults.py``, ``bench/faults.py``).
-
-Without the exchange (no ``[clock] reference``, e.g. every vehicle on GPS time), a
-neighbour's message for round ``r`` must arrive before the receiver folds round ``r`` in, at
-the start of its round ``r + 1`` (messages that come before the receiver's period has begun
-are kept).  The tolerance is about one round (``flood_s / floodmin_rounds``) less the radio's
-latency (0.1-0.3 s on SiK) and, with copies, less the copies' spacing: about 0.3 s with the
-defaults of ``sitl.rates``.  A spare round (``floodmin_diameter`` below the rounds) makes up
-for some of the messages a larger offset makes late.  Measured there (fig3, 30 periods, one
-vehicle's clock off): Floodmin complete in 100% of agent-periods at 0.3 s, 98% at 0.45 s, 96%
-at 0.6 s and 82% at 1.0 s.  Beyond the tolerance only coverage steps are lost; the plan phase
-(seconds long) and the safety filter are unaffected.
 """
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -135,6 +66,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard import spsa
 from onboard.agent_config import (
+    AUTOPILOT,
+    EVENTS,
     GROUND_LOSS_MODES,
     GUARD_MARGIN_DB,
     AgentConfig,
@@ -158,8 +91,10 @@ from onboard.autopilot import (
     valid_latlon_e7,
 )
 from onboard.dataplane import DataPlane
+from onboard.floodmin import FloodminState
 from onboard.geo import geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import FrameSink, MavPort, worth_logging
+from onboard.period import PeriodSchedule, split_phase
 from onboard.protocol import (
     AGENT_COMPID,
     AGENT_STATES,
@@ -169,22 +104,18 @@ from onboard.protocol import (
     Event,
     Floodmin,
     Plan,
-    PlanAck,
     ProtocolError,
     Route,
-    XHat,
     decode_tunnel,
 )
+from onboard.rate_mode import strategy_for
 from onboard.rssi import LinkGains
 from onboard.safety import SafetyFilter
 from onboard.signing import Signing
 from onboard.timesync import ClockSync
-from onboard.txpower import PowerChange, worth_changing
 
 log = logging.getLogger(__name__)
 M = mavlink2
-AUTOPILOT = "autopilot"
-EVENTS = "events"
 STATES = AGENT_STATES
 _TRANSITIONS: dict[str, set[str]] = {
     "bringup": {"to_start", "no_autopilot", "stopped"},
@@ -203,9 +134,6 @@ __all__ = ["AUTOPILOT", "EVENTS", "GROUND_LOSS_MODES", "GUARD_MARGIN_DB", "GUIDE
 #: Events are kept for at most this many periods ahead, and at most this many in all.
 EVENT_HORIZON = 8
 MAX_EVENTS = 64
-#: Spacing of a Floodmin round's copies, as a fraction of the round (a copy must still arrive,
-#: after the radio's ~0.1-0.3 s of TDM latency, before the round ends).
-FLOOD_COPY_GAP = 0.3
 #: At the start point: the height above home within this of ``altitude_m`` (m).
 ALTITUDE_TOLERANCE_M = 0.5
 #: A change of the autopilot clock's offset larger than this needs a second reading.
@@ -295,24 +223,20 @@ class Agent:
         self.last_hb = -math.inf
         self.last_good_pos: dict[str, np.ndarray] = {}
         self.retreat_to: np.ndarray | None = None
-        self._k = -1
-        self._phase = ""
+        # the period schedule: which period and phase (onboard.period)
+        self.schedule = PeriodSchedule(cfg.timing, cfg.mission_start_unix,
+                                       cfg.algorithm.floodmin_rounds,
+                                       cfg.algorithm.floodmin_copies)
         self._delta = np.zeros(2)
         self._eps = 0.0
         self._h1: dict[str, tuple[float | None, float | None]] = {}
-        self._flood: dict[int, dict[str, Floodmin]] = {}
-        self._best: tuple[float, int] = (math.inf, cfg.id)
-        self._flood_complete = True
-        self._reach = 0
-        self._known: set[int] = set()
+        self.flood = FloodminState(cfg.id, cfg.radios, cfg.algorithm)
         # neighbour liveness: when each radio's neighbour was last heard (any accepted frame
-        # of its own, not its radio's reports), the silent ones, and the last period each
-        # robot's id reached this agent's Floodmin
+        # of its own, not its radio's reports), and the silent ones; the robots no Floodmin
+        # has heard of for a while (the same set as the Floodmin state's)
         self._heard: dict[str, float] = {}
         self.silent: set[int] = set()
-        self._seen_k: dict[int, int] = {}
-        self._first_k: int | None = None
-        self.presumed_lost: set[int] = set()
+        self.presumed_lost: set[int] = self.flood.presumed_lost
         self._next_radio_hb = 0.0
         self._next_pos_share = 0.0
         self._next_setpoint = math.inf
@@ -325,30 +249,9 @@ class Agent:
         self.counters.update(self.sync.counters)
         self.sync.counters = self.counters   # one set of counters in the agent's records
         self._sync_since: float | None = None   # raw time the clock exchange began
-        # rate mode (Section V)
-        self.data: DataPlane | None = None
-        self.powers_dbm: dict[int, float] = {}     # planned ATS4 level per neighbour
-        self.tx_power_dbm: dict[str, int] = {}     # level each radio took (ATS4 answered OK)
-        self._at: dict[str, PowerChange] = {}      # AT exchanges holding a radio port
-        self._port_of = {nb: port for port, nb in cfg.radios.items()}
-        self._plan_k = -1                          # period of the last PLAN applied
-        self._route_k: dict[int, int] = {}         # flow dest -> period of its routes
-        self._xhat: np.ndarray | None = None
-        self._pending: PeriodRecord | None = None
-        self._next_xhat = math.inf
-        self._next_ground_hb = 0.0 if cfg.rates is not None else math.inf
-        if cfg.rates is not None:
-            if cfg.timing.plan_s <= 0:
-                raise ValueError(f"agent {cfg.id}: rate mode needs a plan phase "
-                                 "(timing.plan_s > 0)")
-            if cfg.rates.on_ground_loss == "connectivity" and cfg.timing.pairs < 1:
-                raise ValueError(f"agent {cfg.id}: on_ground_loss = \"connectivity\" needs "
-                                 "perturbation pairs (timing.pairs >= 1)")
-            self.data = DataPlane(cfg.id, cfg.radios, cfg.rates.data)
-            self.counters.update({"xhat_sent": 0, "plans": 0, "plans_infeasible": 0,
-                                  "plan_timeouts": 0, "plans_stale": 0, "routes": 0,
-                                  "power_changes": 0, "power_change_failed": 0,
-                                  "at_suppressed_bytes": 0, "ground_loss_moves": 0})
+        # what the update becomes: flown, or in rate mode the station's (onboard.rate_mode)
+        self.strategy = strategy_for(self)
+        self.data: DataPlane | None = self.strategy.data
         if cfg.fixed:
             if cfg.start is None:
                 raise ValueError(f"agent {cfg.id}: a fixed node needs its position (start)")
@@ -392,11 +295,6 @@ class Agent:
         raw = now + self.unix_offset
         return raw + self.sync.correction(raw)
 
-    def _period_of(self, unix: float) -> tuple[int, float]:
-        p = self.cfg.timing.period_s
-        k = math.floor((unix - self.cfg.mission_start_unix) / p)
-        return k, unix - (self.cfg.mission_start_unix + k * p)
-
     def _signing(self, port: str, link_id: int) -> Signing | None:
         """Each port signs with its own link id; radio ports also take the radio's reports."""
         key = self.cfg.signing_key
@@ -430,10 +328,8 @@ class Agent:
             for ev in self.autopilot.feed(data, now):
                 self.on_vehicle(ev, now)
             return
-        at = self._at.get(port)
-        if at is not None and at.holds_port:
-            at.feed(data)   # the radio's AT replies (and air data already under way)
-            return
+        if self.strategy.holds_port(port, data):
+            return   # a radio power exchange's (onboard.rate_mode)
         for m in p.feed(data, now):
             if port == EVENTS:
                 if m.get_type() == "TUNNEL":   # a ground station's heartbeats etc. come too
@@ -579,7 +475,7 @@ class Agent:
         if isinstance(p, Event):
             # Only the coming periods' events are kept: a table for every u32 period would grow
             # without bound (before the first period, the newest few are kept).
-            ahead = (p.period - self._k) % 2**32 if self._k >= 0 else 0
+            ahead = (p.period - self.schedule.k) % 2**32 if self.schedule.k >= 0 else 0
             if ahead > EVENT_HORIZON:
                 self.counters["event_out_of_range"] += 1
                 return
@@ -588,58 +484,18 @@ class Agent:
                 del self.event_z[next(iter(self.event_z))]
         elif isinstance(p, Floodmin) and port in self.cfg.radios \
                 and p.sender == self.cfg.radios[port]:
-            self._flood.setdefault(p.round, {})[port] = p
+            self.flood.receive(port, p)
         elif isinstance(p, ClockInfo) and port in self.cfg.radios:
             if self.unix_offset is not None:
                 self.sync.clock_announced(port, p, now + self.unix_offset)
         elif isinstance(p, (Data, DataAck)) and port in self.cfg.radios:
-            if self.data is not None:
-                self.data.deliver(port, p, now)
+            self.strategy.on_data(port, p, now)
         elif isinstance(p, Plan) and port == EVENTS:
-            self._on_plan(p, now)
+            self.strategy.on_plan(p, now)
         elif isinstance(p, Route) and port == EVENTS:
-            self._on_route(p, now)
+            self.strategy.on_route(p, now)
 
-    # -- rate mode ----------------------------------------------------------------------------
-    def _on_plan(self, p: Plan, now: float) -> None:
-        if self.cfg.rates is None or p.id != self.cfg.id:
-            self.counters["not_for_us"] += 1
-            return
-        k = self._k % 2**32
-        # Every PLAN is answered, so the station stops re-sending; only the current period's
-        # first one, while its waypoint can still be flown, is applied.
-        current = p.period == k and self.state == "period" and self._phase == "plan"
-        self.ports[EVENTS].send(PlanAck(p.period, self.cfg.id,
-                                        M.MAV_RESULT_ACCEPTED if current
-                                        else M.MAV_RESULT_DENIED).to_tunnel(), now)
-        if not current:
-            if p.period != k or self._plan_k != self._k:
-                self.counters["plans_stale"] += 1
-            return
-        if self._plan_k == self._k:
-            return   # a re-sent copy
-        self._plan_k = self._k
-        self._next_xhat = math.inf
-        self.counters["plans"] += 1
-        if self._plans_missed >= self.cfg.rates.ground_loss_periods:
-            self._event(now, "ground station back", f"period {self._k}")
-        self.powers_dbm = {int(j): float(dbm) for j, dbm in p.powers_dbm}
-        self._apply_powers(now)
-        if not p.feasible:
-            self.counters["plans_infeasible"] += 1
-            self._outcome("infeasible")
-            return   # hold: x stays, the routes in force stay
-        self._outcome("applied")
-        if self.cfg.fixed or self.x is None:
-            return
-        self._move_to(now, np.array([p.east, p.north]))
-
-    def _outcome(self, what: str) -> None:
-        """What became of this period's plan, in its record at once (a runtime writes the
-        record out as it changes, so it must not wait for the plan phase to end)."""
-        if self._pending is not None:
-            self._pending.plan = what
-
+    # -- the update -------------------------------------------------------------------------
     def _weak_links(self) -> list[int]:
         """Neighbours the connectivity guard holds this period: the guard is on, the link's
         level over this period's dwells is below the guard level or was never measured, and
@@ -662,101 +518,9 @@ class Agent:
                                  [self.neighbour_pos[nb] for nb in guard])
         if res.status not in ("ok", "clamped"):
             self._event(now, "safety fallback", res.status)
-        if self._pending is not None:
-            self._pending.new_x = res.x.tolist()
-            self._pending.safety = res.status
         self.x = res.x
         self._setpoint_to(now, self.x)
         return res
-
-    _plans_missed = 0
-
-    def _ground_loss_move(self, now: float) -> None:
-        """No station for a while: Algorithm 1's own update (its x_hat) through the safety
-        filter, as in connectivity mode; the routes and powers in force stay."""
-        if self.cfg.fixed or self.x is None or self._xhat is None:
-            return
-        if self._plans_missed == self.cfg.rates.ground_loss_periods:
-            self._event(now, "ground station lost", f"period {self._k}: flying Algorithm 1 "
-                                                    "on its own until a plan comes")
-        self._outcome("fallback")
-        guard = self._weak_links()
-        if self._pending is not None:
-            self._pending.guarded = guard
-        self._move_to(now, self._xhat, guard)
-        self.counters["ground_loss_moves"] += 1
-
-    def _apply_powers(self, now: float) -> None:
-        """Start an AT exchange on each radio whose planned level is worth the silence."""
-        for nb, dbm in self.powers_dbm.items():
-            port = self._port_of.get(nb)
-            if port is None or port in self._at or not math.isfinite(dbm):
-                continue
-            level = round(dbm)
-            if worth_changing(self.tx_power_dbm.get(port), level):
-                self._at[port] = PowerChange(int(level), now)
-
-    def _at_exchanges(self, now: float) -> None:
-        for port, pc in list(self._at.items()):
-            p = self.ports[port]
-            # The port is the exchange's: what the agent queued for it meanwhile is dropped
-            # (the data plane retransmits; heartbeats and Floodmin are not worth the delay).
-            self.counters["at_suppressed_bytes"] += len(p.take())
-            out = pc.poll(now)
-            if out:
-                p.write_raw(out)
-            if pc.holds_port:
-                continue
-            del self._at[port]
-            if pc.ok:
-                self.tx_power_dbm[port] = pc.level_dbm
-                self.counters["power_changes"] += 1
-                self._event(now, "tx power", f"{port}: {pc.level_dbm} dBm")
-            else:
-                self.counters["power_change_failed"] += 1
-                self._event(now, "tx power failed", f"{port}: {pc.error}")
-
-    def _on_route(self, p: Route, now: float) -> None:
-        if self.cfg.rates is None or self.data is None or p.id != self.cfg.id:
-            self.counters["not_for_us"] += 1
-            return
-        if p.dest == self.cfg.id and not p.hops:
-            return   # the flow ends here: nothing to forward
-        # Routes of an older period than those in force are late copies.
-        age = (self._route_k.get(p.dest, p.period) - p.period) % 2**32
-        if 0 < age < 2**31:
-            return
-        self._route_k[p.dest] = p.period
-        self.data.set_routes(p.dest, dict(p.hops))
-        self.counters["routes"] += 1
-
-    def _send_xhat(self, now: float) -> None:
-        x, xh = self.x, self._xhat
-        if x is None or xh is None:
-            return
-        self.ports[EVENTS].send(XHat(self._k % 2**32, self.cfg.id, float(x[0]), float(x[1]),
-                                     float(xh[0]), float(xh[1])).to_tunnel(), now)
-        self.counters["xhat_sent"] += 1
-        self._next_xhat = now + self.cfg.rates.xhat_retry_s
-
-    def _ground_chatter(self, now: float) -> None:
-        """Heartbeat and position to the ground station (rate mode)."""
-        if now < self._next_ground_hb:
-            return
-        self._next_ground_hb = now + 1.0 / self.cfg.rates.ground_heartbeat_hz
-        port = self.ports[EVENTS]
-        port.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER,
-                                              M.MAV_AUTOPILOT_INVALID, 0,
-                                              STATES.index(self.state), M.MAV_STATE_ACTIVE,
-                                              3), now)
-        if self.position is not None:
-            port.send(self._position_msg(now), now)
-
-    def _data_plane(self, now: float) -> None:
-        for port, msg in self.data.poll(now, self.shared_time(now)):
-            nb = self.cfg.radios[port]
-            self.ports[port].send(msg.to_tunnel(self.cfg.neighbour_sysids.get(nb, nb),
-                                                AGENT_COMPID), now)
 
     def set_event(self, k: int, z: Sequence[float]) -> None:
         """Announce ``Z^k`` directly (an event source wired to the agent)."""
@@ -766,13 +530,13 @@ class Agent:
     @property
     def period(self) -> int:
         """The period the agent is in (-1 before the first)."""
-        return self._k
+        return self.schedule.k
 
     def sizes(self) -> dict[str, int]:
         """How much the agent holds of what grows with its input (the fuzzing rigs compare
         these with their caps)."""
         commands = getattr(self.autopilot, "commands", None)
-        return {"flood_messages": sum(len(v) for v in self._flood.values()),
+        return {"flood_messages": self.flood.size(),
                 "queued_commands": len(commands) if commands is not None else 0,
                 "events": len(self.events), "event_periods": len(self.event_z)}
 
@@ -781,40 +545,19 @@ class Agent:
         if any(p.pending for p in self.ports.values()):
             return self._now   # a reply queued while handling input (e.g. the next command)
         t = min(self._next_radio_hb, self.autopilot.deadline(), self._next_setpoint,
-                self._phase_deadline, self._next_xhat, self._next_ground_hb)
+                self._phase_deadline, self.strategy.deadline())
         if self.unix_offset is not None:
             t = min(t, self.sync.deadline() - self.unix_offset)
         if self._dwell == "wait" and self._dwelling():
             t = min(t, self._arrive_by)   # to drop the dwell even if no position comes
-        if self.data is not None:
-            t = min(t, self.data.deadline())
-        for pc in self._at.values():
-            t = min(t, pc.deadline())
         return min(t, self.last_hb + self.cfg.heartbeat_timeout_s
                    if self.last_hb > -math.inf else math.inf)
 
     def _next_phase_time(self) -> float:
         if self.state not in ("ready", "period") or self.unix_offset is None:
             return math.inf
-        _, into = self._period_of(self.shared_time(self._now))
-        for edge in self._edges:
-            if edge > into + 1e-9:
-                return self._now + (edge - into)
-        return self._now + (self.cfg.timing.period_s - into)
-
-    @functools.cached_property
-    def _edges(self) -> list[float]:
-        """Phase boundaries and Floodmin round starts within a period, sorted."""
-        tm, rounds = self.cfg.timing, self.cfg.algorithm.floodmin_rounds
-        edges = {s for _, s, _ in self._phases} | {tm.period_s}
-        step = tm.flood_s / rounds
-        copies = self.cfg.algorithm.floodmin_copies
-        edges |= {(r + c * FLOOD_COPY_GAP) * step for r in range(rounds) for c in range(copies)}
-        return sorted(edges)
-
-    @functools.cached_property
-    def _phases(self) -> list[tuple[str, float, float]]:
-        return self.cfg.timing.phases()
+        _, into = self.schedule.locate(self.shared_time(self._now))
+        return self._now + self.schedule.to_next_edge(into)
 
     # Recomputed at the end of every run(); the shared clock only moves then.
     _phase_deadline = math.inf
@@ -833,10 +576,7 @@ class Agent:
         self.autopilot.poll(now)
         self._radio_chatter(now)
         self._clock_exchange(now)
-        if self.cfg.rates is not None:
-            self._ground_chatter(now)
-            if now >= self._next_xhat:
-                self._send_xhat(now)
+        self.strategy.chatter(now)
         if self.state == "to_start":
             self._to_start(now)
         elif self.state in ("ready", "period"):
@@ -852,10 +592,7 @@ class Agent:
             self._setpoint_to(now, self._setpoint)
         elif not self._commanding():
             self._next_setpoint = math.inf
-        if self.data is not None:
-            self._data_plane(now)
-        if self._at:
-            self._at_exchanges(now)
+        self.strategy.poll(now)
         self._phase_deadline = self._next_phase_time()
         return {n: d for n, p in self.ports.items() if (d := p.take())}
 
@@ -874,7 +611,7 @@ class Agent:
             self._event(now, "clock stepped", f"{step:+.3f} s to follow {self._clock_parent()}")
         elif self.sync.step_wanted:
             err = self.sync.error(raw)
-            self._go(now, "ready", f"period {self._k} cut short: the period clock is "
+            self._go(now, "ready", f"period {self.schedule.k} cut short: the period clock is "
                      f"{err:+.2f} s off {self._clock_parent()}'s")
 
     def clock_status(self, now: float) -> dict[str, Any]:
@@ -920,7 +657,7 @@ class Agent:
             round((self.rel_alt or 0.0) * 1000), 0, 0, 0, 65535)
 
     def _dwelling(self) -> bool:
-        return self.state == "period" and self._phase.startswith("dwell")
+        return self.state == "period" and self.schedule.phase.startswith("dwell")
 
     def _measuring(self) -> bool:
         """In a dwell, arrived: the filters take the readings (after their settle)."""
@@ -967,12 +704,13 @@ class Agent:
                 self.counters["moves_slow"] += 1
         elif now >= self._arrive_by - 1e-9:
             self._dwell = "late"
-            _, pair = self._split(self._phase)
+            _, pair = split_phase(self.schedule.phase)
             self._late.add(pair)
             self.counters["moves_late"] += 1
             where = "no position" if d is None else \
                 f"{d:.1f} m from the setpoint at " + ("?" if v is None else f"{v:.1f}") + " m/s"
-            self._event(now, "move late", f"period {self._k} {self._phase}: {where}; pair "
+            sch = self.schedule
+            self._event(now, "move late", f"period {sch.k} {sch.phase}: {where}; pair "
                                           f"{pair + 1} gives no estimate")
 
     def _airborne(self, now: float) -> bool:
@@ -1059,27 +797,26 @@ class Agent:
         unix = self.shared_time(now)
         if unix is None or self.x is None:
             return
-        k, into = self._period_of(unix)
+        sch = self.schedule
+        k, into = sch.locate(unix)
         if self.state == "ready":
-            if k < 0 or k <= self._k or into > self.cfg.timing.flood_s * 0.5:
+            if not sch.may_join(k, into):
                 return   # the mission has begun; join at a new period's start, never halfway
             if not self._clock_ready(now + self.unix_offset):
                 return
             self._go(now, "period", f"period {k}")
             self._begin_period(now, k)
-        if k != self._k:
-            if self._phase == "move3":
-                self._leave_phase(now, "move3")
-                self._begin_period(now, k)   # the normal case: straight into the next one
-            else:
-                self._go(now, "ready", f"period {self._k} cut short at {self._phase}")
+        for step, phase in sch.advance(k, into):
+            if step == "cut":
+                self._go(now, "ready", f"period {sch.k} cut short at {phase}")
                 return
-        phase = next((n for n, s, e in self._phases if s <= into < e), "move3")
-        if phase != self._phase:
-            self._leave_phase(now, self._phase)
-            self._phase = phase
-            self._enter_phase(now, phase)
-        if phase == "flood":
+            if step == "leave":
+                self._leave_phase(now, phase)
+            elif step == "begin":
+                self._begin_period(now, k)
+            else:
+                self._enter_phase(now, phase)
+        if sch.phase == "flood":
             self._flood_round(now, into)
 
     def _clock_ready(self, raw: float) -> bool:
@@ -1099,13 +836,8 @@ class Agent:
     _sync_gave_up = False
 
     def _begin_period(self, now: float, k: int) -> None:
-        if self.data is not None and not self._sending:
-            # The flows start with the mission: before it there is no route to carry them.
-            self._sending = True
-            for dest, a in self.cfg.rates.demand.items():
-                self.data.set_demand(dest, a)
-        self._k = k
-        self._phase = ""
+        self.strategy.begin_period(now)
+        self.schedule.begin(k)
         alg = self.cfg.algorithm
         # One Delta per perturbation pair (the first drawn as with a single pair).
         self._deltas = [spsa.perturbation(self.rng) for _ in range(self.cfg.timing.pairs)]
@@ -1116,103 +848,30 @@ class Agent:
         self._levels: dict[int, list[float | None]] = {}
         self._link_log: dict[int, dict[str, float | None]] = {}
         self._eps = alg.eps(k)
-        # A neighbour whose clock runs a little ahead sends its round 0 before this period
-        # begins here: keep what already came for period k.
-        self._flood = {r: kept for r, got in self._flood.items()
-                       if (kept := {p: m for p, m in got.items() if m.period == k % 2**32})}
-        self._round_sent = -1
-        self._copy_sent = -1
         z = self.event_z.get(k)
         # A fixed node relays Floodmin but is never a candidate for i*.
         d = float(np.linalg.norm(z - self.x)) if z is not None and not self.cfg.fixed \
             else math.inf
-        self._best = (d, self.cfg.id)
-        self._flood_complete = z is not None
-        # hops around this robot its best is known to cover (no radio links: all of them),
-        # and the ids it has folded in
-        self._reach = 0 if self.cfg.radios else 255
-        self._known = {self.cfg.id}
-
-    _round_sent = -1
-    _copy_sent = -1
-    _sending = False
+        self.flood.begin(k, d, z is not None)
 
     def _flood_round(self, now: float, into: float) -> None:
-        alg = self.cfg.algorithm
-        rounds = alg.floodmin_rounds
-        step = self.cfg.timing.flood_s / rounds
-        r = min(int(into / step), rounds - 1)
-        c = min(int((into - r * step) / (FLOOD_COPY_GAP * step) + 1e-9), alg.floodmin_copies - 1)
-        if r < self._round_sent or (r == self._round_sent and c <= self._copy_sent):
+        r, c = self.schedule.flood_slot(into)
+        m = self.flood.due(self.schedule.k, r, c, self.silent)
+        if m is None:
             return
-        # Before sending round r, fold in what arrived for round r - 1.
-        if r > self._round_sent and r > 0:
-            self._fold()
-        self._round_sent, self._copy_sent = r, c
-        d, best_id = self._best
-        msg = Floodmin(self._k % 2**32, r, best_id, self.cfg.id,
-                       d if math.isfinite(d) else 3.0e38, self._reach,
-                       frozenset(self._known)).to_tunnel()
+        msg = m.to_tunnel()
         for name in self.cfg.radios:
             self.ports[name].send(msg, now)
         self.counters["floodmin_sent"] += 1
 
-    def _fold(self) -> None:
-        """Fold in every neighbour message of this period so far (a late or early one is as
-        good as any: only its ``reach`` says what it covers)."""
-        k = self._k % 2**32
-        reach = []
-        for port in self.cfg.radios:
-            if self.cfg.radios[port] in self.silent:
-                continue   # a silent neighbour is no path: its deficit is not ours
-            ms = [got[port] for got in self._flood.values()
-                  if port in got and got[port].period == k]
-            for m in ms:
-                self._best = min(self._best, (m.best_dist, m.best_id))
-                self._known |= m.known
-            reach.append(max((m.reach for m in ms), default=-1))
-        if reach:
-            self._reach = max(self._reach, 1 + min(reach))
-
     def _note_seen(self, now: float) -> None:
-        """After a flood: which robots' ids came, and which are presumed lost (none of their
-        ids reached this agent for ``floodmin_lost_periods`` periods)."""
-        alg, k = self.cfg.algorithm, self._k
-        if self._first_k is None:
-            self._first_k = k
-        for i in self._known:
-            self._seen_k[i] = k
-            if i in self.presumed_lost:
-                self.presumed_lost.discard(i)
-                self._event(now, "robot back", f"{i} in Floodmin again")
-        if alg.floodmin_team is None or alg.floodmin_lost_periods <= 0:
-            return
-        for i in alg.floodmin_team:
-            last = self._seen_k.get(i, self._first_k - 1)
-            if i not in self.presumed_lost and k - last >= alg.floodmin_lost_periods:
-                self.presumed_lost.add(i)
+        for kind, detail in self.flood.note_seen(self.schedule.k):
+            if kind == "robot presumed lost":
                 self.counters["presumed_lost"] += 1
-                self._event(now, "robot presumed lost",
-                            f"{i}: not in Floodmin for {k - last} periods")
-
-    def _flood_certified(self) -> bool:
-        """Whether this period's best is the team's: its folded-in ids cover the team (less
-        the robots presumed lost), or its reach covers the topology's diameter (either alone
-        is sound, the first as far as the presumption is right)."""
-        alg = self.cfg.algorithm
-        if alg.floodmin_team is not None and self._known.issuperset(
-                set(alg.floodmin_team) - self.presumed_lost):
-            return True
-        return self._reach >= (alg.floodmin_diameter or alg.floodmin_rounds)
-
-    @staticmethod
-    def _split(phase: str) -> tuple[str, int]:
-        """``"dwell2#3"`` -> ``("dwell2", 2)``: the phase kind and its 0-based pair."""
-        kind, _, p = phase.partition("#")
-        return kind, int(p) - 1 if p else 0
+            self._event(now, kind, detail)
 
     def _enter_phase(self, now: float, phase: str) -> None:
-        kind, pair = self._split(phase)
+        kind, pair = split_phase(phase)
         x, eps = self.x, self._eps
         here = self.position if self.position is not None else x
         if kind == "move1":
@@ -1222,8 +881,8 @@ class Agent:
             self._setpoint_to(now, self.safety.filter(x + eps * self._delta, here).x)
         elif kind in ("dwell1", "dwell2"):
             # the settling starts on arrival (_arrival), at once if the vehicle is there
-            _, into = self._period_of(self.shared_time(now))
-            end = next(e for n, _s, e in self._phases if n == phase)
+            _, into = self.schedule.locate(self.shared_time(now))
+            end = self.schedule.end_of(phase)
             self._dwell, self._dwell_t0 = "wait", now
             self._arrive_by = now + (end - into) - self.cfg.filter.settle_s \
                 - MIN_DWELL_READINGS / self.cfg.radio_heartbeat_hz
@@ -1232,16 +891,15 @@ class Agent:
         elif kind == "plan":
             if self.cfg.timing.pairs == 0:
                 self._update(now)
-            if not self.cfg.fixed:   # a fixed node's position is the station's to know
-                self._send_xhat(now)
+            self.strategy.enter_plan(now)
 
     def _leave_phase(self, now: float, phase: str) -> None:
-        kind, pair = self._split(phase)
+        kind, pair = split_phase(phase)
         if kind == "flood":
-            self._fold()
+            self.flood.fold(self.schedule.k, self.silent)
             self._note_seen(now)
-            if not self._flood_certified():
-                self._flood_complete = False
+            if not self.flood.certified():
+                self.flood.complete = False
         elif kind == "dwell1":
             self._h1 = self._dwell_gains()
         elif kind == "dwell2":
@@ -1253,20 +911,7 @@ class Agent:
             if pair == self.cfg.timing.pairs - 1:
                 self._update(now)
         elif kind == "plan":
-            self._next_xhat = math.inf
-            if self._plan_k == self._k:
-                self._plans_missed = 0
-            else:
-                self._plans_missed += 1
-                self.counters["plan_timeouts"] += 1
-                self._outcome("timeout")
-                rm = self.cfg.rates
-                if rm.on_ground_loss == "connectivity" and \
-                        self._plans_missed >= rm.ground_loss_periods:
-                    self._ground_loss_move(now)
-                elif worth_logging(self.counters["plan_timeouts"]):
-                    self._event(now, "plan timeout", f"period {self._k}: holding position")
-            self._pending = None
+            self.strategy.leave_plan(now)
 
     def _dwell_gains(self) -> dict[str, tuple[float | None, float | None]]:
         """The ending dwell's snapshot of each link (None both ways if it was dropped)."""
@@ -1298,12 +943,12 @@ class Agent:
         if log_links:
             self._log_links(h2)
         self._u2s.append(spsa.connectivity_step(meas, self._eps, self._delta,
-                                                alg.gamma(self._k), alg.kappa_1, alg.h_1,
+                                                alg.gamma(self.schedule.k), alg.kappa_1, alg.h_1,
                                                 alg.penalty, alg.softness_db))
 
     def _update(self, now: float) -> None:
         alg = self.cfg.algorithm
-        k, x = self._k, self.x
+        k, x = self.schedule.k, self.x
         gamma = alg.gamma(k)
         link_log = self._link_log
         # The pairs' estimates averaged: same expectation, variance over the number of pairs
@@ -1311,28 +956,17 @@ class Agent:
         u2 = np.mean(self._u2s, axis=0) if self._u2s else np.zeros(2)
         late = sorted(p + 1 for p in self._late)
         z = self.event_z.get(k)
-        i_star = self._best[1] if self._flood_complete else None
+        i_star = self.flood.best[1] if self.flood.complete else None
         u1 = np.zeros(2)
         if z is not None and i_star == self.cfg.id and not self.cfg.fixed:
             u1 = spsa.coverage_step(z, x, gamma, alg.cost)
         if self.cfg.fixed:
             u2 = np.zeros(2)   # measured and recorded; a mast does not move
         desired = x + u1 + u2
-        if self.cfg.rates is not None:
-            # Section V: x_hat (24) goes to the ground station; x moves only by its plan.
-            self._xhat = desired
-            self._pending = PeriodRecord(
-                k, x.tolist(), None if z is None else z.tolist(), i_star,
-                self._flood_complete, u1.tolist(), u2.tolist(), x.tolist(), "held", link_log,
-                x_hat=desired.tolist(), late=late, clock=self.clock_status(now))
-            self.records.append(self._pending)
-        else:
-            guard = self._weak_links()
-            res = self._move_to(now, desired, guard)
-            self.records.append(PeriodRecord(
-                k, x.tolist(), None if z is None else z.tolist(), i_star, self._flood_complete,
-                u1.tolist(), u2.tolist(), res.x.tolist(), res.status, link_log,
-                guarded=guard, late=late, clock=self.clock_status(now)))
+        record = PeriodRecord(k, x.tolist(), None if z is None else z.tolist(), i_star,
+                              self.flood.complete, u1.tolist(), u2.tolist(), x.tolist(), "held",
+                              link_log, late=late, clock=self.clock_status(now))
+        self.strategy.conclude(now, record, desired)
         self.event_z.pop(k, None)
         for old in [kk for kk in self.event_z if kk < k]:
             del self.event_z[old]

@@ -20,8 +20,13 @@ from onboard.geo import Geodetic
 from onboard.rssi import FilterParams
 from onboard.timesync import ClockParams
 
-__all__ = ["GROUND_LOSS_MODES", "GUARD_MARGIN_DB", "AgentConfig", "AlgorithmParams",
-           "PeriodRecord", "PeriodTiming", "RateMode"]
+__all__ = ["AUTOPILOT", "EVENTS", "GROUND_LOSS_MODES", "GUARD_MARGIN_DB", "AgentConfig",
+           "AlgorithmParams", "PeriodRecord", "PeriodTiming", "RateMode"]
+
+#: The agent's own ports besides its radios' (``AgentConfig.radios``): the flight controller,
+#: and the ground station's link, where the events come (``onboard.agent``).
+AUTOPILOT = "autopilot"
+EVENTS = "events"
 
 #: What a rate-mode agent does while the ground station is silent (RateMode.on_ground_loss).
 GROUND_LOSS_MODES = ("hold", "connectivity")

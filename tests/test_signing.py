@@ -189,14 +189,14 @@ def test_agent_takes_floodmin_and_events_only_signed():
     fm = Floodmin(period=0, round=0, best_id=2, sender=2, best_dist=12.5).to_tunnel()
     forged = MavPort(2, AGENT_COMPID)
     a.deliver("r2", _frames(forged, [fm], 5.0), 5.0)
-    assert a._flood == {} and a.ports["r2"].sig.unsigned_rejected == 1
+    assert a.flood.messages == {} and a.ports["r2"].sig.unsigned_rejected == 1
     ev = Event(period=3, east=10.0, north=20.0).to_tunnel()
     a.deliver(EVENTS, _frames(MavPort(250, 190), [ev], 5.0), 5.0)
     assert 3 not in a.event_z and a.ports[EVENTS].sig.unsigned_rejected == 1
 
     nb = MavPort(2, AGENT_COMPID, signing=Signing.radio_port(KEY, 1), epoch_s=EPOCH)
     a.deliver("r2", _frames(nb, [fm], 6.0), 6.0)
-    assert a._flood[0]["r2"].best_dist == pytest.approx(12.5)
+    assert a.flood.messages[0]["r2"].best_dist == pytest.approx(12.5)
     gcs = MavPort(250, 190, signing=Signing(KEY, 0), epoch_s=EPOCH)
     a.deliver(EVENTS, _frames(gcs, [ev], 6.0), 6.0)
     assert a.event_z[3].tolist() == [10.0, 20.0]
@@ -222,11 +222,11 @@ def test_agent_refuses_foreign_sources_and_frames_for_others():
     a.deliver("r2", _frames(MavPort(7, AGENT_COMPID), [fm.to_tunnel()], 1.0), 1.0)
     a.deliver("r2", _frames(MavPort(2, AGENT_COMPID), [fm.to_tunnel(target_system=5)], 1.0),
               1.0)
-    assert a._flood == {}
+    assert a.flood.messages == {}
     assert (a.counters["foreign_source"], a.counters["not_for_us"]) == (1, 1)
     a.deliver("r2", _frames(MavPort(2, AGENT_COMPID), [fm.to_tunnel(target_system=1)], 2.0),
               2.0)
-    assert a._flood[0]["r2"].best_id == 9
+    assert a.flood.messages[0]["r2"].best_id == 9
 
 
 # -- refusal through Agent.deliver with signing on ----------------------------------------------
@@ -244,7 +244,7 @@ def _radio_batch(n: int, target: int = 0) -> list:
 
 def _radio_took(a: Agent, n: int) -> bool:
     north, east, _ = geodetic_to_ned(a.cfg.origin, 49.0 + 1e-4 * (n + 1), -123.0, 0.0)
-    return a._flood[0]["r2"].best_dist == pytest.approx(n + 0.5) and \
+    return a.flood.messages[0]["r2"].best_dist == pytest.approx(n + 0.5) and \
         a.neighbour_pos[2] == pytest.approx([east, north], abs=0.05)
 
 
@@ -265,7 +265,7 @@ _PORTS = {
 
 def _view(a: Agent) -> tuple:
     """The agent's state that a delivered frame could change (counters apart)."""
-    return (a.state, list(a.events), {r: dict(g) for r, g in a._flood.items()},
+    return (a.state, list(a.events), {r: dict(g) for r, g in a.flood.messages.items()},
             {k: v.tolist() for k, v in a.event_z.items()},
             {k: v.tolist() for k, v in a.neighbour_pos.items()})
 
