@@ -40,7 +40,7 @@ Run directory (``--out``):
 ===================== =========================================================================
 ``gcs.json``          configuration source, process id, every port's connection and local
                       address (written once the ports are open)
-``plan-<k>.json``     every snapped plan (:mod:`groundstation.plan_io` schema), by the core
+``plan-<k>.json``     every snapped plan (:mod:`groundstation.plan_io` schema), the core's
 ``gcs-metrics.json``  one record per projection (:data:`groundstation.service.RECORD_KEYS`)
 ``gcs-<port>.tlog``   each agent port's frames both ways (Unix time stamps)
 ``status.json``       :meth:`GcsRuntime.status`: the core's status plus the last projection's
@@ -57,8 +57,8 @@ A station started on the run directory of an earlier one (killed, crashed or sto
 from it: the earlier events and projection records stay in front of the new ones (an
 unreadable ``events.json`` or ``gcs-metrics.json`` is moved aside as
 ``<name>.unreadable-<n>``, never overwritten), tlogs are appended to (an incomplete last
-record cut off first), and :meth:`groundstation.service.GroundStation.resume` restores the
-plan in force, the agents' planned positions and the period clock; the event ``resumed``
+record cut off first), and :meth:`groundstation.station_files.StationFiles.resume` restores
+the plan in force, the agents' planned positions and the period clock; the event ``resumed``
 and ``status.json``'s ``resumed`` say from which period.
 
 With a terminal (or ``--status``) a ``rich`` live view shows the agents, flows and the last
@@ -100,14 +100,8 @@ from onboard.sik_boards import SIK_TX_POWER_LEVELS_DBM
 
 from .link import KEY_LEN
 from .plan_io import parse_config
-from .service import (
-    METRICS_FILE,
-    PLAN_FILE,
-    AgentEntry,
-    GcsConfig,
-    GroundStation,
-    read_rows,
-)
+from .service import AgentEntry, GcsConfig, GroundStation
+from .station_files import METRICS_FILE, PLAN_FILE, StationFiles, read_rows
 
 log = logging.getLogger("mavswarm.gcs")
 
@@ -543,9 +537,10 @@ class GcsRuntime:
         #: boot time followed at its rate (``onboard.clock``), as a fixed agent follows it
         self.clock = FollowClock()
         cfg = gf.config
-        self.gs = GroundStation(cfg, run_dir=self.out, epoch_s=self.epoch)
-        for link in self.gs.links.values():
-            self._host_stamped(link)
+        # the core and its files; tlogs are stamped in this computer's Unix time (as the
+        # agents' are), whatever rate the core's clock runs at
+        self.station = StationFiles(cfg, self.out, self.epoch, unix_of=self.unix_of)
+        self.gs = self.station.gs
         self.ports = {name: Endpoint(name, conn, cfg.sysid, cfg.compid)
                       for name, conn in gf.conns.items()}
         #: the clock source: its own port, parsed here, never handed to the core
@@ -579,7 +574,7 @@ class GcsRuntime:
             self.previous_events, aside = read_rows(self.out / EVENTS_FILE)
             if aside is not None:
                 self._aside.append(aside.name)
-            self.resumed = self.gs.resume()
+            self.resumed = self.station.resume()
         self.stop_reason: str | None = None
         self._events_written = -1
         self._alive: dict[int, bool | None] = dict.fromkeys(self.gs.tracks)
@@ -601,12 +596,6 @@ class GcsRuntime:
         if self.clock_port is None:
             return self.unix_of(now)
         return None if self.unix_offset is None else now + self.unix_offset
-
-    def _host_stamped(self, link: Any) -> None:
-        # tlogs are stamped in this computer's Unix time (as the agents' are), whatever rate
-        # the core's clock runs at
-        if link.tlog is not None:
-            link.tlog.unix_of = self.unix_of
 
     def _on_clock(self, data: bytes, mono: float) -> None:
         assert self.clock_port is not None
@@ -680,7 +669,7 @@ class GcsRuntime:
 
     def write_outputs(self) -> None:
         """status.json, events.json (when changed), the core's metrics, flushed tlogs."""
-        self.gs.flush()
+        self.station.flush()
         try:
             write_json_atomic(self.out / "status.json", self.status())
             if len(self.events) != self._events_written:
@@ -812,7 +801,7 @@ class GcsRuntime:
                 self._open(p, now)
         self._clock_keepalive(now)
         self._announce(now)
-        self._send(self.gs.run(now), now)
+        self._send(self.station.run(now), now)
         self._watch(now)
 
     def _loop(self, refresh: Any = None) -> None:
@@ -911,7 +900,7 @@ class GcsRuntime:
         for p in self.ports.values():
             p.close()
         self.write_outputs()
-        self.gs.close()
+        self.station.close()
         if self.stop_reason not in (None, "duration"):
             log.info("stopped by %s", self.stop_reason)
 

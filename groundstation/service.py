@@ -42,21 +42,22 @@ The pieces, each narrow:
   ``PLAN(feasible=False)`` at its current position (hold) with the plan in force's powers and
   routes.  Each agent's messages are re-sent every ``retry_s`` until it answers with a
   ``PLAN_ACK`` for the period (any result: it has them) or the next period's messages replace
-  them.  With ``charge_solve_time`` the messages of a projection go out the measured wall
-  time of the solve after the request, so a virtual-clock simulation sees the latency.
+  them.  With ``charge_solve_time`` the messages of a projection go out the solve's compute
+  time (the planner's own measure, ``solve_s``) after the request, so a virtual-clock
+  simulation sees the latency.
 * records and outputs: one record per projection (:attr:`GroundStation.records`, keys in
-  :data:`RECORD_KEYS`); with a run directory ``plan-<k>.json`` of every snapped plan (written
-  atomically), :data:`METRICS_FILE` (the records, replaced atomically at each new record and
-  at :meth:`GroundStation.flush`) and ``gcs-<port>.tlog`` per agent port (appended).
-* resuming (:meth:`GroundStation.resume`, before any input): a station started on the run
+  :data:`RECORD_KEYS`).  The core writes no file: :meth:`GroundStation.take_outputs` hands
+  the runtime each snapped plan and the metrics rows as of the newest projection, and the
+  runtime's side (``groundstation.station_files``) writes ``plan-<k>.json``,
+  ``gcs-metrics.json`` and the ``gcs-<port>.tlog`` s (the ports' frame sinks, made by the
+  runtime and handed to the core as ``tlogs``).
+* resuming (:meth:`GroundStation.restore`, before any input): a station started on the run
   directory of an earlier one (killed, crashed, stopped) keeps that run's records in front of
-  its own in :data:`METRICS_FILE`, takes the last feasible ``plan-<k>.json`` that still checks
-  against the configuration as the plan in force (so an infeasible first projection holds
-  the agents with its powers and routes), the agents' planned positions as their estimates,
-  and the last projected period as its period clock (``XHAT`` s of it and before are late).
-  An unreadable metrics file is moved aside (``<name>.unreadable-<n>``, :func:`read_rows`),
-  never overwritten; a tlog's incomplete last record (a kill mid-write) is cut off
-  (:func:`repair_tlog`), so the frames appended after it parse.
+  its own, takes the last feasible plan that still checks against the configuration as the
+  plan in force (so an infeasible first projection holds the agents with its powers and
+  routes), the agents' planned positions as their estimates, and the last projected period
+  as its period clock (``XHAT`` s of it and before are late).  The runtime's side reads the
+  run directory, moves unreadable files aside and repairs the tlogs.
 * status view: :meth:`GroundStation.status`.
 
 The projection runs inside :meth:`GroundStation.run` (tens of ms for a few robots; the first
@@ -66,28 +67,22 @@ counted and dropped: commands from QGroundControl are not relayed to the agents.
 
 from __future__ import annotations
 
-import contextlib
-import json
+import copy
 import logging
 import math
-import os
-import re
-import time
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from onboard.files import json_safe
+from onboard.mavio import FrameSink
 from onboard.protocol import AGENT_COMPID, Plan, PlanAck, ProtocolError, Route, XHat, decode_tunnel
-from onboard.tlog import TlogWriter
 
 from .link import gcs_port, port_counters
-from .plan_io import ConfigError, read_plan, write_plan
 from .planner import Flow, Node, Planner, PlanRequest, check_plan, link_mask
+from .planner import Plan as PlannerPlan
 from .radio_power import (
     SnappedPlan,
     dbm_to_w,
@@ -116,13 +111,10 @@ KEPT_DELIVERIES = 4
 FORWARD_MAX = 1 << 20
 #: seconds between two log lines of one kind of refused input
 LOG_EVERY_S = 10.0
-METRICS_FILE = "gcs-metrics.json"
 RECORD_KEYS = ("period", "requested_t", "sent_t", "agents_reported", "agents_lost", "feasible",
                "snapped_feasible", "objective", "iterations", "solve_s", "solver_s",
                "compile_s", "start", "unmet", "acks", "retries", "ack_latency_s", "flows",
                "floor", "floor_lowered")
-#: the plan files of a run directory, by period
-PLAN_FILE = re.compile(r"plan-(\d+)\.json")
 
 
 @dataclass(frozen=True)
@@ -204,14 +196,17 @@ class _Release:
 class GroundStation:
     """The ground station's core; see the module docstring."""
 
-    def __init__(self, cfg: GcsConfig, run_dir: Path | None = None, epoch_s: float = 0.0) -> None:
+    def __init__(self, cfg: GcsConfig, epoch_s: float = 0.0,
+                 tlogs: Callable[[str], FrameSink] | None = None, outputs: bool = False) -> None:
+        """``tlogs(port)``: the frame sink of an agent port's tlog, made and owned by the
+        runtime (``groundstation.station_files``); none without.  ``outputs``: keep what is
+        to be written for :meth:`take_outputs` (a runtime that writes files takes them after
+        every :meth:`run`); without, nothing is kept."""
         self.cfg = cfg
-        self.run_dir = None if run_dir is None else Path(run_dir)
+        self.outputs = outputs
         self.epoch_s = epoch_s
         req = cfg.request
         self._check(cfg)
-        if self.run_dir is not None:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
         self._nodes = {nd.id: nd for nd in req.nodes}
         self._agents = {a.id: a for a in cfg.agents}
         self._port_agent = {a.port: a for a in cfg.agents}
@@ -219,12 +214,9 @@ class GroundStation:
         for a in cfg.agents:
             self.tracks[a.id].set_estimate(self._nodes[a.id].position, -math.inf)
         self._mobile = [a.id for a in cfg.agents if not self._nodes[a.id].fixed]
-        self.links = {a.port: gcs_port(
-            cfg.sysid, cfg.compid, cfg.signing_key, k,
-            None if self.run_dir is None else TlogWriter(
-                self.run_dir / f"gcs-{a.port}.tlog", epoch_s, lazy=True, tolerant=True,
-                truncate=True), epoch_s)
-            for k, a in enumerate(cfg.agents)}
+        self.links = {a.port: gcs_port(cfg.sysid, cfg.compid, cfg.signing_key, k,
+                                       None if tlogs is None else tlogs(a.port), epoch_s)
+                      for k, a in enumerate(cfg.agents)}
         self._flows: tuple[Flow, ...] = tuple(req.flows)
         self._dests: list[int] = [f.dest for f in req.flows]
         #: nodes whose floor level is below ``min_level_dbm`` (their budget cannot hold it)
@@ -246,9 +238,13 @@ class GroundStation:
         self.in_force: SnappedPlan | None = None
         self.in_force_period: int | None = None
         self.records: list[dict[str, Any]] = []
-        #: an earlier run's records (:meth:`resume`), written in front of :attr:`records`
+        #: an earlier run's records (:meth:`restore`), written in front of :attr:`records`
         self.previous_records: list[Any] = []
         self.resumed: dict[str, Any] | None = None
+        # what to write (take_outputs): the snapped plans of projections, and the rows of the
+        # metrics file as they stood at the newest projection
+        self._plans_out: list[tuple[int, PlannerPlan]] = []
+        self._rows_out: list[Any] | None = None
         self._next_hb = -math.inf
         self._now = -math.inf
         self._fwd = bytearray()
@@ -411,7 +407,7 @@ class GroundStation:
             if k <= self._last_k:
                 self.counters["xhat_late"] += 1    # mostly re-sends before our PLAN arrived
                 return
-            # (never behind the last projected period: after resume() the last request's
+            # (never behind the last projected period: after restore() the last request's
             # time is a wall-clock estimate that a virtual clock may not have reached)
             clock = self._last_k + max(0.0, now - self._last_req_t) / self.cfg.period_s
             if k > clock + PERIODS_AHEAD:
@@ -578,11 +574,13 @@ class GroundStation:
             "flows": [{"dest": f.dest, "demand": float(sum(f.demand.values())),
                        "planned_in": 0.0} for f in flows],
             "floor": None, "floor_lowered": []}
-        t0 = time.perf_counter()
         snapped: SnappedPlan | None = None
         msgs: dict[int, list[Any]] | None = None
+        # the planner's own measure of the projection's compute time (no clock here)
+        solve_s = 0.0
         try:
             plan = self._planner(nodes, tuple(flows)).project(positions, targets, flows)
+            solve_s = float(plan.solve_s)
             snapped, record["floor"] = self._snap(k, plan)
             record["floor_lowered"] = sorted(set(plan.floor_lowered)
                                              | (set(self.floor_lowered) & included))
@@ -590,7 +588,6 @@ class GroundStation:
             self.counters["solver_errors"] += 1
             log.exception("period %d: projection failed", k)
             plan = None
-        solve_s = time.perf_counter() - t0
         if snapped is not None and snapped.feasible:
             try:
                 msgs = self._plan_msgs(k, snapped)
@@ -610,7 +607,8 @@ class GroundStation:
                 fr["planned_in"] = float(sum(r for (_, j), r in rates.get(fr["dest"],
                                                                           {}).items()
                                              if j == fr["dest"]))
-            self._write_plan(k, snapped)
+            if self.outputs:
+                self._plans_out.append((k, snapped.plan))
         if msgs is not None and snapped is not None:
             self.in_force, self.in_force_period = snapped, k
             for nd in snapped.plan.nodes:
@@ -624,7 +622,9 @@ class GroundStation:
             msgs = self._hold_msgs(k, nodes, positions)
         record["acks"] = {str(i): None for i in msgs}
         self.records.append(record)
-        self._write_metrics()
+        if self.outputs:
+            # a snapshot: the record's acks, retries and sent time change after this
+            self._rows_out = self.previous_records + copy.deepcopy(self.records)
         release = now + solve_s if self.cfg.charge_solve_time else now
         self._releases.append(_Release(release, Delivery(k, msgs, record)))
         self._releases.sort(key=lambda r: r.t)
@@ -714,73 +714,63 @@ class GroundStation:
         d.record["retries"] = d.retries
 
     # -- outputs ------------------------------------------------------------------------------
-    def _write_plan(self, k: int, snapped: SnappedPlan) -> None:
-        if self.run_dir is None:
-            return
-        path = self.run_dir / f"plan-{k}.json"
-        tmp = path.with_name(f".{path.name}.tmp")   # a kill mid-write leaves no half plan
-        try:
-            write_plan(snapped.plan, tmp)
-            os.replace(tmp, path)
-        except (OSError, ValueError) as e:
-            self.counters["write_errors"] += 1
-            log.error("period %d: plan file not written: %s", k, e)
+    def take_outputs(self) -> tuple[list[tuple[int, PlannerPlan]], list[Any] | None]:
+        """What the runtime is to write since the last call (emptied): the snapped plan of
+        each projection, by period (``plan-<k>.json``), and the rows of the metrics file as
+        they stood at the newest projection (None if none): the earlier run's records, then
+        this one's.  The rows as they stand now are :meth:`rows`."""
+        plans, rows = self._plans_out, self._rows_out
+        self._plans_out, self._rows_out = [], None
+        return plans, rows
 
-    def _write_metrics(self) -> None:
-        if self.run_dir is None:
-            return
-        path = self.run_dir / METRICS_FILE
-        tmp = path.with_suffix(".json.tmp")
-        try:
-            tmp.write_text(json.dumps(json_safe(self.previous_records + self.records),
-                                      indent=1, allow_nan=False) + "\n")
-            os.replace(tmp, path)
-        except (OSError, ValueError) as e:
-            self.counters["write_errors"] += 1
-            log.error("%s not written: %s", path, e)
+    def rows(self) -> list[Any]:
+        """The metrics file's rows now: the earlier run's records, then this one's."""
+        return self.previous_records + self.records
 
     # -- resuming ------------------------------------------------------------------------------
-    def resume(self) -> dict[str, Any]:
-        """Take up where an earlier station on this run directory stopped (see the module
-        docstring); call it once, before any :meth:`deliver` or :meth:`run`.
+    @property
+    def started(self) -> bool:
+        """The station has had input, run, or been restored (too late to :meth:`restore`)."""
+        return self._now != -math.inf or bool(self.records) or self.resumed is not None
+
+    def restore(self, records: list[Any], plans: Mapping[int, Callable[[], PlannerPlan | str]],
+                last_plan_t: float | None = None) -> dict[str, Any]:
+        """Take up where an earlier station stopped (see the module docstring), from what the
+        runtime read of its run directory; call it once, before any :meth:`deliver` or
+        :meth:`run`.
+
+        ``records``: the earlier run's rows (kept in front of this run's); ``plans``: per
+        period a plan file's reader, returning the plan, or why it could not be read (it is
+        called newest first, until a plan qualifies); ``last_plan_t``: when the newest plan
+        file was written, on this station's clock (the period clock runs on from it).
 
         Returns what was restored: ``period`` (the last projected period, or None),
-        ``in_force_period`` (None if no plan file qualified), ``records`` (the earlier run's
-        rows kept), ``plans_skipped`` (newer plan files not taken, with the reason),
-        ``moved_aside`` (file names of unreadable outputs kept aside) and
-        ``tlog_bytes_dropped`` (per port, the incomplete last record cut off).  Raises
-        ValueError without a run directory, RuntimeError once the station has started;
-        OSError if an unreadable file cannot be moved aside.
+        ``in_force_period`` (None if no plan qualified), ``records`` (the earlier run's rows
+        kept) and ``plans_skipped`` (newer plans not taken, with the reason); the same dict
+        is kept as :attr:`resumed`.  RuntimeError once the station has started.
         """
-        if self.run_dir is None:
-            raise ValueError("resume() needs a run directory")
-        if self._now != -math.inf or self.records or self.resumed is not None:
-            raise RuntimeError("resume() is for a station that has not started yet")
+        if self.started:
+            raise RuntimeError("restore() is for a station that has not started yet")
         out: dict[str, Any] = {"period": None, "in_force_period": None, "records": 0,
-                               "plans_skipped": [], "moved_aside": [],
-                               "tlog_bytes_dropped": {}}
-        rows, aside = read_rows(self.run_dir / METRICS_FILE)
-        if aside is not None:
-            out["moved_aside"].append(aside.name)
-        self.previous_records = rows
-        out["records"] = len(rows)
-        plans = {int(m[1]): f for f in self.run_dir.iterdir()
-                 if (m := PLAN_FILE.fullmatch(f.name)) is not None}
-        periods = [r["period"] for r in rows if isinstance(r, dict)
+                               "plans_skipped": []}
+        self.previous_records = list(records)
+        out["records"] = len(records)
+        periods = [r["period"] for r in records if isinstance(r, dict)
                    and isinstance(r.get("period"), int) and not isinstance(r["period"], bool)]
         last = max([*periods, *plans], default=None)
         if last is not None:
             # the period clock: XHATs of `last` and before are late; the clock runs on from
-            # the wall time the last plan file was written (unknown: no plausibility check
-            # until the first projection, as for a fresh station)
+            # the time the last plan file was written (unknown: no plausibility check until
+            # the first projection, as for a fresh station)
             self._last_k = last
-            if last in plans:
-                with contextlib.suppress(OSError):
-                    self._last_req_t = plans[last].stat().st_mtime - self.epoch_s
+            if last in plans and last_plan_t is not None:
+                self._last_req_t = last_plan_t
             out["period"] = last
         for k in sorted(plans, reverse=True):
             try:
-                snapped, why = self._restore_plan(k, plans[k])
+                got = plans[k]()
+                snapped, why = (None, got) if isinstance(got, str) else \
+                    self._restore_plan(k, got)
             except Exception as e:   # a damaged plan file (links to no node, ...): not taken
                 snapped, why = None, f"{type(e).__name__}: {e}"
             if snapped is None:
@@ -793,31 +783,15 @@ class GroundStation:
                     self.tracks[nd.id].set_estimate(nd.position, -math.inf)
             out["in_force_period"] = k
             break
-        for port, link in self.links.items():
-            path = link.tlog.path if isinstance(link.tlog, TlogWriter) else None
-            if path is not None and path.exists():
-                try:
-                    dropped = repair_tlog(path)
-                except OSError as e:     # appending will fail too: the link logs it
-                    log.warning("%s: not checked: %s", path, e)
-                    continue
-                if dropped:
-                    out["tlog_bytes_dropped"][port] = dropped
-                    log.warning("%s: incomplete last record (%d bytes) cut off",
-                                path, dropped)
         self.resumed = out
-        if last is not None or rows:
+        if last is not None or records:
             log.info("resumed from period %s: plan of period %s in force, %d earlier "
-                     "record(s) kept", last, self.in_force_period, len(rows))
+                     "record(s) kept", last, self.in_force_period, len(records))
         return out
 
-    def _restore_plan(self, k: int, path: Path) -> tuple[SnappedPlan | None, str]:
-        """The plan file of period ``k`` as the plan in force, re-checked against the
-        configuration (its channel and power budgets) and re-snapped; or None and why not."""
-        try:
-            plan = read_plan(path)
-        except ConfigError as e:
-            return None, f"unreadable: {e}"
+    def _restore_plan(self, k: int, plan: PlannerPlan) -> tuple[SnappedPlan | None, str]:
+        """Period ``k``'s plan as the plan in force, re-checked against the configuration (its
+        channel and power budgets) and re-snapped; or None and why not."""
         if not plan.feasible:
             return None, "infeasible"
         for nd in plan.nodes:
@@ -896,68 +870,6 @@ class GroundStation:
         if now - self._logged.get(key, -math.inf) >= LOG_EVERY_S:
             self._logged[key] = now
             log.warning(fmt, *args)
-
-    def flush(self) -> None:
-        """Write the tlogs' buffered frames and the metrics file."""
-        for link in self.links.values():
-            if link.tlog is not None:
-                link.tlog.flush()
-        self._write_metrics()
-
-    def close(self) -> None:
-        """Flush and close every file."""
-        self.flush()
-        for link in self.links.values():
-            if link.tlog is not None:
-                link.tlog.close()
-
-
-def read_rows(path: Path) -> tuple[list[Any], Path | None]:
-    """The JSON array an earlier run left at ``path`` (``[]`` if there is no file), and where
-    the file was moved if it could not be read: ``<name>.unreadable-<n>`` (the first free
-    ``n``), so it is never overwritten.  OSError if it cannot be moved."""
-    if not path.exists():
-        return [], None
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        if not isinstance(data, list):
-            raise ValueError(f"a JSON {type(data).__name__}, not an array")
-    except (OSError, ValueError, RecursionError) as e:   # UnicodeDecodeError: a ValueError
-        n = 1
-        while (aside := path.with_name(f"{path.name}.unreadable-{n}")).exists():
-            n += 1
-        os.replace(path, aside)
-        log.warning("%s: unreadable (%s): kept as %s", path, e, aside.name)
-        return [], aside
-    return data, None
-
-
-def repair_tlog(path: Path) -> int:
-    """Cut off an incomplete last record of a tlog (8-byte stamp, then a MAVLink 1 or 2
-    frame), the trace of a process killed mid-write; the bytes dropped.  A file that does not
-    parse as records up to its end (not a tlog, damaged inside) is left as it is."""
-    with open(path, "r+b") as f:
-        data = f.read()
-        at = 0
-        while at < len(data):
-            rest = len(data) - at
-            if rest < 8 + 3:
-                break                               # a stamp, or a frame's first bytes
-            stx, n, flags = data[at + 8], data[at + 9], data[at + 10]
-            if stx == mavlink2.PROTOCOL_MARKER_V2:
-                size = 12 + n + (13 if flags & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
-            elif stx == mavlink2.PROTOCOL_MARKER_V1:
-                size = 8 + n
-            else:
-                log.warning("%s: byte %d is not a tlog record; left as it is", path, at)
-                return 0
-            if rest < 8 + size:
-                break
-            at += 8 + size
-        if at == len(data):
-            return 0
-        f.truncate(at)
-        return len(data) - at
 
 
 def _why(plan: Any, snapped: SnappedPlan | None) -> str:

@@ -59,6 +59,7 @@ import numpy as np
 from groundstation.planner import Band, Channel, Flow, Node, PlanRequest, Settings
 from groundstation.radio_power import dbm_to_w, level_step_ratio
 from groundstation.service import AgentEntry, GcsConfig, GroundStation
+from groundstation.station_files import StationFiles
 from onboard import spsa
 from onboard.agent import Agent, AlgorithmParams, PeriodTiming, RateMode
 from onboard.dataplane import DataParams
@@ -388,11 +389,13 @@ def run_rates(sc: Scenario, out: Path, periods: int | None = None,
             raise ValueError(f"fault {f.kind}: no radio link {f.link}")
     wall0 = time.perf_counter()
     sim = FastSim(sc, run_dir=out / "tlogs", companion=factory)
-    gcs = GroundStation(gcs_config(sc, setup, key, charge_solve_time=True),
-                        run_dir=out / "gcs", epoch_s=sim.epoch_s)
-    station: Any = gcs
+    # the station's core and its run directory (tlogs, plans, metrics)
+    files = StationFiles(gcs_config(sc, setup, key, charge_solve_time=True), out / "gcs",
+                         epoch_s=sim.epoch_s)
+    gcs = files.gs
+    station: Any = files
     if any(f.kind == "gcs_outage" for f in faults):
-        station = Switchable(gcs)
+        station = Switchable(files)
     sim.add_endpoint(station, {f"agent{v.id}": (v.id, "events") for v in sc.vehicles})
     cuts = []
     for f in faults:

@@ -1,6 +1,6 @@
 """Nothing lost: a ground station restarted on the run directory of a killed one keeps that
 run's records and events, and takes up its plan in force, its agents' planned positions and
-its period clock (``GroundStation.resume``; ``mavswarm gcs``)."""
+its period clock (``StationFiles.resume``, ``GroundStation.restore``; ``mavswarm gcs``)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import pytest
 from groundstation.plan_io import plan_to_dict, read_plan
 from groundstation.planner import Flow
 from groundstation.runtime import GcsRuntime, load_gcs_config
-from groundstation.service import METRICS_FILE
+from groundstation.station_files import METRICS_FILE
 from tests.conftest import REPO, stop_process
 from tests.test_gcs_runtime import (
     Swarm,
@@ -42,9 +42,9 @@ def first_run(run_dir: Path, periods: int = 3) -> Sim:
     sim.until(2.0)
     for k in range(1, periods + 1):
         assert sim.period(k)["feasible"]
-    sim.gs.flush()
-    for link in sim.gs.links.values():
-        link.tlog.close()
+    sim.files.flush()
+    for w in sim.files.tlogs.writers.values():
+        w.close()
     return sim
 
 
@@ -67,8 +67,9 @@ def test_resume_restores_the_plan_in_force_the_clock_and_the_records(tmp_path):
     old = first.gs.in_force
     sim = restarted(first, tmp_path)
     gs = sim.gs
-    assert gs.resume() == {"period": 3, "in_force_period": 3, "records": 3,
-                           "plans_skipped": [], "moved_aside": [], "tlog_bytes_dropped": {}}
+    assert sim.files.resume() == {"period": 3, "in_force_period": 3, "records": 3,
+                                  "plans_skipped": [], "moved_aside": [],
+                                  "tlog_bytes_dropped": {}}
     # the plan of period 3, re-checked and re-snapped to the same SiK levels and routes
     assert gs.in_force_period == 3 and gs.in_force.feasible
     assert gs.in_force.levels_dbm == old.levels_dbm
@@ -105,7 +106,7 @@ def test_resume_restores_the_plan_in_force_the_clock_and_the_records(tmp_path):
     gs.set_flows(chain_cfg().request.flows)
     rec = sim.period(5)
     assert rec["feasible"] and gs.in_force_period == 5
-    gs.close()
+    sim.files.close()
     # the earlier run's rows, exactly, then this run's
     rows = metrics(tmp_path)
     assert [r["period"] for r in rows] == [1, 2, 3, 4, 5]
@@ -121,7 +122,7 @@ def test_resume_restores_the_plan_in_force_the_clock_and_the_records(tmp_path):
 def test_a_silent_agent_after_the_restart_is_held_at_its_planned_position(tmp_path):
     first = first_run(tmp_path, 2)
     sim = restarted(first, tmp_path)
-    sim.gs.resume()
+    sim.files.resume()
     sim.until(2.0)
     rec = sim.period(3, ids=(1,))          # agent 2 alive but quiet: held after wait_s
     assert rec["agents_reported"] == [1] and rec["feasible"]
@@ -135,7 +136,7 @@ def test_a_silent_agent_after_the_restart_is_held_at_its_planned_position(tmp_pa
 def test_the_period_clock_runs_on_from_the_last_projection(tmp_path):
     first = first_run(tmp_path, 2)
     sim = restarted(first, tmp_path)
-    sim.gs.resume()
+    sim.files.resume()
     sim.until(2.0)
     gs, a1 = sim.gs, sim.agents[1]
     gs.deliver("agent1", a1.xhat(10**6, sim.t), sim.t)    # far beyond period 2: refused
@@ -148,7 +149,7 @@ def test_the_last_period_may_come_from_the_records_alone(tmp_path):
     first = first_run(tmp_path, 3)
     (tmp_path / "plan-3.json").unlink()      # e.g. a solver error: a record, no plan file
     sim = restarted(first, tmp_path)
-    got = sim.gs.resume()
+    got = sim.files.resume()
     assert (got["period"], got["in_force_period"], got["records"]) == (3, 2, 3)
     sim.until(2.0)
     sim.report(3)
@@ -157,16 +158,16 @@ def test_the_last_period_may_come_from_the_records_alone(tmp_path):
 
 def test_resume_on_an_empty_run_directory_changes_nothing(tmp_path):
     sim = Sim(chain_cfg(), run_dir=tmp_path)
-    assert sim.gs.resume() == {"period": None, "in_force_period": None, "records": 0,
+    assert sim.files.resume() == {"period": None, "in_force_period": None, "records": 0,
                                "plans_skipped": [], "moved_aside": [],
                                "tlog_bytes_dropped": {}}
     assert sim.gs.in_force is None and sim.gs._last_k is None
     sim.until(2.0)
     assert sim.period(1)["feasible"]
     with pytest.raises(RuntimeError, match="not started"):
-        sim.gs.resume()
-    with pytest.raises(ValueError, match="run directory"):
-        Sim(chain_cfg()).gs.resume()
+        sim.files.resume()
+    with pytest.raises(RuntimeError, match="not started"):
+        sim.gs.restore([], {})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -177,7 +178,7 @@ def test_unreadable_metrics_are_moved_aside_and_the_station_starts(tmp_path):
     (tmp_path / METRICS_FILE).write_text(cut)
     (tmp_path / f"{METRICS_FILE}.unreadable-1").write_text("kept from before")
     sim = restarted(first, tmp_path)
-    got = sim.gs.resume()
+    got = sim.files.resume()
     assert got["moved_aside"] == [f"{METRICS_FILE}.unreadable-2"] and got["records"] == 0
     assert (tmp_path / f"{METRICS_FILE}.unreadable-2").read_text() == cut
     assert (tmp_path / f"{METRICS_FILE}.unreadable-1").read_text() == "kept from before"
@@ -185,7 +186,7 @@ def test_unreadable_metrics_are_moved_aside_and_the_station_starts(tmp_path):
     assert got["period"] == 2 and got["in_force_period"] == 2
     sim.until(2.0)
     assert sim.period(3)["feasible"]
-    sim.gs.flush()
+    sim.files.flush()
     assert [r["period"] for r in metrics(tmp_path)] == [3]
 
 
@@ -201,7 +202,7 @@ def test_newest_plans_that_do_not_hold_are_not_taken(tmp_path):
     other = {**good, "nodes": [*good["nodes"], {**good["nodes"][1], "id": 9}]}
     (tmp_path / "plan-6.json").write_text(json.dumps(other))
     sim = restarted(first, tmp_path)
-    got = sim.gs.resume()
+    got = sim.files.resume()
     assert got["period"] == 6 and got["in_force_period"] == 2
     why = {s["period"]: s["reason"] for s in got["plans_skipped"]}
     assert sorted(why) == [3, 4, 5, 6]
@@ -220,11 +221,11 @@ def test_an_incomplete_last_tlog_record_is_cut_off(tmp_path):
     whole = path.read_bytes()
     path.write_bytes(whole + whole[:8 + 5])        # killed while writing a record
     sim = restarted(first, tmp_path)
-    assert sim.gs.resume()["tlog_bytes_dropped"] == {"agent1": 13}
+    assert sim.files.resume()["tlog_bytes_dropped"] == {"agent1": 13}
     assert path.read_bytes() == whole
     sim.until(2.0)
     sim.period(2)
-    sim.gs.close()
+    sim.files.close()
     frames, left = tlog_frames(path)
     assert left == 0 and path.read_bytes().startswith(whole)
     assert len(frames) > len(tlog_frames(tmp_path / "gcs-agent0.tlog")[0]) // 2

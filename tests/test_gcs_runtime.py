@@ -35,7 +35,7 @@ from groundstation.runtime import (
     projection_line,
     render_status,
 )
-from groundstation.service import METRICS_FILE
+from groundstation.station_files import METRICS_FILE
 from onboard.protocol import AGENT_COMPID, Plan, PlanAck, Route, XHat, decode_tunnel
 from sitl import cli
 from tests.conftest import REPO, stop_process

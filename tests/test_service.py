@@ -25,9 +25,11 @@ from groundstation.planner import (
     check_plan,
 )
 from groundstation.planner import Plan as PlannerPlan
-from groundstation.radio_power import SIK_TX_POWER_LEVELS_DBM, dbm_to_w
-from groundstation.service import METRICS_FILE, RECORD_KEYS, AgentEntry, GcsConfig, GroundStation
+from groundstation.radio_power import dbm_to_w
+from groundstation.service import RECORD_KEYS, AgentEntry, GcsConfig, GroundStation
+from groundstation.station_files import METRICS_FILE, StationFiles
 from onboard.protocol import AGENT_COMPID, TUNNEL_MAX, Plan, PlanAck, Route, XHat, decode_tunnel
+from onboard.sik_boards import SIK_TX_POWER_LEVELS_DBM
 
 M = mavlink2
 EPOCH = 1_700_000_000.0
@@ -127,7 +129,10 @@ class Sim:
 
     def __init__(self, cfg: GcsConfig, key: bytes | None = None, run_dir=None) -> None:
         self.cfg = cfg
-        self.gs = GroundStation(cfg, run_dir, epoch_s=EPOCH)
+        #: with a run directory the core comes with its files, as the runtimes drive it
+        self.files = None if run_dir is None else StationFiles(cfg, run_dir, epoch_s=EPOCH)
+        self.gs = GroundStation(cfg, epoch_s=EPOCH) if self.files is None else self.files.gs
+        self.io = self.gs if self.files is None else self.files
         self.agents = {a.id: FakeAgent(a, key) for a in cfg.agents}
         self.by_port = {a.entry.port: a for a in self.agents.values()}
         self.n = 0
@@ -149,7 +154,7 @@ class Sim:
         self.flush_out(t)
 
     def flush_out(self, t: float) -> None:
-        for port, data in self.gs.run(t).items():
+        for port, data in self.io.run(t).items():
             if port in self.by_port:
                 self.by_port[port].receive(data, t)
             else:
@@ -235,7 +240,7 @@ def test_chain_plans_are_feasible_routed_and_at_sik_levels(tmp_path):
     assert sim.agents[1].pos == pytest.approx((105.0, 15.0), abs=1e-3)
     assert sim.agents[2].pos == pytest.approx((173.666, 26.833), abs=1e-3)
     # outputs: plan files, metrics, tlogs, the forward port's copy of the agents' frames
-    sim.gs.close()
+    sim.files.close()
     plan3 = read_plan(tmp_path / "plan-3.json")
     assert plan3.feasible and {(lk.src, lk.dst) for lk in plan3.links} == {(1, 0), (2, 1)}
     assert sorted(lk.power_w for lk in plan3.links) == pytest.approx([dbm_to_w(1),
@@ -473,6 +478,21 @@ def test_gcs_link_counts_and_resynchronises():
         gcs_port(key=b"short")
 
 
+def test_the_core_writes_nothing_and_hands_the_runtime_what_to_write():
+    """Sans-IO: each projection's snapped plan and the metrics rows as they stood at it (a
+    snapshot: the record's sent time is set later in the same run) go to the runtime."""
+    sim = Sim(chain_cfg())
+    sim.gs = sim.io = GroundStation(chain_cfg(), epoch_s=EPOCH, outputs=True)
+    sim.until(2.0)
+    assert sim.gs.take_outputs() == ([], None)
+    sim.report(1)
+    plans, rows = sim.gs.take_outputs()
+    assert [k for k, _ in plans] == [1] and plans[0][1].feasible
+    assert [r["period"] for r in rows] == [1] and rows[0]["sent_t"] is None
+    assert sim.gs.records[0]["sent_t"] == 2.0 and sim.gs.rows() == sim.gs.records
+    assert sim.gs.take_outputs() == ([], None)
+
+
 # --- (g) virtual time: the solve's latency ---------------------------------------------------
 
 def test_charge_solve_time_delays_the_release():
@@ -528,7 +548,7 @@ def test_floor_is_planned_so_the_snapped_plan_holds_with_it(tmp_path):
         assert check_plan(got, before, TRUST, tol=1e-4) == []
         assert sim.gs.in_force.raised == () and not sim.gs.in_force.rerouted
     assert sim.gs.counters["floor_dropped"] == 0
-    sim.gs.close()
+    sim.files.close()
     # the plan files carry the floors, and check with them
     plan3 = read_plan(tmp_path / "plan-3.json")
     assert plan3.floors[1, 2] == pytest.approx(dbm_to_w(14.0)) and check_plan(plan3) == []
