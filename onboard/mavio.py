@@ -275,6 +275,13 @@ class MavPort:
         """Chunks of received bytes that were no frame, or no frame pymavlink could decode."""
         return self.framer.bad
 
+    def sizes(self) -> dict[str, int]:
+        """What the port holds that grows with its input: the bytes queued to send (drained by
+        :meth:`take`), the received bytes kept for a frame not yet whole, and the signed
+        streams it trusts (bounded, see ``_bound_streams``)."""
+        return {"out_bytes": len(self._out), "parser_bytes": self.framer.pending,
+                "good_streams": len(self._good_streams)}
+
     def send(self, msg: Any, now: float) -> None:
         """Queue one message as a MAVLink 2 frame."""
         if self.signing is not None:

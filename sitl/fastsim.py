@@ -219,9 +219,9 @@ class FastSim:
         """``warmup``: the vehicles' start-up timeline (default: ``Warmup()``, a short one;
         ``sitl.vehicle.REALISTIC_WARMUP`` for real SITL's)."""
         if getattr(scenario, "personality", "arducopter") != "arducopter":
-            from sitl.scenario import ScenarioError
+            from onboard.config import ConfigError
 
-            raise ScenarioError(scenario.source, "personality", "\"arducopter\" on the fast "
+            raise ConfigError(scenario.source, "personality", "\"arducopter\" on the fast "
                                 "simulator, whose agents fly the pymavlink backend (ArduPilot); "
                                 "a PX4 team flies in real time: mavswarm mission")
         self.scenario = scenario

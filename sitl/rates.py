@@ -62,6 +62,7 @@ from groundstation.service import AgentEntry, GcsConfig, GroundStation
 from groundstation.station_files import StationFiles
 from onboard import spsa
 from onboard.agent import Agent, AlgorithmParams, PeriodTiming, RateMode
+from onboard.config import ConfigError
 from onboard.dataplane import DataParams
 from onboard.signing import passphrase_key
 from onboard.sik_boards import SIK_TX_POWER_LEVELS_DBM
@@ -85,7 +86,7 @@ from sitl.faults import (
     score,
 )
 from sitl.outputs import write_metrics
-from sitl.scenario import Scenario, ScenarioError
+from sitl.scenario import Scenario
 
 _KEYS = {"dest", "demand", "bytes_per_unit", "K", "gap_db", "margin_db", "fit_distance_m",
          "interference", "interference_scale", "min_level_dbm", "on_ground_loss",
@@ -136,7 +137,7 @@ class RatesSetup:
         r = dict(sc.rates)
         unknown = sorted(set(r) - _KEYS)
         if unknown:
-            raise ScenarioError(sc.source, f"rates.{unknown[0]}",
+            raise ConfigError(sc.source, f"rates.{unknown[0]}",
                                 f"not a rates key (expected one of {sorted(_KEYS)})")
         kw: dict[str, Any] = {}
         for key in _KEYS - {"timing"}:
@@ -149,14 +150,14 @@ class RatesSetup:
             t = dict(r["timing"])
             bad = sorted(set(t) - {"flood_s", "plan_s", "move_s", "dwell_s", "pairs"})
             if bad:
-                raise ScenarioError(sc.source, f"rates.timing.{bad[0]}",
+                raise ConfigError(sc.source, f"rates.timing.{bad[0]}",
                                     "one of flood_s, plan_s, move_s, dwell_s, pairs")
             try:
                 kw["timing"] = PeriodTiming(**{"flood_s": 2.0, "plan_s": 3.0, "move_s": 8.0,
                                                "dwell_s": 6.0 if t.get("pairs") else 0.0,
                                                "pairs": 0, **t})
             except (TypeError, ValueError) as e:
-                raise ScenarioError(sc.source, "rates.timing", str(e)) from None
+                raise ConfigError(sc.source, "rates.timing", str(e)) from None
         a = dict(sc.algorithm)
         alg: dict[str, Any] = {}
         if "cost" in a:
@@ -188,8 +189,8 @@ class RatesSetup:
 
     def check(self, sc: Scenario) -> None:
         """Fail before anything flies, naming the key."""
-        def fail(key: str, why: str) -> ScenarioError:
-            return ScenarioError(sc.source, f"rates.{key}", why)
+        def fail(key: str, why: str) -> ConfigError:
+            return ConfigError(sc.source, f"rates.{key}", why)
         ids = {v.id for v in sc.vehicles}
         if self.dest not in ids:
             raise fail("dest", f"no vehicle with id {self.dest}")

@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.config import ConfigError, Reader, read_toml
+from onboard.config import Reader, read_toml
 from onboard.sik_boards import board_levels
 from radio_sim.channel import ChannelModel
 from radio_sim.sik import PRESETS, SikParams
@@ -78,11 +78,6 @@ EVENT_KINDS = ("gaussian_mixture", "uniform")
 CHANNEL_SCENARIO_KEYS = ("shared_band",)
 _TOP_KEYS = {"name", "seed", "periods", "personality", "origin", "workspace", "vehicles",
              "topology", "events", "channel", "radio", "algorithm", "rates"}
-
-
-#: the scenario's errors are the project's one configuration error (sitl.rates and sitl.fastsim
-#: still raise it by this name)
-ScenarioError = ConfigError
 
 
 @dataclass(frozen=True)

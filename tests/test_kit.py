@@ -211,12 +211,12 @@ def _fast_simulators_rate_configs(sc, tmp, monkeypatch, periods):
         agents[spec.id] = cfg = build(sc_, spec, *a, **kw)
         return cfg
 
-    def ground_station(cfg, **kw):
+    def ground_station(cfg, *a, **kw):
         station["cfg"] = cfg
         raise _BuiltError
 
     monkeypatch.setattr(rates, "sim_agent_config", agent_config)
-    monkeypatch.setattr(rates, "GroundStation", ground_station)
+    monkeypatch.setattr(rates, "StationFiles", ground_station)
     with pytest.raises(_BuiltError):
         rates.run_rates(sc, tmp, periods=periods)
     return agents, station["cfg"]

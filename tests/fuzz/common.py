@@ -399,10 +399,11 @@ def parser_len(port: Any) -> int:
 
 
 def port_view(port: MavPort) -> dict[str, int]:
-    """What the rigs read of a MavPort's internals (an agent's port, a station link's), in one
-    place until MavPort offers it publicly: the bytes queued to send (``out_bytes``, drained
-    by every ``outgoing()``) and the signed streams it trusts (``good_streams``)."""
-    return {"out_bytes": len(port._out), "good_streams": len(port._good_streams)}
+    """What the rigs read of a MavPort (an agent's port, a station link's): the bytes queued to
+    send (``out_bytes``, drained by every ``outgoing()``) and the signed streams it trusts
+    (``good_streams``)."""
+    sizes = port.sizes()
+    return {"out_bytes": sizes["out_bytes"], "good_streams": sizes["good_streams"]}
 
 
 def parse_all(rx: Any, data: bytes) -> list[Any]:
