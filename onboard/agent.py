@@ -38,20 +38,6 @@ and in rate mode the plan phase.
 What a period's update becomes is the strategy's (``onboard.rate_mode``): flown by the agent
 itself, or in rate mode (``AgentConfig.rates``) reported to the ground station, whose plan is
 flown instead.
-
-Arrival: a dwell measures only where the vehicle has arrived, never en route.  Its settling
-(the filters' reset, after which ``FilterParams.settle_s`` of readings are ignored) starts
-when the vehicle is within ``ARRIVAL_TOLERANCE_M`` of the setpoint and slower than
-``ARRIVAL_SPEED_MPS`` (the speed from its positions, ``SPEED_WINDOW_S`` apart): at the dwell's
-start if the move took less than ``move_s``, later if it took more (``moves_slow``).  A
-vehicle that has not arrived when the rest of the dwell could no longer give
-``MIN_DWELL_READINGS`` reports after the settle (at ``radio_heartbeat_hz``) has its dwell's
-measurement dropped: the event ``move late``, ``moves_late`` counted, and that perturbation
-pair gives no estimate this period (``PeriodRecord.late``).  The update then averages the other
-pairs' estimates, or has no connectivity step; the coverage step is taken as ever, and the
-guard treats a link measured in no pair as unmeasured.  A fixed node has always arrived.  (A
-neighbour's own late arrival is not known here: its link's readings in this agent's dwell may
-still include its last metre.)
 """
 
 from __future__ import annotations
@@ -95,6 +81,14 @@ from onboard.floodmin import FloodminState
 from onboard.geo import geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import FrameSink, MavPort, worth_logging
 from onboard.period import PeriodSchedule, split_phase
+from onboard.period_clock import PeriodClock
+from onboard.perturbation import (
+    ARRIVAL_SPEED_MPS,
+    ARRIVAL_TOLERANCE_M,
+    MIN_DWELL_READINGS,
+    Arrival,
+    Perturbations,
+)
 from onboard.protocol import (
     AGENT_COMPID,
     AGENT_STATES,
@@ -127,31 +121,15 @@ _TRANSITIONS: dict[str, set[str]] = {
     "link_lost": {"ready", "pilot", "no_autopilot", "stopped"},
     "stopped": set(),
 }
-__all__ = ["AUTOPILOT", "EVENTS", "GROUND_LOSS_MODES", "GUARD_MARGIN_DB", "GUIDED", "STATES",
-           "STREAMS", "Agent", "AgentConfig", "AlgorithmParams", "PeriodRecord", "PeriodTiming",
-           "RateMode"]
+__all__ = ["ARRIVAL_SPEED_MPS", "ARRIVAL_TOLERANCE_M", "AUTOPILOT", "EVENTS", "GROUND_LOSS_MODES",
+           "GUARD_MARGIN_DB", "GUIDED", "MIN_DWELL_READINGS", "STATES", "STREAMS", "Agent",
+           "AgentConfig", "AlgorithmParams", "PeriodRecord", "PeriodTiming", "RateMode"]
 
 #: Events are kept for at most this many periods ahead, and at most this many in all.
 EVENT_HORIZON = 8
 MAX_EVENTS = 64
 #: At the start point: the height above home within this of ``altitude_m`` (m).
 ALTITUDE_TOLERANCE_M = 0.5
-#: A change of the autopilot clock's offset larger than this needs a second reading.
-CLOCK_JUMP_S = 5.0
-#: Arrival at a dwell's setpoint (module docstring): within this distance, m.  The settle time
-#: that follows (2 s) covers the last metre of a braking copter, and 1 m is small beside the
-#: perturbations (2-5 m, sqrt(2) eps from x).
-ARRIVAL_TOLERANCE_M = 1.0
-#: ... and slower than this, m/s (horizontal): braking, no longer passing through.
-ARRIVAL_SPEED_MPS = 0.5
-#: The speed is taken over positions at least this far apart (s): GLOBAL_POSITION_INT comes
-#: at 4 Hz and is quantised to ~1 cm, so one interval alone would be noisy.
-SPEED_WINDOW_S = 0.4
-#: Positions older than this say nothing about arrival (s): no arrival without telemetry.
-POSITION_STALE_S = 2.0
-#: Reports a dwell must still have time for after its settle (1 s at the dwell's 4 Hz): a
-#: later arrival drops the dwell's measurement.
-MIN_DWELL_READINGS = 4
 
 #: On a radio port the agent reads only the radio's reports, neighbours' positions and TUNNEL
 #: payloads: neighbours' heartbeats are framed and logged but not decoded, and the legacy
@@ -205,7 +183,7 @@ class Agent:
             [[-1e4, -1e4], [1e4, -1e4], [1e4, 1e4], [-1e4, 1e4]])
         self.safety = SafetyFilter(ws, cfg.max_step_m, cfg.min_separation_m)
         self.position: np.ndarray | None = None     # east, north (true, from telemetry)
-        self._track: list[tuple[float, float, float]] = []   # recent (now, east, north)
+        self.arrival = Arrival()   # recent positions, a dwell's arrival (onboard.perturbation)
         self.rel_alt: float | None = None
         self.x: np.ndarray | None = None             # the iterate x_i^k
         self.neighbour_pos: dict[int, np.ndarray] = {}
@@ -219,18 +197,14 @@ class Agent:
         self._airborne_since: tuple[int, float] | None = None   # (reports, now) when first so
         self._at_start = 0                            # position reports in a row at the start
         self._n_positions = 0
-        self.unix_offset: float | None = None        # shared clock = now + offset
         self.last_hb = -math.inf
         self.last_good_pos: dict[str, np.ndarray] = {}
         self.retreat_to: np.ndarray | None = None
         # the period schedule: which period and phase (onboard.period)
-        self.schedule = PeriodSchedule(cfg.timing, cfg.mission_start_unix,
-                                       cfg.algorithm.floodmin_rounds,
-                                       cfg.algorithm.floodmin_copies)
-        self._delta = np.zeros(2)
-        self._eps = 0.0
-        self._h1: dict[str, tuple[float | None, float | None]] = {}
-        self.flood = FloodminState(cfg.id, cfg.radios, cfg.algorithm)
+        self.schedule = PeriodSchedule(cfg)
+        # the period's perturbation pairs and what they measured (onboard.perturbation)
+        self.pairs = Perturbations(cfg)
+        self.flood = FloodminState(cfg)
         # neighbour liveness: when each radio's neighbour was last heard (any accepted frame
         # of its own, not its radio's reports), and the silent ones; the robots no Floodmin
         # has heard of for a while (the same set as the Floodmin state's)
@@ -245,10 +219,8 @@ class Agent:
                          "foreign_source": 0, "not_for_us": 0, "bad_position": 0,
                          "event_out_of_range": 0, "clock_jumps": 0, "neighbour_silent": 0,
                          "presumed_lost": 0, "moves_slow": 0, "moves_late": 0}
-        self.sync = ClockSync(cfg.id, cfg.clock, cfg.radios)
-        self.counters.update(self.sync.counters)
-        self.sync.counters = self.counters   # one set of counters in the agent's records
-        self._sync_since: float | None = None   # raw time the clock exchange began
+        # the period clock: the time source's offset, corrected over the radio links
+        self.clock = PeriodClock(cfg, self.counters)
         # what the update becomes: flown, or in rate mode the station's (onboard.rate_mode)
         self.strategy = strategy_for(self)
         self.data: DataPlane | None = self.strategy.data
@@ -257,7 +229,7 @@ class Agent:
                 raise ValueError(f"agent {cfg.id}: a fixed node needs its position (start)")
             self.x = np.asarray(cfg.start, dtype=float)
             self.position = self.x.copy()
-            self.unix_offset = epoch_s
+            self.clock.offset = epoch_s
             self.state = "ready"
 
     # -- helpers ------------------------------------------------------------------------------
@@ -287,13 +259,24 @@ class Agent:
         self._event(now, f"state {self.state} -> {state}", why)
         self.state = state
 
+    @property
+    def unix_offset(self) -> float | None:
+        """The time source's Unix time less the runtime's (None until the autopilot told it)."""
+        return self.clock.offset
+
+    @unix_offset.setter
+    def unix_offset(self, off: float | None) -> None:
+        self.clock.offset = off
+
+    @property
+    def sync(self) -> ClockSync:
+        """The period clock's exchange with the neighbours (``onboard.timesync``)."""
+        return self.clock.sync
+
     def shared_time(self, now: float) -> float | None:
         """Unix time on the shared clock, once the autopilot has told it: the time source's
-        (``unix_offset``) corrected to the swarm's reference (``onboard.timesync``)."""
-        if self.unix_offset is None:
-            return None
-        raw = now + self.unix_offset
-        return raw + self.sync.correction(raw)
+        (``unix_offset``) corrected to the swarm's reference (``onboard.period_clock``)."""
+        return self.clock.time(now)
 
     def _signing(self, port: str, link_id: int) -> Signing | None:
         """Each port signs with its own link id; radio ports also take the radio's reports."""
@@ -368,32 +351,15 @@ class Agent:
             self.position = np.array([ev.east, ev.north])
             self.rel_alt = ev.rel_alt
             self._n_positions += 1
-            tr = self._track
-            tr.append((now, ev.east, ev.north))
-            while len(tr) > 2 and now - tr[1][0] > POSITION_STALE_S + SPEED_WINDOW_S:
-                del tr[0]
+            self.arrival.position(now, ev.east, ev.north)
             self._arrival(now)
             if self.state == "to_start":
                 self._now = max(self._now, now)
                 self._check_start()
         elif isinstance(ev, Clock):
-            off = ev.unix_s - now
-            if self.unix_offset is not None and abs(off - self.unix_offset) > CLOCK_JUMP_S:
-                # One absurd SYSTEM_TIME must not move the period clock: a jump is taken only
-                # when the next reading confirms it.
-                self.counters["clock_jumps"] += 1
-                if self._clock_candidate is None or \
-                        abs(off - self._clock_candidate) > CLOCK_JUMP_S:
-                    self._clock_candidate = off
-                    log.warning("agent %d: autopilot clock jumped by %.1f s: waiting for the "
-                                "next SYSTEM_TIME to confirm", self.cfg.id,
-                                off - self.unix_offset)
-                    return
-                self._event(now, "clock jump", f"{off - self.unix_offset:+.1f} s")
-                self.unix_offset = off
-                self.sync.reset(now + off)   # the exchanges so far measured the old clock
-            self._clock_candidate = None
-            self.unix_offset = off
+            jump = self.clock.source(now, ev.unix_s)
+            if jump is not None:
+                self._event(now, "clock jump", jump)
         elif isinstance(ev, Landed):
             self.landed_state = ev.state
             self._landed_reports += 1
@@ -410,7 +376,6 @@ class Agent:
                      ev.result)
 
     _bringup_started = False
-    _clock_candidate: float | None = None
 
     def _start_bringup(self, now: float) -> None:
         self._bringup_started = True
@@ -447,8 +412,8 @@ class Agent:
                 self.neighbour_pos[nb] = np.array([e, n])
         elif kind == "TUNNEL":
             self._tunnel(m, now, port)
-        elif kind == "TIMESYNC" and self.unix_offset is not None:
-            reply = self.sync.timesync(port, int(m.tc1), int(m.ts1), now + self.unix_offset)
+        elif kind == "TIMESYNC" and (raw := self.clock.raw(now)) is not None:
+            reply = self.sync.timesync(port, int(m.tc1), int(m.ts1), raw)
             if reply is not None:
                 self.ports[port].send(reply, now)
 
@@ -486,8 +451,8 @@ class Agent:
                 and p.sender == self.cfg.radios[port]:
             self.flood.receive(port, p)
         elif isinstance(p, ClockInfo) and port in self.cfg.radios:
-            if self.unix_offset is not None:
-                self.sync.clock_announced(port, p, now + self.unix_offset)
+            if (raw := self.clock.raw(now)) is not None:
+                self.sync.clock_announced(port, p, raw)
         elif isinstance(p, (Data, DataAck)) and port in self.cfg.radios:
             self.strategy.on_data(port, p, now)
         elif isinstance(p, Plan) and port == EVENTS:
@@ -500,16 +465,7 @@ class Agent:
         """Neighbours the connectivity guard holds this period: the guard is on, the link's
         level over this period's dwells is below the guard level or was never measured, and
         the neighbour's position is known."""
-        alg = self.cfg.algorithm
-        if not alg.guard or self.cfg.fixed:
-            return []
-        level = alg.guard_level_db
-        weak = []
-        for nb, levels in self._levels.items():
-            got = [v for v in levels if v is not None and math.isfinite(v)]
-            if (not got or float(np.mean(got)) < level) and nb in self.neighbour_pos:
-                weak.append(nb)
-        return sorted(weak)
+        return [] if self.cfg.fixed else self.pairs.weak(self.neighbour_pos)
 
     def _move_to(self, now: float, desired: np.ndarray, guard: Sequence[int] = ()) -> Any:
         """The new iterate: ``desired`` through the safety filter, recorded and commanded;
@@ -546,10 +502,9 @@ class Agent:
             return self._now   # a reply queued while handling input (e.g. the next command)
         t = min(self._next_radio_hb, self.autopilot.deadline(), self._next_setpoint,
                 self._phase_deadline, self.strategy.deadline())
-        if self.unix_offset is not None:
-            t = min(t, self.sync.deadline() - self.unix_offset)
-        if self._dwell == "wait" and self._dwelling():
-            t = min(t, self._arrive_by)   # to drop the dwell even if no position comes
+        t = min(t, self.clock.deadline())
+        if self.arrival.state == "wait" and self._dwelling():
+            t = min(t, self.arrival.by)   # to drop the dwell even if no position comes
         return min(t, self.last_hb + self.cfg.heartbeat_timeout_s
                    if self.last_hb > -math.inf else math.inf)
 
@@ -597,37 +552,18 @@ class Agent:
         return {n: d for n, p in self.ports.items() if (d := p.take())}
 
     def _clock_exchange(self, now: float) -> None:
-        """The period clock's exchange with the neighbours (``onboard.timesync``)."""
-        if self.unix_offset is None or not self.sync.enabled:
-            return
-        raw = now + self.unix_offset
-        if self._sync_since is None:
-            self._sync_since = raw
-        for port, msgs in self.sync.requests(raw).items():
-            for m in msgs:
-                self.ports[port].send(m, now)
-        step = self.sync.update(raw, may_step=self.state != "period")
-        if step is not None:
-            self._event(now, "clock stepped", f"{step:+.3f} s to follow {self._clock_parent()}")
-        elif self.sync.step_wanted:
-            err = self.sync.error(raw)
-            self._go(now, "ready", f"period {self.schedule.k} cut short: the period clock is "
-                     f"{err:+.2f} s off {self._clock_parent()}'s")
+        """The period clock's exchange with the neighbours (``onboard.period_clock``)."""
+        sends, stepped, cut = self.clock.exchange(now, may_step=self.state != "period")
+        for port, m in sends:
+            self.ports[port].send(m, now)
+        if stepped is not None:
+            self._event(now, "clock stepped", stepped)
+        elif cut is not None:
+            self._go(now, "ready", f"period {self.schedule.k} cut short: {cut}")
 
     def clock_status(self, now: float) -> dict[str, Any]:
         """The period clock's state for status views: whom it follows and how far off."""
-        s = self.sync
-        raw = None if self.unix_offset is None else now + self.unix_offset
-        err = None if raw is None else s.error(raw)
-        return {"reference": self.cfg.clock.reference, "stratum": s.stratum,
-                "parent": None if s.parent is None else self.cfg.radios[s.parent],
-                "correction_s": None if raw is None else round(s.correction(raw), 4),
-                "error_s": None if err is None else round(err, 4), "synced": s.synced}
-
-    def _clock_parent(self) -> str:
-        p = self.sync.parent
-        return "no one" if p is None else f"node {self.cfg.radios[p]} (stratum " \
-            f"{self.sync.stratum - 1})"
+        return self.clock.status(now)
 
     def _radio_chatter(self, now: float) -> None:
         if now < self._next_radio_hb:
@@ -661,51 +597,37 @@ class Agent:
 
     def _measuring(self) -> bool:
         """In a dwell, arrived: the filters take the readings (after their settle)."""
-        return self._dwell == "settle" and self._dwelling()
-
-    # A dwell's arrival: "" (not in a dwell), "wait" (not arrived yet), "settle" (arrived, the
-    # filters reset then), "late" (not arrived in time: the dwell's measurement is dropped).
-    _dwell = ""
-    _dwell_t0 = 0.0
-    _arrive_by = math.inf
+        return self.arrival.state == "settle" and self._dwelling()
 
     def speed(self, now: float) -> float | None:
         """Horizontal speed (m/s) from the vehicle's recent positions (None: unknown)."""
-        tr = self._track
-        if len(tr) < 2 or now - tr[-1][0] > POSITION_STALE_S:
-            return None
-        t1, e1, n1 = tr[-1]
-        for t0, e0, n0 in reversed(tr):
-            if t1 - t0 >= SPEED_WINDOW_S:
-                return math.hypot(e1 - e0, n1 - n0) / (t1 - t0)
-        return None
+        return self.arrival.speed(now)
 
     def _arrived(self, now: float) -> tuple[bool, float | None, float | None]:
-        """Whether the vehicle is at its setpoint (module docstring); its distance and speed."""
+        """Whether the vehicle is at its setpoint (``onboard.perturbation``, Arrival); its
+        distance and speed."""
         if self.cfg.fixed:
             return True, 0.0, 0.0
         if self.position is None or self._setpoint is None:
             return False, None, None
-        d = float(np.linalg.norm(self.position - self._setpoint))
-        v = self.speed(now)
-        ok = v is not None and d <= ARRIVAL_TOLERANCE_M and v < ARRIVAL_SPEED_MPS
-        return ok, d, v
+        return self.arrival.at(now, self.position, self._setpoint)
 
     def _arrival(self, now: float) -> None:
         """While a dwell waits: start its settling on arrival, or drop it once too late."""
-        if self._dwell != "wait" or not self._dwelling():
+        arr = self.arrival
+        if arr.state != "wait" or not self._dwelling():
             return
         ok, d, v = self._arrived(now)
         if ok:
             for link in self.links.values():
                 link.reset(now)
-            self._dwell = "settle"
-            if now > self._dwell_t0 + 1e-6:
+            arr.state = "settle"
+            if now > arr.t0 + 1e-6:
                 self.counters["moves_slow"] += 1
-        elif now >= self._arrive_by - 1e-9:
-            self._dwell = "late"
+        elif now >= arr.by - 1e-9:
+            arr.state = "late"
             _, pair = split_phase(self.schedule.phase)
-            self._late.add(pair)
+            self.pairs.late.add(pair)
             self.counters["moves_late"] += 1
             where = "no position" if d is None else \
                 f"{d:.1f} m from the setpoint at " + ("?" if v is None else f"{v:.1f}") + " m/s"
@@ -802,7 +724,7 @@ class Agent:
         if self.state == "ready":
             if not sch.may_join(k, into):
                 return   # the mission has begun; join at a new period's start, never halfway
-            if not self._clock_ready(now + self.unix_offset):
+            if not self._clock_ready(now):
                 return
             self._go(now, "period", f"period {k}")
             self._begin_period(now, k)
@@ -819,35 +741,18 @@ class Agent:
         if sch.phase == "flood":
             self._flood_round(now, into)
 
-    def _clock_ready(self, raw: float) -> bool:
-        """A robot runs periods on the swarm's clock: before its first, it waits until it
-        follows the reference (or ``sync_wait_s``, then goes on its own time source)."""
-        if self.sync.synced:
-            return True
-        if self._sync_since is not None and raw - self._sync_since > self.cfg.clock.sync_wait_s:
-            if not self._sync_gave_up:
-                self._sync_gave_up = True
-                self._event(self._now, "clock unsynchronised", f"no path to reference "
-                            f"{self.cfg.clock.reference} in {self.cfg.clock.sync_wait_s:g} s: "
-                            "periods on the own time source")
-            return True
-        return False
-
-    _sync_gave_up = False
+    def _clock_ready(self, now: float) -> bool:
+        """Whether the period clock follows the reference, or has waited long enough."""
+        ok, gave_up = self.clock.ready(now)
+        if gave_up is not None:
+            self._event(self._now, "clock unsynchronised", gave_up)
+        return ok
 
     def _begin_period(self, now: float, k: int) -> None:
         self.strategy.begin_period(now)
         self.schedule.begin(k)
-        alg = self.cfg.algorithm
-        # One Delta per perturbation pair (the first drawn as with a single pair).
-        self._deltas = [spsa.perturbation(self.rng) for _ in range(self.cfg.timing.pairs)]
-        self._delta = self._deltas[0] if self._deltas else np.zeros(2)
-        self._u2s: list[np.ndarray] = []
-        self._late: set[int] = set()    # pairs (0-based) with a dwell dropped as late
-        self._dwell = ""
-        self._levels: dict[int, list[float | None]] = {}
-        self._link_log: dict[int, dict[str, float | None]] = {}
-        self._eps = alg.eps(k)
+        self.pairs.begin(k, self.rng)
+        self.arrival.state = ""
         z = self.event_z.get(k)
         # A fixed node relays Floodmin but is never a candidate for i*.
         d = float(np.linalg.norm(z - self.x)) if z is not None and not self.cfg.fixed \
@@ -872,20 +777,15 @@ class Agent:
 
     def _enter_phase(self, now: float, phase: str) -> None:
         kind, pair = split_phase(phase)
-        x, eps = self.x, self._eps
+        x = self.x
         here = self.position if self.position is not None else x
-        if kind == "move1":
-            self._delta = self._deltas[pair]
-            self._setpoint_to(now, self.safety.filter(x - eps * self._delta, here).x)
-        elif kind == "move2":
-            self._setpoint_to(now, self.safety.filter(x + eps * self._delta, here).x)
+        if kind in ("move1", "move2"):
+            self._setpoint_to(now, self.safety.filter(self.pairs.target(kind, pair, x), here).x)
         elif kind in ("dwell1", "dwell2"):
             # the settling starts on arrival (_arrival), at once if the vehicle is there
             _, into = self.schedule.locate(self.shared_time(now))
-            end = self.schedule.end_of(phase)
-            self._dwell, self._dwell_t0 = "wait", now
-            self._arrive_by = now + (end - into) - self.cfg.filter.settle_s \
-                - MIN_DWELL_READINGS / self.cfg.radio_heartbeat_hz
+            self.arrival.start(now, self.schedule.end_of(phase) - into, self.cfg.filter.settle_s,
+                               self.cfg.radio_heartbeat_hz)
             self._next_radio_hb = min(self._next_radio_hb, now)   # fast reports from now
             self._arrival(now)
         elif kind == "plan":
@@ -901,13 +801,13 @@ class Agent:
             if not self.flood.certified():
                 self.flood.complete = False
         elif kind == "dwell1":
-            self._h1 = self._dwell_gains()
+            self.pairs.h1 = self._dwell_gains()
         elif kind == "dwell2":
             h2 = self._dwell_gains()
-            if pair not in self._late:
+            if pair not in self.pairs.late:
                 self._pair_estimate(h2, pair == 0)
             elif pair == 0:
-                self._log_links(h2)   # what was measured, None where a dwell was dropped
+                self.pairs.log_links(h2)   # what was measured, None where a dwell was dropped
             if pair == self.cfg.timing.pairs - 1:
                 self._update(now)
         elif kind == "plan":
@@ -915,46 +815,20 @@ class Agent:
 
     def _dwell_gains(self) -> dict[str, tuple[float | None, float | None]]:
         """The ending dwell's snapshot of each link (None both ways if it was dropped)."""
-        late = self._dwell != "settle"
-        self._dwell = ""
-        return {p: (None, None) if late else self._snapshot(link)
-                for p, link in self.links.items()}
-
-    def _log_links(self, h2: dict[str, tuple[float | None, float | None]]) -> None:
-        for port, (h2_out, h2_in) in h2.items():
-            h1_out, h1_in = self._h1.get(port, (None, None))
-            self._link_log[self.cfg.radios[port]] = {"h1_out": h1_out, "h2_out": h2_out,
-                                                     "h1_in": h1_in, "h2_in": h2_in}
-
-    @staticmethod
-    def _snapshot(link: LinkGains) -> tuple[float | None, float | None]:
-        e_out, e_in = link.h_out.estimate, link.h_in.estimate
-        return (e_out[0] if e_out else None, e_in[0] if e_in else None)
+        return self.pairs.gains(self.links, self.arrival.end())
 
     def _pair_estimate(self, h2: dict[str, tuple[float | None, float | None]],
                        log_links: bool) -> None:
         """(16)-(18) from one perturbation pair's two dwells."""
-        alg = self.cfg.algorithm
-        meas = []
-        for port, (h2_out, h2_in) in h2.items():
-            h1_out, h1_in = self._h1.get(port, (None, None))
-            meas.append(spsa.LinkMeasurement(h1_out, h2_out, h1_in, h2_in))
-            self._levels.setdefault(self.cfg.radios[port], []).append(meas[-1].level())
-        if log_links:
-            self._log_links(h2)
-        self._u2s.append(spsa.connectivity_step(meas, self._eps, self._delta,
-                                                alg.gamma(self.schedule.k), alg.kappa_1, alg.h_1,
-                                                alg.penalty, alg.softness_db))
+        self.pairs.estimate(self.schedule.k, h2, log_links)
 
     def _update(self, now: float) -> None:
         alg = self.cfg.algorithm
         k, x = self.schedule.k, self.x
         gamma = alg.gamma(k)
-        link_log = self._link_log
-        # The pairs' estimates averaged: same expectation, variance over the number of pairs
-        # (a pair dropped as late has none: the others' mean, or no connectivity step).
-        u2 = np.mean(self._u2s, axis=0) if self._u2s else np.zeros(2)
-        late = sorted(p + 1 for p in self._late)
+        link_log = self.pairs.link_log
+        u2 = self.pairs.u2()
+        late = self.pairs.late_pairs()
         z = self.event_z.get(k)
         i_star = self.flood.best[1] if self.flood.complete else None
         u1 = np.zeros(2)

@@ -23,24 +23,23 @@ none.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Set
+from collections.abc import Set
 
-from onboard.agent_config import AlgorithmParams
+from onboard.agent_config import AgentConfig
 from onboard.protocol import Floodmin
 
 __all__ = ["FloodminState"]
 
 
 class FloodminState:
-    """One agent's Floodmin: the messages of the period, its best, reach and ids so far."""
+    """One agent's Floodmin: the messages of the period, its best, reach and ids so far (the
+    agent's configuration, ``cfg``, read as it is when asked)."""
 
-    def __init__(self, own_id: int, radios: Mapping[str, int], alg: AlgorithmParams) -> None:
-        self.id = own_id
-        self.radios = radios    # radio port -> neighbour id
-        self.alg = alg
+    def __init__(self, cfg: AgentConfig) -> None:
+        self.cfg = cfg
         #: round -> radio port -> the neighbour's message
         self.messages: dict[int, dict[str, Floodmin]] = {}
-        self.best: tuple[float, int] = (math.inf, own_id)
+        self.best: tuple[float, int] = (math.inf, cfg.id)
         self.complete = True
         self.reach = 0
         self.known: set[int] = set()
@@ -63,12 +62,12 @@ class FloodminState:
                          if (kept := {p: m for p, m in got.items() if m.period == k % 2**32})}
         self._round_sent = -1
         self._copy_sent = -1
-        self.best = (dist, self.id)
+        self.best = (dist, self.cfg.id)
         self.complete = has_event
         # hops around this robot its best is known to cover (no radio links: all of them),
         # and the ids it has folded in
-        self.reach = 0 if self.radios else 255
-        self.known = {self.id}
+        self.reach = 0 if self.cfg.radios else 255
+        self.known = {self.cfg.id}
 
     def due(self, k: int, r: int, c: int, silent: Set[int]) -> Floodmin | None:
         """The message to send for round ``r``'s copy ``c``, unless it went already."""
@@ -79,16 +78,17 @@ class FloodminState:
             self.fold(k, silent)
         self._round_sent, self._copy_sent = r, c
         d, best_id = self.best
-        return Floodmin(k % 2**32, r, best_id, self.id, d if math.isfinite(d) else 3.0e38,
+        return Floodmin(k % 2**32, r, best_id, self.cfg.id, d if math.isfinite(d) else 3.0e38,
                         self.reach, frozenset(self.known))
 
     def fold(self, k: int, silent: Set[int]) -> None:
         """Fold in every neighbour message of period ``k`` so far (a late or early one is as
         good as any: only its ``reach`` says what it covers)."""
         k = k % 2**32
+        radios = self.cfg.radios
         reach = []
-        for port in self.radios:
-            if self.radios[port] in silent:
+        for port in radios:
+            if radios[port] in silent:
                 continue   # a silent neighbour is no path: its deficit is not ours
             ms = [got[port] for got in self.messages.values()
                   if port in got and got[port].period == k]
@@ -102,7 +102,7 @@ class FloodminState:
     def note_seen(self, k: int) -> list[tuple[str, str]]:
         """After a flood: which robots' ids came, and which are presumed lost (none of their
         ids reached this agent for ``floodmin_lost_periods`` periods); the events to log."""
-        alg, out = self.alg, []
+        alg, out = self.cfg.algorithm, []
         if self._first_k is None:
             self._first_k = k
         for i in self.known:
@@ -124,7 +124,7 @@ class FloodminState:
         """Whether this period's best is the team's: its folded-in ids cover the team (less
         the robots presumed lost), or its reach covers the topology's diameter (either alone
         is sound, the first as far as the presumption is right)."""
-        alg = self.alg
+        alg = self.cfg.algorithm
         if alg.floodmin_team is not None and self.known.issuperset(
                 set(alg.floodmin_team) - self.presumed_lost):
             return True

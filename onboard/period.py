@@ -22,17 +22,7 @@ fresh ``Delta`` each (``move1#2`` ...), and the update uses the mean of the ``m`
 A period normally runs into the next from its ``move3``; one that ends in any other phase (the
 shared clock moved, say) is cut short, and the agent joins a later period at its start.
 
-The period clock: every agent runs its periods on its shared clock, its time source
-(``SYSTEM_TIME``'s Unix time; a fixed node's host clock) corrected to follow one reference
-node's over the radio links (``onboard.timesync``: ``TIMESYNC`` exchanges, NTP's strata;
-``AgentConfig.clock``).  A robot joins its first period only once it follows the reference (or
-after ``sync_wait_s``, then on its own time source, logged); a correction beyond ``step_s`` and
-the sample's uncertainty is stepped outside a period, and one that comes up during a period
-cuts that period short (state ``ready``, the next period joined on the corrected clock);
-smaller ones are slewed.  What is left between neighbours is half the difference of their
-link's delays in the two directions (tens of ms on SiK).  Measured in the fast simulator (fig3,
-22 periods, robots' clocks 2 s ahead and 2 s behind, drifting +-50 ppm): Floodmin complete in
-100% of agent-periods (``tests/test_faults.py``, ``bench/faults.py``).
+The period clock the schedule runs on is ``onboard.period_clock``'s.
 
 Without the exchange (no ``[clock] reference``, e.g. every vehicle on GPS time), a
 neighbour's message for round ``r`` must arrive before the receiver folds round ``r`` in, at
@@ -48,10 +38,11 @@ at 0.6 s and 82% at 1.0 s.  Beyond the tolerance only coverage steps are lost; t
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterator
 
-from onboard.agent_config import PeriodTiming
+from onboard.agent_config import AgentConfig
 
 __all__ = ["FLOOD_COPY_GAP", "PeriodSchedule", "split_phase"]
 
@@ -70,31 +61,36 @@ class PeriodSchedule:
     """The period ``k`` the agent is in and its phase, on the shared clock's Unix time.
 
     It knows the schedule only; what a phase does is the agent's (``advance`` says which
-    phases to leave and enter, in order).
+    phases to leave and enter, in order).  It reads the agent's configuration (``cfg``) as
+    it is when asked, the phases' table when first asked.
     """
 
-    def __init__(self, timing: PeriodTiming, mission_start_unix: float, floodmin_rounds: int,
-                 floodmin_copies: int) -> None:
-        self.timing = timing
-        self.mission_start_unix = mission_start_unix
-        self.rounds = floodmin_rounds
-        self.copies = floodmin_copies
+    def __init__(self, cfg: AgentConfig) -> None:
+        self.cfg = cfg
         self.k = -1          # the period the agent is in (-1 before the first)
         self.phase = ""      # its phase ("" between a period's start and its first phase)
-        self.phases = timing.phases()
-        # Phase boundaries and Floodmin round (and copy) starts within a period, sorted: the
-        # times the agent must wake up at.
-        step = timing.flood_s / floodmin_rounds
-        edges = {s for _, s, _ in self.phases} | {timing.period_s}
-        edges |= {(r + c * FLOOD_COPY_GAP) * step for r in range(floodmin_rounds)
-                  for c in range(floodmin_copies)}
-        self.edges = sorted(edges)
+
+    @functools.cached_property
+    def phases(self) -> list[tuple[str, float, float]]:
+        """(name, start, end) of each phase (``PeriodTiming.phases``)."""
+        return self.cfg.timing.phases()
+
+    @functools.cached_property
+    def edges(self) -> list[float]:
+        """Phase boundaries and Floodmin round (and copy) starts within a period, sorted: the
+        times the agent must wake up at."""
+        tm, rounds = self.cfg.timing, self.cfg.algorithm.floodmin_rounds
+        edges = {s for _, s, _ in self.phases} | {tm.period_s}
+        step = tm.flood_s / rounds
+        copies = self.cfg.algorithm.floodmin_copies
+        edges |= {(r + c * FLOOD_COPY_GAP) * step for r in range(rounds) for c in range(copies)}
+        return sorted(edges)
 
     def locate(self, unix: float) -> tuple[int, float]:
         """The period a shared-clock time falls in, and how far into it (s)."""
-        p = self.timing.period_s
-        k = math.floor((unix - self.mission_start_unix) / p)
-        return k, unix - (self.mission_start_unix + k * p)
+        p = self.cfg.timing.period_s
+        k = math.floor((unix - self.cfg.mission_start_unix) / p)
+        return k, unix - (self.cfg.mission_start_unix + k * p)
 
     def phase_at(self, into: float) -> str:
         """The phase ``into`` seconds into a period."""
@@ -109,18 +105,20 @@ class PeriodSchedule:
         for edge in self.edges:
             if edge > into + 1e-9:
                 return edge - into
-        return self.timing.period_s - into
+        return self.cfg.timing.period_s - into
 
     def flood_slot(self, into: float) -> tuple[int, int]:
         """The Floodmin round and the copy within it due ``into`` seconds into the flood."""
-        step = self.timing.flood_s / self.rounds
-        r = min(int(into / step), self.rounds - 1)
-        c = min(int((into - r * step) / (FLOOD_COPY_GAP * step) + 1e-9), self.copies - 1)
+        alg = self.cfg.algorithm
+        rounds = alg.floodmin_rounds
+        step = self.cfg.timing.flood_s / rounds
+        r = min(int(into / step), rounds - 1)
+        c = min(int((into - r * step) / (FLOOD_COPY_GAP * step) + 1e-9), alg.floodmin_copies - 1)
         return r, c
 
     def may_join(self, k: int, into: float) -> bool:
         """Whether a period the agent is not yet in may be joined: a new one, at its start."""
-        return not (k < 0 or k <= self.k or into > self.timing.flood_s * 0.5)
+        return not (k < 0 or k <= self.k or into > self.cfg.timing.flood_s * 0.5)
 
     def begin(self, k: int) -> None:
         """Period ``k`` begins (before its first phase)."""

@@ -115,7 +115,6 @@ class RatePlans(UpdateStrategy):
         super().__init__(agent)
         cfg = agent.cfg
         rm: RateMode = cfg.rates
-        self.rm = rm
         if cfg.timing.plan_s <= 0:
             raise ValueError(f"agent {cfg.id}: rate mode needs a plan phase "
                              "(timing.plan_s > 0)")
@@ -139,6 +138,11 @@ class RatePlans(UpdateStrategy):
         self._next_ground_hb = 0.0
         self._plans_missed = 0
         self._sending = False
+
+    @property
+    def rm(self) -> RateMode:
+        """The agent's rate mode configuration (as it is now)."""
+        return self.agent.cfg.rates
 
     # -- the period ---------------------------------------------------------------------------
     def conclude(self, now: float, record: PeriodRecord, desired: np.ndarray) -> None:

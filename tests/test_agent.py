@@ -103,7 +103,7 @@ def test_two_perturbation_pairs_average_their_estimates():
 
     def spy(self, h2, log_links):
         orig(self, h2, log_links)
-        seen.append((self.cfg.id, self.period, self._delta.copy(), self._u2s[-1].copy()))
+        seen.append((self.cfg.id, self.period, self.pairs.delta.copy(), self.pairs.u2s[-1].copy()))
 
     Agent._pair_estimate = spy
     try:
@@ -405,7 +405,7 @@ def test_the_guard_holds_weak_unmeasured_links_and_only_with_a_known_neighbour()
                        4: np.array([100.0, 100.0])}
     # 2: 16.5 dB over two pairs (weak); 3: never measured; 4: 18 dB (at the level, not below);
     # 5: weak, position unknown
-    a._levels = {2: [16.0, 17.0], 3: [None, None], 4: [18.0], 5: [10.0]}
+    a.pairs.levels = {2: [16.0, 17.0], 3: [None, None], 4: [18.0], 5: [10.0]}
     assert a._weak_links() == [2, 3]
     # Desired: 10 m east and north; the guard allows no move away from 2 (west) or 3 (south).
     res = a._move_to(0.0, np.array([10.0, 10.0]), a._weak_links())

@@ -254,7 +254,7 @@ def test_a_late_pair_leaves_the_update_to_the_other_pairs(monkeypatch):
 
     def spy(self, h2, log_links):
         orig(self, h2, log_links)
-        seen.append((self.cfg.id, self.period, self._u2s[-1].copy()))
+        seen.append((self.cfg.id, self.period, self.pairs.u2s[-1].copy()))
 
     monkeypatch.setattr(Agent, "_pair_estimate", spy)
     periods = 2
