@@ -9,39 +9,26 @@ vehicle sits behind ``onboard.autopilot.Autopilot``: by default the pymavlink ba
 ``"autopilot"`` port; with the MAVSDK backend there is no such port, and the runtime hands the
 core the backend's events through :meth:`Agent.on_vehicle`.
 
-Top-level states (``STATES``), each with the only transitions it allows:
+Its top-level states (``STATES``) and the transitions each allows are ``onboard.agent_states``'s:
+bring-up, the flight to the start position, the periods, and the failsafes (a pilot taking
+over, the autopilot or a radio link lost).  The agent owns one part per concern and moves the
+bytes, messages and events between them:
 
-============ =========================================================================
-bringup      heartbeat seen; streams, GUIDED, arm (retried while pre-arm fails), takeoff
-to_start     climbing and flying to the configured start position
-ready        waiting for the next period boundary on the shared clock
-period       running a period's phases (``onboard.period``)
-pilot        the vehicle left GUIDED (a pilot took over): no setpoints until GUIDED again
-no_autopilot no autopilot heartbeat for ``heartbeat_timeout_s``: no setpoints
-link_lost    a radio link had no valid reports for ``link_timeout_s``: retreat to where
-             it was last good, hold there until it is back, then ``ready``
-stopped      the runtime stopped the agent (:meth:`Agent.stop`): nothing more is sent
-============ =========================================================================
-
-Bring-up ends (``to_start``) when the autopilot accepts the takeoff; the agent then waits for
-the takeoff to be over by the autopilot's own state (``EXTENDED_SYS_STATE``: in the air, no
-longer taking off, and on PX4 out of AUTO.TAKEOFF, in two reports in a row; without that
-message, within a metre of the altitude in two position reports half a second apart) before it
-sends the start point, and is at the start when two position reports in a row are within 2 m
-of it and within ``ALTITUDE_TOLERANCE_M`` of the altitude.
-
-A period (``PeriodTiming``) runs the phases of ``onboard.period`` on the clock all vehicles
-share: Floodmin (``onboard.floodmin``) to agree on ``i*``, SPSA's perturbation pairs (two moves
-and two dwells each, the RSSI measured in the dwells), the update through the safety filter,
-and in rate mode the plan phase.
-
-What a period's update becomes is the strategy's (``onboard.rate_mode``): flown by the agent
-itself, or in rate mode (``AgentConfig.rates``) reported to the ground station, whose plan is
-flown instead.
+- ``schedule`` (``onboard.period``): which period and phase, on the shared clock ``clock``
+  (``onboard.period_clock``);
+- ``flood`` (``onboard.floodmin``): Floodmin's agreement on ``i*``;
+- ``pairs`` and ``arrival`` (``onboard.perturbation``): SPSA's perturbation pairs, the dwells'
+  arrival and what they measured;
+- ``neighbours`` (``onboard.neighbours``): the radio links and the neighbours at their ends;
+- ``takeoff`` (``onboard.takeoff``): when the takeoff is over and the start reached;
+- ``strategy`` (``onboard.rate_mode``): what a period's update becomes, flown by the agent
+  itself or, in rate mode (``AgentConfig.rates``), reported to the ground station, whose plan
+  is flown instead.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -62,6 +49,7 @@ from onboard.agent_config import (
     PeriodTiming,
     RateMode,
 )
+from onboard.agent_states import COMMANDING, STATES, check_transition
 from onboard.autopilot import (
     GUIDED,
     STREAMS,
@@ -74,24 +62,17 @@ from onboard.autopilot import (
     Position,
     Refused,
     VehicleEvent,
-    valid_latlon_e7,
 )
 from onboard.dataplane import DataPlane
 from onboard.floodmin import FloodminState
-from onboard.geo import geodetic_to_ned, ned_to_geodetic
+from onboard.geo import ned_to_geodetic
 from onboard.mavio import FrameSink, MavPort, worth_logging
+from onboard.neighbours import RADIO_PORT_FRAMING, Neighbours
 from onboard.period import PeriodSchedule, split_phase
 from onboard.period_clock import PeriodClock
-from onboard.perturbation import (
-    ARRIVAL_SPEED_MPS,
-    ARRIVAL_TOLERANCE_M,
-    MIN_DWELL_READINGS,
-    Arrival,
-    Perturbations,
-)
+from onboard.perturbation import ARRIVAL_SPEED_MPS, ARRIVAL_TOLERANCE_M, Arrival, Perturbations
 from onboard.protocol import (
     AGENT_COMPID,
-    AGENT_STATES,
     ClockInfo,
     Data,
     DataAck,
@@ -103,41 +84,20 @@ from onboard.protocol import (
     decode_tunnel,
 )
 from onboard.rate_mode import strategy_for
-from onboard.rssi import LinkGains
 from onboard.safety import SafetyFilter
 from onboard.signing import Signing
+from onboard.takeoff import Takeoff
 from onboard.timesync import ClockSync
 
 log = logging.getLogger(__name__)
 M = mavlink2
-STATES = AGENT_STATES
-_TRANSITIONS: dict[str, set[str]] = {
-    "bringup": {"to_start", "no_autopilot", "stopped"},
-    "to_start": {"ready", "pilot", "no_autopilot", "stopped"},
-    "ready": {"period", "pilot", "no_autopilot", "link_lost", "stopped"},
-    "period": {"ready", "pilot", "no_autopilot", "link_lost", "stopped"},
-    "pilot": {"ready", "no_autopilot", "stopped"},
-    "no_autopilot": {"ready", "pilot", "bringup", "stopped"},
-    "link_lost": {"ready", "pilot", "no_autopilot", "stopped"},
-    "stopped": set(),
-}
 __all__ = ["ARRIVAL_SPEED_MPS", "ARRIVAL_TOLERANCE_M", "AUTOPILOT", "EVENTS", "GROUND_LOSS_MODES",
-           "GUARD_MARGIN_DB", "GUIDED", "MIN_DWELL_READINGS", "STATES", "STREAMS", "Agent",
+           "GUARD_MARGIN_DB", "GUIDED", "RADIO_PORT_FRAMING", "STATES", "STREAMS", "Agent",
            "AgentConfig", "AlgorithmParams", "PeriodRecord", "PeriodTiming", "RateMode"]
 
 #: Events are kept for at most this many periods ahead, and at most this many in all.
 EVENT_HORIZON = 8
 MAX_EVENTS = 64
-#: At the start point: the height above home within this of ``altitude_m`` (m).
-ALTITUDE_TOLERANCE_M = 0.5
-
-#: On a radio port the agent reads only the radio's reports, neighbours' positions and TUNNEL
-#: payloads: neighbours' heartbeats are framed and logged but not decoded, and the legacy
-#: ``RADIO`` that SiK sends after each ``RADIO_STATUS`` with the same payload is dropped unread.
-RADIO_PORT_FRAMING: dict[str, Any] = {
-    "ignore": (M.MAVLINK_MSG_ID_HEARTBEAT,),
-    "twins": {M.MAVLINK_MSG_ID_RADIO: M.MAVLINK_MSG_ID_RADIO_STATUS},
-}
 
 
 class Agent:
@@ -176,7 +136,11 @@ class Agent:
         if cfg.signing_key is None:
             log.warning("agent %d: MAVLink signing is off: anyone on the radio band can send "
                         "this agent Floodmin, events and positions ([signing] key_file)", cfg.id)
-        self.links = {n: LinkGains(n, cfg.filter) for n in cfg.radios}
+        # the radio links and the neighbours at their ends (onboard.neighbours)
+        self.neighbours = Neighbours(cfg)
+        self.links = self.neighbours.links
+        self.last_good_pos = self.neighbours.last_good_pos
+        self.silent = self.neighbours.silent
         self.autopilot: Autopilot = autopilot if autopilot is not None else \
             MavlinkAutopilot(self.ports[AUTOPILOT], cfg.sysid, cfg.origin)
         ws = cfg.workspace if cfg.workspace is not None else np.array(
@@ -186,33 +150,21 @@ class Agent:
         self.arrival = Arrival()   # recent positions, a dwell's arrival (onboard.perturbation)
         self.rel_alt: float | None = None
         self.x: np.ndarray | None = None             # the iterate x_i^k
-        self.neighbour_pos: dict[int, np.ndarray] = {}
         self.event_z: dict[int, np.ndarray] = {}
         self.armed = False
         self.mode = -1
         self.mode_name = ""
         self.autopilot_type: int | None = None       # the heartbeat's MAV_AUTOPILOT
-        self.landed_state: int | None = None         # EXTENDED_SYS_STATE's, when it comes
-        self._landed_reports = 0
-        self._airborne_since: tuple[int, float] | None = None   # (reports, now) when first so
-        self._at_start = 0                            # position reports in a row at the start
-        self._n_positions = 0
+        self.takeoff = Takeoff(cfg)   # when the takeoff is over, the start reached
         self.last_hb = -math.inf
-        self.last_good_pos: dict[str, np.ndarray] = {}
         self.retreat_to: np.ndarray | None = None
         # the period schedule: which period and phase (onboard.period)
         self.schedule = PeriodSchedule(cfg)
         # the period's perturbation pairs and what they measured (onboard.perturbation)
         self.pairs = Perturbations(cfg)
         self.flood = FloodminState(cfg)
-        # neighbour liveness: when each radio's neighbour was last heard (any accepted frame
-        # of its own, not its radio's reports), and the silent ones; the robots no Floodmin
-        # has heard of for a while (the same set as the Floodmin state's)
-        self._heard: dict[str, float] = {}
-        self.silent: set[int] = set()
+        # the robots no Floodmin has heard of for a while (the same set as Floodmin's)
         self.presumed_lost: set[int] = self.flood.presumed_lost
-        self._next_radio_hb = 0.0
-        self._next_pos_share = 0.0
         self._next_setpoint = math.inf
         self._setpoint: np.ndarray | None = None
         self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0, "refused": 0,
@@ -254,8 +206,7 @@ class Agent:
     def _go(self, now: float, state: str, why: str = "") -> None:
         if state == self.state:
             return
-        if state not in _TRANSITIONS[self.state]:
-            raise RuntimeError(f"illegal transition {self.state} -> {state}")
+        check_transition(self.state, state)
         self._event(now, f"state {self.state} -> {state}", why)
         self.state = state
 
@@ -278,6 +229,20 @@ class Agent:
         (``unix_offset``) corrected to the swarm's reference (``onboard.period_clock``)."""
         return self.clock.time(now)
 
+    @property
+    def landed_state(self) -> int | None:
+        """The autopilot's landed state (``EXTENDED_SYS_STATE``), once it has sent one."""
+        return self.takeoff.landed_state
+
+    @property
+    def neighbour_pos(self) -> dict[int, np.ndarray]:
+        """Each neighbour's last known position (east, north), from its radio."""
+        return self.neighbours.positions
+
+    @neighbour_pos.setter
+    def neighbour_pos(self, pos: dict[int, np.ndarray]) -> None:
+        self.neighbours.positions = pos
+
     def _signing(self, port: str, link_id: int) -> Signing | None:
         """Each port signs with its own link id; radio ports also take the radio's reports."""
         key = self.cfg.signing_key
@@ -297,7 +262,7 @@ class Agent:
         self._next_setpoint = now + 1.0
 
     def _commanding(self) -> bool:
-        return self.state in ("to_start", "ready", "period", "link_lost")
+        return self.state in COMMANDING
 
     # -- input --------------------------------------------------------------------------------
     def deliver(self, port: str, data: bytes, now: float) -> None:
@@ -350,7 +315,7 @@ class Agent:
         elif isinstance(ev, Position):
             self.position = np.array([ev.east, ev.north])
             self.rel_alt = ev.rel_alt
-            self._n_positions += 1
+            self.takeoff.position()
             self.arrival.position(now, ev.east, ev.north)
             self._arrival(now)
             if self.state == "to_start":
@@ -361,8 +326,7 @@ class Agent:
             if jump is not None:
                 self._event(now, "clock jump", jump)
         elif isinstance(ev, Landed):
-            self.landed_state = ev.state
-            self._landed_reports += 1
+            self.takeoff.landed(ev.state)
         elif isinstance(ev, Bringup):
             if ev.step == "armed":
                 self._event(now, "armed")
@@ -383,33 +347,20 @@ class Agent:
         self.autopilot.start_bringup(now, self.cfg.altitude_m, self.cfg.takeoff)
 
     def _radio(self, port: str, m: Any, now: float) -> None:
-        link = self.links[port]
         kind = m.get_type()
         if kind in ("RADIO_STATUS", "RADIO"):
-            # Filters only matter while measuring (a dwell); elsewhere just check the report.
-            # Measuring means holding a position: the dwell's readings are averaged.
-            measuring = self._measuring()
-            r = link.feed(m, now, filtering=measuring, hovering=measuring)
-            if r is not None and r.h_out_db is not None and self.position is not None \
-                    and r.h_out_db >= self.cfg.algorithm.h_1:
-                self.last_good_pos[port] = self.position.copy()
+            self.neighbours.report(port, m, now, self._measuring(), self.position)
             return
         nb = self.cfg.radios[port]
         if m.get_srcSystem() != self.cfg.neighbour_sysids.get(nb, nb):
             # Only the neighbour this radio links to speaks on it (and the radio, above).
             self._refuse(now, "foreign_source", port, m)
             return
-        self._heard[port] = now
-        if nb in self.silent:
-            self.silent.discard(nb)
+        if self.neighbours.heard_from(port, now):
             self._event(now, "neighbour back", f"{nb} on {port}")
         if kind == "GLOBAL_POSITION_INT" and (m.lat != 0 or m.lon != 0):
-            if not valid_latlon_e7(m.lat, m.lon):
+            if not self.neighbours.position(nb, m):
                 self._refuse(now, "bad_position", port, m)
-                return
-            n, e, _ = geodetic_to_ned(self.cfg.origin, m.lat * 1e-7, m.lon * 1e-7, 0.0)
-            if math.isfinite(n) and math.isfinite(e):
-                self.neighbour_pos[nb] = np.array([e, n])
         elif kind == "TUNNEL":
             self._tunnel(m, now, port)
         elif kind == "TIMESYNC" and (raw := self.clock.raw(now)) is not None:
@@ -500,7 +451,7 @@ class Agent:
         """Next time the agent has something to do."""
         if any(p.pending for p in self.ports.values()):
             return self._now   # a reply queued while handling input (e.g. the next command)
-        t = min(self._next_radio_hb, self.autopilot.deadline(), self._next_setpoint,
+        t = min(self.neighbours.next_hb, self.autopilot.deadline(), self._next_setpoint,
                 self._phase_deadline, self.strategy.deadline())
         t = min(t, self.clock.deadline())
         if self.arrival.state == "wait" and self._dwelling():
@@ -566,23 +517,11 @@ class Agent:
         return self.clock.status(now)
 
     def _radio_chatter(self, now: float) -> None:
-        if now < self._next_radio_hb:
-            return
-        # SiK reports once per heartbeat it forwards; reports are only needed fast while
-        # measuring, and every heartbeat costs airtime on every radio.
-        hz = self.cfg.radio_heartbeat_hz if self._dwelling() else \
-            self.cfg.radio_idle_heartbeat_hz
-        self._next_radio_hb = now + 1.0 / hz
-        hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
-                                         0, 0, M.MAV_STATE_ACTIVE, 3)
-        share = now >= self._next_pos_share and self.position is not None
-        if share:
-            self._next_pos_share = now + 1.0
-            pos = self._position_msg(now)
+        msgs = self.neighbours.chatter(now, self._dwelling(), None if self.position is None
+                                       else functools.partial(self._position_msg, now))
         for name in self.cfg.radios:
-            self.ports[name].send(hb, now)
-            if share:
-                self.ports[name].send(pos, now)
+            for m in msgs:
+                self.ports[name].send(m, now)
 
     def _position_msg(self, now: float) -> Any:
         """GLOBAL_POSITION_INT of where the vehicle is (its neighbours' and the station's view)."""
@@ -635,73 +574,47 @@ class Agent:
             self._event(now, "move late", f"period {sch.k} {sch.phase}: {where}; pair "
                                           f"{pair + 1} gives no estimate")
 
-    def _airborne(self, now: float) -> bool:
-        """Whether the takeoff is over, by the autopilot's own state (module docstring)."""
-        if self.landed_state is not None:
-            ok = self.landed_state == M.MAV_LANDED_STATE_IN_AIR and \
-                self.mode_name != "AUTO.TAKEOFF"
-            mark, need = self._landed_reports, 1
-        else:
-            ok = self.rel_alt is not None and self.rel_alt >= self.cfg.altitude_m - 1.0
-            mark, need = self._n_positions, 1
-        if not ok:
-            self._airborne_since = None
-            return False
-        if self._airborne_since is None:
-            self._airborne_since = (mark, now)
-        first, t0 = self._airborne_since
-        return mark - first >= need and (self.landed_state is not None or now - t0 >= 0.5)
-
     def _to_start(self, now: float) -> None:
         if self.position is None or self.rel_alt is None:
             return
-        if self._setpoint is None and not self._airborne(now):
+        if self._setpoint is None and not self.takeoff.airborne(now, self.rel_alt,
+                                                               self.mode_name):
             return
         target = np.asarray(self.cfg.start if self.cfg.start is not None else self.position,
                             dtype=float)
         if self._setpoint is None or not np.allclose(self._setpoint, target):
             self._setpoint_to(now, self.safety.filter(target, target).x)
-            self._at_start = 0
+            self.takeoff.restart()
 
     def _check_start(self) -> None:
         """A position report in ``to_start``: at the start when two in a row are there."""
         if self._setpoint is None or self.position is None or self.rel_alt is None:
             return
-        there = np.linalg.norm(self.position - self._setpoint) < 2.0 and \
-            abs(self.rel_alt - self.cfg.altitude_m) <= ALTITUDE_TOLERANCE_M
-        self._at_start = self._at_start + 1 if there else 0
-        if self._at_start >= 2:
+        if self.takeoff.at_start(self.position, self._setpoint, self.rel_alt):
             self.x = self._setpoint.copy()
             self._go(self._now, "ready", "at start position")
 
     def _check_links(self, now: float) -> None:
-        for port, link in self.links.items():
-            since = link.last_valid_t if link.last_valid_t > -math.inf else None
-            if since is None:
-                continue   # never heard yet: nothing to retreat to
-            if now - since > self.cfg.link_timeout_s:
-                self.retreat_to = self.last_good_pos.get(port, self.x)
-                self._lost_port = port
-                self._go(now, "link_lost", f"{port}: no valid report for {now - since:.0f} s")
-                if self.retreat_to is not None:
-                    self._setpoint_to(now, self.safety.filter(
-                        self.retreat_to, self.position if self.position is not None
-                        else self.retreat_to).x)
-                return
+        lost = self.neighbours.lost(now)
+        if lost is None:
+            return
+        port, silent_s = lost
+        self.retreat_to = self.last_good_pos.get(port, self.x)
+        self._lost_port = port
+        self._go(now, "link_lost", f"{port}: no valid report for {silent_s:.0f} s")
+        if self.retreat_to is not None:
+            self._setpoint_to(now, self.safety.filter(
+                self.retreat_to, self.position if self.position is not None
+                else self.retreat_to).x)
 
     _lost_port = ""
 
     def _check_neighbours(self, now: float) -> None:
-        """A neighbour whose own frames stopped for ``link_timeout_s`` while its radio still
-        reports (its companion computer stopped, say) is logged as silent.  Its link is
-        kept (the radio may still be a relay's, and the gain is still measured)."""
-        for port, t in self._heard.items():
-            nb = self.cfg.radios[port]
-            if nb not in self.silent and now - t > self.cfg.link_timeout_s:
-                self.silent.add(nb)
-                self.counters["neighbour_silent"] += 1
-                self._event(now, "neighbour silent", f"{nb} on {port}: nothing for "
-                                                     f"{now - t:.0f} s")
+        """Neighbours gone silent (``onboard.neighbours``) are logged."""
+        for port, quiet_s in self.neighbours.newly_silent(now):
+            self.counters["neighbour_silent"] += 1
+            self._event(now, "neighbour silent", f"{self.cfg.radios[port]} on {port}: nothing "
+                                                 f"for {quiet_s:.0f} s")
 
     def _link_lost(self, now: float) -> None:
         link = self.links[self._lost_port]
@@ -786,7 +699,8 @@ class Agent:
             _, into = self.schedule.locate(self.shared_time(now))
             self.arrival.start(now, self.schedule.end_of(phase) - into, self.cfg.filter.settle_s,
                                self.cfg.radio_heartbeat_hz)
-            self._next_radio_hb = min(self._next_radio_hb, now)   # fast reports from now
+            nbs = self.neighbours
+            nbs.next_hb = min(nbs.next_hb, now)   # fast reports from now
             self._arrival(now)
         elif kind == "plan":
             if self.cfg.timing.pairs == 0:

@@ -237,7 +237,7 @@ class PeriodRecord:
     #: neighbours whose weak links the connectivity guard held this period
     guarded: list[int] = field(default_factory=list)
     #: perturbation pairs (1-based, as the phase names count them) whose estimate was dropped
-    #: because a move arrived too late to measure (``onboard.agent``, Arrival)
+    #: because a move arrived too late to measure (``onboard.perturbation``, Arrival)
     late: list[int] = field(default_factory=list)
     #: the period clock at the update: whom it followed, its correction (Agent.clock_status)
     clock: dict[str, Any] | None = None

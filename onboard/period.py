@@ -6,7 +6,7 @@ autopilot's GPS-derived ``SYSTEM_TIME``; period ``k`` starts at ``mission_start 
 ======= ===================================================================================
 flood   Floodmin over the radio links (``floodmin_rounds`` rounds) to agree on ``i*`` (6)
 move1   fly to ``x - eps Delta``
-dwell1  once arrived (``onboard.agent``, Arrival), filters reset; after their settle time,
+dwell1  once arrived (``onboard.perturbation``), filters reset; after their settle time,
         collect RSSI; snapshot ``h^1`` at the end
 move2   fly to ``x + eps Delta``
 dwell2  same, snapshot ``h^2``; compute (16)-(18), add (5) if ``i*``, safety filter, set

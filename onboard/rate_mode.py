@@ -35,9 +35,10 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.agent_config import EVENTS, PeriodRecord, RateMode
+from onboard.agent_states import STATES
 from onboard.dataplane import DataPlane
 from onboard.mavio import worth_logging
-from onboard.protocol import AGENT_COMPID, AGENT_STATES, Data, DataAck, Plan, PlanAck, Route, XHat
+from onboard.protocol import AGENT_COMPID, Data, DataAck, Plan, PlanAck, Route, XHat
 from onboard.txpower import PowerChange, worth_changing
 
 M = mavlink2
@@ -48,7 +49,8 @@ class UpdateStrategy:
     """The interface, and what is common: nothing to do outside the update.
 
     ``agent`` is the ``onboard.agent.Agent`` that owns the strategy (typed loosely: that
-    module imports this one).
+    module imports this one).  The strategy is a part of the agent: it uses the agent's event
+    log (``_event``), its safety-filtered move (``_move_to``) and the guard (``_weak_links``).
     """
 
     #: the data plane (rate mode only)
@@ -281,7 +283,7 @@ class RatePlans(UpdateStrategy):
             port = a.ports[EVENTS]
             port.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER,
                                                   M.MAV_AUTOPILOT_INVALID, 0,
-                                                  AGENT_STATES.index(a.state),
+                                                  STATES.index(a.state),
                                                   M.MAV_STATE_ACTIVE, 3), now)
             if a.position is not None:
                 port.send(a._position_msg(now), now)
