@@ -66,7 +66,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 M = mavlink2
 #: Component id agents use on radio ports (MAV_COMP_ID_ONBOARD_COMPUTER).
 AGENT_COMPID = 191
-#: The agent's top-level states (``onboard.agent``); an agent's HEARTBEAT to the ground
+#: The agent's top-level states (``onboard.agent_states``); an agent's HEARTBEAT to the ground
 #: station carries the index of its state here as ``custom_mode``.
 AGENT_STATES = ("bringup", "to_start", "ready", "period", "pilot", "no_autopilot",
                 "link_lost", "stopped")
@@ -132,7 +132,7 @@ class Floodmin(_Payload):
     ``reach``: the sender's best already covers every robot within that many hops of it
     (0: only itself); ``known``: the ids whose values the sender's best has folded in (itself
     and every id its neighbours' messages listed).  Either certifies a complete Floodmin
-    (``onboard.agent``, "Floodmin"); ``known`` does so whatever path the values took, so a
+    (``onboard.floodmin``); ``known`` does so whatever path the values took, so a
     lost message on one link costs nothing where another path carried the same ids.
 
     Wire layout: ``<IBBBfB`` (12 bytes), then ``known`` as a bitmap, bit ``i % 8`` of byte

@@ -4,7 +4,7 @@ Every agent runs its periods on its *shared clock*, ``raw + correction``: ``raw`
 time source (the autopilot's ``SYSTEM_TIME``, or a base station's host clock) and
 ``correction`` is kept here so that every shared clock follows one reference node's
 (``[clock] reference``; ``mavswarm configs`` names the base station).  Time sources disagree
-by more than Floodmin tolerates (about 0.3 s, ``onboard.agent``): SITL's ``SYSTEM_TIME`` is
+by more than Floodmin tolerates (about 0.3 s, ``onboard.period``): SITL's ``SYSTEM_TIME`` is
 0.4-2 s behind the host clock, a companion computer's clock without GPS or NTP can be off by
 seconds, and crystals drift by tens of ppm.  The scheme is NTP's (RFC 5905: strata, a clock
 filter keeping the sample of least delay) cut down to point-to-point radio links:

@@ -94,7 +94,7 @@ def test_solver_failure_keeps_the_last_feasible_plan(tmp_path):
 @pytest.mark.parametrize(("offset", "lo", "hi"), [(0.3, 0.9, 1.0), (1.0, 0.5, 0.88)])
 def test_clock_offset_without_the_clock_exchange(tmp_path, offset, lo, hi):
     """Each agent on its own time source: a clock off by more than a Floodmin round loses
-    coverage steps (the tolerance documented in onboard.agent)."""
+    coverage steps (the tolerance documented in onboard.period)."""
     r = _run(tmp_path, [Fault("clock_offset", node=3, offset_s=offset)], clock_sync=False)
     s, d = r["score"], r["data"]
     assert lo <= s["floodmin_complete_fraction"] <= hi
