@@ -39,7 +39,7 @@ leaves a link at ``min_level_dbm`` ``control_snr_db + margin_db`` above the nois
 control traffic every link carries keeps flowing and no robot's link-loss failsafe fights the
 plan; 0: none), ``trust_region_m``,
 ``transient`` (periods left out of the delivered-rate score; default a quarter of the run, at
-most 10), ``on_ground_loss`` (``hold`` or ``connectivity``, see ``onboard.agent``), and
+most 10), ``on_ground_loss`` (``hold`` or ``connectivity``, see ``onboard.rate_mode``), and
 ``timing = {flood_s, plan_s, move_s, dwell_s, pairs}`` (``pairs`` > 0: SPSA perturbations as
 in Section IV, their connectivity step added to ``x_hat``).
 """
