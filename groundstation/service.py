@@ -6,7 +6,8 @@ and returns bytes per port (:meth:`GroundStation.run`), like h11's ``Connection`
 :meth:`GroundStation.deadline`.  One port per agent (``AgentEntry.port``), each an
 :class:`onboard.mavio.MavPort` (:func:`groundstation.link.gcs_port`: MAVLink 2, optionally
 signed, tlogged), and an optional output port that gets a copy of every frame accepted from
-an agent (QGroundControl, MAVProxy).
+an agent (QGroundControl, MAVProxy).  Its configuration is a
+:class:`groundstation.station_config.GcsConfig`, checked before anything is made.
 
 The pieces, each narrow:
 
@@ -20,31 +21,15 @@ The pieces, each narrow:
   unconstrained next position ``x_hat_i`` (24)) are collected per period (a few periods at
   most; an ``XHAT`` of a period already projected is late, one far beyond the period clock
   the station has seen is refused).  Period ``k`` is projected (25) when every alive mobile
-  agent has reported, or ``wait_s`` after its first ``XHAT``: reported agents from their
-  positions to their targets, alive ones that did not report held (position = target = the
-  last reported or planned position, whichever is newer), fixed nodes at the request's
-  positions.  Lost agents are left out and their demands removed (a flow to a lost
-  destination is dropped); one :class:`groundstation.planner.Planner` per set of included
-  nodes keeps its compiled subproblems (DPP) for the next time that set comes back.  The plan
-  is snapped to the SiK levels (:func:`groundstation.radio_power.snap_plan`).
-* the control-traffic floor (``min_level_dbm``): every direction of every radio link carries
-  heartbeats, positions, Floodmin and the plans, so the projection is made with that level's
-  power as the planner's floor (``Settings.link_p_min_w``, yielding to the budgets): the plan
-  holds with every radio link at least there, their interference counted, and snapping has
-  only the rounding of the planned links to repair.  If the snapped plan still fails the
-  re-check, the floor is dropped (:func:`groundstation.radio_power.drop_floors`: links that
-  carry nothing at the board's lowest level) and the plan snapped and checked again; that
-  is counted (``floor_dropped``), logged, and in the period's record (``floor``).
-* plan distribution (:class:`Delivery`): a feasible snapped plan becomes the plan in force;
-  each agent gets its ``PLAN`` (waypoint, ATS4 level per outgoing planned link) and one
-  ``ROUTE`` per flow (its outgoing planned rates; empty when it carries nothing of the flow).
-  An infeasible projection (or a solver error) sends nothing of itself: each agent gets
-  ``PLAN(feasible=False)`` at its current position (hold) with the plan in force's powers and
-  routes.  Each agent's messages are re-sent every ``retry_s`` until it answers with a
-  ``PLAN_ACK`` for the period (any result: it has them) or the next period's messages replace
-  them.  With ``charge_solve_time`` the messages of a projection go out the solve's compute
-  time (the planner's own measure, ``solve_s``) after the request, so a virtual-clock
-  simulation sees the latency.
+  agent has reported, or ``wait_s`` after its first ``XHAT``, by the steps of
+  :mod:`groundstation.projection` (held agents, the control-traffic floor, snapping to the SiK
+  levels, the messages, the record).  Lost agents are left out and their demands removed;
+  one :class:`groundstation.planner.Planner` per set of included nodes keeps its compiled
+  subproblems (DPP) for the next time that set comes back.
+* plan distribution (:mod:`groundstation.delivery`): a feasible snapped plan becomes the plan
+  in force and each agent gets its ``PLAN`` and ``ROUTE`` s; an infeasible projection (or a
+  solver error) sends nothing of itself: each agent is told to hold with the plan in force's
+  powers and routes.  The messages are re-sent every ``retry_s`` until acknowledged.
 * records and outputs: one record per projection (:attr:`GroundStation.records`, keys in
   :data:`RECORD_KEYS`).  The core writes no file: :meth:`GroundStation.take_outputs` hands
   the runtime each snapped plan and the metrics rows as of the newest projection, and the
@@ -72,26 +57,36 @@ import logging
 import math
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.mavio import FrameSink
-from onboard.protocol import AGENT_COMPID, Plan, PlanAck, ProtocolError, Route, XHat, decode_tunnel
+from onboard.protocol import AGENT_COMPID, PlanAck, ProtocolError, XHat, decode_tunnel
 
+from .delivery import KEPT_DELIVERIES, Deliveries, Delivery
 from .link import gcs_port, port_counters
-from .planner import Flow, Node, Planner, PlanRequest, check_plan, link_mask
+from .planner import Flow, Node, Planner, PlanRequest, check_plan
 from .planner import Plan as PlannerPlan
-from .radio_power import (
-    SnappedPlan,
-    dbm_to_w,
-    drop_floors,
-    level_below,
-    level_up,
-    radio_level,
-    snap_plan,
+from .projection import (
+    RECORD_KEYS,
+    fill_record,
+    floor_request,
+    hold_msgs,
+    included_flows,
+    new_record,
+    plan_msgs,
+    projection_inputs,
+    snap_with_floor,
+    why_not_sent,
 )
+from .radio_power import SnappedPlan
+from .station_config import AgentEntry, GcsConfig, check_config, check_flows
+
+__all__ = ["FORWARD_MAX", "HEARTBEAT_HZ", "KEPT_DELIVERIES", "LOG_EVERY_S",
+           "MAX_PENDING_PERIODS", "MAX_PLANNERS", "PERIODS_AHEAD", "RECORD_KEYS", "AgentEntry",
+           "AgentTrack", "GcsConfig", "GroundStation"]
 
 log = logging.getLogger(__name__)
 
@@ -105,49 +100,10 @@ MAX_PENDING_PERIODS = 4
 PERIODS_AHEAD = 3
 #: planners kept (one per set of included nodes), least recently used dropped first
 MAX_PLANNERS = 8
-#: distributions kept for late PLAN_ACKs (only the newest is re-sent)
-KEPT_DELIVERIES = 4
 #: the forward port's queue, bytes; beyond it frames are dropped (nobody is reading)
 FORWARD_MAX = 1 << 20
 #: seconds between two log lines of one kind of refused input
 LOG_EVERY_S = 10.0
-RECORD_KEYS = ("period", "requested_t", "sent_t", "agents_reported", "agents_lost", "feasible",
-               "snapped_feasible", "objective", "iterations", "solve_s", "solver_s",
-               "compile_s", "start", "unmet", "acks", "retries", "ack_latency_s", "flows",
-               "floor", "floor_lowered")
-
-
-@dataclass(frozen=True)
-class AgentEntry:
-    """A node that runs an agent: its node id, MAVLink system id and the station's port to it."""
-
-    id: int
-    sysid: int
-    port: str
-
-
-@dataclass
-class GcsConfig:
-    """The ground station's configuration."""
-
-    request: PlanRequest              # nodes (ids, fixed, p_max, start positions), flows,
-    #                                   channel, settings (incl. links)
-    agents: tuple[AgentEntry, ...]    # every node that runs an agent (mobile and fixed)
-    period_s: float                   # the agents' period length (the station's period
-    #                                   clock, against which XHATs far ahead are refused)
-    board: str = "hm-trp"             # SiK board for snap_plan
-    #: lowest level of every radio link (request.settings.links), for control traffic: the
-    #: planner's floor (its level's power); a plan that does not hold with it at the SiK
-    #: levels is re-snapped without it (counted in ``floor_dropped``)
-    min_level_dbm: float | None = None
-    retry_s: float = 0.5              # resend an unacknowledged PLAN (+ its ROUTEs)
-    wait_s: float = 2.0               # after the first XHAT of period k, wait at most this
-    heartbeat_timeout_s: float = 5.0  # an agent with no HEARTBEAT for this long is lost
-    signing_key: bytes | None = None
-    sysid: int = 255
-    compid: int = 190
-    charge_solve_time: bool = False   # release a period's plans solve_s (wall) after the request
-    forward_port: str | None = None   # gets a copy of every frame received from agents
 
 
 @dataclass
@@ -174,25 +130,6 @@ class AgentTrack:
             self.estimate, self.estimate_t = (float(xy[0]), float(xy[1])), now
 
 
-@dataclass
-class Delivery:
-    """The messages of one period, per agent id, and their acknowledgements."""
-
-    period: int
-    msgs: dict[int, list[Any]]
-    record: dict[str, Any]
-    sent_t: float = math.nan
-    last_sent: dict[int, float] = field(default_factory=dict)
-    acks: dict[int, tuple[int, float]] = field(default_factory=dict)   # id -> result, time
-    retries: int = 0
-
-
-@dataclass
-class _Release:
-    t: float
-    delivery: Delivery
-
-
 class GroundStation:
     """The ground station's core; see the module docstring."""
 
@@ -206,7 +143,7 @@ class GroundStation:
         self.outputs = outputs
         self.epoch_s = epoch_s
         req = cfg.request
-        self._check(cfg)
+        check_config(cfg)
         self._nodes = {nd.id: nd for nd in req.nodes}
         self._agents = {a.id: a for a in cfg.agents}
         self._port_agent = {a.port: a for a in cfg.agents}
@@ -222,7 +159,7 @@ class GroundStation:
         #: nodes whose floor level is below ``min_level_dbm`` (their budget cannot hold it)
         self.floor_lowered: tuple[int, ...] = ()
         if cfg.min_level_dbm is not None:
-            req = self._with_floor(req)
+            req, self.floor_lowered = floor_request(req, cfg.board, cfg.min_level_dbm)
         #: the request the planners are made from (the configuration's, with the floor)
         self._request = req
         full = Planner(req)      # validates flows and links against the nodes
@@ -232,9 +169,6 @@ class GroundStation:
         self._first_t: dict[int, float] = {}
         self._last_k: int | None = None
         self._last_req_t = -math.inf
-        self._releases: list[_Release] = []
-        self._deliveries: OrderedDict[int, Delivery] = OrderedDict()
-        self._current: Delivery | None = None
         self.in_force: SnappedPlan | None = None
         self.in_force_period: int | None = None
         self.records: list[dict[str, Any]] = []
@@ -256,78 +190,12 @@ class GroundStation:
              "ack_unknown", "projections", "infeasible", "solver_errors", "plans_sent",
              "resends", "forward_in_bytes", "forward_dropped", "handler_errors",
              "write_errors", "floor_dropped"), 0)
-
-    def _with_floor(self, req: PlanRequest) -> PlanRequest:
-        """``req`` with ``min_level_dbm`` as the planner's floor, at the power of the level the
-        radios really set; a node whose budget cannot hold that level on all its radio links
-        (every band) gets the highest level it can (``Settings.node_p_min_w``), as the budget
-        repair of :func:`snap_plan` would lower it, so that the planned floors are levels."""
-        st, board = req.settings, self.cfg.board
-        top = level_up(board, self.cfg.min_level_dbm)
-        bands = len(req.channel.bands)
-        radio = link_mask(req.nodes, st.links)
-        per = dict(st.node_p_min_w or ())
-        lowered = []
-        for k, nd in enumerate(req.nodes):
-            n_links = bands * (int(radio[k].sum()) - int(radio[k, k]))
-            lv = top
-            while n_links * dbm_to_w(lv) > nd.p_max and (b := level_below(board, lv)) \
-                    is not None:
-                lv = b
-            if lv < top:
-                lowered.append(nd.id)
-                per[nd.id] = min(per.get(nd.id, math.inf), dbm_to_w(lv))
-        self.floor_lowered = tuple(lowered)
-        return replace(req, settings=replace(
-            st, link_p_min_w=max(dbm_to_w(top), st.link_p_min_w or 0.0),
-            node_p_min_w=tuple(per.items()) or None))
-
-    @staticmethod
-    def _check(cfg: GcsConfig) -> None:
-        req = cfg.request
-        ids = [nd.id for nd in req.nodes]
-        if any(not 0 <= i <= 255 for i in ids):
-            raise ValueError("node ids must be 0..255 (they travel as u8 in PLAN and ROUTE)")
-        for name in ("period_s", "retry_s", "wait_s", "heartbeat_timeout_s"):
-            v = getattr(cfg, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
-        radio_level(cfg.board, 0.0)     # an unknown board raises here, not at the first plan
-        seen_ids, seen_ports, seen_sys = set(), set(), set()
-        for a in cfg.agents:
-            if a.id not in ids:
-                raise ValueError(f"agent {a.id}: no such node in the request")
-            if not 1 <= a.sysid <= 255 or a.sysid == cfg.sysid:
-                raise ValueError(f"agent {a.id}: system id {a.sysid} (1..255, not the "
-                                 f"station's {cfg.sysid})")
-            for v, seen, what in ((a.id, seen_ids, "id"), (a.port, seen_ports, "port"),
-                                  (a.sysid, seen_sys, "system id")):
-                if v in seen:
-                    raise ValueError(f"agent {a.id}: {what} {v!r} used twice")
-                seen.add(v)
-        if len(cfg.agents) > 256:
-            raise ValueError("at most 256 agent ports (one signing link id each)")
-        for nd in req.nodes:
-            if not nd.fixed and nd.id not in seen_ids:
-                raise ValueError(f"mobile node {nd.id} has no agent")
-        if cfg.forward_port is not None and cfg.forward_port in seen_ports:
-            raise ValueError(f"forward port {cfg.forward_port!r} is an agent port")
-        GroundStation._check_flows(req.flows, ids)
-
-    @staticmethod
-    def _check_flows(flows: Sequence[Flow], ids: Sequence[int]) -> None:
-        dests = [f.dest for f in flows]
-        if len(set(dests)) != len(dests):
-            raise ValueError("one flow per destination (ROUTE messages are per destination)")
-        for f in flows:
-            if f.dest not in ids or any(i not in ids for i in f.demand):
-                raise ValueError(f"flow to {f.dest}: unknown node")
-            if any(not (math.isfinite(a) and a >= 0) for a in f.demand.values()):
-                raise ValueError(f"flow to {f.dest}: demands must be finite and >= 0")
+        #: the projections' messages, sent, re-sent and acknowledged
+        self.deliveries = Deliveries(cfg.retry_s, self._send_to, self.counters)
 
     def set_flows(self, flows: Sequence[Flow]) -> None:
         """New demands (the operator's), used from the next projection on."""
-        self._check_flows(flows, list(self._nodes))
+        check_flows(flows, list(self._nodes))
         self._flows = tuple(flows)
         self._dests += [f.dest for f in flows if f.dest not in self._dests]
 
@@ -438,17 +306,7 @@ class GroundStation:
             self.counters["ack_wrong_id"] += 1
             return
         self.tracks[entry.id].ack = (p.period, p.result, now)
-        d = self._deliveries.get(p.period)
-        if d is None or entry.id not in d.msgs:
-            self.counters["ack_unknown"] += 1
-            return
-        if entry.id in d.acks:
-            return
-        self.counters["ack"] += 1
-        d.acks[entry.id] = (p.result, now)
-        d.record["acks"][str(entry.id)] = p.result
-        if len(d.acks) == len(d.msgs):
-            d.record["ack_latency_s"] = max(t - d.sent_t for _, t in d.acks.values())
+        self.deliveries.ack(entry.id, p.period, p.result, now)
 
     def _forward(self, m: Any) -> None:
         if self.cfg.forward_port is None:
@@ -474,9 +332,7 @@ class GroundStation:
         for k in sorted(self._xhats):
             if k in self._xhats and self._ready(k, now):
                 self._project(k, now)
-        while self._releases and self._releases[0].t <= now:
-            self._release(self._releases.pop(0).delivery, now)
-        self._resend(now)
+        self.deliveries.run(now)
         out = {port: link.take() for port, link in self.links.items() if link.pending}
         if self._fwd and self.cfg.forward_port is not None:
             out[self.cfg.forward_port] = bytes(self._fwd)
@@ -498,14 +354,7 @@ class GroundStation:
                 tr = self.tracks[i]
                 if i not in self._xhats[k] and tr.alive(self._now, self.cfg.heartbeat_timeout_s):
                     t = min(t, tr.hb_t + self.cfg.heartbeat_timeout_s)
-        if self._releases:
-            t = min(t, self._releases[0].t)
-        d = self._current
-        if d is not None:
-            for i, sent in d.last_sent.items():
-                if i not in d.acks:
-                    t = min(t, sent + self.cfg.retry_s)
-        return t
+        return self.deliveries.deadline(t)
 
     def _alive(self, i: int, now: float) -> bool:
         return self.tracks[i].alive(now, self.cfg.heartbeat_timeout_s)
@@ -548,32 +397,11 @@ class GroundStation:
         nodes = tuple(nd for nd in self.cfg.request.nodes
                       if nd.id not in self._agents or nd.id in alive)
         included = {nd.id for nd in nodes}
-        positions: dict[int, tuple[float, float]] = {}
-        targets: dict[int, tuple[float, float]] = {}
-        for nd in nodes:
-            if nd.fixed:
-                positions[nd.id] = targets[nd.id] = nd.position
-            elif nd.id in table:
-                x = table[nd.id]
-                positions[nd.id], targets[nd.id] = (x.east, x.north), (x.east_hat, x.north_hat)
-            else:
-                est = self.tracks[nd.id].estimate
-                positions[nd.id] = targets[nd.id] = est if est is not None else nd.position
-        flows = []
-        for f in self._flows:
-            demand = {i: a for i, a in f.demand.items() if i in included}
-            if f.dest in included and demand:
-                flows.append(Flow(f.dest, demand))
-        record: dict[str, Any] = {
-            "period": k, "requested_t": now, "sent_t": None,
-            "agents_reported": sorted(i for i in table if i in included),
-            "agents_lost": sorted(i for i in self._agents if i not in alive),
-            "feasible": False, "snapped_feasible": False, "objective": None, "iterations": 0,
-            "solve_s": 0.0, "solver_s": 0.0, "compile_s": 0.0, "start": "", "unmet": [],
-            "acks": {}, "retries": 0, "ack_latency_s": None,
-            "flows": [{"dest": f.dest, "demand": float(sum(f.demand.values())),
-                       "planned_in": 0.0} for f in flows],
-            "floor": None, "floor_lowered": []}
+        positions, targets = projection_inputs(
+            nodes, table, {i: tr.estimate for i, tr in self.tracks.items()})
+        flows = included_flows(self._flows, included)
+        record = new_record(k, now, sorted(i for i in table if i in included),
+                            sorted(i for i in self._agents if i not in alive), flows)
         snapped: SnappedPlan | None = None
         msgs: dict[int, list[Any]] | None = None
         # the planner's own measure of the projection's compute time (no clock here)
@@ -590,23 +418,12 @@ class GroundStation:
             plan = None
         if snapped is not None and snapped.feasible:
             try:
-                msgs = self._plan_msgs(k, snapped)
+                msgs = plan_msgs(k, snapped, self._agents, self._dests)
             except ProtocolError as e:   # e.g. more planned links than one PLAN carries
                 log.error("period %d: plan not sendable: %s", k, e)
         record["solve_s"] = solve_s
         if plan is not None and snapped is not None:
-            rates = {f.dest: f.rates for f in snapped.plan.flows}
-            record.update(
-                feasible=bool(plan.feasible), snapped_feasible=bool(snapped.feasible),
-                objective=_finite_or_none(plan.objective), iterations=int(plan.iterations),
-                solver_s=float(plan.solver_s), compile_s=float(plan.compile_s),
-                start=plan.start,
-                unmet=[{"dest": flows[phi].dest, "node": i, "rate": float(s)}
-                       for (phi, i), s in sorted(plan.unmet.items())])
-            for fr in record["flows"]:
-                fr["planned_in"] = float(sum(r for (_, j), r in rates.get(fr["dest"],
-                                                                          {}).items()
-                                             if j == fr["dest"]))
+            fill_record(record, plan, snapped, flows)
             if self.outputs:
                 self._plans_out.append((k, snapped.plan))
         if msgs is not None and snapped is not None:
@@ -616,102 +433,38 @@ class GroundStation:
                     self.tracks[nd.id].set_estimate(nd.position, now)
         else:
             self.counters["infeasible"] += 1
-            why = _why(plan, snapped)
+            why = why_not_sent(plan, snapped)
             log.warning("period %d: projection infeasible (%s): agents hold, the plan of "
                         "period %s stays in force", k, why, self.in_force_period)
-            msgs = self._hold_msgs(k, nodes, positions)
+            msgs = hold_msgs(k, nodes, positions, self.in_force, self._agents, self._dests)
         record["acks"] = {str(i): None for i in msgs}
         self.records.append(record)
         if self.outputs:
             # a snapshot: the record's acks, retries and sent time change after this
             self._rows_out = self.previous_records + copy.deepcopy(self.records)
         release = now + solve_s if self.cfg.charge_solve_time else now
-        self._releases.append(_Release(release, Delivery(k, msgs, record)))
-        self._releases.sort(key=lambda r: r.t)
+        self.deliveries.schedule(release, Delivery(k, msgs, record))
 
     def _snap(self, k: int, plan: Any) -> tuple[SnappedPlan, str | None]:
-        """The plan at SiK levels with the floor (``"kept"``), or, if that fails the
-        re-check, without it (``"dropped"``: counted and logged); None without a floor or
-        for an infeasible projection (nothing of it is sent)."""
+        """The plan at SiK levels (:func:`groundstation.projection.snap_with_floor`); a
+        dropped floor is counted and logged."""
         floor = self.cfg.min_level_dbm
-        snapped = snap_plan(plan, self.cfg.board, floor_dbm=floor,
-                            links=self.cfg.request.settings.links)
-        if floor is None or not plan.feasible:
-            return snapped, None
-        if snapped.feasible:
-            return snapped, "kept"
-        self.counters["floor_dropped"] += 1
-        log.warning("period %d: the plan does not hold at the SiK levels with every radio "
-                    "link at %g dBm (%s): floor dropped", k, floor,
-                    "; ".join(snapped.violations[:2]) or "re-check failed")
-        return snap_plan(drop_floors(plan), self.cfg.board), "dropped"
 
-    def _powers(self, snapped: SnappedPlan | None, i: int) -> tuple[tuple[int, float], ...]:
-        if snapped is None:
-            return ()
-        # one radio pair per link: with several bands, a link's radio takes the highest level
-        lv: dict[int, int] = {}
-        for (src, dst, _band), level in snapped.levels_dbm.items():
-            if src == i:
-                lv[dst] = max(level, lv.get(dst, level))
-        return tuple((j, float(v)) for j, v in sorted(lv.items()))
+        def dropped(failed: SnappedPlan) -> None:
+            self.counters["floor_dropped"] += 1
+            log.warning("period %d: the plan does not hold at the SiK levels with every radio "
+                        "link at %g dBm (%s): floor dropped", k, floor,
+                        "; ".join(failed.violations[:2]) or "re-check failed")
 
-    def _routes(self, k: int, snapped: SnappedPlan | None, i: int) -> list[Route]:
-        rates = {} if snapped is None else {f.dest: f.rates for f in snapped.plan.flows}
-        return [Route(k, i, dest, tuple((j, float(r)) for (s, j), r in
-                                        sorted(rates.get(dest, {}).items())
-                                        if s == i and r > 0))
-                for dest in self._dests]
-
-    def _plan_msgs(self, k: int, snapped: SnappedPlan) -> dict[int, list[Any]]:
-        msgs: dict[int, list[Any]] = {}
-        for nd in snapped.plan.nodes:
-            if nd.id in self._agents:
-                msgs[nd.id] = [Plan(k, nd.id, True, nd.position[0], nd.position[1],
-                                    self._powers(snapped, nd.id)),
-                               *self._routes(k, snapped, nd.id)]
-        return msgs
-
-    def _hold_msgs(self, k: int, nodes: Sequence[Node],
-                   positions: dict[int, tuple[float, float]]) -> dict[int, list[Any]]:
-        msgs: dict[int, list[Any]] = {}
-        for nd in nodes:
-            if nd.id in self._agents:
-                x = positions[nd.id]
-                msgs[nd.id] = [Plan(k, nd.id, False, x[0], x[1],
-                                    self._powers(self.in_force, nd.id)),
-                               *self._routes(k, self.in_force, nd.id)]
-        return msgs
+        return snap_with_floor(plan, self.cfg.board, floor, self.cfg.request.settings.links,
+                               dropped)
 
     # -- plan distribution --------------------------------------------------------------------
-    def _release(self, d: Delivery, now: float) -> None:
-        d.sent_t = now
-        d.record["sent_t"] = now
-        self._deliveries[d.period] = d
-        while len(self._deliveries) > KEPT_DELIVERIES:
-            self._deliveries.popitem(last=False)
-        self._current = d
-        for i in d.msgs:
-            self._send_to(d, i, now)
-            self.counters["plans_sent"] += 1
-
-    def _send_to(self, d: Delivery, i: int, now: float) -> None:
+    def _send_to(self, i: int, msgs: list[Any], now: float) -> None:
         a = self._agents[i]
         link = self.links[a.port]
-        for p in d.msgs[i]:
+        for p in msgs:
             link.send(p.to_tunnel(a.sysid, AGENT_COMPID), now)
-        d.last_sent[i] = now
-
-    def _resend(self, now: float) -> None:
-        d = self._current
-        if d is None:
-            return
-        for i, sent in list(d.last_sent.items()):
-            if i not in d.acks and now >= sent + self.cfg.retry_s:
-                self._send_to(d, i, now)
-                d.retries += 1
-                self.counters["resends"] += 1
-        d.record["retries"] = d.retries
 
     # -- outputs ------------------------------------------------------------------------------
     def take_outputs(self) -> tuple[list[tuple[int, PlannerPlan]], list[Any] | None]:
@@ -809,14 +562,12 @@ class GroundStation:
         violations = check_plan(plan)
         if violations:
             return None, "; ".join(violations[:3])
-        snapped = snap_plan(plan, self.cfg.board, floor_dbm=self.cfg.min_level_dbm,
-                            links=req.settings.links)
-        if not snapped.feasible and self.cfg.min_level_dbm is not None:
-            snapped = snap_plan(drop_floors(plan), self.cfg.board)
+        snapped, _ = snap_with_floor(plan, self.cfg.board, self.cfg.min_level_dbm,
+                                     req.settings.links)
         if not snapped.feasible:
             return None, "; ".join(snapped.violations[:3]) or "infeasible at SiK levels"
         try:
-            self._plan_msgs(k, snapped)
+            plan_msgs(k, snapped, self._agents, self._dests)
         except ProtocolError as e:
             return None, f"not sendable: {e}"
         return snapped, ""
@@ -854,14 +605,14 @@ class GroundStation:
         return port_counters(self.links[port])
 
     def sizes(self) -> dict[str, int]:
-        """The sizes of the station's tables, each bounded by one of this module's constants:
-        periods with XHATs pending (``xhat_periods``, :data:`MAX_PENDING_PERIODS`) and their
-        entries, first-XHAT times, kept deliveries (:data:`KEPT_DELIVERIES`), releases due,
+        """The sizes of the station's tables, each bounded by a constant: periods with XHATs
+        pending (``xhat_periods``, :data:`MAX_PENDING_PERIODS`) and their entries, first-XHAT
+        times, kept deliveries (:data:`groundstation.delivery.KEPT_DELIVERIES`), releases due,
         compiled planners (:data:`MAX_PLANNERS`), the forward buffer (:data:`FORWARD_MAX`),
         rate-limited log keys."""
         return {"xhat_periods": len(self._xhats), "first_t": len(self._first_t),
                 "xhat_entries": sum(len(t) for t in self._xhats.values()),
-                "deliveries": len(self._deliveries), "releases": len(self._releases),
+                **self.deliveries.sizes(),
                 "planners": len(self._planners), "forward_buf": len(self._fwd),
                 "log_keys": len(self._logged)}
 
@@ -870,23 +621,3 @@ class GroundStation:
         if now - self._logged.get(key, -math.inf) >= LOG_EVERY_S:
             self._logged[key] = now
             log.warning(fmt, *args)
-
-
-def _why(plan: Any, snapped: SnappedPlan | None) -> str:
-    """A short reason for a projection that is not sent."""
-    if plan is None or snapped is None:
-        return "solver error"
-    if plan.unmet:
-        return "unmet demand " + ", ".join(f"flow {phi} node {i}: {s:.3g}"
-                                           for (phi, i), s in sorted(plan.unmet.items()))
-    if snapped.violations or plan.violations:
-        return "; ".join((snapped.violations or plan.violations)[:3])
-    if snapped.feasible:
-        return "not sendable"
-    return "infeasible"
-
-
-def _finite_or_none(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
-
-

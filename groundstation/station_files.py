@@ -37,7 +37,8 @@ from onboard.tlog import TlogFiles
 
 from .plan_io import ConfigError, read_plan, write_plan
 from .planner import Plan
-from .service import GcsConfig, GroundStation
+from .service import GroundStation
+from .station_config import GcsConfig
 
 log = logging.getLogger(__name__)
 

@@ -560,9 +560,9 @@ def test_floor_is_planned_so_the_snapped_plan_holds_with_it(tmp_path):
 
 
 def test_a_plan_that_breaks_with_the_floor_drops_it_counted_and_logged(monkeypatch, caplog):
-    import groundstation.service as service
+    import groundstation.projection as projection
 
-    real = service.snap_plan
+    real = projection.snap_plan
 
     def failing(plan, board, tol=1e-7, floor_dbm=None, links=None):
         sp = real(plan, board, tol, floor_dbm, links)
@@ -572,7 +572,7 @@ def test_a_plan_that_breaks_with_the_floor_drops_it_counted_and_logged(monkeypat
         return replace(sp, plan=replace(sp.plan, feasible=False),
                        violations=("(8) link 1->0 band 0: short",))
 
-    monkeypatch.setattr(service, "snap_plan", failing)
+    monkeypatch.setattr(projection, "snap_plan", failing)
     sim = Sim(chain_cfg(min_level_dbm=11.0))
     sim.until(2.0)
     with caplog.at_level("WARNING", logger="groundstation.service"):
