@@ -100,7 +100,8 @@ def _cmd_sim_connectivity(args: argparse.Namespace) -> int:
         print("mavswarm sim connectivity: --jobs and --seeds must be at least 1", file=sys.stderr)
         return 2
     report = run_connectivity(sc, out, args.periods, args.seeds, setup, jobs=args.jobs,
-                              transient=transient)
+                              transient=transient, scheduler=args.scheduler,
+                              progress=sys.stderr.isatty())
     print(report.text())
     return 0
 
@@ -116,6 +117,40 @@ def _cmd_sim_rates(args: argparse.Namespace) -> int:
     report = run_rates(sc, out, args.periods, setup)
     print(report.text())
     return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from onboard.config import ConfigError
+
+    # Dask is imported by the sweep's runner, only once there is something to run.
+    from .sweep import load_sweep, run_sweep
+
+    try:
+        sweep = load_sweep(args.sweep)
+    except ConfigError as e:
+        print(f"mavswarm sweep: {e}", file=sys.stderr)
+        return 2
+    if args.workers is not None and args.workers < 1:
+        print("mavswarm sweep: --workers must be at least 1", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("runs") / f"sweep-{sweep.name}"
+    runs = sweep.runs()
+    if args.dry_run:
+        from .sweep import Store
+
+        store = Store(out) if out.exists() else None
+        done = sum(store is not None and store.done(r.key) for r in runs)
+        print(f"mavswarm sweep {sweep.name}: {sweep.experiment}, {len(sweep.points())} grid "
+              f"points x seeds = {len(runs)} runs, {done} already in {out}/runs/")
+        for p in sweep.points():
+            print(f"  {p.index}: {p.label()}")
+        return 0
+    res = run_sweep(sweep, out, scheduler=args.scheduler, workers=args.workers,
+                    retries=args.retries, progress=True)
+    print(f"mavswarm sweep {sweep.name}: {sweep.experiment}, {res.runs} runs: ran {res.ran}, "
+          f"{res.skipped} already done, {len(res.failed)} failed")
+    print(res.report.text())
+    return 1 if res.failed else 0
 
 
 def _cmd_radio_stats(args: argparse.Namespace) -> int:
@@ -569,7 +604,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--periods", type=int, default=None, help="periods (default: the file's)")
     c.add_argument("--seeds", type=int, default=1, help="seeds to pool the curves over")
     c.add_argument("--jobs", type=int, default=1,
-                   help="processes sharing the seeds (default 1; results do not depend on it)")
+                   help="local Dask worker processes sharing the seeds (default 1: none, the "
+                        "seeds run here; results do not depend on it)")
+    c.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the seeds on an existing Dask cluster (tcp://HOST:8786; "
+                        "docs/sweep.md)")
     c.add_argument("--out", help="run directory (default runs/connectivity-<UTC time>)")
     c.add_argument("--paper-constants", action="store_true",
                    help="kappa_1 = 2, h_1 = 1 as printed (units as in onboard.rssi)")
@@ -588,6 +627,28 @@ def build_parser() -> argparse.ArgumentParser:
     rt.add_argument("--periods", type=int, default=None, help="periods (default: the file's)")
     rt.add_argument("--out", help="run directory (default runs/rates-<UTC time>)")
     rt.set_defaults(func=_cmd_sim_rates)
+
+    sw = sub.add_parser("sweep", help="seeds x parameters of a simulated experiment on a Dask "
+                                      "cluster (local or not), resumable; pooled report",
+                        description="Run every (grid point, seed) of SWEEP.toml "
+                                    "(docs/sweep.md) as one task; results are kept in "
+                                    "OUT/runs/, so running it again runs only what is "
+                                    "missing. Exit 1 if a run failed (listed).")
+    sw.add_argument("sweep", metavar="SWEEP.toml", help="sweep file (e.g. the packaged "
+                                                        "sitl/sweeps/example.toml)")
+    sw.add_argument("--scheduler", metavar="ADDRESS",
+                    help="an existing Dask cluster's scheduler, tcp://HOST:8786 (default: a "
+                         "local cluster on loopback)")
+    sw.add_argument("--workers", type=int, default=None, metavar="N",
+                    help="local worker processes (default: one per core)")
+    sw.add_argument("--out", metavar="DIR",
+                    help="sweep directory (default runs/sweep-<name>: the same one each time, "
+                         "so that a sweep resumes)")
+    sw.add_argument("--retries", type=int, default=2,
+                    help="times a run is started again after its worker died (default 2)")
+    sw.add_argument("--dry-run", action="store_true",
+                    help="list the grid points and how many runs are done; run nothing")
+    sw.set_defaults(func=_cmd_sweep)
 
     k = sub.add_parser("keygen", help="write a MAVLink 2 signing key for the swarm (mode 0600) "
                                       "and print how to install it")

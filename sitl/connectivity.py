@@ -23,9 +23,8 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
 import time
-from concurrent.futures import ProcessPoolExecutor
+import uuid
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -41,6 +40,7 @@ from radio_sim.pathloss import LogDistancePathLoss
 from sitl.fastsim import FastSim, TlogOpener
 from sitl.outputs import write_metrics
 from sitl.scenario import Scenario
+from sitl.sweep_exec import Runner, Task, values
 
 #: Events are announced this long before their period starts (the ground station's lead).
 EVENT_LEAD_S = 1.0
@@ -95,7 +95,7 @@ def floodmin_defaults(sc: Scenario, alg: dict[str, Any], timing: dict[str, Any],
     hop diameter (Lynch's FloodMin, the paper's [23]); fewer leave two robots each believing it
     is i* on a team wider than that (fig1_like(20): 4-5 hops).  One round more than the
     diameter (at least the agent's default 3) lets a round's lost message be made up by the
-    next round's (``onboard.agent``, "Floodmin"); each round keeps ``FLOOD_ROUND_S``.  The
+    next round's (``onboard.floodmin``); each round keeps ``FLOOD_ROUND_S``.  The
     team's robots (``floodmin_team``) let a period complete by the ids its messages carried.
     """
     diam = hop_diameter(sc)
@@ -529,7 +529,7 @@ def seed_result(sc_s: Scenario, events: np.ndarray, traj: np.ndarray, otraj: np.
 
 
 def _one_seed(sc: Scenario, s: int, setup: ConnectivitySetup) -> dict[str, Any]:
-    """``seed_result`` of seed offset ``s`` (runs in a worker process)."""
+    """``seed_result`` of seed offset ``s`` (a task: runs on a worker of ``sitl.sweep_exec``)."""
     sc_s = replace(sc, seed=sc.seed + s)
     events = draw_events(sc_s, setup.periods, sc_s.seed)
     traj, agents, info = run_spsa(sc_s, events, setup)
@@ -537,30 +537,41 @@ def _one_seed(sc: Scenario, s: int, setup: ConnectivitySetup) -> dict[str, Any]:
     return seed_result(sc_s, events, traj, otraj, agents, info, setup)
 
 
+def seed_tasks(sc: Scenario, seeds: range, setup: ConnectivitySetup) -> list[Task]:
+    """One task per seed offset (``_one_seed``), keyed by the seed it runs and this batch (two
+    runs sharing a cluster never share a task)."""
+    batch = uuid.uuid4().hex[:8]
+    return [Task(f"seed{sc.seed + s}-{batch}", _one_seed, (sc, s, setup), f"seed {sc.seed + s}")
+            for s in seeds]
+
+
 def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds: int = 1,
                      setup: ConnectivitySetup | None = None, jobs: int = 1,
-                     transient: int = TRANSIENT) -> ConnectivityReport:
+                     transient: int = TRANSIENT, scheduler: str | None = None,
+                     progress: bool = False) -> ConnectivityReport:
     """SPSA and oracle on ``seeds`` seeds (pooled means), with metrics, tlogs and plots.
 
     Seed ``s`` of ``seeds`` runs the scenario with ``seed = sc.seed + s`` (channel, events,
-    agents and key all follow it, as if the file said so).  ``jobs`` processes share the seeds
-    (``wall_s`` in the report is their summed run time).  Each seed is also judged on its own
-    (``seed_figures``, gains after ``transient`` periods) and the worst seed plotted.
+    agents and key all follow it, as if the file said so).  The seeds after the first are
+    tasks of ``sitl.sweep_exec`` (as ``mavswarm sweep``'s runs): on ``jobs`` local worker
+    processes of a Dask cluster when ``jobs > 1``, on ``scheduler``'s cluster when given,
+    else here one after the other (``wall_s`` in the report is their summed run time).  Each
+    seed is also judged on its own (``seed_figures``, gains after ``transient`` periods) and
+    the worst seed plotted.  A seed that raises fails the whole run (``TasksFailedError``).
     """
     setup = setup or ConnectivitySetup.from_scenario(sc, periods)
     if periods is not None:
         setup = replace(setup, periods=periods)
     out.mkdir(parents=True, exist_ok=True)
     pooled: dict[str, list[dict[str, np.ndarray]]] = {"spsa": [], "oracle": []}
-    # Seeds are independent runs: seed 0 (tlogs, plots) here, the others shared by ``jobs``
-    # worker processes when ``jobs > 1`` (one process more while seed 0 runs); results do not
-    # depend on ``jobs``.
-    pool = ProcessPoolExecutor(max_workers=min(jobs, seeds - 1),
-                               mp_context=mp.get_context("spawn")) \
-        if jobs > 1 and seeds > 1 else None
-    try:
-        futures = [pool.submit(_one_seed, sc, s, setup) for s in range(1, seeds)] \
-            if pool is not None else []
+    # Seeds are independent runs: seed 0 (tlogs, plots) here, the others on the cluster's
+    # workers meanwhile (one process more while seed 0 runs); results do not depend on
+    # ``jobs``.
+    tasks = seed_tasks(sc, range(1, seeds), setup)
+    workers = 0 if scheduler is None and (jobs <= 1 or seeds <= 1) else \
+        min(jobs, seeds - 1) if scheduler is None else None
+    with Runner(scheduler, workers) as runner:
+        handles = runner.submit(tasks)
         sc0 = replace(sc, seed=sc.seed)
         events = draw_events(sc0, setup.periods, sc0.seed)
         traj, agents, info = run_spsa(sc0, events, setup, out / "tlogs")
@@ -568,13 +579,8 @@ def run_connectivity(sc: Scenario, out: Path, periods: int | None = None, seeds:
         first = {"traj": traj, "oracle": otraj, "events": events, "info": info,
                  "agents": agents}
         results = [seed_result(sc0, events, traj, otraj, agents, info, setup)]
-        if pool is not None:
-            results += [f.result() for f in futures]
-        else:
-            results += [_one_seed(sc, s, setup) for s in range(1, seeds)]
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+        results += values(runner.gather(handles, tasks, progress=progress and bool(tasks),
+                                        label="seeds", already=1, total=seeds))
     wall = sum(r["wall_s"] for r in results)
     for r in results:
         pooled["spsa"].append(r["spsa"])
