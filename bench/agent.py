@@ -14,6 +14,9 @@
   simulated flight time; for one perturbation pair per period (Algorithm 1 as printed) and
   for several (``--pairs``: estimates averaged, more flight per period).
 
+The pooled runs are one sweep (``sitl.sweep``: tasks on Dask, a local cluster of ``--jobs``
+workers or ``--scheduler``'s; ``--out DIR`` keeps its runs, so that it resumes).
+
     python bench/agent.py [--periods 500] [--seeds 20] [--jobs 2] [--pairs 1 2] [--quick]
 """
 
@@ -26,11 +29,9 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import json
-import multiprocessing as mp
 import sys
+import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -40,8 +41,11 @@ from _common import best_of, machine
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.agent import Agent
+from onboard.config import read_toml
 from sitl import connectivity as cn
+from sitl import sweep as sw
 from sitl.scenario import load_scenario
+from sitl.sweep_exec import default_workers
 
 FIG1 = Path(__file__).resolve().parents[1] / "sitl" / "scenarios" / "fig1.toml"
 GOAL_500_S = 30.0
@@ -118,58 +122,67 @@ def codec_floor(packs: int, decodes: int, sample: list[bytes], periods: int
             "codec_500_periods_s": at_500, "codec_500_share_of_goal": at_500 / GOAL_500_S}
 
 
-def _pooled_seed(n: int, s: int, periods: int, pairs: int, copies: int | None):
-    sc = cn.fig1_like(n, seed=s)
-    setup = cn.ConnectivitySetup.from_scenario(sc, periods)
-    setup = replace(setup, timing=replace(setup.timing, pairs=pairs))
+def pooled_sweep(nodes: list[int], seeds: int, periods: int, pairs: list[int],
+                 copies: int | None = None) -> sw.Sweep:
+    """The pooled runs as a sweep (``sitl.sweep``): fig1's constants on fig1-like teams
+    (``team.n``: the jittered grid of each seed, as ``connectivity.fig1_like``), seeds
+    0..seeds-1, every ``pairs`` x ``nodes``."""
+    grid: dict[str, list] = {"timing.pairs": list(pairs), "team.n": list(nodes)}
     if copies is not None:
-        setup = replace(setup, algorithm=replace(setup.algorithm, floodmin_copies=copies))
-    ev = cn.draw_events(sc, periods, s)
-    t0 = time.perf_counter()
-    traj, agents, info = cn.run_spsa(sc, ev, setup)
-    wall = time.perf_counter() - t0
-    complete = cn.floodmin_complete(agents)
-    return (cn.metrics(sc, traj, ev, setup),
-            cn.metrics(sc, cn.run_oracle(sc, ev, setup), ev, setup), wall, info["flight_s"],
-            complete)
+        grid["algorithm.floodmin_copies"] = [copies]
+    sweep = sw.Sweep(name="agent-pooled", experiment="connectivity",
+                     bases=[sw.Base("fig1", str(FIG1), read_toml(FIG1))], grid=grid,
+                     seeds=list(range(seeds)), periods=periods, transient=cn.TRANSIENT,
+                     source="bench/agent.py")
+    sw.check(sweep)
+    return sweep
 
 
-def bench_pooled(n: int, seeds: int, periods: int, jobs: int, pairs: int = 1,
-                 copies: int | None = None) -> dict[str, object]:
-    ratios = {}
-    # Seeds are independent: ``jobs`` processes share them (the summed run time is reported).
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-        res = list(ex.map(_pooled_seed, [n] * seeds, range(seeds), [periods] * seeds,
-                          [pairs] * seeds, [copies] * seeds))
-    rows = [(r[0], r[1]) for r in res]
-    wall, flight = sum(r[2] for r in res), res[0][3]
-    out: dict[str, object] = {"nodes": n, "pairs": pairs, "floodmin_copies": copies or
-                              cn.ConnectivitySetup.from_scenario(cn.fig1_like(n)).algorithm
-                              .floodmin_copies, "seeds": seeds, "periods": periods,
-                              "flight_min_per_run": flight / 60.0, "run_s_summed": wall,
-                              "jobs": jobs,
+def pooled_summary(point: sw.GridPoint, recs: list[dict], periods: int, workers: int | None
+                   ) -> dict[str, object]:
+    """One grid point's figures: the SPSA/oracle ratio of the pooled windowed cost at periods
+    100, 300, 500 (those run) and the last, the gains and links beside the oracle's."""
+    res = [r["result"] for r in recs]
+    n, pairs = point.values["team.n"], point.values["timing.pairs"]
+    copies = point.values.get("algorithm.floodmin_copies") or \
+        cn.ConnectivitySetup.from_scenario(cn.fig1_like(n)).algorithm.floodmin_copies
+    out: dict[str, object] = {"nodes": n, "pairs": pairs, "floodmin_copies": copies,
+                              "seeds": len(res), "periods": periods,
+                              "flight_min_per_run": res[0]["flight_s"] / 60.0,
+                              "run_s_summed": sum(r["wall_s"] for r in res),
+                              "jobs": workers or default_workers(),
                               # agent-periods whose Floodmin completed (onboard.agent)
-                              "floodmin_complete": float(np.mean([r[4] for r in res]))}
-    for k in (100, 300, 500):
-        if k > periods:
-            continue
-        i = k - 1
-        sp = {m: float(np.mean([r[0][m][i] for r in rows])) for m in rows[0][0]}
-        orc = {m: float(np.mean([r[1][m][i] for r in rows])) for m in rows[0][1]}
-        ratios[str(k)] = {"cost_ratio": sp["windowed_cost"] / orc["windowed_cost"],
-                          "min_gain_db": sp["min_gain_db"], "oracle_min_gain_db":
-                          orc["min_gain_db"], "mean_link_m": sp["mean_link_m"],
-                          "oracle_mean_link_m": orc["mean_link_m"]}
-    last = periods - 1
-    sp = {m: float(np.mean([r[0][m][last] for r in rows])) for m in rows[0][0]}
-    orc = {m: float(np.mean([r[1][m][last] for r in rows])) for m in rows[0][1]}
-    ratios[f"{periods} (last)"] = {"cost_ratio": sp["windowed_cost"] / orc["windowed_cost"],
-                                   "min_gain_db": sp["min_gain_db"],
-                                   "oracle_min_gain_db": orc["min_gain_db"],
-                                   "mean_link_m": sp["mean_link_m"],
-                                   "oracle_mean_link_m": orc["mean_link_m"]}
+                              "floodmin_complete": float(np.mean([r["floodmin_complete"]
+                                                                  for r in res]))}
+    ratios = {}
+    marks = [(str(k), k - 1) for k in (100, 300, 500) if k <= periods]
+    for label, i in [*marks, (f"{periods} (last)", periods - 1)]:
+        sp = {m: float(np.mean([r["spsa"][m][i] for r in res])) for m in res[0]["spsa"]}
+        orc = {m: float(np.mean([r["oracle"][m][i] for r in res])) for m in res[0]["oracle"]}
+        ratios[label] = {"cost_ratio": sp["windowed_cost"] / orc["windowed_cost"],
+                         "min_gain_db": sp["min_gain_db"], "oracle_min_gain_db":
+                         orc["min_gain_db"], "mean_link_m": sp["mean_link_m"],
+                         "oracle_mean_link_m": orc["mean_link_m"]}
     out["at_period"] = ratios
     return out
+
+
+def bench_pooled(nodes: list[int], seeds: int, periods: int, pairs: list[int],
+                 copies: int | None = None, workers: int | None = None,
+                 scheduler: str | None = None, out: Path | None = None) -> list[dict]:
+    """Every (pairs, nodes) point pooled over ``seeds`` seeds, run as one sweep on Dask
+    (``out``: its directory, to resume; default a temporary one)."""
+    sweep = pooled_sweep(nodes, seeds, periods, pairs, copies)
+    with tempfile.TemporaryDirectory(prefix="bench-agent-") as tmp:
+        res = sw.run_sweep(sweep, out or Path(tmp), scheduler=scheduler, workers=workers,
+                           progress=sys.stderr.isatty())
+        if res.failed:
+            raise RuntimeError("pooled runs failed: " + "; ".join(
+                f"{f['label']} seed {f['seed']}: {f['error']}" for f in res.failed))
+        store = sw.Store(out or Path(tmp))
+        runs = sweep.runs()
+        return [pooled_summary(p, [store.get(r.key) for r in runs if r.point.index == p.index],
+                               periods, workers) for p in sweep.points()]
 
 
 def main() -> None:
@@ -177,8 +190,13 @@ def main() -> None:
     ap.add_argument("--periods", type=int, default=500)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--quick", action="store_true", help="30 periods, 2 seeds")
-    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
-                    help="processes for the pooled runs (default: one per CPU)")
+    ap.add_argument("--jobs", type=int, default=None,
+                    help="local Dask worker processes for the pooled runs (default: one per "
+                         "core)")
+    ap.add_argument("--scheduler", default=None,
+                    help="run the pooled runs on an existing Dask cluster (tcp://HOST:8786)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="the pooled sweep's directory (started again: resumes)")
     ap.add_argument("--nodes", type=int, nargs="+", default=[10, 20])
     ap.add_argument("--pairs", type=int, nargs="+", default=[1, 2],
                     help="perturbation pairs per period to compare (flight time vs ratio)")
@@ -194,8 +212,8 @@ def main() -> None:
                      "extrapolated_500_periods_s": core["wall_s"] * 500 / periods,
                      "goal_500_periods_s": GOAL_500_S,
                      "ratio_to_goal": core["wall_s"] * 500 / periods / GOAL_500_S},
-        "pooled": [bench_pooled(n, seeds, periods, args.jobs, m, args.floodmin_copies)
-                   for m in args.pairs for n in args.nodes],
+        "pooled": bench_pooled(args.nodes, seeds, periods, args.pairs, args.floodmin_copies,
+                               args.jobs, args.scheduler, args.out),
         "wall_s": time.perf_counter() - t0,
     }
     print(json.dumps(out, indent=1))

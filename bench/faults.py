@@ -22,7 +22,9 @@ without a fault, same seed, is the baseline.  Per fault:
 - ``violations``: samples (every second, true positions) outside the workspace or closer than
   the minimum separation; ``min_separation_m``.  Must be 0 everywhere: ``all_safe``.
 
-    python bench/faults.py [--periods 30] [--at 10] [--jobs 2] [--seed 1]
+Each run is a task of ``sitl.sweep_exec`` (the sweeps' machinery, on Dask).
+
+    python bench/faults.py [--periods 30] [--at 10] [--jobs 2] [--seed 1] [--scheduler ADDR]
 """
 
 from __future__ import annotations
@@ -37,9 +39,7 @@ import json
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
-from multiprocessing import get_context
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -119,14 +119,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=int, default=30)
     ap.add_argument("--at", type=int, default=10)
-    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--jobs", type=int, default=2, help="local Dask worker processes")
+    ap.add_argument("--scheduler", default=None,
+                    help="run on an existing Dask cluster (tcp://HOST:8786)")
     ap.add_argument("--seed", type=int, default=1)
     a = ap.parse_args()
     names = list(faults(a.at))
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=a.jobs, mp_context=get_context("spawn")) as pool:
-        results = list(pool.map(one, names, [a.periods] * len(names), [a.at] * len(names),
-                                [a.seed] * len(names)))
+    from sitl.sweep_exec import Task, run_tasks, values
+
+    # Each fault's run is one task of the sweep machinery (sitl.sweep_exec): a local Dask
+    # cluster of --jobs workers, or --scheduler's; a run that raises fails the benchmark.
+    tasks = [Task(n, one, (n, a.periods, a.at, a.seed), n) for n in names]
+    results = values(run_tasks(tasks, scheduler=a.scheduler,
+                               workers=None if a.scheduler else a.jobs,
+                               progress=sys.stderr.isatty(), label="faults"))
     base = results[0]
     out = {}
     for r in results[1:]:

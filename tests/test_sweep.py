@@ -256,3 +256,18 @@ def test_runner_rejects_negative_workers():
     with pytest.raises(ValueError):
         Runner(workers=-1)
 
+
+
+@pytest.mark.slow
+def test_a_rates_sweep_reports_the_delivered_share(tmp_path):
+    raw = {"name": "r", "experiment": "rates", "scenario": "fig3", "seeds": 1, "periods": 3,
+           "grid": {"rates": {"demand": [0.5, 1.0]}}}
+    sweep = sw.parse_sweep(raw, str(tmp_path / "r.toml"), tmp_path)
+    res = sw.run_sweep(sweep, tmp_path / "out", workers=0)
+    assert (res.ran, res.failed) == (2, [])
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert [s["rates.demand"] for s in summary] == [0.5, 1.0]
+    assert all(0.5 < s["delivered_ratio"] <= 1.05 for s in summary)
+    rows = (tmp_path / "out" / "table.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 3 and "delivered_2" in rows[0]
+    assert "sweep_delivered.png" in res.report.files
