@@ -19,9 +19,10 @@ This module is the vehicle itself: the tick scheduler, warm-up, arming, modes an
 logic.  Its parts, one concern each: ``sitl.vehicle_link`` (the serial ports, as ArduPilot's
 ``GCS_MAVLINK``: dispatch, replies, streams, the parameter protocol, signing through
 ``sitl.vehicle_signing``), ``sitl.vehicle_params`` (the parameters), ``sitl.vehicle_commands``
-(the command table), ``sitl.vehicle_guided`` (GUIDED), ``sitl.vehicle_telemetry`` (what each
-message sent says), ``sitl.vehicle_physics`` (point mass and position controller),
-``sitl.vehicle_config`` (``VehicleConfig``).
+(the command table), ``sitl.vehicle_guided`` (GUIDED), ``sitl.vehicle_fence`` (the fence: its
+upload and ArduCopter's enforcement), ``sitl.vehicle_failsafe`` (the GCS failsafe),
+``sitl.vehicle_telemetry`` (what each message sent says), ``sitl.vehicle_physics`` (point mass
+and position controller), ``sitl.vehicle_config`` (``VehicleConfig``).
 
 * Warm-up: GPS found, EKF origin (and home) set, EKF ready, at ``Warmup`` times after boot; arming
   before ready is refused with ``MAV_RESULT_FAILED`` and a "PreArm: ..." STATUSTEXT.
@@ -43,9 +44,13 @@ message sent says), ``sitl.vehicle_physics`` (point mass and position controller
   uncompensated Gauss-Markov velocity).  All randomness comes from ``random.Random(seed)``: the
   same configuration, seed and inputs produce identical bytes.
 
-Not simulated: missions (AUTO cannot be entered armed), fences (FENCE_* are parameters only),
-RC input, batteries draining, failsafes, acceleration-only GUIDED targets (held as a
-stop), modes other than ``SIMULATED_MODES`` (refused with MAV_RESULT_FAILED).
+* The fence (``FENCE_*``, uploaded with the mission protocol) and the GCS failsafe
+  (``FS_GCS_*``, ``MAV_GCS_SYSID``) as ArduCopter 4.7 enforces them (their modules' docstrings);
+  both are off by default and then change nothing.
+
+Not simulated: missions (AUTO cannot be entered armed), RC input, batteries draining, the
+other failsafes (radio, battery, EKF), acceleration-only GUIDED targets (held as a stop),
+modes other than ``SIMULATED_MODES`` (refused with MAV_RESULT_FAILED).
 """
 
 from __future__ import annotations
@@ -63,6 +68,8 @@ from onboard.mavio import BAD_LOG_INTERVAL_S
 from sitl import vehicle_params as vp
 from sitl.vehicle_commands import Commands
 from sitl.vehicle_config import DEFAULT_HOME, REALISTIC_WARMUP, VehicleConfig, Warmup
+from sitl.vehicle_failsafe import GCS_MESSAGES, GcsFailsafe
+from sitl.vehicle_fence import CopterFence
 from sitl.vehicle_geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from sitl.vehicle_guided import Guided
 from sitl.vehicle_link import Links
@@ -165,9 +172,13 @@ class SimVehicle(Telemetry):
              (self._t0 + w.origin, self._ev_origin), (self._t0 + w.ready, self._ev_ready)],
             key=lambda e: e[0])
         self.commands = Commands(self)
+        #: ArduCopter's fence (the uploaded fence in ``geofence.store``) and GCS failsafe
+        self.geofence = CopterFence(self)
+        self.gcs_failsafe = GcsFailsafe(self)
         links, g = self.links, self.guided
+        links.param_changed = self._param_changed
         links.handlers.update({
-            M.MAVLINK_MSG_ID_HEARTBEAT: lambda port, msg: None,
+            M.MAVLINK_MSG_ID_HEARTBEAT: self.gcs_failsafe.on_message,
             M.MAVLINK_MSG_ID_COMMAND_LONG: self.commands.on_command_long,
             M.MAVLINK_MSG_ID_COMMAND_INT: self.commands.on_command_int,
             M.MAVLINK_MSG_ID_SET_MODE: self.commands.on_set_mode,
@@ -180,6 +191,13 @@ class SimVehicle(Telemetry):
             M.MAVLINK_MSG_ID_SETUP_SIGNING: lambda port, msg: links.on_setup_signing(port, msg,
                                                                                  self.armed),
         })
+        for mid in GCS_MESSAGES[1:]:
+            links.handlers[mid] = self.gcs_failsafe.on_message   # (RC input is not simulated)
+        for mid in (M.MAVLINK_MSG_ID_MISSION_COUNT, M.MAVLINK_MSG_ID_MISSION_ITEM_INT,
+                    M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST, M.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
+                    M.MAVLINK_MSG_ID_MISSION_REQUEST, M.MAVLINK_MSG_ID_MISSION_ACK,
+                    M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL):
+            links.handlers[mid] = self._on_fence_mission
 
     # =========================================================================================
     # Driving interface
@@ -331,6 +349,7 @@ class SimVehicle(Telemetry):
         out["timers"] = len(self._events) + len(self.commands.after_ack)
         out["guided_speeds"] = len(self.guided.speeds)
         out["signing_streams"] = len(self.signing.streams)
+        out.update(self.geofence.store.sizes())
         return out
 
     def _p(self, name: str) -> float:
@@ -369,7 +388,7 @@ class SimVehicle(Telemetry):
                 t = self._landed_since + self._p("DISARM_DELAY")
         if self.armed and not self._landed and self.mode == vp.RTL and self._rtl_stage == "loiter":
             t = min(t, self._rtl_until)
-        return t
+        return min(t, self.geofence.next_time(), self.gcs_failsafe.next_time())
 
     def _next_due(self) -> float:
         """The earliest timer, scheduled event or stream message (inf: none)."""
@@ -397,6 +416,8 @@ class SimVehicle(Telemetry):
         self._flight_logic(t)
         if running:
             self._physics(t, self._dt)
+        self.geofence.tick(t)
+        self.gcs_failsafe.tick(t)
         self._emit_streams(t)
 
     def _emit_streams(self, t: float) -> None:
@@ -638,6 +659,7 @@ class SimVehicle(Telemetry):
         self._home_u = est[2]
         self._text(M.MAV_SEVERITY_INFO, "Arming motors")
         self._broadcast_home()
+        self.geofence.changed()
 
     def _disarm(self) -> None:
         self.armed = False
@@ -686,6 +708,20 @@ class SimVehicle(Telemetry):
             self._rtl_stage = "climb"
         if mode == vp.LAND and self._landed and self.armed:
             self._disarm_pending = True
+        self.geofence.mode_changed()
+
+    # =========================================================================================
+    # Fence transfers, parameters the fence reads
+    def _on_fence_mission(self, port: int, msg: Any) -> None:
+        store = self.geofence.store
+        if store.handles(msg):
+            store.handle(port, msg)
+        else:
+            self.stats["ignored"] += 1   # missions (mission_type 0) and rally points: none here
+
+    def _param_changed(self, name: str) -> None:
+        if name.startswith(("FENCE_", "AVOID_")):
+            self.geofence.changed()
 
     # =========================================================================================
     # Positions

@@ -184,7 +184,9 @@ class Commands:
             return "PreArm: Need Position Estimate"
         if v.mode in vp.POSITION_MODES and t < w.ready:
             return "PreArm: Need Position Estimate"
-        return None
+        # the fence's checks are run at arming, so ArduCopter says "Arm:" (measured)
+        fence = None if force else v.geofence.prearm_failure()
+        return None if fence is None else f"Arm: {fence}"
 
     # ---- commands (each returns a MAV_RESULT)
     def arm_disarm(self, port: int, c: Cmd) -> int:
@@ -272,6 +274,7 @@ class Commands:
             v._home_u = up
         v._home_set = True
         v._broadcast_home()
+        v.geofence.changed()   # the circle and the altitudes are home's
         return M.MAV_RESULT_ACCEPTED
 
     def condition_yaw(self, port: int, c: Cmd) -> int:

@@ -6,7 +6,9 @@ position) type masks; frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED, BODY_OFFSET_
 GLOBAL(_INT), GLOBAL_RELATIVE_ALT(_INT), GLOBAL_TERRAIN_ALT(_INT) (flat terrain).  Invalid
 input makes GUIDED hold where it can stop (``mode_guided.init(true)``).  Velocity commands
 time out after GUID_TIMEOUT.  MAV_CMD_DO_CHANGE_SPEED and MAV_CMD_DO_REPOSITION are GUIDED's.
-Acceleration-only targets are not simulated (held as a stop).
+Acceleration-only targets are not simulated (held as a stop).  With the fence enabled
+(``sitl.vehicle_fence``) a position target outside it is ignored (no ack, no text, no move;
+DO_REPOSITION: FAILED) and velocity control is slowed near it (``AVOID_ENABLE``).
 
 :class:`Guided` reads and drives the owning ``sitl.vehicle.SimVehicle``'s flight state (its
 underscored members are shared with its parts).
@@ -46,6 +48,7 @@ class Guided:
             if t - self.vel_time > self.v._p("GUID_TIMEOUT"):
                 self.vel_target = (0.0, 0.0, 0.0)
             vn, ve, vu = self.vel_target
+            vn, ve = self.v.geofence.limit_velocity(vn, ve)
             return {"vel_xy": (vn, ve), "vel_z": vu}
         tgt = self.v._target
         return {"pos_xy": tgt[:2], "pos_z": tgt[2]}
@@ -118,19 +121,22 @@ class Guided:
         self.v._hold_here()
 
     def set_target(self, mask: int, pos: Vec3 | None, vel: Vec3 | None,
-                   yaw: float | None) -> None:
-        """Fly to ``pos`` (north, east, up of the origin), else at ``vel``; face ``yaw``."""
+                   yaw: float | None) -> bool:
+        """Fly to ``pos`` (north, east, up of the origin), else at ``vel``; face ``yaw``.
+        False: a position outside the enabled fence, ignored (``set_destination`` refuses it)."""
         v = self.v
         acc_ignore = bool(mask & 0x1C0)
         force = bool(mask & M.POSITION_TARGET_TYPEMASK_FORCE_SET)
         if force and not acc_ignore:
             self.hold()
-            return
+            return True
         bad_vel = vel is not None and not all(math.isfinite(x) and abs(x) <= 1000 for x in vel)
         if bad_vel or (pos is not None and not all(math.isfinite(x) for x in pos)):
             v.stats["invalid"] += 1
             self.hold()
-            return
+            return True
+        if pos is not None and not v.geofence.destination_ok(pos[0], pos[1], max(pos[2], 0.0)):
+            return False
         v._takeoff_active = False
         v._settled = False
         if yaw is not None and math.isfinite(yaw):
@@ -146,6 +152,7 @@ class Guided:
         else:
             # acceleration-only targets are not simulated: hold
             v._hold_here()
+        return True
 
     # ---- commands (each returns a MAV_RESULT)
     def cmd_change_speed(self, port: int, c: Cmd) -> int:
@@ -177,5 +184,6 @@ class Guided:
         if v.mode != vp.GUIDED and not v._set_mode(vp.GUIDED):
             return M.MAV_RESULT_FAILED
         n, e, _ = geodetic_to_ned(v.origin, c.x * 1e-7, c.y * 1e-7, 0.0)
-        self.set_target(0, (n, e, up), None, None)
+        if not self.set_target(0, (n, e, up), None, None):
+            return M.MAV_RESULT_FAILED
         return M.MAV_RESULT_ACCEPTED

@@ -82,6 +82,8 @@ class Links:
                                       self._signing_option_disabled, stats)
         # The earliest stream due time (-inf: recompute); most ticks have nothing due.
         self._due_min = -math.inf
+        #: called with a parameter's name after a PARAM_SET stored it (the owner's hook)
+        self.param_changed: Callable[[str], None] = lambda name: None
 
     def sysid(self) -> int:
         """The vehicle's MAVLink system id (SYSID_THISMAV)."""
@@ -297,6 +299,7 @@ class Links:
         elif name in self.params.streams:
             port, stream = self.params.streams[name]
             self.apply_stream_rate(port, stream, stored)
+        self.param_changed(name)
 
     def param_value(self, port: int, name: str) -> None:
         """PARAM_VALUE of a served parameter on ``port``."""

@@ -90,7 +90,9 @@ class ParamDef:
 
 VEHICLE_PARAMS: tuple[ParamDef, ...] = (
     ParamDef("SYSID_THISMAV", INT16, 1),
-    ParamDef("SYSID_MYGCS", INT16, 255),
+    # the GCS whose heartbeats the GCS failsafe watches (4.7's name; older releases had
+    # SYSID_MYGCS, which 4.7 no longer has)
+    ParamDef("MAV_GCS_SYSID", INT16, 255),
     ParamDef("ARMING_CHECK", INT32, 1),
     ParamDef("DISARM_DELAY", INT8, 10),
     ParamDef("WPNAV_SPEED", REAL32, 1000.0),
@@ -128,7 +130,15 @@ VEHICLE_PARAMS: tuple[ParamDef, ...] = (
     ParamDef("FENCE_RADIUS", REAL32, 150.0),
     ParamDef("FENCE_MARGIN", REAL32, 2.0),
     ParamDef("FENCE_TOTAL", INT8, 0),       # polygon points stored (none: no fence upload)
+    # the fence and the GCS failsafe as the vehicle enforces them (sitl.vehicle_fence,
+    # sitl.vehicle_failsafe); defaults measured on ArduCopter 4.7 SITL
+    ParamDef("FENCE_ALT_MIN", REAL32, -10.0),
+    ParamDef("FENCE_OPTIONS", INT16, 0),
+    ParamDef("FENCE_AUTOENABLE", INT8, 0),
+    ParamDef("AVOID_ENABLE", INT8, 3),
     ParamDef("FS_GCS_ENABLE", INT8, 0),     # GCS failsafe off, ArduCopter's default
+    ParamDef("FS_GCS_TIMEOUT", REAL32, 5.0),
+    ParamDef("FS_OPTIONS", INT32, 16),
 )
 
 # ---------------------------------------------------------------------------------------------
@@ -140,8 +150,9 @@ STREAM_MESSAGES: dict[str, tuple[int, ...]] = {
     "RAW_SENS": (),
     # EXTENDED_SYS_STATE is not in ArduPilot's EXTENDED_STATUS list; it is added here so that a
     # client that configures only stream rates (MAVSDK) learns the landed state.
+    # FENCE_STATUS is ArduPilot's too; it is sent only while the fence is enabled.
     "EXT_STAT": (mavlink2.MAVLINK_MSG_ID_SYS_STATUS, mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT,
-                 mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
+                 mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink2.MAVLINK_MSG_ID_FENCE_STATUS),
     "RC_CHAN": (),
     "RAW_CTRL": (),
     "POSITION": (mavlink2.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,

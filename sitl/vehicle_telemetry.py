@@ -172,6 +172,9 @@ class Telemetry:
         return mav.gps_global_origin_encode(round(o.lat * 1e7), round(o.lon * 1e7),
                                             round(o.alt * 1000), int((t - self._t0) * 1e6))
 
+    def _b_fence_status(self, mav: Any, t: float) -> Any:
+        return self.geofence.status_message(mav, t)   # (none while the fence is disabled)
+
     def _b_autopilot_version(self, mav: Any, t: float) -> Any:
         return mav.autopilot_version_encode(_CAPABILITIES, _FIRMWARE_VERSION, 0, 0, 0,
                                             [0] * 8, [0] * 8, [0] * 8, 0, 0,
@@ -191,6 +194,7 @@ _BUILDERS: dict[int, Callable[[Telemetry, Any, float], Any]] = {
     M.MAVLINK_MSG_ID_HOME_POSITION: Telemetry._b_home_position,
     M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: Telemetry._b_gps_global_origin,
     M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: Telemetry._b_autopilot_version,
+    M.MAVLINK_MSG_ID_FENCE_STATUS: Telemetry._b_fence_status,
 }
 
 #: Messages the vehicle can send (by interval, by request, or in a stream group).
