@@ -37,8 +37,9 @@ upload that stalls has its next item asked for again each second and is cancelle
   else 1.
 * Pre-arm: while enabled, "Fence enabled, need position estimate" before the EKF has a position,
   "Vehicle breaching Polygon fence" outside it (and ArduCopter's parameter checks); arming is
-  refused (``COMMAND_ACK`` FAILED, "Arm: ...") and, disarmed, the failure is repeated as
-  "PreArm: ..." (CRITICAL) every 30 s, at once (4 s apart at most) when it changes.
+  refused unless forced (``COMMAND_ACK`` FAILED, "Arm: ...") and, disarmed, the failure is
+  repeated as "PreArm: ..." (CRITICAL) every 30 s, at once (4 s apart at most) when it changes
+  (the sim repeats only the fence's pre-arm failures, not the others').
 * A GUIDED position target (or DO_REPOSITION) outside an enabled fence is ignored: no ack, no
   text, no move (ArduCopter's ``check_destination_within_fence``).
 * Avoidance (``AVOID_ENABLE`` bit 0) in GUIDED's velocity control: the velocity toward the
@@ -51,7 +52,10 @@ fences 20 m beyond a breach (a second breach of one fence type is not acted on),
 other modes than GUIDED's velocity control and of the altitude fences, SmartRTL (RTL is flown
 where it would be tried), the 25 Hz check rate (the sim checks on its physics ticks), the
 ~0.2 s the real loader takes to use a new fence (the sim uses it at the next check), the
-fence's SYS_STATUS bits, and the legacy FENCE_POINT protocol.
+~35 ms between the breach's FENCE_STATUS and the mode change (the sim changes mode in the same
+tick; its HEARTBEAT shows the new mode at the next 1 Hz beat), the fence's SYS_STATUS bits,
+``MAV_PROTOCOL_CAPABILITY_MISSION_FENCE`` in AUTOPILOT_VERSION (left as it was, so that
+AUTOPILOT_VERSION's bytes do not change), and the legacy FENCE_POINT protocol.
 
 Sans-IO: messages in, messages out through ``send``; times come from the vehicle.
 """
@@ -401,7 +405,7 @@ class CopterFence:
         self._notify_t = -math.inf      # FENCE_STATUS sent on a breach, at most 1 a second
         self._recovery_t: float | None = None
         self._limit_t = -math.inf       # the avoidance last limited the velocity
-        self._dirty = False             # a check due at the next tick
+        self._dirty = True              # a check due at the next tick (a configured fence too)
         self._prearm_msg: str | None = None
         self._prearm_t = -math.inf
         self._prearm_soon = False
@@ -463,6 +467,8 @@ class CopterFence:
         """When the fence next has something to do without the physics running (inf: never)."""
         v = self.v
         t = self.store.next_time()
+        if not self.enabled():
+            return t   # (a disabled fence forgets its pre-arm report at any later tick)
         if self._dirty:
             return v.now
         if not v.armed and self._prearm_msg is not None and self._p("ARMING_CHECK") != 0:

@@ -226,6 +226,33 @@ def test_velocity_across_the_boundary_breaches_then_rtl_brings_it_back():
     g.run_until(lambda: not v.armed, 120)   # RTL lands at home and disarms
 
 
+def test_back_in_guided_outside_the_fence_only_a_target_inside_is_flown():
+    v, g = ready_vehicle()
+    upload(g, square(0.0, 0.0, 50.0))
+    set_param(g, "AVOID_ENABLE", 0)
+    fly_to_10m(g)
+    set_param(g, "FENCE_ENABLE", 1)
+    t0 = g.t
+    while v.mode_name == "GUIDED":
+        velocity(g, 10.0, 0.0)
+        g.run_for(0.1)
+    g.run_for(1.0)   # RTL braking, outside
+    assert v.position_ned[0] > 55.0
+    # the pilot takes it back: a mode change while breached starts a manual recovery
+    assert g.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4) == 0
+    assert [x for _, _, x in texts_since(g, t0)].count("Manual recovery started") == 2
+    g.run_for(5.0)
+    held = v.position_ned
+    local_target(g, 120.0, 0.0, 10.0)   # further out: ignored
+    g.run_for(3.0)
+    # (still settling on the point it stopped at, not going north)
+    assert v.position_ned[0] <= held[0] + 0.01 and v.mode_name == "GUIDED"
+    local_target(g, 0.0, 0.0, 10.0)     # inside: flown, and the breach clears on the way
+    g.run_until(lambda: v.position_ned[0] < 1.0, 30)
+    assert v.mode_name == "GUIDED"
+    assert "Fence breach cleared" in [x for _, _, x in texts_since(g, t0)]
+
+
 def test_avoidance_slows_a_velocity_command_but_it_crosses():
     v, g = ready_vehicle()
     upload(g, square(0.0, 0.0, 50.0))
