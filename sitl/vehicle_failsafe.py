@@ -17,7 +17,8 @@ ArduCopter's 3.3 Hz loop (``Copter::failsafe_gcs_check``) finds it silent for mo
 
 Heard again within the timeout: "GCS Failsafe Cleared" (WARNING) at the next check; the vehicle
 stays in the mode the failsafe chose.  Measured: 3.25-3.33 s after the last heartbeat with a 3 s
-timeout, cleared ~0.2 s after the heartbeats return.
+timeout (the sim: 3.0-3.3 s, on its 3.3 Hz grid), RTL 30-40 ms after the text (the sim: the same
+tick), cleared ~0.2 s after the heartbeats return (the sim: within 0.3 s).
 
 Not imitated: the RC overrides themselves (cleared by the failsafe in ArduCopter; the sim has no
 RC), the land-with-pause before LAND, ``MAV_GCS_SYSID_HI``, the other failsafes (radio, battery,

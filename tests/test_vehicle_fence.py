@@ -226,6 +226,30 @@ def test_velocity_across_the_boundary_breaches_then_rtl_brings_it_back():
     g.run_until(lambda: not v.armed, 120)   # RTL lands at home and disarms
 
 
+def test_fence_enabled_during_a_position_move_rtl_climbs_and_returns():
+    """As measured: a 10 m/s GUIDED move to a target accepted before the fence was enabled."""
+    v, g = ready_vehicle()
+    upload(g, square(0.0, 0.0, 50.0))
+    fly_to_10m(g)
+    local_target(g, 300.0, 0.0, 10.0)
+    g.run_until(lambda: v.position_ned[0] > 20.0, 30)
+    set_param(g, "FENCE_ENABLE", 1)
+    g.run_until(lambda: v.mode_name == "RTL", 30, step=0.02)
+    assert v.position_ned[0] == pytest.approx(50.0, abs=0.3)
+    worst = top = back = 0.0
+    t0 = g.t
+    while v.position_ned[0] > 10.0 and g.t - t0 < 60:
+        g.run_for(0.1)
+        n, _, d = v.position_ned
+        worst, top = max(worst, n - 50.0), max(top, -d)
+        if n < 40.0:
+            back = max(back, -v.velocity_ned[0])
+    assert 15.0 < worst < 30.0          # measured 22.3 m
+    assert top == pytest.approx(15.0, abs=0.3)   # RTL_ALT
+    assert 8.5 < back < 10.5            # measured ~9.7 m/s
+    g.run_until(lambda: not v.armed, 120)
+
+
 def test_back_in_guided_outside_the_fence_only_a_target_inside_is_flown():
     v, g = ready_vehicle()
     upload(g, square(0.0, 0.0, 50.0))
