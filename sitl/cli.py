@@ -123,7 +123,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from onboard.config import ConfigError
 
     # Dask is imported by the sweep's runner, only once there is something to run.
-    from .sweep import load_sweep, run_sweep
+    from .sweep import Store, load_sweep, run_sweep
 
     try:
         sweep = load_sweep(args.sweep)
@@ -136,8 +136,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{sweep.name}"
     runs = sweep.runs()
     if args.dry_run:
-        from .sweep import Store
-
         store = Store(out) if out.exists() else None
         done = sum(store is not None and store.done(r.key) for r in runs)
         print(f"mavswarm sweep {sweep.name}: {sweep.experiment}, {len(sweep.points())} grid "
@@ -145,8 +143,22 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         for p in sweep.points():
             print(f"  {p.index}: {p.label()}")
         return 0
-    res = run_sweep(sweep, out, scheduler=args.scheduler, workers=args.workers,
-                    retries=args.retries, progress=True)
+    import signal
+
+    def _stop(signum: int, frame: object) -> None:
+        # a batch system's SIGTERM at the end of its wall time stops the sweep as Ctrl-C
+        # does: the runs done are kept, the local cluster's workers are closed
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _stop)
+    try:
+        res = run_sweep(sweep, out, scheduler=args.scheduler, workers=args.workers,
+                        retries=args.retries, progress=True, quiet=not args.verbose)
+    except KeyboardInterrupt:
+        done = sum(Store(out).done(r.key) for r in runs)
+        print(f"mavswarm sweep {sweep.name}: stopped; {done} of {len(runs)} runs done in "
+              f"{out}/runs/ (run it again to go on)", file=sys.stderr)
+        return 130
     print(f"mavswarm sweep {sweep.name}: {sweep.experiment}, {res.runs} runs: ran {res.ran}, "
           f"{res.skipped} already done, {len(res.failed)} failed")
     print(res.report.text())

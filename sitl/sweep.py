@@ -452,10 +452,12 @@ class SweepResult:
 
 def run_sweep(sweep: Sweep, out: Path, scheduler: str | None = None,
               workers: int | None = None, retries: int = 2, progress: bool = False,
-              on_result: Callable[[dict[str, Any]], None] | None = None) -> SweepResult:
+              on_result: Callable[[dict[str, Any]], None] | None = None,
+              quiet: bool = True) -> SweepResult:
     """Run what the store in ``out`` lacks, then write the report of every run.
 
-    ``on_result(record)`` is called after each record is stored (e.g. to watch a sweep).
+    ``on_result(record)`` is called after each record is stored (e.g. to watch a sweep);
+    ``quiet``: the runs log errors only (``sweep_exec.RUN_LOGGERS``).
     Without ``scheduler`` a local cluster of ``workers`` processes (default one per core, at
     most one per run to do; none if nothing is left to do)."""
     from sitl.sweep_exec import Runner, Task
@@ -491,7 +493,7 @@ def run_sweep(sweep: Sweep, out: Path, scheduler: str | None = None,
             min(workers or _default_workers(), len(todo))
         tasks = [Task(r.key, run_one, (r.spec,), f"{r.point.label()} seed {r.spec.seed}")
                  for r in todo]
-        with Runner(scheduler, n, retries) as runner:
+        with Runner(scheduler, n, retries, quiet=quiet) as runner:
             runner.gather(runner.submit(tasks), tasks, on_done=done, progress=progress,
                           label=f"sweep {sweep.name}", already=len(runs) - len(todo),
                           total=len(runs))

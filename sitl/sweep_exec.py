@@ -129,6 +129,30 @@ class Progress:
             self._bar.stop()
 
 
+#: the project's loggers, quieted to errors in the runs of a sweep (``Runner(quiet=True)``):
+#: a warning per agent and run (a biased perturbation, a bad chunk on a link) would bury the
+#: progress display; the runs' own records keep what they count
+RUN_LOGGERS = ("onboard", "groundstation", "radio_sim", "sitl")
+
+
+def _quiet(level: int = logging.ERROR) -> dict[str, int]:
+    """Set the run loggers to ``level``; their levels before."""
+    old = {n: logging.getLogger(n).level for n in RUN_LOGGERS}
+    for n in RUN_LOGGERS:
+        logging.getLogger(n).setLevel(level)
+    return old
+
+
+class QuietRuns:
+    """A worker plugin: the run loggers at errors only on every worker, restarted ones too."""
+
+    name = "mavswarm-quiet-runs"
+
+    def setup(self, worker: Any) -> None:
+        """On each worker as it starts (or when registered)."""
+        _quiet()
+
+
 class Runner:
     """A cluster for the life of a ``with`` block (see the module docstring).
 
@@ -138,10 +162,11 @@ class Runner:
     """
 
     def __init__(self, scheduler: str | None = None, workers: int | None = None,
-                 retries: int = 2) -> None:
+                 retries: int = 2, quiet: bool = False) -> None:
         if workers is not None and workers < 0:
             raise ValueError("workers must be at least 0")
-        self.scheduler, self.retries = scheduler, retries
+        self.scheduler, self.retries, self.quiet = scheduler, retries, quiet
+        self._levels: dict[str, int] | None = None
         self.workers = default_workers() if workers is None and scheduler is None else workers
         self.client: Any = None
         self._cluster: Any = None
@@ -153,6 +178,8 @@ class Runner:
 
     def __enter__(self) -> Runner:
         if self.inline:
+            if self.quiet:
+                self._levels = _quiet()
             return self
         import dask
         from distributed import Client, LocalCluster
@@ -162,6 +189,7 @@ class Runner:
             logging.getLogger("distributed").setLevel(logging.WARNING)
         if self.scheduler is not None:
             self.client = Client(self.scheduler)
+            self._plugins()
             return self
         # Worker deaths before a task is given up: the scheduler reads this when it starts.
         with dask.config.set({"distributed.scheduler.allowed-failures": self.retries}):
@@ -174,16 +202,29 @@ class Runner:
                                          worker_dashboard_address=None)
         try:
             self.client = Client(self._cluster)
+            self._plugins()
         except BaseException:
-            self._cluster.close()
+            self.close()
             raise
         return self
+
+    def _plugins(self) -> None:
+        if self.quiet:
+            from distributed.diagnostics.plugin import WorkerPlugin
+
+            # a WorkerPlugin subclass made here: the class Dask wants, imported with Dask
+            plugin = type("QuietRunsPlugin", (QuietRuns, WorkerPlugin), {})()
+            self.client.register_plugin(plugin)
 
     def __exit__(self, *exc: object) -> None:
         self.close()
 
     def close(self) -> None:
         """Close the client, and the local cluster with its worker processes."""
+        if self._levels is not None:
+            for n, level in self._levels.items():
+                logging.getLogger(n).setLevel(level)
+            self._levels = None
         try:
             if self.client is not None:
                 self.client.close()
