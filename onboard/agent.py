@@ -71,6 +71,7 @@ from onboard.neighbours import RADIO_PORT_FRAMING, Neighbours
 from onboard.period import PeriodSchedule, split_phase
 from onboard.period_clock import PeriodClock
 from onboard.perturbation import ARRIVAL_SPEED_MPS, ARRIVAL_TOLERANCE_M, Arrival, Perturbations
+from onboard.preflight import AutopilotSafety, fence_points
 from onboard.protocol import (
     AGENT_COMPID,
     ClockInfo,
@@ -85,6 +86,7 @@ from onboard.protocol import (
 )
 from onboard.rate_mode import strategy_for
 from onboard.safety import SafetyFilter
+from onboard.setpoint_watch import SetpointWatch
 from onboard.signing import Signing
 from onboard.takeoff import Takeoff
 from onboard.timesync import ClockSync
@@ -104,8 +106,11 @@ class Agent:
     """See the module docstring."""
 
     def __init__(self, cfg: AgentConfig, tlogs: Callable[[str], FrameSink] | None = None,
-                 epoch_s: float = 0.0, autopilot: Autopilot | None = None) -> None:
-        """``autopilot``: the vehicle's backend; by default pymavlink on the "autopilot" port.
+                 epoch_s: float = 0.0, autopilot: Autopilot | None = None,
+                 autopilot_safety: AutopilotSafety | None = None) -> None:
+        """``autopilot``: the vehicle's backend; by default pymavlink on the "autopilot" port,
+        which with ``autopilot_safety`` sets ArduPilot's own fence (the workspace widened by
+        ``fence_margin_m``) and GCS failsafe before arming (``onboard.ardupilot_setup``).
         ``tlogs(port)``: where that port records its frames (the runtime's
         ``onboard.tlog.TlogFiles``, which it flushes and closes); none by default.
 
@@ -141,8 +146,13 @@ class Agent:
         self.links = self.neighbours.links
         self.last_good_pos = self.neighbours.last_good_pos
         self.silent = self.neighbours.silent
+        s = autopilot_safety
         self.autopilot: Autopilot = autopilot if autopilot is not None else \
-            MavlinkAutopilot(self.ports[AUTOPILOT], cfg.sysid, cfg.origin)
+            MavlinkAutopilot(self.ports[AUTOPILOT], cfg.sysid, cfg.origin, s,
+                             fence_points(cfg.workspace, cfg.origin, s.fence_margin_m)
+                             if s is not None and s.fence else None)
+        # a target the vehicle does not follow (ArduCopter ignores one outside its fence)
+        self.watch = SetpointWatch()
         ws = cfg.workspace if cfg.workspace is not None else np.array(
             [[-1e4, -1e4], [1e4, -1e4], [1e4, 1e4], [-1e4, 1e4]])
         self.safety = SafetyFilter(ws, cfg.max_step_m, cfg.min_separation_m)
@@ -170,7 +180,8 @@ class Agent:
         self.counters = {"bad_tunnel": 0, "setpoints": 0, "floodmin_sent": 0, "refused": 0,
                          "foreign_source": 0, "not_for_us": 0, "bad_position": 0,
                          "event_out_of_range": 0, "clock_jumps": 0, "neighbour_silent": 0,
-                         "presumed_lost": 0, "moves_slow": 0, "moves_late": 0}
+                         "presumed_lost": 0, "moves_slow": 0, "moves_late": 0,
+                         "setpoints_not_followed": 0}
         # the period clock: the time source's offset, corrected over the radio links
         self.clock = PeriodClock(cfg, self.counters)
         # what the update becomes: flown, or in rate mode the station's (onboard.rate_mode)
@@ -257,6 +268,7 @@ class Agent:
         if self.cfg.fixed:
             return   # nothing to command: a fixed node stays where it is
         self._setpoint = np.asarray(en, dtype=float)
+        self.watch.setpoint(now, self._setpoint, self.position)
         self.autopilot.goto(now, float(en[0]), float(en[1]), self.cfg.altitude_m)
         self.counters["setpoints"] += 1
         self._next_setpoint = now + 1.0
@@ -296,7 +308,15 @@ class Agent:
             if self.state == "stopped":
                 return   # (still recorded: what the vehicle did after the stop)
             if self.state == "bringup" and not self._bringup_started:
-                self._start_bringup(now)
+                if ev.armed and not ev.guided:
+                    # flying in a mode the agent did not choose (a failsafe's RTL, a pilot's):
+                    # not taken back; a pilot gives it back by switching to GUIDED
+                    self._bringup_started = True
+                    self._event(now, "autopilot heartbeat")
+                    self._go(now, "pilot", f"found armed in {self.mode_name}: not taken")
+                    self.autopilot.start_bringup(now, self.cfg.altitude_m, False)
+                else:
+                    self._start_bringup(now)
             elif self.state == "no_autopilot":
                 if self.x is None:
                     self._bringup_started = False
@@ -305,6 +325,7 @@ class Agent:
                     self._go(now, "ready" if ev.guided else "pilot", "heartbeat back")
             if self._commanding() and not ev.guided:
                 self._go(now, "pilot", f"mode {self.mode_name}")
+                self.watch.stop()
             elif self.state == "pilot" and ev.guided and self.armed:
                 self.x = self.position.copy() if self.position is not None else self.x
                 self._go(now, "ready", f"{self.mode_name} again")
@@ -318,6 +339,11 @@ class Agent:
             self.takeoff.position()
             self.arrival.position(now, ev.east, ev.north)
             self._arrival(now)
+            fault = self.watch.position(now, self.position) if self._commanding() else None
+            if fault is not None:
+                self.counters["setpoints_not_followed"] += 1
+                log.warning("agent %d: %s", self.cfg.id, fault)
+                self._event(now, "setpoint not followed", fault)
             if self.state == "to_start":
                 self._now = max(self._now, now)
                 self._check_start()
@@ -332,7 +358,7 @@ class Agent:
                 self._event(now, "armed")
             elif ev.step == "takeoff accepted":
                 self._go(now, "to_start", "takeoff accepted")
-            elif ev.step == "no takeoff":
+            elif ev.step == "no takeoff" and self.state == "bringup":
                 self._go(now, "to_start", "no takeoff configured")
         elif isinstance(ev, Refused):
             self.counters["refused"] += 1
@@ -479,6 +505,7 @@ class Agent:
                 and self.state not in ("no_autopilot", "bringup"):
             self._go(now, "no_autopilot", f"no heartbeat for {now - self.last_hb:.1f} s")
             self._next_setpoint = math.inf
+            self.watch.stop()
         self.autopilot.poll(now)
         self._radio_chatter(now)
         self._clock_exchange(now)

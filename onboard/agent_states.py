@@ -1,7 +1,9 @@
 """The agent's top-level states, each with the only transitions it allows.
 
 ============ =========================================================================
-bringup      heartbeat seen; streams, GUIDED, arm (retried while pre-arm fails), takeoff
+bringup      heartbeat seen; streams, (the autopilot's fence and failsafe set and read
+             back,) GUIDED, arm (retried while pre-arm fails), takeoff; a vehicle found
+             armed in another mode (a failsafe's RTL, a pilot's) is not taken: ``pilot``
 to_start     climbing and flying to the configured start position (``onboard.takeoff``)
 ready        waiting for the next period boundary on the shared clock
 period       running a period's phases (``onboard.period``)
@@ -24,7 +26,7 @@ __all__ = ["COMMANDING", "STATES", "TRANSITIONS", "check_transition"]
 #: the states in their wire order (an agent's HEARTBEAT to the ground station carries the index)
 STATES = AGENT_STATES
 TRANSITIONS: dict[str, set[str]] = {
-    "bringup": {"to_start", "no_autopilot", "stopped"},
+    "bringup": {"to_start", "pilot", "no_autopilot", "stopped"},
     "to_start": {"ready", "pilot", "no_autopilot", "stopped"},
     "ready": {"period", "pilot", "no_autopilot", "link_lost", "stopped"},
     "period": {"ready", "pilot", "no_autopilot", "link_lost", "stopped"},

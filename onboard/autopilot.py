@@ -56,10 +56,12 @@ from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from onboard.ardupilot_setup import ArdupilotSetup
 from onboard.geo import Geodetic, geodetic_to_ned, ned_to_geodetic
 from onboard.mavio import CommandQueue, MavPort
 from onboard.modes import is_commanded_mode, is_px4, mode_name
-from onboard.preflight import AutopilotSafety
+from onboard.preflight import AutopilotSafety, table_text
+from onboard.protocol import AGENT_COMPID
 
 log = logging.getLogger(__name__)
 M = mavlink2
@@ -157,6 +159,8 @@ _COMMAND_NAMES = {M.MAV_CMD_SET_MESSAGE_INTERVAL: "set_message_interval",
                   M.MAV_CMD_NAV_TAKEOFF: "takeoff", M.MAV_CMD_REQUEST_MESSAGE: "request"}
 #: An own mode request not seen in a heartbeat after this long is no longer waited for.
 MODE_CONFIRM_S = 5.0
+#: A pre-flight check that failed is tried again after this long (s), as on PX4.
+PREFLIGHT_RETRY_S = 5.0
 
 
 class ModeHandshake:
@@ -322,9 +326,21 @@ class MavlinkAutopilot(_ReadsVehicle):
 
     :meth:`feed` parses the port's bytes and returns the events in message order; everything it
     sends is queued on the port, which the agent drains in ``run``.
+
+    With ``safety`` (the agent file's ``[autopilot] preflight = true``) the backend also makes
+    ArduPilot itself the last line of defence (``onboard.ardupilot_setup``): it heartbeats the
+    autopilot at 1 Hz as the GCS its failsafe is keyed on, and before it arms it stores
+    ``fence`` (lat, lon vertices; None without a workspace) as the autopilot's inclusion fence,
+    sets ``FENCE_*`` and the GCS failsafe, reads all back and arms only when every row passes
+    (retried every ``PREFLIGHT_RETRY_S``; the table is :attr:`preflight`).  A vehicle found
+    armed is not set, only checked: a fence changed in flight could breach at once.  Once the
+    agent stops, its heartbeats stop, and ArduPilot's GCS failsafe takes the vehicle after
+    ``gcs_loss_s``.
     """
 
-    def __init__(self, port: MavPort, sysid: int, origin: Geodetic) -> None:
+    def __init__(self, port: MavPort, sysid: int, origin: Geodetic,
+                 safety: AutopilotSafety | None = None,
+                 fence: list[tuple[float, float]] | None = None) -> None:
         self.port = port
         self.sysid = sysid
         self.origin = origin
@@ -333,6 +349,21 @@ class MavlinkAutopilot(_ReadsVehicle):
         self.texts = self.reader.texts
         self._out: list[VehicleEvent] = []
         self._px4_warned = False
+        self.safety = safety
+        self.fence = fence
+        self.setup: ArdupilotSetup | None = None
+        #: the last pre-flight table (CheckRow dicts), for status.json
+        self.preflight: list[dict[str, Any]] = []
+        self._altitude: float | None = None       # the takeoff waiting for the check
+        self._retry_at = math.inf
+        self._later: list[VehicleEvent] = []      # events of a poll, given with the next feed
+        #: the agent's heartbeat to the autopilot, which its GCS failsafe is keyed on
+        self._next_hb = 0.0 if safety is not None else math.inf
+
+    @property
+    def heartbeats(self) -> bool:
+        """The backend heartbeats the autopilot itself (the runtime need not)."""
+        return self.safety is not None
 
     @property
     def invalid(self) -> int:
@@ -350,8 +381,11 @@ class MavlinkAutopilot(_ReadsVehicle):
         """One parsed message from the autopilot; the events it carries."""
         if m.get_srcSystem() != self.sysid or m.get_srcComponent() != 1:
             return []
-        self._out = []
+        self._out, self._later = self._later, []
         n_refused = len(self.commands.refused)
+        if self.setup is not None:
+            self.setup.handle(m, now)
+            self._setup_progress(now, self._out)
         self.commands.handle(m, now)   # acks: on_done callbacks append Bringup events
         if len(self.commands.refused) > n_refused:
             cmd, result = self.commands.refused[-1]
@@ -370,20 +404,58 @@ class MavlinkAutopilot(_ReadsVehicle):
         self.reader.handshake.request(now)
 
     def start_bringup(self, now: float, altitude_m: float, takeoff: bool) -> None:
-        """Queue the bring-up commands (sent one at a time, each until acknowledged)."""
+        """Queue the bring-up commands (sent one at a time, each until acknowledged); with
+        ``safety``, the mode, arming and takeoff wait for the pre-flight check to pass."""
         q = self.commands
         for mid, hz in STREAMS.items():
             q.push(M.MAV_CMD_SET_MESSAGE_INTERVAL, mid, 1e6 / hz)
+        if self.safety is not None:
+            # set before arming; only checked on a vehicle that is armed already or is not
+            # the agent's to take off
+            self.setup = ArdupilotSetup(self.port.send, (self.sysid, 1),
+                                        (self.sysid, AGENT_COMPID), self.safety, self.fence,
+                                        self.sysid, apply=takeoff and not self.reader.armed)
+            self.setup.start(now)
         if not takeoff:
             q.push(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_SYSTEM_TIME,
                    on_done=self._done("no takeoff"))
             return
         self.reader.handshake.begin()
+        if self.setup is not None:
+            self._altitude = altitude_m
+            return
+        self._fly(altitude_m)
+
+    def _fly(self, altitude_m: float) -> None:
+        q = self.commands
         q.push(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED,
                on_done=self._mode_sent)
         q.push(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, on_done=self._done("armed"))
         q.push(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude_m,
                on_done=self._done("takeoff accepted"))
+
+    def _setup_progress(self, now: float, events: list[VehicleEvent]) -> None:
+        """The pre-flight check ended: fly, or say why not and try again later."""
+        st = self.setup
+        if st is None or not st.done or not math.isinf(self._retry_at):
+            return
+        self.preflight = [r.as_dict() for r in st.rows]
+        if st.passed:
+            log.info("vehicle %d: ArduPilot fence and failsafe %s:\n%s", self.sysid,
+                     "set and read back" if st.apply else "checked", table_text(st.rows))
+        elif st.apply:
+            log.error("vehicle %d: ArduPilot fence and failsafe not as set; not arming:\n%s",
+                      self.sysid, table_text(st.rows))
+            events.append(Refused("preflight", M.MAV_RESULT_FAILED))
+            self._retry_at = now + PREFLIGHT_RETRY_S
+            return
+        else:
+            log.error("vehicle %d: armed already, with the fence and failsafe not as the agent "
+                      "sets them (not changed in flight):\n%s", self.sysid, table_text(st.rows))
+        self.setup = None
+        if self._altitude is not None:
+            alt, self._altitude = self._altitude, None
+            self._fly(alt)
 
     def goto(self, now: float, east: float, north: float, alt: float) -> None:
         """``SET_POSITION_TARGET_GLOBAL_INT``, position only, altitude above home."""
@@ -394,12 +466,27 @@ class MavlinkAutopilot(_ReadsVehicle):
             round(g.lon * 1e7), alt, 0, 0, 0, 0, 0, 0, 0, 0), now)
 
     def poll(self, now: float) -> None:
-        """(Re)send the command in flight when due."""
+        """(Re)send the command in flight when due; the heartbeat and the pre-flight check's
+        messages too."""
+        if now >= self._next_hb:
+            self._next_hb = max(self._next_hb + 1.0, now)
+            self.port.send(M.MAVLink_heartbeat_message(
+                M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                M.MAV_STATE_ACTIVE, 3), now)
+        if self.setup is not None:
+            if now >= self._retry_at:
+                self._retry_at = math.inf
+                self.setup.start(now)
+            else:
+                self.setup.poll(now)
+            self._setup_progress(now, self._later)   # (its events go out with the next feed)
         self.commands.poll(now)
 
     def deadline(self) -> float:
-        """When the command in flight is due to be (re)sent."""
-        return self.commands.next_deadline()
+        """When the command in flight is due to be (re)sent (or the heartbeat, or the
+        pre-flight check's next message)."""
+        t = min(self.commands.next_deadline(), self._next_hb, self._retry_at)
+        return t if self.setup is None else min(t, self.setup.deadline())
 
 
 # ---------------------------------------------------------------------------------------------

@@ -64,12 +64,20 @@ Only ``id`` and ``[origin]`` are required::
 
     [autopilot]
     backend = "mavlink"          # "mavlink" (pymavlink, ArduPilot) or "mavsdk" (PX4 style)
-    # PX4 (MAVSDK backend) only, set and read back before arming (onboard.preflight):
+    # the autopilot's own fence and failsafe, set and read back before arming
+    # (onboard.preflight; names per autopilot):
+    preflight = false            # default: true on "mavsdk" (PX4), false on "mavlink"
     fence = true                 # the workspace as the autopilot's inclusion geofence
     fence_margin_m = 10.0        # ... widened by this beyond the agent's own
-    fence_action = "rtl"         # GF_ACTION: "warn", "hold", "rtl", "land"
-    offboard_loss_s = 1.0        # COM_OF_LOSS_T
-    offboard_loss_action = "hold"  # COM_OBL_RC_ACT: "hold", "rtl", "land"
+    fence_action = "rtl"         # PX4 GF_ACTION: "warn", "hold", "rtl", "land"; ArduPilot
+                                 # FENCE_ACTION: those and "smart_rtl", "smart_rtl_or_land"
+    fence_alt_max_m = 100.0      # ArduPilot FENCE_ALT_MAX (above altitude_m + the margin)
+    fence_avoid_margin_m = 2.0   # ArduPilot FENCE_MARGIN (less than fence_margin_m)
+    gcs_loss_s = 5.0             # ArduPilot FS_GCS_TIMEOUT: no agent heartbeat this long
+    gcs_loss_action = "rtl"      # ArduPilot FS_GCS_ENABLE: "rtl", "smart_rtl",
+                                 # "smart_rtl_or_land", "land", "land_start", "hold"
+    offboard_loss_s = 1.0        # PX4 COM_OF_LOSS_T
+    offboard_loss_action = "hold"  # PX4 COM_OBL_RC_ACT: "hold", "rtl", "land"
 
     [rates]                      # rate mode (Section V, onboard.agent.RateMode); needs
                                  # timing.plan_s > 0 and --events (the ground station link)
@@ -121,7 +129,14 @@ from onboard.autopilot import BACKENDS
 from onboard.dataplane import DataParams
 from onboard.geo import Geodetic
 from onboard.keyfile import load_key
-from onboard.preflight import FENCE_ACTIONS, OFFBOARD_LOSS_ACTIONS, AutopilotSafety
+from onboard.preflight import (
+    ARDUPILOT_FENCE_ACTIONS,
+    FENCE_ACTIONS,
+    GCS_LOSS_ACTIONS,
+    OFFBOARD_LOSS_ACTIONS,
+    AutopilotSafety,
+    preflight_on,
+)
 from onboard.rssi import FilterParams
 from onboard.signing import SigningKeyError
 from onboard.timesync import ClockParams
@@ -152,6 +167,13 @@ class AgentFile:
     source: str
     #: what the agent sets on the autopilot before arming (``onboard.preflight``)
     safety: AutopilotSafety = field(default_factory=AutopilotSafety)
+
+    @property
+    def ardupilot_safety(self) -> AutopilotSafety | None:
+        """What the pymavlink backend sets on ArduPilot before arming (None: nothing, the
+        default until ``[autopilot] preflight = true``)."""
+        return self.safety if self.backend == "mavlink" and \
+            preflight_on(self.safety, self.backend) else None
 
 
 def radio_port_name(neighbour: int) -> str:
@@ -533,22 +555,51 @@ def parse_agent_config(data: dict[str, Any], source: str = "<config>") -> AgentF
     if backend not in BACKENDS:
         raise r.err("autopilot.backend", f"expected one of {list(BACKENDS)}, got {backend!r}")
     sd = AutopilotSafety()
-    fence_on = ap.get("fence", sd.fence)
-    if not isinstance(fence_on, bool):
-        raise r.err("autopilot.fence", f"expected true or false, got {fence_on!r}")
-    for name, names in (("fence_action", FENCE_ACTIONS),
+    flags = {}
+    for name in ("preflight", "fence"):
+        flags[name] = ap.get(name, getattr(sd, name))
+        if flags[name] is not None and not isinstance(flags[name], bool):
+            raise r.err(f"autopilot.{name}", f"expected true or false, got "
+                                             f"{short_repr(flags[name])}")
+    # the action names are the autopilot's own: ArduPilot's on the pymavlink backend, PX4's
+    # on MAVSDK (which sets them on PX4 only)
+    ap_name = "ArduPilot FENCE_ACTION" if backend == "mavlink" else "PX4 GF_ACTION"
+    for name, names in (("fence_action", ARDUPILOT_FENCE_ACTIONS if backend == "mavlink"
+                         else FENCE_ACTIONS),
+                        ("gcs_loss_action", GCS_LOSS_ACTIONS),
                         ("offboard_loss_action", OFFBOARD_LOSS_ACTIONS)):
-        if ap.get(name, getattr(sd, name)) not in names:
-            raise r.err(f"autopilot.{name}", f"expected one of {list(names)}, got "
-                                             f"{ap.get(name)!r}")
+        v = ap.get(name, getattr(sd, name))
+        if v not in names:
+            what = f" ({ap_name})" if name == "fence_action" else ""
+            raise r.err(f"autopilot.{name}", f"expected one of {list(names)}{what}, got "
+                                             f"{short_repr(v)}")
+    margin = r.number(ap, "fence_margin_m", "autopilot.fence_margin_m", sd.fence_margin_m,
+                      lo=0.0, hi=1000.0)
+    avoid = r.number(ap, "fence_avoid_margin_m", "autopilot.fence_avoid_margin_m",
+                     sd.fence_avoid_margin_m, lo=0.0, hi=100.0)
+    alt_max = r.number(ap, "fence_alt_max_m", "autopilot.fence_alt_max_m", sd.fence_alt_max_m,
+                       lo=10.0, hi=1000.0)
     safety = AutopilotSafety(
-        fence=fence_on,
-        fence_margin_m=r.number(ap, "fence_margin_m", "autopilot.fence_margin_m",
-                                sd.fence_margin_m, lo=0.0, hi=1000.0),
+        preflight=flags["preflight"], fence=flags["fence"], fence_margin_m=margin,
         fence_action=ap.get("fence_action", sd.fence_action),
+        fence_alt_max_m=alt_max, fence_avoid_margin_m=avoid,
+        gcs_loss_s=r.number(ap, "gcs_loss_s", "autopilot.gcs_loss_s", sd.gcs_loss_s, lo=2.0,
+                            hi=120.0),
+        gcs_loss_action=ap.get("gcs_loss_action", sd.gcs_loss_action),
         offboard_loss_s=r.number(ap, "offboard_loss_s", "autopilot.offboard_loss_s",
                                  sd.offboard_loss_s, lo=0.1, hi=60.0),
         offboard_loss_action=ap.get("offboard_loss_action", sd.offboard_loss_action))
+    if backend == "mavlink" and preflight_on(safety, backend) and safety.fence:
+        # setpoints stay in the workspace; ArduCopter's avoidance stops FENCE_MARGIN short of
+        # the fence and it ignores targets beyond it: the workspace's edge must be clear of both
+        if not avoid < margin:
+            raise r.err("autopilot.fence_avoid_margin_m",
+                        f"less than fence_margin_m ({margin:g}): ArduCopter stops "
+                        f"FENCE_MARGIN short of the fence, inside the agent's workspace")
+        if not alt_max > altitude + avoid:
+            raise r.err("autopilot.fence_alt_max_m",
+                        f"above flight.altitude_m + fence_avoid_margin_m "
+                        f"({altitude + avoid:g} m)")
 
     cfg = AgentConfig(
         id=aid, sysid=sysid, origin=origin, radios=dict(zip(ports, nbs, strict=True)),
@@ -573,14 +624,15 @@ def _schedule_doc(s: spsa.StepSchedule) -> float | dict[str, Any]:
     return {f.name: getattr(s, f.name) for f in fields(s)}
 
 
-def agent_document(cfg: AgentConfig, backend: str = "mavlink", key_file: str | None = None
-                   ) -> dict[str, Any]:
+def agent_document(cfg: AgentConfig, backend: str = "mavlink", key_file: str | None = None,
+                   safety: AutopilotSafety | None = None) -> dict[str, Any]:
     """The TOML document that :func:`parse_agent_config` reads back as ``cfg``.
 
     What a file cannot say is an error, not a silent loss: a signing key goes by its file
     (``key_file``, written beside the document by the caller), rate-mode data-plane settings
     outside the file's keys must be their defaults.  Radios are listed in ``cfg.radios``'s
-    order, which is the order their ``--radio`` ports must be given in.
+    order, which is the order their ``--radio`` ports must be given in.  ``safety``: the
+    ``[autopilot]`` keys of the autopilot's own fence and failsafe (none: the defaults).
     """
     if cfg.signing_key is not None and key_file is None:
         raise ValueError("a signed agent's document needs the key's file (key_file)")
@@ -617,6 +669,9 @@ def agent_document(cfg: AgentConfig, backend: str = "mavlink", key_file: str | N
     doc["failsafe"] = {"heartbeat_timeout_s": cfg.heartbeat_timeout_s,
                        "link_timeout_s": cfg.link_timeout_s}
     doc["autopilot"] = {"backend": backend}
+    if safety is not None:
+        doc["autopilot"].update({f.name: getattr(safety, f.name) for f in fields(safety)
+                                 if getattr(safety, f.name) is not None})
     ck = {f.name: getattr(cfg.clock, f.name) for f in fields(cfg.clock)}
     if ck["reference"] is None:
         del ck["reference"]

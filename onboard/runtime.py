@@ -65,6 +65,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.agent import AUTOPILOT, EVENTS, Agent
+from onboard.ardupilot_setup import ArdupilotSetup
 from onboard.autopilot import Clock, MavsdkAutopilot
 from onboard.clock import ClockSource, FollowClock
 from onboard.config import AgentFile
@@ -74,9 +75,10 @@ from onboard.mavsdk_driver import check_mavsdk, run_mavsdk
 from onboard.mavsdk_relay import MavsdkRelay
 from onboard.modes import is_px4
 from onboard.preflight import (
-    ARDUPILOT_PARAMS,
+    ARDUPILOT_EXTRA_PARAMS,
+    AutopilotSafety,
     CheckRow,
-    ardupilot_rows,
+    ardupilot_extra_rows,
     fence_points,
     readiness_rows,
     table_text,
@@ -255,7 +257,9 @@ class AgentRuntime:
         # the agent's tlogs, stamped in host time (unix_of); this runtime flushes and closes them
         self.tlogs = (TlogFiles(self.out, f"agent{self.cfg.id}-", self.epoch, self.unix_of)
                       if self.out is not None else None)
-        self.agent = Agent(self.cfg, tlogs=self.tlogs, epoch_s=self.epoch, autopilot=self.mavsdk)
+        self.agent = Agent(self.cfg, tlogs=self.tlogs, epoch_s=self.epoch, autopilot=self.mavsdk,
+                           autopilot_safety=af.ardupilot_safety if autopilot is not None
+                           else None)
         self.autopilot_conn = autopilot
         self.ports: dict[str, Port] = {}
         if autopilot is not None:
@@ -404,8 +408,10 @@ class AgentRuntime:
         self._clock_keepalive(now)
         hb = M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID,
                                          0, 0, M.MAV_STATE_ACTIVE, 3)
-        # In rate mode the agent heartbeats on its ground link itself.
-        for name in (AUTOPILOT, EVENTS) if self.cfg.rates is None else (AUTOPILOT,):
+        # In rate mode the agent heartbeats on its ground link itself; with ArduPilot's GCS
+        # failsafe set, the backend heartbeats the autopilot itself.
+        names = [AUTOPILOT] if not getattr(self.agent.autopilot, "heartbeats", False) else []
+        for name in names + ([EVENTS] if self.cfg.rates is None else []):
             p = self.ports.get(name)
             if p is not None and p.udpout and name in self.agent.ports:
                 self.agent.ports[name].send(hb, now)
@@ -475,6 +481,7 @@ class AgentRuntime:
                 st["mavsdk"]["relay"] = self.relay.counters()
         else:
             st["refused"] = [list(r) for r in ap.commands.refused]
+            st["preflight"] = list(ap.preflight)
         return st
 
     def _load_previous(self, name: str) -> list[Any]:
@@ -670,10 +677,7 @@ def run_check(af: AgentFile, autopilot: str | None, out: Path | None, apply: boo
         if af.backend == "mavsdk":
             kind, rows = asyncio.run(check_mavsdk(autopilot, s, fence, apply))
         else:
-            if apply:
-                raise AgentStartError("--apply: the agent sets the autopilot's fence and "
-                                      "failsafe on PX4 (backend = \"mavsdk\") only")
-            kind, rows = check_pymavlink(autopilot, af.config.sysid)
+            kind, rows = check_pymavlink(autopilot, af.config.sysid, s, fence, apply)
     except RuntimeError as e:
         raise AgentStartError(f"--check: {e}") from None
     failed = [r for r in rows if not r.ok]
@@ -690,11 +694,17 @@ def run_check(af: AgentFile, autopilot: str | None, out: Path | None, apply: boo
     return 0 if not failed else 1
 
 
-def check_pymavlink(conn: str, sysid: int, timeout_s: float = 30.0, settle_s: float = 10.0
+def check_pymavlink(conn: str, sysid: int, safety: AutopilotSafety | None = None,
+                    fence: list[tuple[float, float]] | None = None, apply: bool = False,
+                    timeout_s: float = 30.0, settle_s: float = 10.0
                     ) -> tuple[str, list[CheckRow]]:
-    """The pymavlink backend's table (``mavswarm agent --check``): what an ArduPilot has set,
-    and its readiness."""
-    c = mavutil.mavlink_connection(conn, source_system=sysid, source_component=191,
+    """The pymavlink backend's table (``mavswarm agent --check``): ArduPilot's fence (downloaded
+    and compared with ``fence``, the widened workspace) and failsafes against what the agent
+    sets (``onboard.ardupilot_setup``; with ``apply`` set first, as the agent does before it
+    arms), what else a field engineer checks (``BATT_FS_*``, ``ARMING_CHECK``), and the
+    vehicle's readiness (GPS, EKF, pre-arm)."""
+    safety = safety or AutopilotSafety()
+    c = mavutil.mavlink_connection(conn, source_system=sysid, source_component=AGENT_COMPID,
                                    dialect="ardupilotmega")
     try:
         end = time.monotonic() + timeout_s
@@ -708,13 +718,26 @@ def check_pymavlink(conn: str, sysid: int, timeout_s: float = 30.0, settle_s: fl
             raise RuntimeError(f"no autopilot (system {sysid}) on {conn} within {timeout_s:g} s")
         if is_px4(hb.autopilot):
             return "PX4", [CheckRow("backend", "mavsdk for PX4", "mavlink", False)]
-        got: dict[str, float | None] = dict.fromkeys(ARDUPILOT_PARAMS)
-        for name in ARDUPILOT_PARAMS:
-            c.mav.param_request_read_send(sysid, 1, name.encode(), -1)
-            m = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=2.0,
-                             condition=f"PARAM_VALUE.param_id=='{name}'")
+        if apply and hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED:
+            raise RuntimeError("--apply: the vehicle is armed; the fence and failsafe are not "
+                               "changed in flight")
+        setup = ArdupilotSetup(lambda msg, _now: c.mav.send(msg), (sysid, 1),
+                               (sysid, AGENT_COMPID), safety, fence, sysid, apply=apply,
+                               extra=ARDUPILOT_EXTRA_PARAMS)
+        setup.start(time.monotonic())
+        next_hb = time.monotonic() + 1.0
+        while not setup.done and time.monotonic() < end + timeout_s:
+            m = c.recv_match(blocking=True, timeout=0.02)
+            now = time.monotonic()
             if m is not None:
-                got[name] = float(m.param_value)
+                setup.handle(m, now)
+            setup.poll(now)
+            if now >= next_hb:   # as the agent does: its GCS failsafe is keyed on these
+                next_hb = now + 1.0
+                c.mav.heartbeat_send(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0,
+                                     0, M.MAV_STATE_ACTIVE)
+        if not setup.done:
+            raise RuntimeError(f"the autopilot on {conn} stopped answering the check")
         prearm = mavutil.mavlink.MAV_SYS_STATUS_PREARM_CHECK
         ahrs = mavutil.mavlink.MAV_SYS_STATUS_AHRS
         # the vehicle's readiness settles over its first seconds: ask each second, up to
@@ -731,7 +754,9 @@ def check_pymavlink(conn: str, sysid: int, timeout_s: float = 30.0, settle_s: fl
             if ss is not None and gps is not None and gps.fix_type >= 3 and \
                     ss.onboard_control_sensors_health & prearm:
                 break
-        rows = ardupilot_rows(got) + readiness_rows(
+        rows = setup.rows + ardupilot_extra_rows(
+            setup.got, len(fence) if fence is not None and safety.fence else None)
+        rows += readiness_rows(
             None if gps is None else int(gps.fix_type),
             None if ss is None else bool(ss.onboard_control_sensors_health & ahrs),
             None, None if ss is None else bool(ss.onboard_control_sensors_health & prearm))
