@@ -10,6 +10,7 @@ over dotted scenario keys and the seeds::
     seeds = 2                        # the scenario's seed + 0..N-1; or a list of seeds
     periods = 5                      # default: the scenario's
     transient = 50                   # connectivity: periods left out of the per-seed figures
+    at_periods = [100, 300]          # the summary at these periods too (1-based), beside the last
 
     [grid]                           # the product of every key's values
     algorithm.eps = [3.0, 8.0]
@@ -50,7 +51,7 @@ from onboard.config import ConfigError, Reader, read_toml
 
 EXPERIMENTS = ("connectivity", "rates")
 SWEEP_KEYS = {"name", "experiment", "scenario", "scenarios", "seeds", "periods", "transient",
-              "grid"}
+              "at_periods", "grid"}
 #: ``team.*`` grid keys: a generated team replacing the base scenario's vehicles and links
 TEAM_KEYS = {"n", "spacing_m"}
 #: fig1_like's spacing (``sitl.connectivity.fig1_like``)
@@ -146,6 +147,9 @@ class Sweep:
     periods: int | None = None
     transient: int | None = None
     source: str = "<sweep>"
+    #: periods (1-based: 100 is the 100th) the summary reports beside the last; report only,
+    #: not part of a run
+    at_periods: list[int] = field(default_factory=list)
 
     def points(self) -> list[GridPoint]:
         """Every grid point on every base scenario, in file order."""
@@ -342,12 +346,16 @@ def parse_sweep(raw: dict[str, Any], source: str = "<sweep>",
         from sitl.connectivity import TRANSIENT
 
         transient = TRANSIENT
+    at = raw.get("at_periods", [])
+    if not isinstance(at, list):
+        raise r.err("at_periods", "a list of periods (1-based)")
+    at_periods = sorted({r.whole(k, "at_periods", lo=1) for k in at})
     grid = _flatten(r.table(raw, "grid"))
     for key, vals in grid.items():
         if not isinstance(vals, list) or not vals:
             raise r.err(f"grid.{key}", "a list of values")
     sweep = Sweep(str(raw.get("name", Path(source).stem)), experiment, bases, grid, seeds,
-                  periods, transient, source)
+                  periods, transient, source, at_periods)
     check(sweep)
     return sweep
 
@@ -470,6 +478,7 @@ def run_sweep(sweep: Sweep, out: Path, scheduler: str | None = None,
         {"name": sweep.name, "source": sweep.source, "experiment": sweep.experiment,
          "scenarios": [b.path for b in sweep.bases], "grid": sweep.grid,
          "seeds": sweep.seeds, "periods": sweep.periods, "transient": sweep.transient,
+         "at_periods": sweep.at_periods,
          "version": mavswarm_version(),
          "runs": [{"key": r.key, "point": r.point.index, "label": r.point.label(),
                    "seed": r.spec.seed} for r in runs]}, indent=1, default=str))

@@ -9,9 +9,10 @@ reports it); its per-seed spread is beside it.  Rates runs have no oracle, and r
 gains or lengths: those columns stay empty for them.
 
 Files: ``table.csv`` (one row per run and period), ``summary.csv`` and ``summary.json`` (one
-row per grid point, at the last period), ``curves.csv`` (pooled per point and period),
-``sweep_cost.png`` and ``sweep_min_gain.png`` or ``sweep_delivered.png`` (one line per grid
-point, its band the 95% interval), ``failures.json``.
+row per grid point, at the last period, and at the sweep's ``at_periods`` as ``name@k``),
+``curves.csv`` (pooled per point and period), ``sweep_cost.png`` and ``sweep_min_gain.png``
+or ``sweep_delivered.png`` (one line per grid point, its band the 95% interval),
+``failures.json``.
 """
 
 from __future__ import annotations
@@ -126,6 +127,19 @@ def point_summary(sweep: Any, point: Any, recs: list[dict[str, Any]], failed: in
     else:
         out["delivered_ratio"], out["delivered_ratio_ci95_lo"], \
             out["delivered_ratio_ci95_hi"] = interval([r["delivered"]["ratio"] for r in res])
+    for k in getattr(sweep, "at_periods", []):
+        if k > out["periods"]:
+            continue
+        at = {name: [c[name][k - 1] for c in curves] for name in curves[0]}
+        m, lo, hi = interval(at[wc])
+        out.update({f"windowed_cost@{k}": m, f"windowed_cost_ci95_lo@{k}": lo,
+                    f"windowed_cost_ci95_hi@{k}": hi})
+        if sweep.experiment == "connectivity":
+            out[f"cost_ratio@{k}"] = m / float(np.mean(at["oracle_windowed_cost"]))
+            out[f"min_gain_db@{k}"] = float(np.nanmean(at["spsa_min_gain_db"]))
+            out[f"oracle_min_gain_db@{k}"] = float(np.nanmean(at["oracle_min_gain_db"]))
+            out[f"mean_link_m@{k}"] = float(np.nanmean(at["spsa_mean_link_m"]))
+            out[f"oracle_mean_link_m@{k}"] = float(np.nanmean(at["oracle_mean_link_m"]))
     return out
 
 
