@@ -288,9 +288,12 @@ def check(sweep: Sweep) -> None:
     """Fail before anything runs: each grid key's values alone, then every point."""
     for key, vals in sweep.grid.items():
         prints = set()
+        # a team's spacing is checked on a team: the grid's first team size
+        with_n = {"team.n": sweep.grid["team.n"][0]} \
+            if key == "team.spacing_m" and "team.n" in sweep.grid else {}
         for b in sweep.bases:
             for v in vals:
-                p = GridPoint(0, b.name, {key: v})
+                p = GridPoint(0, b.name, {**with_n, key: v})
                 try:
                     prints.add(_fingerprint(sweep.spec(p)))
                 except ConfigError as e:

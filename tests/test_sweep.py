@@ -207,7 +207,8 @@ def test_unknown_grid_keys_fail_before_anything_runs_naming_the_key(tmp_path):
 
 
 def test_sweep_keys_hash_the_resolved_run(tmp_path):
-    sweep = _sweep(tmp_path, grid={"timing": {"pairs": [1, 2]}, "team": {"n": [2, 3]}})
+    sweep = _sweep(tmp_path, grid={"timing": {"pairs": [1, 2]},
+                                   "team": {"spacing_m": [35.0], "n": [2, 3]}})
     runs = sweep.runs()
     assert len(runs) == 4 * 3 and len({r.key for r in runs}) == len(runs)
     # the key follows the resolved scenario, seed and version, not where the file lives
