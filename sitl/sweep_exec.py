@@ -157,7 +157,7 @@ class Runner:
     """A cluster for the life of a ``with`` block (see the module docstring).
 
     Usage: ``with Runner(workers=2) as r: futures = r.submit(tasks); ...;
-    outcomes = r.gather(futures)``; between the two this process is free (e.g. to run a seed
+    outcomes = r.gather(futures, tasks)``; between the two this process is free (e.g. to run a seed
     itself with its tlogs).  ``run(tasks)`` does both.
     """
 
@@ -189,7 +189,11 @@ class Runner:
             logging.getLogger("distributed").setLevel(logging.WARNING)
         if self.scheduler is not None:
             self.client = Client(self.scheduler)
-            self._plugins()
+            try:
+                self._plugins()
+            except BaseException:
+                self.close()
+                raise
             return self
         # Worker deaths before a task is given up: the scheduler reads this when it starts.
         with dask.config.set({"distributed.scheduler.allowed-failures": self.retries}):
