@@ -26,7 +26,10 @@ messages.
   ArduPilot sends none until asked), ``MAV_CMD_DO_SET_MODE`` GUIDED, arm, ``NAV_TAKEOFF``, each
   a ``COMMAND_LONG`` retried until acknowledged (``onboard.mavio.CommandQueue``); setpoints as
   ``SET_POSITION_TARGET_GLOBAL_INT`` (relative altitude, which ArduCopter converts right;
-  position only).  A PX4 on this backend is named in the log: PX4 is flown with MAVSDK.
+  position only).  A PX4 on this backend is named in the log: PX4 is flown with MAVSDK.  With
+  ``[autopilot] preflight = true``, ArduPilot's own fence and GCS failsafe are set and read
+  back before arming (``onboard.ardupilot_setup``), and the backend heartbeats the autopilot
+  as the GCS that failsafe is keyed on.
 * :class:`MavsdkAutopilot` (``backend = "mavsdk"``; PX4, and ArduPilot too): MAVSDK owns its
   connection, so the runtime relays it (``onboard.mavsdk_relay``) and feeds the relayed bytes to
   the backend's reader; the driver task (``onboard.mavsdk_driver.run_mavsdk``, asyncio: the
@@ -41,8 +44,11 @@ Semantics per autopilot (docs/design.md, "Autopilots"): a mode change is a pilot
 agent's own mode request has shown in a heartbeat; a vehicle given back (GUIDED / OFFBOARD) is
 taken up again at its current position; on PX4, while a pilot has the vehicle, a hold setpoint
 keeps streaming so that PX4 accepts the switch back to OFFBOARD.  At a stop the ArduPilot
-vehicle stays in GUIDED holding its last target and PX4 is switched to HOLD (``offboard.stop()``;
-PX4 treats a setpoint stream that ends as a failsafe).  Neither backend ever disarms.
+vehicle stays in GUIDED holding its last target (with its GCS failsafe set, until that fires
+``gcs_loss_s`` later) and PX4 is switched to HOLD (``offboard.stop()``; PX4 treats a setpoint
+stream that ends as a failsafe).  Neither backend ever disarms, and after a failsafe neither
+switches the vehicle back to the commanded mode: a vehicle found armed in another mode at
+bring-up is the pilot's (``onboard.agent``).
 """
 
 from __future__ import annotations

@@ -71,6 +71,7 @@ class StandIn:
         self.texts: list[str] = []
         self.gcs_seen = -math.inf
         self.gcs_failsafe = False
+        self.failsafe_at: float | None = None    # when the GCS failsafe last fired
         self._next = {"hb": 0.0, "pos": 0.0, "slow": 0.0}
         self._t = 0.0
         # scripted faults
@@ -232,7 +233,7 @@ class StandIn:
         if fs and self.armed and self.mode == GUIDED and not self.gcs_failsafe and \
                 now - self.gcs_seen > self.params["FS_GCS_TIMEOUT"] and \
                 math.isfinite(self.gcs_seen):
-            self.gcs_failsafe = True
+            self.gcs_failsafe, self.failsafe_at = True, now
             self._text("GCS Failsafe", M.MAV_SEVERITY_WARNING)
             self.mode = RTL
         if now >= self._next["hb"]:

@@ -30,7 +30,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.agent import AUTOPILOT, Agent, AgentConfig
-from onboard.config import ConfigError, parse_agent_config
+from onboard.config import ConfigError, agent_document, parse_agent_config
 from onboard.geo import Geodetic
 from onboard.mission_proto import MissionClient, inclusion_polygon_items
 from onboard.preflight import AutopilotSafety, fence_points
@@ -254,6 +254,10 @@ def test_config_keys_per_autopilot_and_errors_name_the_key():
         ("smart_rtl", 3.0, "land")
     assert parse_agent_config({**doc, "autopilot": {"backend": "mavsdk"}},
                               "a.toml").ardupilot_safety is None
+    # a written document keeps the keys (mavswarm configs: agent_document(..., safety=))
+    back = parse_agent_config(agent_document(af.config, "mavlink", safety=s), "b.toml")
+    assert back.ardupilot_safety == s
+    assert "preflight" not in agent_document(af.config, "mavlink")["autopilot"]
     for ap, key in (({"backend": "mavsdk", "fence_action": "smart_rtl"}, "fence_action"),
                     ({"preflight": "yes"}, "preflight"),
                     ({"gcs_loss_action": "explode"}, "gcs_loss_action"),
@@ -327,3 +331,150 @@ def test_agent_check_fails_with_the_fence_off_and_passes_once_applied(tmp_path: 
         assert before_s < 30.0
     finally:
         srv.close()
+
+
+def test_a_killed_agent_hands_the_vehicle_to_the_gcs_failsafe_and_a_restart_leaves_it(
+        tmp_path: Path):
+    """``mavswarm agent`` processes against the stand-in over UDP loopback, in real time: the
+    agent sets everything and arms; SIGKILL; the GCS failsafe fires within ``gcs_loss_s`` and
+    a heartbeat; a restarted agent finds the vehicle armed in RTL and leaves it there."""
+    import signal
+
+    from tests.test_runtime import AgentProcess, agent_config, write_toml
+
+    v = StandIn()
+    srv = UdpStandIn(v)
+    doc = agent_config(1, {"lat": ORIGIN.lat, "lon": ORIGIN.lon, "alt": ORIGIN.alt},
+                       mission_start=1.7e9 + 3600.0,
+                       flight={"altitude_m": 5.0, "start": [8.0, 4.0]},
+                       workspace={"polygon": WORKSPACE.tolist()},
+                       autopilot={"preflight": True, "gcs_loss_s": 3.0})
+    cfg = write_toml(tmp_path / "a.toml", doc)
+    conn = f"udpout:127.0.0.1:{srv.port}"
+    out = tmp_path / "agent"
+    try:
+        a = AgentProcess(out, cfg, conn)
+        try:
+            a.wait_for(lambda: a.json("status.json")["state"] == "ready", 60, "ready")
+            st = a.json("status.json")
+            assert st["preflight"] and all(r["ok"] for r in st["preflight"]), st["preflight"]
+            assert v.params["FS_GCS_ENABLE"] == 1 and v.params["FS_GCS_TIMEOUT"] == 3.0
+            assert v.mode == GUIDED and v.armed
+            t_kill = time.monotonic() - srv.t0
+            assert a.stop(signal.SIGKILL) == -signal.SIGKILL
+        finally:
+            a.stop()
+        deadline = time.monotonic() + 10.0
+        while v.mode != RTL and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert v.mode == RTL and "GCS Failsafe" in v.texts
+        hbs = [t for t, m in v.got if m.get_type() == "HEARTBEAT"]
+        assert hbs[-1] <= t_kill + 0.1 and max(np.diff(hbs[-5:])) < 1.2   # 1 Hz to the kill
+        assert v.failsafe_at - t_kill <= 3.0 + 1.0 + 0.1     # within gcs_loss_s + a heartbeat
+        n = len(v.got)
+        b = AgentProcess(out, cfg, conn)
+        try:
+            b.wait_for(lambda: b.json("status.json")["state"] == "pilot", 30, "pilot")
+            time.sleep(3.0)
+            assert b.json("status.json")["state"] == "pilot"
+            assert b.stop(signal.SIGTERM) == 0
+        finally:
+            b.stop()
+        new = [m for _, m in v.got[n:]]
+        assert "GCS Failsafe Cleared" in v.texts and v.mode == RTL
+        assert not [m for m in new if m.get_type() == "COMMAND_LONG" and m.command in (
+            M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF)]
+        assert not [m for m in new if m.get_type() in ("PARAM_SET", "MISSION_COUNT")]
+    finally:
+        srv.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# against mavswarm sitl's simulated ArduCopter (its fence and GCS failsafe as measured)
+def test_against_mavswarm_sitl_fence_failsafe_kill_and_restart(tmp_path: Path):
+    """The networked harness's ArduCopter: ``--check`` fails with the fence off; the agent
+    sets everything, reads it back and arms; SIGKILL: the vehicle's own GCS failsafe takes it
+    to RTL; a restarted agent leaves it there; ``--check`` then passes the agent's rows."""
+    import signal
+
+    from pymavlink import mavutil
+
+    from tests.test_harness import HarnessProcess
+    from tests.test_runtime import AgentProcess, agent_config, write_toml
+
+    h = HarnessProcess(tmp_path / "sitl", "--vehicles", "1", "--tcp-base", "0", "--udp-base",
+                       "0", "--link-base", "0", "--stream-rate", "0")
+    try:
+        ep = h.endpoints
+        doc = agent_config(1, ep["origin"], mission_start=time.time() + 3600.0,
+                           flight={"altitude_m": 5.0, "start": [4.0, 3.0]},
+                           workspace={"polygon": WORKSPACE.tolist()},
+                           autopilot={"preflight": True, "gcs_loss_s": 3.0})
+        cfg = write_toml(tmp_path / "a.toml", doc)
+        af = parse_agent_config(json.loads(json.dumps(doc)), str(cfg))
+        tcp = ep["vehicles"][0]["tcp"]
+        assert run_check(af, tcp, tmp_path / "check-before") == 1
+        rep = json.loads((tmp_path / "check-before" / "check.json").read_text())
+        failing = {r["item"] for r in rep["rows"] if not r["ok"]}
+        assert {"FENCE_ENABLE", "geofence", "FS_GCS_ENABLE", "MAV_GCS_SYSID"} <= failing
+        out = tmp_path / "agent"
+        a = AgentProcess(out, cfg, ep["vehicles"][0]["udp"])
+        try:
+            a.wait_for(lambda: a.json("status.json")["state"] == "ready", 90, "ready")
+            st = a.json("status.json")
+            assert st["preflight"] and all(r["ok"] for r in st["preflight"]), st["preflight"]
+            assert "Fence Indexed OK" in st["autopilot_texts"], st["autopilot_texts"]
+            listen = mavutil.mavlink_connection(tcp, source_system=254,
+                                                dialect="ardupilotmega")
+            t_kill, t_kill_unix = time.monotonic(), time.time()   # (tlogs: Unix time)
+            assert a.stop(signal.SIGKILL) == -signal.SIGKILL
+        finally:
+            a.stop()
+        try:   # (a listener, not a GCS: it sends nothing)
+            hb, seen = None, []
+            while time.monotonic() - t_kill < 10.0 and (hb is None or hb.custom_mode != 6):
+                m = listen.recv_match(type=["HEARTBEAT", "STATUSTEXT"], blocking=True,
+                                      timeout=1.0)
+                if m is not None and m.get_type() == "STATUSTEXT":
+                    seen.append(m.text)
+                elif m is not None and m.get_srcSystem() == 1:
+                    hb = m
+            t_rtl = time.monotonic() - t_kill
+        finally:
+            listen.close()
+        assert hb is not None and hb.custom_mode == 6 and "GCS Failsafe" in seen, (hb, seen)
+        assert t_rtl <= 3.0 + 1.0 + 0.5, t_rtl       # gcs_loss_s + a heartbeat (+ the sim's)
+        b = AgentProcess(out, cfg, ep["vehicles"][0]["udp"])
+        try:
+            b.wait_for(lambda: b.json("status.json")["state"] == "pilot", 30, "pilot")
+            time.sleep(3.0)
+            st = b.json("status.json")
+            assert st["state"] == "pilot" and st["mode_name"] == "RTL", st["state"]
+            texts = st["autopilot_texts"]
+            assert b.stop(signal.SIGTERM) == 0
+        finally:
+            b.stop()
+        assert "GCS Failsafe Cleared" in texts, texts     # its heartbeats back: stays in RTL
+        ev = json.loads((out / "events.json").read_text())
+        assert any("found armed in RTL: not taken" in e["detail"] for e in ev)
+        # the restarted run sent no mode change, arming, takeoff, parameter or fence upload
+        mlog = mavutil.mavlink_connection(str(out / "agent1-autopilot.tlog"),
+                                          dialect="ardupilotmega")
+        after: list[str] = []
+        try:
+            while (m := mlog.recv_match()) is not None:
+                if m.get_srcComponent() == 191 and m._timestamp >= t_kill_unix:
+                    after.append(m.get_type() if m.get_type() != "COMMAND_LONG"
+                                 else f"cmd{m.command}")
+        finally:
+            mlog.close()
+        assert f"cmd{M.MAV_CMD_DO_SET_MODE}" not in after and "PARAM_SET" not in after
+        assert f"cmd{M.MAV_CMD_COMPONENT_ARM_DISARM}" not in after
+        assert "MISSION_COUNT" not in after and "HEARTBEAT" in after
+        # what the agent set is still there: its rows pass (the sim has no BATT_* parameters)
+        run_check(af, tcp, tmp_path / "check-after")
+        rep = json.loads((tmp_path / "check-after" / "check.json").read_text())
+        failing = {r["item"] for r in rep["rows"] if not r["ok"]}
+        assert failing <= {"BATT_MONITOR", "BATT_FS_LOW_ACT", "BATT_FS_CRT_ACT"}, failing
+    finally:
+        h.stop()
