@@ -360,6 +360,8 @@ class Agent:
                 self._go(now, "to_start", "takeoff accepted")
             elif ev.step == "no takeoff" and self.state == "bringup":
                 self._go(now, "to_start", "no takeoff configured")
+            elif ev.step == "not taken" and self.state == "bringup":
+                self._go(now, "pilot", f"armed in {self.mode_name} by another: not taken")
         elif isinstance(ev, Refused):
             self.counters["refused"] += 1
             log.info("agent %d: %s refused (result %d); retrying", self.cfg.id, ev.command,

@@ -243,9 +243,11 @@ class ArdupilotSetup:
             if r.item in GCS_SYSID_PARAMS and self.gcs_param is None:
                 r = CheckRow(" / ".join(GCS_SYSID_PARAMS), r.want, "neither parameter answers",
                              False)
-            elif r.got != r.want and self.echo.get(r.item) is not None and \
-                    r.item in self.echo and not r.ok:
-                r = CheckRow(r.item, r.want, f"{r.got} (PARAM_SET refused)", False)
+            elif not r.ok and r.item in self.echo:
+                # what the PARAM_SET's own answer said: the value kept, or nothing
+                why = "PARAM_SET refused" if self.echo[r.item] is not None else \
+                    "no answer to PARAM_SET"
+                r = CheckRow(r.item, r.want, f"{r.got} ({why})", False)
             rows.append(r)
         self.rows = rows
         self.passed = all(r.ok for r in rows)

@@ -14,7 +14,8 @@ does.  Reports are :data:`VehicleEvent` values handed to ``Agent.on_vehicle(even
 ``Clock``       Unix time of the autopilot's clock (``SYSTEM_TIME``)
 ``Landed``      the autopilot's landed state (``EXTENDED_SYS_STATE``): the takeoff is over
                 by the autopilot's own account
-``Bringup``     a bring-up step done: ``"armed"``, ``"takeoff accepted"`` or ``"no takeoff"``
+``Bringup``     a bring-up step done: ``"armed"``, ``"takeoff accepted"`` or ``"no takeoff"``;
+                ``"not taken"``: armed by another (a pilot) before the agent's own arming
 ``Refused``     a bring-up command was refused (counted; the backend retries it)
 =============== ===========================================================================
 
@@ -123,7 +124,8 @@ class Landed:
 
 @dataclass(frozen=True)
 class Bringup:
-    """A bring-up step done: "armed", "takeoff accepted" or "no takeoff"."""
+    """A bring-up step done: "armed", "takeoff accepted" or "no takeoff"; or "not taken" (the
+    vehicle was armed by another before the agent's own arming)."""
 
     step: str
 
@@ -191,6 +193,10 @@ class ModeHandshake:
     def begin(self) -> None:
         """The agent's bring-up starts: its own mode changes follow."""
         self.pending, self.requested_at = True, None
+
+    def cancel(self) -> None:
+        """The agent's own mode change will not come (the vehicle is someone else's)."""
+        self.pending, self.requested_at = False, None
 
     def request(self, now: float) -> None:
         """The agent asked for the commanded mode at ``now``."""
@@ -461,6 +467,13 @@ class MavlinkAutopilot(_ReadsVehicle):
         self.setup = None
         if self._altitude is not None:
             alt, self._altitude = self._altitude, None
+            if self.reader.armed and not self.reader.in_commanded_mode():
+                # armed by someone else while the check ran (a pilot): theirs, not taken
+                log.warning("vehicle %d: armed in %s during the pre-flight check: not taken",
+                            self.sysid, self.reader.mode_name)
+                self.reader.handshake.cancel()
+                events.append(Bringup("not taken"))
+                return
             self._fly(alt)
 
     def goto(self, now: float, east: float, north: float, alt: float) -> None:
@@ -482,6 +495,8 @@ class MavlinkAutopilot(_ReadsVehicle):
         if self.setup is not None:
             if now >= self._retry_at:
                 self._retry_at = math.inf
+                # nothing is changed on a vehicle armed since (a pilot flying it)
+                self.setup.apply = self.setup.apply and not self.reader.armed
                 self.setup.start(now)
             else:
                 self.setup.poll(now)

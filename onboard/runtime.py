@@ -667,7 +667,10 @@ def run_cli(args: Any) -> int:
 def run_check(af: AgentFile, autopilot: str | None, out: Path | None, apply: bool = False
               ) -> int:
     """``mavswarm agent --check``: the pre-flight table on stdout (and ``check.json`` in the
-    run directory); 0 when every row passes, 1 when one fails.  Never arms."""
+    run directory); 0 when every row passes, 1 when one fails.  Never arms.  The table is
+    against the file's ``[autopilot]`` values whether or not ``preflight`` is on (a vehicle
+    set by hand is judged as the agent would set it); ``apply`` sets them first, as the
+    agent does before arming (never on an armed ArduPilot)."""
     if autopilot is None:
         raise AgentStartError(f"{af.source}: --check needs --autopilot")
     s = af.safety

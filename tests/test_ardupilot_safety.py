@@ -31,10 +31,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from onboard.agent import AUTOPILOT, Agent, AgentConfig
 from onboard.config import ConfigError, agent_document, parse_agent_config
-from onboard.geo import Geodetic
+from onboard.geo import Geodetic, geodetic_to_ned
 from onboard.mission_proto import MissionClient, inclusion_polygon_items
 from onboard.preflight import AutopilotSafety, fence_points
 from onboard.runtime import run_check
+from onboard.safety import polygon_halfplanes
 from onboard.setpoint_watch import SetpointWatch
 from tests.arducopter_standin import GUIDED, RTL, StandIn
 
@@ -91,6 +92,11 @@ def test_the_agent_sets_the_fence_and_failsafe_reads_them_back_then_arms():
     assert len(got) == 4 and max(abs(a - b) for p, q in zip(want, got, strict=True)
                                  for a, b in zip(p, q, strict=True)) < 1e-7
     assert [m.command for m in v.fence] == [M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION] * 4
+    # every setpoint the safety filter allows (the workspace) is fence_margin_m inside it
+    local = np.array([geodetic_to_ned(ORIGIN, lat, lon, 0.0)[1::-1] for lat, lon in got])
+    normals, b = polygon_halfplanes(local)
+    clearance = min(float(np.min(b - normals @ w)) for w in WORKSPACE)
+    assert clearance == pytest.approx(SAFETY.fence_margin_m, abs=0.05)
     assert {m.param1 for m in v.fence} == {4.0} and {m.frame for m in v.fence} == {5}
     assert "Fence Indexed OK" in v.texts and v.params["FENCE_TOTAL"] == 6
     p = v.params
@@ -478,3 +484,20 @@ def test_against_mavswarm_sitl_fence_failsafe_kill_and_restart(tmp_path: Path):
         assert failing <= {"BATT_MONITOR", "BATT_FS_LOW_ACT", "BATT_FS_CRT_ACT"}, failing
     finally:
         h.stop()
+
+
+def test_a_vehicle_a_pilot_arms_during_a_failing_check_is_not_taken():
+    v = StandIn()
+    v.corrupt_vertex = 1
+    r = Rig(v)
+    r.run(8.0)
+    assert not v.armed and r.a.counters["refused"] >= 1
+    v.armed, v.mode, v.corrupt_vertex = True, 5, None     # a pilot arms it, in LOITER
+    n = len(v.got)
+    r.run(30.0)
+    new = [m for _, m in v.got[n:]]
+    assert not [m for m in new if m.get_type() in ("PARAM_SET", "MISSION_COUNT")]
+    assert not [m for m in new if m.get_type() == "COMMAND_LONG" and m.command in (
+        M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF)]
+    assert r.a.state == "pilot" and v.mode == 5
+    assert all(x["ok"] for x in r.a.autopilot.preflight)   # checked, as it is
