@@ -1,7 +1,9 @@
 """The autopilot's own safety (``onboard.preflight``): PX4's geofence and offboard-loss failsafe
-set and read back before arming, and ``mavswarm agent --check``.
+set and read back before arming, and ``mavswarm agent --check``.  (ArduPilot's, set by the
+pymavlink backend, in ``tests/test_ardupilot_safety.py``.)
 
-1. The pieces: the widened workspace, the rows that compare what was set with what came back.
+1. The pieces: the widened workspace, the rows that compare what was set with what came back,
+   ArduPilot's parameters by name.
 2. The PX4 personality's geofence (``sitl.vehicle_fence``), raw MAVLink: upload and download
    by the mission protocol, and ``GF_ACTION`` on leaving it.
 3. ``mavswarm agent --check`` against ``mavswarm sitl``: PX4 as it boots fails (PX4's defaults
@@ -23,6 +25,8 @@ from onboard.modes import PX4_OFFBOARD
 from onboard.preflight import (
     AutopilotSafety,
     CheckRow,
+    ardupilot_extra_rows,
+    ardupilot_params,
     fence_points,
     fence_rows,
     param_rows,
@@ -61,6 +65,31 @@ def test_rows_compare_what_was_set_with_what_came_back():
     assert rows[2] == CheckRow("GF_ACTION", "2", "not read", False)
     with pytest.raises(ValueError, match="fence_action"):
         AutopilotSafety(fence_action="explode")
+
+
+def test_ardupilot_parameters_by_name_in_the_order_they_are_set():
+    s = AutopilotSafety(fence_action="hold", gcs_loss_action="land", gcs_loss_s=3.0,
+                        fence_alt_max_m=60.0)
+    p = ardupilot_params(s, 7)
+    assert list(p) == ["FENCE_TYPE", "FENCE_ALT_MAX", "FENCE_ACTION", "FENCE_MARGIN",
+                       "FENCE_ENABLE", "MAV_GCS_SYSID", "FS_GCS_TIMEOUT", "FS_GCS_ENABLE"]
+    assert p["FENCE_TYPE"] == ("int", 5) and p["FENCE_ACTION"] == ("int", 4)   # brake or land
+    assert p["FS_GCS_ENABLE"] == ("int", 5) and p["MAV_GCS_SYSID"] == ("int", 7)
+    assert p["FENCE_ALT_MAX"] == ("float", 60.0) and p["FS_GCS_TIMEOUT"] == ("float", 3.0)
+    assert ardupilot_params(AutopilotSafety(), 7, polygon=False)["FENCE_TYPE"] == ("int", 1)
+    assert "SYSID_MYGCS" in ardupilot_params(AutopilotSafety(), 7, "SYSID_MYGCS")
+    assert list(ardupilot_params(AutopilotSafety(fence=False), 7)) == [
+        "MAV_GCS_SYSID", "FS_GCS_TIMEOUT", "FS_GCS_ENABLE"]
+    assert AutopilotSafety().fence_action == "rtl" and \
+        ardupilot_params(AutopilotSafety(), 1)["FENCE_ACTION"] == ("int", 1)   # RTL or land
+    rows = ardupilot_extra_rows({"FENCE_TOTAL": 6, "ARMING_CHECK": 1, "BATT_MONITOR": 4,
+                                 "BATT_FS_LOW_ACT": 0}, 4)
+    assert [(r.item, r.ok) for r in rows] == [
+        ("FENCE_TOTAL", True), ("ARMING_CHECK", True), ("BATT_MONITOR", True),
+        ("BATT_FS_LOW_ACT", False), ("BATT_FS_CRT_ACT", False)]
+    assert rows[-1].got == "not read"
+    with pytest.raises(ValueError, match="gcs_loss_action"):
+        AutopilotSafety(gcs_loss_action="off")
 
 
 def _upload(c, pts) -> int:
