@@ -488,7 +488,8 @@ class MavlinkAutopilot(_ReadsVehicle):
         """(Re)send the command in flight when due; the heartbeat and the pre-flight check's
         messages too."""
         if now >= self._next_hb:
-            self._next_hb = max(self._next_hb + 1.0, now)
+            # 1 Hz on its own grid; after a stall (a hung loop) one now, then 1 s on
+            self._next_hb = self._next_hb + 1.0 if self._next_hb + 1.0 > now else now + 1.0
             self.port.send(M.MAVLink_heartbeat_message(
                 M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,
                 M.MAV_STATE_ACTIVE, 3), now)

@@ -154,9 +154,7 @@ class MissionClient:
                         "MISSION_COUNT", "MISSION_ITEM_INT") or \
                 getattr(m, "mission_type", 0) != self.mission_type:
             return
-        if kind != "MISSION_COUNT" and kind != "MISSION_ITEM_INT" and \
-                (m.target_system, m.target_component) not in (self.own, (self.own[0], 0),
-                                                              (0, 0)):
+        if (m.target_system, m.target_component) not in (self.own, (self.own[0], 0), (0, 0)):
             return   # another client's transfer
         if self.state == "upload":
             self._upload_reply(kind, m, now)

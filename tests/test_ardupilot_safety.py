@@ -169,6 +169,11 @@ def test_no_answer_fails_after_the_protocols_retries():
     sent = []
     mc = MissionClient(lambda m, t: sent.append((t, m.get_type())), (1, 1), (1, 191))
     mc.upload(0.0, inclusion_polygon_items([(49.0, -123.0), (49.0, -122.9), (49.1, -122.9)]))
+    vehicle = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    other = M.MAVLink_mission_request_message(1, 190, 0, M.MAV_MISSION_TYPE_FENCE)
+    other.pack(vehicle)   # (sets its source ids)
+    mc.handle(other, 0.1)                   # another client's upload: not answered
+    assert [k for _, k in sent] == ["MISSION_COUNT"]
     t = 0.0
     while mc.busy:
         t = mc.deadline()
