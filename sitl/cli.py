@@ -272,8 +272,9 @@ def _add_agent_parser(sub: argparse._SubParsersAction) -> None:
                         "and readiness, print a pass/fail table and exit (0: all pass); "
                         "never arms")
     a.add_argument("--apply", action="store_true",
-                   help="with --check on PX4: first set the fence and failsafe the agent "
-                        "would set before arming")
+                   help="with --check: first set the fence and failsafe the agent would "
+                        "set before arming (ArduPilot's FENCE_*/FS_GCS_*, PX4's GF_*/COM_*); "
+                        "refused on an armed vehicle")
     a.set_defaults(func=_cmd_agent)
 
 

@@ -139,6 +139,12 @@ VEHICLE_PARAMS: tuple[ParamDef, ...] = (
     ParamDef("FS_GCS_ENABLE", INT8, 0),     # GCS failsafe off, ArduCopter's default
     ParamDef("FS_GCS_TIMEOUT", REAL32, 5.0),
     ParamDef("FS_OPTIONS", INT32, 16),
+    # the battery failsafe: stored and reported (``mavswarm agent --check`` reads it), not
+    # simulated (the simulated battery never runs down); a voltage-and-current monitor is
+    # fitted, both actions are ArduCopter's default "none"
+    ParamDef("BATT_MONITOR", INT8, 4),
+    ParamDef("BATT_FS_LOW_ACT", INT8, 0),
+    ParamDef("BATT_FS_CRT_ACT", INT8, 0),
 )
 
 # ---------------------------------------------------------------------------------------------
