@@ -344,6 +344,7 @@ def test_agent_check_fails_with_the_fence_off_and_passes_once_applied(tmp_path: 
         srv.close()
 
 
+@pytest.mark.slow   # real agent processes (about 15 s): run by .ci/run after the default suite
 def test_a_killed_agent_hands_the_vehicle_to_the_gcs_failsafe_and_a_restart_leaves_it(
         tmp_path: Path):
     """``mavswarm agent`` processes against the stand-in over UDP loopback, in real time: the
@@ -402,6 +403,7 @@ def test_a_killed_agent_hands_the_vehicle_to_the_gcs_failsafe_and_a_restart_leav
 
 # ---------------------------------------------------------------------------------------------
 # against mavswarm sitl's simulated ArduCopter (its fence and GCS failsafe as measured)
+@pytest.mark.slow   # real processes on mavswarm sitl (about 30 s): run by .ci/run
 def test_against_mavswarm_sitl_fence_failsafe_kill_and_restart(tmp_path: Path):
     """The networked harness's ArduCopter: ``--check`` fails with the fence off; the agent
     sets everything, reads it back and arms; SIGKILL: the vehicle's own GCS failsafe takes it
