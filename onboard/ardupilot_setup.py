@@ -39,7 +39,7 @@ from onboard.preflight import (
 )
 
 M = mavlink2
-__all__ = ["PARAM_TIMEOUT_S", "ArdupilotSetup"]
+__all__ = ["PARAM_TIMEOUT_S", "ArdupilotSetup", "ardupilot_table"]
 
 #: A PARAM_SET or PARAM_REQUEST_READ unanswered this long is sent again (s).
 PARAM_TIMEOUT_S = 1.0
@@ -226,30 +226,43 @@ class ArdupilotSetup:
         self._next(now)
 
     def _finish(self) -> None:
-        rows: list[CheckRow] = []
-        if self.apply and self.fence is not None:
-            err = self.upload_error
-            rows.append(CheckRow("fence upload", "MISSION_ACK ACCEPTED",
-                                 "accepted" if err is None else err, err is None))
-        if self.safety.fence:
-            if self.fence is not None and self.download_error is not None:
-                rows.append(CheckRow("geofence", f"{len(self.fence)}-vertex inclusion polygon",
-                                     f"download: {self.download_error}", False))
-            else:
-                rows += fence_rows(self.fence, self.download)
-        want = self.want
-        got = {n: self.got.get(n) for n in want}
-        for r in param_rows(want, got):
-            if r.item in GCS_SYSID_PARAMS and self.gcs_param is None:
-                r = CheckRow(" / ".join(GCS_SYSID_PARAMS), r.want, "neither parameter answers",
-                             False)
-            elif not r.ok and r.item in self.echo:
-                # what the PARAM_SET's own answer said: the value kept, or nothing
-                why = "PARAM_SET refused" if self.echo[r.item] is not None else \
-                    "no answer to PARAM_SET"
-                r = CheckRow(r.item, r.want, f"{r.got} ({why})", False)
-            rows.append(r)
-        self.rows = rows
-        self.passed = all(r.ok for r in rows)
+        why = {n: "PARAM_SET refused" if v is not None else "no answer to PARAM_SET"
+               for n, v in self.echo.items()}
+        self.rows = ardupilot_table(
+            self.safety, self.fence, self.want, self.got, gcs_param=self.gcs_param,
+            uploaded=self.apply and self.fence is not None, upload_error=self.upload_error,
+            download=self.download, download_error=self.download_error, set_failed=why)
+        self.passed = all(r.ok for r in self.rows)
         self.state = "done"
         self._due = math.inf
+
+
+def ardupilot_table(safety: AutopilotSafety, fence: list[tuple[float, float]] | None,
+                    want: dict[str, tuple[str, float]], got: dict[str, float | None], *,
+                    gcs_param: str | None, uploaded: bool, upload_error: str | None,
+                    download: list[list[tuple[float, float]]] | None,
+                    download_error: str | None, set_failed: dict[str, str]) -> list[CheckRow]:
+    """The pre-flight rows of ArduPilot's fence and GCS failsafe, whichever transport set and
+    read them (this module's :class:`ArdupilotSetup`, or MAVSDK's plugins in
+    ``onboard.mavsdk_driver``): the upload (``uploaded``: it was tried), the fence read back
+    against ``fence``, every parameter of ``want`` read back (``got``; None: not read), a
+    failing one with why its set failed (``set_failed``: name -> what the transport said)."""
+    rows: list[CheckRow] = []
+    if uploaded:
+        rows.append(CheckRow("fence upload", "MISSION_ACK ACCEPTED",
+                             "accepted" if upload_error is None else upload_error,
+                             upload_error is None))
+    if safety.fence:
+        if fence is not None and download_error is not None:
+            rows.append(CheckRow("geofence", f"{len(fence)}-vertex inclusion polygon",
+                                 f"download: {download_error}", False))
+        else:
+            rows += fence_rows(fence, download)
+    for r in param_rows(want, {n: got.get(n) for n in want}):
+        if r.item in GCS_SYSID_PARAMS and gcs_param is None:
+            r = CheckRow(" / ".join(GCS_SYSID_PARAMS), r.want, "neither parameter answers",
+                         False)
+        elif not r.ok and r.item in set_failed:
+            r = CheckRow(r.item, r.want, f"{r.got} ({set_failed[r.item]})", False)
+        rows.append(r)
+    return rows

@@ -66,7 +66,8 @@ Only ``id`` and ``[origin]`` are required::
     backend = "mavlink"          # "mavlink" (pymavlink, ArduPilot) or "mavsdk" (PX4 style)
     # the autopilot's own fence and failsafe, set and read back before arming
     # (onboard.preflight; names per autopilot):
-    preflight = false            # default: true on "mavsdk" (PX4), false on "mavlink"
+    preflight = false            # default: true for PX4 ("mavsdk"), false for ArduPilot
+                                 # (either backend)
     fence = true                 # the workspace as the autopilot's inclusion geofence
     fence_margin_m = 10.0        # ... widened by this beyond the agent's own
     fence_action = "rtl"         # PX4 GF_ACTION: "warn", "hold", "rtl", "land"; ArduPilot

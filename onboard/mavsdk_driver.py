@@ -1,11 +1,13 @@
-"""The MAVSDK backend's asyncio half: connecting, commanding, and PX4's own safety set and
-read back (the sans-IO half, ``onboard.autopilot.MavsdkAutopilot``, holds what the agent core
-asked for and reads the vehicle from the relayed link).
+"""The MAVSDK backend's asyncio half: connecting, commanding, and the autopilot's own safety set
+and read back (the sans-IO half, ``onboard.autopilot.MavsdkAutopilot``, holds what the agent
+core asked for and reads the vehicle from the relayed link).
 
 :func:`run_mavsdk` is the driver task the agent runtime starts beside the core: stream rates,
-on PX4 its geofence and offboard-loss failsafe (:func:`px4_apply`, :func:`px4_check`; the rows
-and config are ``onboard.preflight``'s), arm, takeoff (PX4's ``MIS_TAKEOFF_ALT`` set for it and
-put back), offboard position setpoints in AMSL from the home latched at arming, the OFFBOARD
+on PX4 its geofence and offboard-loss failsafe (:func:`px4_apply`, :func:`px4_check`), on
+ArduPilot with ``preflight = true`` its fence and GCS failsafe (:func:`ardupilot_preflight`:
+the pymavlink backend's parameters and rows, over MAVSDK's param and geofence plugins; the
+rows and config are ``onboard.preflight``'s), arm, takeoff (PX4's ``MIS_TAKEOFF_ALT`` set for
+it and put back), offboard position setpoints in AMSL from the home latched at arming, the OFFBOARD
 handshake and the hold stream while a pilot has the vehicle, HOLD at a stop.
 :func:`check_mavsdk` is ``mavswarm agent --check`` on this backend.  Its timers run on the
 host's clock: MAVSDK's own do (docs/design.md, "Autopilots").
@@ -22,6 +24,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
+from onboard.ardupilot_setup import ardupilot_table
 from onboard.autopilot import (
     Bringup,
     EventSink,
@@ -32,12 +35,15 @@ from onboard.autopilot import (
 from onboard.geo import Geodetic
 from onboard.mavsdk_util import mavsdk_url, route_mavsdk_logs
 from onboard.preflight import (
-    ARDUPILOT_PARAMS,
+    ARDUPILOT_EXTRA_PARAMS,
+    GCS_SYSID_PARAMS,
     AutopilotSafety,
     CheckRow,
-    ardupilot_rows,
+    ardupilot_extra_rows,
+    ardupilot_params,
     fence_rows,
     param_rows,
+    preflight_for,
     px4_params,
     readiness_rows,
     table_text,
@@ -92,12 +98,99 @@ async def px4_check(plugins: Any, safety: AutopilotSafety,
     return rows
 
 
+async def _read_param(param: Any, name: str, kind: str) -> float | None:
+    """A parameter's value by MAVSDK, its kind's getter first (ArduPilot's integers are
+    INT8/INT16/INT32 and its answers cast to float: MAVSDK may take either getter)."""
+    getters = (param.get_param_int, param.get_param_float)
+    for getter in getters if kind == "int" else getters[::-1]:
+        try:
+            return float(await getter(name))
+        except Exception:   # the other type, a name this firmware lacks, or no answer
+            continue
+    return None
+
+
+def _geofence_api() -> tuple[Any, Any, Any, Any]:
+    """MAVSDK's geofence types: FenceType, GeofenceData, Point, Polygon."""
+    from mavsdk.asyncio.plugins.geofence import FenceType, GeofenceData, Point, Polygon
+    return FenceType, GeofenceData, Point, Polygon
+
+
+async def ardupilot_preflight(plugins: Any, safety: AutopilotSafety,
+                              fence: list[tuple[float, float]] | None, gcs_sysid: int,
+                              apply: bool, extra: tuple[str, ...] = ()
+                              ) -> tuple[list[CheckRow], dict[str, float | None]]:
+    """ArduPilot's fence and GCS failsafe through MAVSDK's plugins, as
+    ``onboard.ardupilot_setup`` does them over pymavlink (the same parameters, order and rows,
+    ``ardupilot_params`` and ``ardupilot_table``): which GCS id parameter the firmware has,
+    (``apply``) the fence uploaded with the ``geofence`` plugin and then, if it was stored,
+    the parameters set with the ``param`` plugin, FENCE_ENABLE after the rest of the fence's;
+    then the fence downloaded and compared by position, every parameter read back (and the
+    ``extra`` ones).  The rows, and every value read.
+
+    ``gcs_sysid`` is the system id of the heartbeats the vehicle receives from the agent:
+    on this backend MAVSDK's own (``Configuration.system_id``; see :func:`run_mavsdk`)."""
+    FenceType, GeofenceData, Point, Polygon = _geofence_api()
+    gcs_param: str | None = None
+    for name in GCS_SYSID_PARAMS:
+        if await _read_param(plugins.param, name, "int") is not None:
+            gcs_param = name
+            break
+    fence = fence if safety.fence else None
+    want = {n: v for n, v in ardupilot_params(
+        safety, gcs_sysid, gcs_param or GCS_SYSID_PARAMS[0], polygon=fence is not None).items()
+        if not (n in GCS_SYSID_PARAMS and gcs_param is None)}
+    upload_error: str | None = None
+    set_failed: dict[str, str] = {}
+    if apply and fence is not None:
+        poly = Polygon([Point(lat, lon) for lat, lon in fence], FenceType.INCLUSION)
+        try:
+            await plugins.geofence.upload_geofence(GeofenceData([poly], []))
+        except Exception as e:   # nothing set on a fence not stored: read what is there
+            upload_error = f"upload refused: {e}"
+    if apply and upload_error is None:
+        for name, (kind, value) in want.items():
+            try:
+                if kind == "int":
+                    await plugins.param.set_param_int(name, int(value))
+                else:
+                    await plugins.param.set_param_float(name, float(value))
+            except Exception as e:   # refused (the value kept) or unanswered: MAVSDK's word
+                set_failed[name] = f"set refused: {e}"
+    download: list[list[tuple[float, float]]] | None = None
+    download_error: str | None = None
+    if fence is not None:
+        try:
+            data = await plugins.geofence.download_geofence()
+            download = [[(p.latitude_deg, p.longitude_deg) for p in poly.points]
+                        for poly in data.polygons if poly.fence_type == FenceType.INCLUSION]
+            circles = list(getattr(data, "circles", None) or [])
+            if len(data.polygons) != len(download) or circles:
+                kinds = ", ".join(f"{len(p.points)}-vertex {FenceType(p.fence_type).name}"
+                                  for p in data.polygons)
+                download_error = f"not only inclusion polygons: {kinds or 'none'}" + \
+                    (f", {len(circles)} circles" if circles else "")
+        except Exception as e:
+            download_error = str(e)
+    got = {n: await _read_param(plugins.param, n, kind) for n, (kind, _) in want.items()}
+    for n in extra:
+        if n not in got:
+            got[n] = await _read_param(plugins.param, n, "int")
+    rows = ardupilot_table(safety, fence, ardupilot_params(
+        safety, gcs_sysid, gcs_param or GCS_SYSID_PARAMS[0], polygon=fence is not None), got,
+        gcs_param=gcs_param, uploaded=apply and fence is not None, upload_error=upload_error,
+        download=download, download_error=download_error, set_failed=set_failed)
+    return rows, got
+
+
 async def check_mavsdk(conn: str, safety: AutopilotSafety,
                        fence: list[tuple[float, float]] | None, apply: bool,
                        timeout_s: float = 30.0, settle_s: float = 10.0
                        ) -> tuple[str, list[CheckRow]]:
-    """Connect with MAVSDK, (``apply``: set PX4's fence and failsafe,) read back; the
-    autopilot's name and the rows.  Never arms."""
+    """Connect with MAVSDK, (``apply``: set PX4's or ArduPilot's fence and failsafe, never on
+    an armed ArduPilot,) read back; the autopilot's name and the rows.  On ArduPilot the rows
+    are the pymavlink backend's (:func:`ardupilot_preflight`, the GCS failsafe keyed on this
+    MAVSDK's system id as the agent's is) and ``--check``'s extra ones.  Never arms."""
 
     from mavsdk import Autopilot, ComponentType
     from mavsdk.asyncio import Configuration, Mavsdk
@@ -120,16 +213,13 @@ async def check_mavsdk(conn: str, safety: AutopilotSafety,
                 await px4_apply(plugins, safety, fence)
             rows = await px4_check(plugins, safety, fence)
         else:
-            got: dict[str, float | None] = {}
-            for name in ARDUPILOT_PARAMS:
-                got[name] = None
-                for getter in (plugins.param.get_param_int, plugins.param.get_param_float):
-                    try:
-                        got[name] = float(await getter(name))
-                        break
-                    except Exception:
-                        continue
-            rows = ardupilot_rows(got)
+            if apply and await _armed(tel):
+                raise RuntimeError("--apply: the vehicle is armed; the fence and failsafe are "
+                                   "not changed in flight")
+            rows, got = await ardupilot_preflight(plugins, safety, fence, cfg.system_id, apply,
+                                                  extra=ARDUPILOT_EXTRA_PARAMS)
+            rows += ardupilot_extra_rows(
+                got, len(fence) if fence is not None and safety.fence else None)
         # MAVSDK's view of the vehicle settles over its first seconds: the last report within
         # settle_s, or the first that is all good
         health = await _settled(tel.subscribe_health(), lambda h: h.is_armable, settle_s)
@@ -140,6 +230,20 @@ async def check_mavsdk(conn: str, safety: AutopilotSafety,
                                None if health is None else health.is_home_position_ok,
                                None if health is None else health.is_armable)
         return ("PX4" if px4 else "ArduPilot"), rows
+
+
+async def _armed(tel: Any) -> bool:
+    """Whether the vehicle says it is armed (not said within 5 s: taken as armed)."""
+    try:
+        return bool(await asyncio.wait_for(_first_of(tel.subscribe_armed()), 5.0))
+    except Exception:
+        return True
+
+
+async def _first_of(gen: Any) -> Any:
+    async for x in gen:
+        return x
+    raise RuntimeError("no report")
 
 
 async def _settled(gen: Any, good: Any, seconds: float) -> Any:
@@ -183,6 +287,11 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
     backend.on_request = wake.set
     route_mavsdk_logs()
     cfg = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
+    # ArduPilot's GCS failsafe is keyed on the heartbeats it receives from the agent: on this
+    # backend those are MAVSDK's own (a companion's, every second, as this system id), through
+    # the runtime's relay, so they stop when the agent dies or its loop hangs; the runtime
+    # sends none as the agent's sysid once the autopilot is heard
+    gcs_sysid = int(cfg.system_id)
     async with Mavsdk(cfg) as mavsdk:
         await mavsdk.add_any_connection(mavsdk_url(conn))
         system = await mavsdk.first_autopilot(timeout_s=opts.connect_timeout_s)
@@ -253,6 +362,38 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                 sink(Refused("preflight", M.MAV_RESULT_FAILED))
                 await _sleep_or(stop, 5.0)
 
+        async def ardupilot_safety() -> bool:
+            # ArduPilot's own fence and GCS failsafe, set (not on a vehicle armed already: a
+            # fence changed in flight could breach at once) and read back; no arming until
+            # every row passes.  False: armed by another (a pilot) meanwhile, not taken.
+            assert backend.safety is not None
+            plugins = SimpleNamespace(param=ParamAsync(system), geofence=GeofenceAsync(system))
+            while not stop.is_set():
+                apply = not r.armed
+                rows, _ = await ardupilot_preflight(plugins, backend.safety, backend.fence,
+                                                    gcs_sysid, apply)
+                backend.preflight = [row.as_dict() for row in rows]
+                ok = all(row.ok for row in rows)
+                if ok:
+                    log.info("ArduPilot fence and failsafe %s:\n%s",
+                             "set and read back" if apply else "checked", table_text(rows))
+                elif not apply:
+                    log.error("ArduPilot armed already, with the fence and failsafe not as the "
+                              "agent sets them (not changed in flight):\n%s", table_text(rows))
+                if ok or not apply:
+                    if r.armed and not r.in_commanded_mode():
+                        log.warning("ArduPilot armed in %s during the pre-flight check: not "
+                                    "taken", r.mode_name)
+                        hs.cancel()
+                        sink(Bringup("not taken"))
+                        return False
+                    return True
+                log.error("ArduPilot fence and failsafe not as set; not arming:\n%s",
+                          table_text(rows))
+                sink(Refused("preflight", M.MAV_RESULT_FAILED))
+                await _sleep_or(stop, 5.0)
+            return False
+
         async def bring_up(altitude: float, takeoff: bool) -> None:
             # MAVSDK asks for no streams by itself (docs/design.md, "MAVSDK and streams"): ask,
             # as the pymavlink backend does.
@@ -265,8 +406,11 @@ async def run_mavsdk(backend: MavsdkAutopilot, conn: str, origin: Geodetic, sink
                 sink(Bringup("no takeoff"))
                 return
             hs.begin()
-            if px4 and backend.safety is not None:
-                await autopilot_safety()
+            if backend.safety is not None and preflight_for(backend.safety, px4):
+                if px4:
+                    await autopilot_safety()
+                elif not await ardupilot_safety() or stop.is_set():
+                    return
             while not stop.is_set():
                 try:
                     await act.arm()

@@ -14,14 +14,17 @@ PX4 (MAVSDK backend, :func:`px4_check`):
 * the workspace, widened by ``fence_margin_m``, as an inclusion geofence (MAVSDK's geofence
   plugin), and ``GF_ACTION`` (``fence_action``);
 
-ArduPilot (pymavlink backend, ``onboard.ardupilot_setup``; on with ``preflight = true``):
+ArduPilot (on with ``preflight = true``; the pymavlink backend's ``onboard.ardupilot_setup``,
+the MAVSDK backend's ``onboard.mavsdk_driver.ardupilot_preflight``: the same parameters and
+rows):
 
 * the widened workspace as an inclusion fence (the mission protocol, ``onboard.mission_proto``),
   ``FENCE_TYPE`` polygon + max altitude, ``FENCE_ALT_MAX`` (``fence_alt_max_m``),
   ``FENCE_ACTION`` (``fence_action``), ``FENCE_MARGIN`` (``fence_avoid_margin_m``), then
   ``FENCE_ENABLE`` 1 (:func:`ardupilot_params`);
 * the GCS failsafe keyed on the agent's own heartbeats: ``MAV_GCS_SYSID`` (``SYSID_MYGCS``
-  before ArduCopter 4.7) = the agent's system id, ``FS_GCS_TIMEOUT`` (``gcs_loss_s``),
+  before ArduCopter 4.7) = the system id the agent's heartbeats carry (the agent's own on
+  pymavlink, MAVSDK's on the MAVSDK backend), ``FS_GCS_TIMEOUT`` (``gcs_loss_s``),
   ``FS_GCS_ENABLE`` (``gcs_loss_action``);
 
 and on both the fence is downloaded again and compared by position (an autopilot hands the
@@ -35,7 +38,7 @@ ArduCopter's brake-or-land.
 
 Config (``[autopilot]`` of the agent file; ``AutopilotSafety``)::
 
-    preflight = false             # ArduPilot (mavlink backend): set and check before arming
+    preflight = false             # ArduPilot (either backend): set and check before arming
                                   # (PX4 on the mavsdk backend: on unless false)
     fence = true                  # upload the workspace as the autopilot's geofence
     fence_margin_m = 10.0         # ... widened by this (m) beyond the agent's own
@@ -149,6 +152,13 @@ def preflight_on(s: AutopilotSafety, backend: str) -> bool:
     return s.preflight if s.preflight is not None else backend == "mavsdk"
 
 
+def preflight_for(s: AutopilotSafety, px4: bool) -> bool:
+    """Whether the MAVSDK backend sets and checks this autopilot's safety before arming: PX4
+    unless ``preflight = false``, ArduPilot only with ``preflight = true`` (as on the
+    pymavlink backend)."""
+    return s.preflight if s.preflight is not None else px4
+
+
 def ardupilot_params(s: AutopilotSafety, gcs_sysid: int, gcs_param: str = GCS_SYSID_PARAMS[0],
                      polygon: bool = True) -> dict[str, tuple[str, float]]:
     """ArduCopter parameters the agent sets, in the order it sets them: name -> ("int" |
@@ -240,24 +250,6 @@ def table_text(rows: list[CheckRow]) -> str:
     return "\n".join(lines)
 
 
-def ardupilot_rows(params: dict[str, float | None]) -> list[CheckRow]:
-    """What an ArduCopter has of its own fence and failsafes, judged without the agent's file
-    (the MAVSDK backend on ArduPilot; the pymavlink backend's table is
-    ``onboard.ardupilot_setup``'s, with :func:`ardupilot_extra_rows`)."""
-    def row(name: str, want: str, ok: Any) -> CheckRow:
-        v = params.get(name)
-        return CheckRow(name, want, "not read" if v is None else f"{v:g}",
-                        v is not None and bool(ok(v)))
-    return [row("FENCE_ENABLE", "1", lambda v: round(v) == 1),
-            row("FENCE_TYPE", "polygon (bit 2)", lambda v: int(v) & 4),
-            row("FENCE_ACTION", "not 0 (report only)", lambda v: round(v) != 0),
-            row("FENCE_TOTAL", "a polygon stored (>= 3)", lambda v: v >= 3),
-            row("FS_GCS_ENABLE", "not 0", lambda v: round(v) != 0),
-            row("ARMING_CHECK", "not 0", lambda v: round(v) != 0)]
-
-
-ARDUPILOT_PARAMS = ("FENCE_ENABLE", "FENCE_TYPE", "FENCE_ACTION", "FENCE_TOTAL",
-                    "FS_GCS_ENABLE", "ARMING_CHECK")
 #: What ``--check`` reads beside the agent's own parameters (:func:`ardupilot_extra_rows`).
 ARDUPILOT_EXTRA_PARAMS = ("FENCE_TOTAL", "ARMING_CHECK", "BATT_MONITOR", "BATT_FS_LOW_ACT",
                           "BATT_FS_CRT_ACT")
