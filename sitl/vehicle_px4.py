@@ -69,7 +69,7 @@ from onboard.modes import (
 from sitl import vehicle_params as vp
 from sitl.vehicle import SimVehicle, VehicleConfig
 from sitl.vehicle_commands import Cmd
-from sitl.vehicle_fence import FenceStore, inclusion_polygons
+from sitl.vehicle_fence import FenceStore, inclusion_polygons, point_in_polygon
 from sitl.vehicle_geo import geodetic_to_ned
 
 M = mavlink2
@@ -416,7 +416,7 @@ class Px4Vehicle(SimVehicle):
         if not self._fence_ne:
             return True
         n, e, _ = self._est()
-        return any(_point_in_polygon(n, e, p) for p in self._fence_ne)
+        return any(point_in_polygon(n, e, p) for p in self._fence_ne)
 
     def _check_fence(self, t: float) -> None:
         if self._breach_rtl_at is not None and t + 1e-9 >= self._breach_rtl_at:
@@ -544,16 +544,6 @@ class Px4Vehicle(SimVehicle):
         return mav.autopilot_version_encode(_CAPABILITIES, _PX4_VERSION, 0, 0, 0,
                                             [0] * 8, [0] * 8, [0] * 8, 0, 0,
                                             0x5058_3400 + self.sysid)
-
-
-def _point_in_polygon(x: float, y: float, poly: list[tuple[float, float]]) -> bool:
-    """Ray casting (any simple polygon)."""
-    inside = False
-    for i in range(len(poly)):
-        (x1, y1), (x2, y2) = poly[i - 1], poly[i]
-        if (y1 > y) != (y2 > y) and x < x1 + (y - y1) * (x2 - x1) / (y2 - y1):
-            inside = not inside
-    return inside
 
 
 def make_vehicle(config: VehicleConfig, personality: str = "arducopter",

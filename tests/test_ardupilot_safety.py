@@ -24,6 +24,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -444,15 +445,7 @@ def test_against_mavswarm_sitl_fence_failsafe_kill_and_restart(tmp_path: Path):
         finally:
             a.stop()
         try:   # (a listener, not a GCS: it sends nothing)
-            hb, seen = None, []
-            while time.monotonic() - t_kill < 10.0 and (hb is None or hb.custom_mode != 6):
-                m = listen.recv_match(type=["HEARTBEAT", "STATUSTEXT"], blocking=True,
-                                      timeout=1.0)
-                if m is not None and m.get_type() == "STATUSTEXT":
-                    seen.append(m.text)
-                elif m is not None and m.get_srcSystem() == 1:
-                    hb = m
-            t_rtl = time.monotonic() - t_kill
+            hb, seen, t_rtl = wait_for_rtl(listen, t_kill, sysid=1)
         finally:
             listen.close()
         assert hb is not None and hb.custom_mode == 6 and "GCS Failsafe" in seen, (hb, seen)
@@ -508,3 +501,19 @@ def test_a_vehicle_a_pilot_arms_during_a_failing_check_is_not_taken():
         M.MAV_CMD_DO_SET_MODE, M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_NAV_TAKEOFF)]
     assert r.a.state == "pilot" and v.mode == 5
     assert all(x["ok"] for x in r.a.autopilot.preflight)   # checked, as it is
+
+
+def wait_for_rtl(listen: Any, t_kill: float, sysid: int, compid: int | None = None,
+                 within_s: float = 10.0) -> tuple[Any, list[str], float]:
+    """After an agent was killed at ``t_kill`` (monotonic): the vehicle's heartbeats and texts
+    until it shows RTL (custom mode 6) or ``within_s`` pass; (last heartbeat, texts, seconds
+    from the kill to it)."""
+    hb, seen = None, []
+    while time.monotonic() - t_kill < within_s and (hb is None or hb.custom_mode != 6):
+        m = listen.recv_match(type=["HEARTBEAT", "STATUSTEXT"], blocking=True, timeout=1.0)
+        if m is not None and m.get_type() == "STATUSTEXT":
+            seen.append(m.text)
+        elif m is not None and m.get_srcSystem() == sysid and \
+                (compid is None or m.get_srcComponent() == compid):
+            hb = m
+    return hb, seen, time.monotonic() - t_kill

@@ -246,6 +246,7 @@ def test_mavsdk_agent_sets_reads_back_and_arms_on_arducopter(tmp_path: Path):
 
     from onboard.config import parse_agent_config
     from onboard.runtime import AgentStartError, run_check
+    from tests.test_ardupilot_safety import wait_for_rtl
     from tests.test_harness import HarnessProcess
     from tests.test_runtime import AgentProcess, agent_config, write_toml
 
@@ -292,15 +293,7 @@ def test_mavsdk_agent_sets_reads_back_and_arms_on_arducopter(tmp_path: Path):
         finally:
             a.stop()
         try:   # MAVSDK's heartbeats were the GCS's: they stop, the vehicle's failsafe fires
-            hb, seen = None, []
-            while time.monotonic() - t_kill < 10.0 and (hb is None or hb.custom_mode != 6):
-                m = listen.recv_match(type=["HEARTBEAT", "STATUSTEXT"], blocking=True,
-                                      timeout=1.0)
-                if m is not None and m.get_type() == "STATUSTEXT":
-                    seen.append(m.text)
-                elif m is not None and m.get_srcSystem() == 2 and m.get_srcComponent() == 1:
-                    hb = m
-            t_rtl = time.monotonic() - t_kill
+            hb, seen, t_rtl = wait_for_rtl(listen, t_kill, sysid=2, compid=1)
         finally:
             listen.close()
         assert hb is not None and hb.custom_mode == 6 and "GCS Failsafe" in seen, (hb, seen)
