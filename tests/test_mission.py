@@ -1,9 +1,10 @@
 """``mavswarm mission``: the whole swarm in real time, real processes, from one scenario file.
 
 The packaged ``mission_small`` (a fixed base and three robots, 21.5 s periods) on simulated
-vehicles at speed-up 5: about 40 s a run (the killed agent is ``slow``, the speed-up
-comparison ``campaign``).  Every agent's timers run on its vehicle's clock
-(``onboard.clock``), so the periods are the same as at speed-up 1.
+vehicles at speed-up 5: about 40 s a run, so every test here is ``slow`` (CI runs them after
+the default suite, which stays under 10 minutes), but the speed-up comparison, ``campaign``.
+Every agent's timers run on its vehicle's clock (``onboard.clock``), so the periods are the
+same as at speed-up 1.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ def _records(out: Path, vid: int) -> list[dict]:
     return json.loads((out / f"agent{vid}" / "metrics.json").read_text())
 
 
+@pytest.mark.slow
 def test_mission_small_at_speedup_5(tmp_path):
     out = tmp_path / "m"
     text, rep = _flown(out, "--speedup", "5", "--lead", "30", timeout=240)
@@ -104,6 +106,7 @@ def test_mission_small_at_speedup_5(tmp_path):
         assert _gone(pid), name
 
 
+@pytest.mark.slow
 def test_the_same_in_rate_mode_with_the_ground_station(tmp_path):
     """``mission_rates_small`` (a base and three robots, each sending 1 rate unit to the base)
     at speed-up 5: the ground station plans every period on the vehicles' clock and
