@@ -171,7 +171,11 @@ def test_small_team_needs_the_link_penalty(fig1):
     assert held[base.algorithm.kappa_1] > held[0.0] + 1.0, held
 
 
+# About 4 min on 2 cores (226 s in the last run): with the rest of the slow tests it took CI to
+# the edge of its 30 minutes, so it is run by hand (-m campaign); it passed in the last slow run
+# here (2026-12-24).  The guard test below keeps a pooled connectivity run in CI.
 @pytest.mark.slow
+@pytest.mark.campaign
 def test_small_team_pooled_runs_track_the_oracle(tmp_path):
     # The headline of Figs. 1/2 at CI size: fig1_small (a base and 3 robots, 40 periods)
     # pooled over 18 seeds: ~4 min on 2 cores (448 s of CPU).
